@@ -1,0 +1,5 @@
+import sys
+
+from fieldnav.cli import main
+
+sys.exit(main())

@@ -1,0 +1,195 @@
+"""``fieldnav bench``: every scenario × seed × estimator on the simulator, the paper's table.
+
+Each walk runs once through one pipeline holding every estimator (so all see identical
+inputs), plus the ESKF without the map for the ablation. Errors are pooled over seeds per
+scenario and estimator; update costs are per estimator call (microseconds).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from fieldnav.estimators import Eskf, EskfConfig, Estimator, GnssRaw, PdrOnly, UwbLs
+from fieldnav.evaluation import METRICS, Reference, estimates_array, horizontal_errors, metrics
+from fieldnav.mapconstraint import MapConstraint
+from fieldnav.messages import Estimate
+from fieldnav.pdr import PdrConfig
+from fieldnav.pipeline import Pipeline
+from fieldnav.simulator import SCENARIOS, SimRun, simulate
+from fieldnav.site import DEMO_SITE, Site, load_site
+
+# The paper's results (Zhang et al., ANT 2026), metres: mean, median, RMSE, STD, max.
+PAPER = {
+    "indoor": {"eskf": (0.441, 0.415, 0.499, 0.235, 1.309), "pf": (0.491, 0.447, 0.552, 0.253, 1.374),
+               "fgo": (0.836, 0.715, 0.992, 0.535, 3.303)},
+    "outdoor": {"eskf": (1.726, 1.491, 2.186, 1.341, 8.181), "pf": (2.284, 1.681, 2.816, 1.648, 7.357),
+                "fgo": (1.995, 1.946, 2.389, 1.315, 7.619)},
+    "seamless": {"eskf": (1.085, 0.997, 1.248, 0.617, 2.631), "pf": (1.292, 1.017, 1.653, 1.031, 5.108),
+                 "fgo": (2.070, 1.962, 2.302, 1.008, 5.351)},
+}
+BASELINES = ("gnss_raw", "uwb_ls", "pdr_only")
+NOMAP = "~nomap"
+
+
+def online_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
+    """The fused back-ends, each with the map constraint."""
+    ids, anchors = [a.id for a in site.anchors], site.anchor_array()
+    return [Eskf(ids, anchors, mc, EskfConfig(), name="eskf", walls=site.wall_segments())]
+
+
+def ablation_estimators(site: Site) -> list[Estimator]:
+    """The same back-ends without the map constraint."""
+    ids, anchors = [a.id for a in site.anchors], site.anchor_array()
+    return [Eskf(ids, anchors, None, EskfConfig(use_map=False), name="eskf" + NOMAP, walls=site.wall_segments())]
+
+
+def baseline_estimators(site: Site, run: SimRun) -> list[Estimator]:
+    ids, anchors = [a.id for a in site.anchors], site.anchor_array()
+    return [GnssRaw(), UwbLs(ids, anchors), PdrOnly((float(run.truth.e[0]), float(run.truth.n[0])))]
+
+
+@dataclass
+class WalkResult:
+    scenario: str
+    seed: int
+    errors: dict[str, np.ndarray]
+    inside_forbidden: dict[str, int]
+    update_ns: dict[str, list[int]]
+    trajectories: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def run_walk(scenario: str, seed: int, site: Site, mc: MapConstraint,
+             make: Callable[[Site, MapConstraint], list[Estimator]] = online_estimators,
+             ablation: bool = True, baselines: bool = True) -> WalkResult:
+    """Simulate one walk and run every estimator over it in one pipeline."""
+    run = simulate(scenario, seed, site)
+    ests = make(site, mc)
+    if ablation:
+        ests += ablation_estimators(site)
+    if baselines:
+        ests += baseline_estimators(site, run)
+    pipe = Pipeline(site.frame, ests, PdrConfig(k=run.k_true), timing=True)
+    per: dict[str, list[Estimate]] = {e.name: [] for e in ests}
+    for out in pipe.run(run.messages()):
+        if isinstance(out, Estimate):
+            per[out.estimator].append(out)
+    ref = Reference(run.truth.t, run.truth.e, run.truth.n)
+    errors, inside, trajs = {}, {}, {}
+    for name, lst in per.items():
+        traj = estimates_array(lst)
+        trajs[name] = traj
+        errors[name] = horizontal_errors(traj, ref)
+        inside[name] = int(mc.forbidden_mask(traj[:, 1], traj[:, 2]).sum()) if len(traj) else 0
+    return WalkResult(scenario, seed, errors, inside, pipe.update_ns, trajs)
+
+
+def realtime_factor(site: Site, mc: MapConstraint, seconds: float = 3600.0, seed: int = 1000) -> float:
+    """Simulated seconds per wall-clock second for a long seamless walk through every back-end."""
+    run = simulate("seamless", seed, site, distance=seconds * 1.3)
+    msgs = [m for m in run.messages() if m.t <= seconds + 10.0]
+    pipe = Pipeline(site.frame, online_estimators(site, mc), PdrConfig(k=run.k_true))
+    t0 = time.perf_counter()
+    for m in msgs:
+        pipe.push(m)
+    pipe.flush()
+    wall = time.perf_counter() - t0
+    return min(run.duration, msgs[-1].t) / wall
+
+
+def bench(seeds: int = 3, scenarios: tuple[str, ...] = SCENARIOS, site_path: Path = DEMO_SITE,
+          progress: bool = True, rt_seconds: float = 3600.0) -> dict:
+    """Run the benchmark; returns the JSON-ready result."""
+    site = load_site(site_path)
+    mc = MapConstraint(site)
+    results: list[WalkResult] = []
+    jobs = [(s, k) for s in scenarios for k in range(seeds)]
+    with _progress(progress, len(jobs) + 1) as advance:
+        for sc, seed in jobs:
+            results.append(run_walk(sc, seed, site, mc))
+            advance(f"{sc} seed {seed}")
+        rtf = realtime_factor(site, mc, rt_seconds) if rt_seconds > 0 else float("nan")
+        advance("realtime factor")
+    return summarise(results, seeds, rtf)
+
+
+def summarise(results: list[WalkResult], seeds: int, rtf: float) -> dict:
+    out: dict = {"seeds": seeds, "scenarios": {}, "ablation": {}, "realtime_factor": rtf}
+    for sc in dict.fromkeys(r.scenario for r in results):
+        rs = [r for r in results if r.scenario == sc]
+        names = [n for n in rs[0].errors if not n.endswith(NOMAP)]
+        table = {}
+        for name in names:
+            err = np.concatenate([r.errors[name] for r in rs])
+            m = metrics(err)
+            ns = np.concatenate([np.asarray(r.update_ns.get(name, []), float) for r in rs])
+            m["update_us_median"] = float(np.median(ns) / 1e3) if len(ns) else float("nan")
+            m["update_us_p99"] = float(np.percentile(ns, 99) / 1e3) if len(ns) else float("nan")
+            table[name] = m
+        out["scenarios"][sc] = table
+        abl = {}
+        for name in names:
+            if name + NOMAP not in rs[0].errors:
+                continue
+            with_map = metrics(np.concatenate([r.errors[name] for r in rs]))
+            no_map = metrics(np.concatenate([r.errors[name + NOMAP] for r in rs]))
+            abl[name] = {"rmse_map": with_map["rmse"], "rmse_nomap": no_map["rmse"], "p95_map": with_map["p95"],
+                         "p95_nomap": no_map["p95"], "inside_forbidden": int(sum(r.inside_forbidden[name] for r in rs))}
+        out["ablation"][sc] = abl
+    return out
+
+
+class _progress:
+    """A rich progress bar on stderr, or nothing."""
+
+    def __init__(self, enabled: bool, total: int) -> None:
+        self.enabled, self.total = enabled, total
+
+    def __enter__(self):
+        if not self.enabled:
+            return lambda desc: None
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self._p = Progress(TextColumn("[bold]bench[/] {task.description:<22}"), BarColumn(),
+                           TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
+                           console=Console(stderr=True), transient=True)
+        self._p.__enter__()
+        task = self._p.add_task("", total=self.total)
+        return lambda desc: self._p.update(task, advance=1, description=desc)
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self._p.__exit__(*exc)
+        return False
+
+
+def format_table(res: dict) -> str:
+    """The paper-style table, the paper's own rows beside ours, and the ablation."""
+    lines = []
+    head = f"{'estimator':<14}" + "".join(f"{m:>8}" for m in METRICS) + f"{'µs med':>9}{'µs p99':>9}"
+    for sc, table in res["scenarios"].items():
+        lines += ["", f"{sc} — {res['seeds']} seeds, horizontal error (m)", head, "-" * len(head)]
+        for name, m in table.items():
+            lines.append(f"{name:<14}" + "".join(f"{m[k]:8.3f}" for k in METRICS)
+                         + f"{m['update_us_median']:9.1f}{m['update_us_p99']:9.1f}")
+        for name, row in PAPER.get(sc, {}).items():
+            mean, med, rmse, std, mx = row
+            lines.append(f"{'paper ' + name:<14}{mean:8.3f}{med:8.3f}{rmse:8.3f}{std:8.3f}{mx:8.3f}{'':>8}")
+    lines += ["", "map-constraint ablation", f"{'scenario':<10}{'estimator':<10}{'rmse map':>10}{'rmse no':>10}"
+              f"{'p95 map':>10}{'p95 no':>10}{'inside':>8}"]
+    for sc, abl in res["ablation"].items():
+        for name, a in abl.items():
+            lines.append(f"{sc:<10}{name:<10}{a['rmse_map']:10.3f}{a['rmse_nomap']:10.3f}{a['p95_map']:10.3f}"
+                         f"{a['p95_nomap']:10.3f}{a['inside_forbidden']:8d}")
+    lines += ["", f"realtime factor (1-hour seamless walk, every back-end at once): {res['realtime_factor']:.0f}×"]
+    return "\n".join(lines)
+
+
+def write_json(res: dict, path: Path) -> None:
+    Path(path).write_text(json.dumps(res, indent=2) + "\n")

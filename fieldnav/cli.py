@@ -1,0 +1,75 @@
+"""The ``fieldnav`` command line: the composition root.
+
+Sub-commands import what they need lazily, so ``fieldnav --help`` is instant and the headless
+core never pulls in the app or the serial drivers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from fieldnav import __version__
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from fieldnav.bench import bench, format_table, write_json
+    from fieldnav.simulator import SCENARIOS
+
+    scenarios = tuple(args.scenarios.split(",")) if args.scenarios else SCENARIOS
+    bad = [s for s in scenarios if s not in SCENARIOS]
+    if bad:
+        print(f"fieldnav bench: unknown scenario {bad[0]!r} (choose from {', '.join(SCENARIOS)})", file=sys.stderr)
+        return 2
+    if args.seeds < 1:
+        print("fieldnav bench: --seeds must be at least 1", file=sys.stderr)
+        return 2
+    res = bench(seeds=args.seeds, scenarios=scenarios, site_path=Path(args.site), progress=not args.quiet,
+                rt_seconds=args.realtime_seconds)
+    print(format_table(res))
+    if args.json:
+        write_json(res, Path(args.json))
+        print(f"\nwrote {args.json}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from fieldnav.site import DEMO_SITE
+
+    p = argparse.ArgumentParser(prog="fieldnav", description="Seamless outdoor–indoor pedestrian positioning kit.")
+    p.add_argument("--version", action="version", version=f"fieldnav {__version__}")
+    sub = p.add_subparsers(dest="command")
+    b = sub.add_parser("bench", help="benchmark every estimator on the simulator (the paper's table)")
+    b.add_argument("--seeds", type=int, default=3, help="walks per scenario (seeds 0..N-1; default 3)")
+    b.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+    b.add_argument("--scenarios", metavar="LIST", help="comma-separated subset of indoor,outdoor,seamless")
+    b.add_argument("--site", default=str(DEMO_SITE), help="site file (default: the demo site)")
+    b.add_argument("--realtime-seconds", type=float, default=3600.0,
+                   help="length of the walk that measures the realtime factor (0 skips it)")
+    b.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    b.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from fieldnav.footprints import MapFileError
+    from fieldnav.site import SiteError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    try:
+        return args.func(args)
+    except (SiteError, MapFileError) as exc:
+        print(f"fieldnav: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("fieldnav: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,408 @@
+"""PDR-driven error-state Kalman filter with the building constraint (the paper's ESKF, improved).
+
+As in the paper, PDR increments are the motion input, GNSS and UWB correct the position, and
+the filter starts at the first accepted absolute fix. A pedestrian's velocity and attitude are
+not observable from step increments, so the error state is planar and names what *is*
+observable; the optional states are what the paper lacks:
+
+=====  ==========================================================================
+index  error state
+=====  ==========================================================================
+0, 1   δe, δn — position (m)
+2      δb — heading bias (rad): body misalignment + AHRS drift + magnetic excursions
+3      δs — step-length scale (1 = the configured K is right for this walk)
+4, 5   δg_e, δg_n — GNSS time-correlated error (first-order Gauss–Markov)
+=====  ==========================================================================
+
+UWB ranges are fused tightly with asymmetric robust weights (NLOS only makes ranges longer).
+GNSS fixes are gated by the map (reject / project), by χ² on an innovation that includes the
+correlated error, and by continuity with the last accepted fix against the PDR displacement
+since then (what catches multipath jumps that a χ² gate alone lets through), and their noise
+grows with façade exposure and indoors, where the receiver cannot be trusted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from fieldnav.estimators.base import EnuFix, Estimator
+from fieldnav.mapconstraint import MapConstraint
+from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
+from fieldnav.uwb import UwbConfig, count_crossings, match_anchors, predict_ranges, robust_weights, solve_position
+
+E, N, B, S, GE, GN = range(6)
+
+
+@dataclass
+class EskfConfig:
+    """ESKF tuning. Defaults are physical magnitudes (DESIGN.md §5), not fitted to the simulator."""
+
+    heading_bias: bool = True
+    step_scale: bool = True
+    gnss_bias: bool = True
+    tight_uwb: bool = True  # ranges (True) or the trilateration node's positions (False)
+    # Motion model
+    step_length_sd: float = 0.05  # fraction of each step
+    step_heading_sd: float = math.radians(3.0)  # per-step heading noise (gait sway, AHRS jitter)
+    position_rw: float = 0.02  # m²/s, missed steps and shuffles
+    bias_rw: float = math.radians(3.0)  # rad per sqrt(minute)
+    scale_rw: float = 0.01  # per sqrt(minute)
+    init_bias_sd: float = math.radians(12.0)
+    init_scale_sd: float = 0.12
+    # GNSS
+    gnss_sigma: float = 0.6  # m, white part of the fix noise
+    gnss_bias_sd: float = 1.5  # m, correlated part (Gauss–Markov steady-state sigma)
+    gnss_bias_tau: float = 120.0  # s
+    facade_sigma: float = 5.0  # m added at full façade exposure
+    facade_tau: float = 20.0  # s: multipath decorrelates as the walker moves along a façade
+    jump_timeout: float = 15.0  # s: a "jump" that lasts longer is the new truth
+    facade_near: float = 3.0
+    facade_far: float = 12.0
+    indoor_gnss_sigma: float = 15.0  # m: a fix while the state is inside the allowed building
+    gnss_gate: float = 9.2  # χ²(2) 99 %: beyond it a fix's noise is inflated ...
+    gnss_soft: float = 4.0  # ... and beyond gnss_gate × gnss_soft it is rejected
+    init_fixes: int = 5  # consistent fixes needed to initialise from GNSS
+    init_window: float = 3.0  # s
+    init_spread: float = 5.0  # m: median distance from their median
+    uwb_wall_factor: float = 4.0  # range sigma grows by this per wall the map puts in the way
+    continuity_tol: float = 2.0  # m: floor of the jump detector's tolerance
+    reacquire_after: float = 25.0  # s of continuous GNSS rejection before re-acquiring
+    # UWB
+    uwb: UwbConfig | None = None
+    uwb_gate: float = 4.0  # m: farther than this from the prediction a range is an outlier
+    uwb_iterations: int = 2
+    # Map
+    use_map: bool = True
+
+
+class Eskf(Estimator):
+    """Planar PDR-driven ESKF; see the module docstring for its state."""
+
+    def __init__(
+        self,
+        anchor_ids: list[str] | None = None,
+        anchors: np.ndarray | None = None,
+        map_constraint: MapConstraint | None = None,
+        config: EskfConfig | None = None,
+        name: str = "eskf",
+        walls: np.ndarray | None = None,
+    ) -> None:
+        self.cfg = config or EskfConfig()
+        self.ucfg = self.cfg.uwb or UwbConfig()
+        self.name = name
+        self.map = map_constraint if self.cfg.use_map else None
+        self.anchor_index = {a: i for i, a in enumerate(anchor_ids or [])}
+        self.anchors = np.asarray(anchors if anchors is not None else np.zeros((0, 3)), dtype=float).reshape(-1, 3)
+        self.walls = np.zeros((0, 4)) if walls is None else np.asarray(walls, dtype=float).reshape(-1, 4)
+        self._init_fixes: list[tuple[float, float, float]] = []
+        self.x = np.zeros(6)
+        self.x[S] = 1.0
+        self.P = np.eye(6)
+        self.t = -math.inf
+        self.initialised = False
+        self.psi = float("nan")
+        self._last_nu: tuple[float, np.ndarray] | None = None  # previous GNSS fix's innovation
+        self._jump_base: tuple[float, np.ndarray] | None = None  # open multipath jump: start, level
+        self._reject_since: float | None = None
+        self._last_uwb = -math.inf
+        self.stats = {"gnss_accepted": 0, "gnss_rejected": 0, "gnss_projected": 0, "uwb_updates": 0,
+                      "uwb_outliers": 0, "state_projections": 0, "reacquired": 0}
+
+    # ------------------------------------------------------------------------ prediction
+    def _advance(self, t: float) -> None:
+        """Propagate the time-driven states (bias and scale random walks, GNSS Gauss–Markov)."""
+        if not self.initialised:
+            self.t = t
+            return
+        dt = t - self.t
+        if dt <= 0:
+            return
+        c = self.cfg
+        q = np.zeros(6)
+        q[E] = q[N] = c.position_rw * dt
+        if c.heading_bias:
+            q[B] = c.bias_rw**2 * dt / 60.0
+        if c.step_scale:
+            q[S] = c.scale_rw**2 * dt / 60.0
+        if c.gnss_bias:
+            # Correlated GNSS error: slow (minutes) in the open; near a façade multipath adds a
+            # larger, faster-decorrelating part, so the state's sigma and time constant follow
+            # the façade exposure the map gives at the current position.
+            expo = max(self._exposure(self.x[E], self.x[N]), 0.0)
+            sd2 = c.gnss_bias_sd**2 + (expo * c.facade_sigma) ** 2
+            tau = c.gnss_bias_tau + expo * (c.facade_tau - c.gnss_bias_tau)
+            phi = math.exp(-dt / tau)
+            self.x[GE:] *= phi
+            self.P[GE:, :] *= phi
+            self.P[:, GE:] *= phi
+            q[GE] = q[GN] = sd2 * (1 - phi * phi)
+        self.P[np.diag_indices(6)] += q
+        self.t = t
+
+    def motion(self, m: Motion) -> list[Gating]:
+        if not math.isfinite(m.psi) or not math.isfinite(m.length) or m.length < 0:
+            return [Gating(m.t, self.name, "pdr", Decision.REJECTED, "non-finite step")]
+        self._advance(m.t)
+        if not self.initialised:
+            return []
+        c = self.cfg
+        base = m.length * m.fraction
+        psi = m.psi - self.x[B]
+        sp, cp = math.sin(psi), math.cos(psi)
+        d = base * self.x[S]
+        self.x[E] += d * sp
+        self.x[N] += d * cp
+        self.psi = psi
+        F = np.eye(6)
+        F[E, B], F[N, B] = -d * cp, d * sp
+        F[E, S], F[N, S] = base * sp, base * cp
+        P = F @ self.P @ F.T
+        # Along- and cross-track step noise, rotated into ENU.
+        sa, sc = c.step_length_sd * d, c.step_heading_sd * d
+        u = np.array([sp, cp])
+        v = np.array([cp, -sp])
+        P[:2, :2] += sa * sa * np.outer(u, u) + sc * sc * np.outer(v, v)
+        self.P = P
+        return self._apply_map(m.t)
+
+    # ------------------------------------------------------------------------ GNSS
+    def gnss(self, fix: EnuFix) -> list[Gating]:
+        t = fix.t
+        if not (math.isfinite(fix.e) and math.isfinite(fix.n)):
+            return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
+        out: list[Gating] = []
+        e, n, scale = fix.e, fix.n, 1.0
+        if self.map is not None:
+            chk = self.map.check_fix(t, e, n, self.name)
+            if not chk.usable:
+                self.stats["gnss_rejected"] += 1
+                return [chk.gating]
+            if chk.gating.decision is Decision.PROJECTED:
+                out.append(chk.gating)
+                self.stats["gnss_projected"] += 1
+            e, n, scale = chk.e, chk.n, chk.sigma_scale
+        self._advance(t)
+        if not self.initialised:
+            if scale > 1.0:
+                return out + [Gating(t, self.name, "gnss", Decision.REJECTED, "projected fixes do not initialise")]
+            return out + self._try_init_gnss(t, e, n)
+        c = self.cfg
+        indoors = self._exposure(self.x[E], self.x[N]) < 0
+        sigma = c.gnss_sigma * scale if not indoors else c.indoor_gnss_sigma
+        H = np.zeros((2, 6))
+        H[0, E] = H[1, N] = 1.0
+        if c.gnss_bias:
+            H[0, GE] = H[1, GN] = 1.0
+        nu = np.array([e, n]) - H @ self.x
+        S_ = H @ self.P @ H.T + np.eye(2) * sigma**2
+        nis = float(nu @ np.linalg.solve(S_, nu))
+        reason = self._jump_check(t, nu, scale)
+        if not reason and nis > c.gnss_gate * c.gnss_soft:
+            reason = f"χ² gate (NIS {nis:.1f})"
+        if reason:
+            if self._reject_since is None:
+                self._reject_since = t
+            if t - self._reject_since > c.reacquire_after and not indoors:
+                # Everything has disagreed with the state for a long time: the state is what's wrong.
+                self._inflate_towards(e, n)
+                self.stats["reacquired"] += 1
+                self._jump_base = None
+                nu = np.array([e, n]) - H @ self.x
+                out.append(Gating(t, self.name, "gnss", Decision.ACCEPTED, "re-acquired after long rejection", nis))
+            else:
+                self.stats["gnss_rejected"] += 1
+                out.append(Gating(t, self.name, "gnss", Decision.REJECTED, reason, nis))
+                return out
+        # Between the soft and the hard gate the fix counts, with its noise inflated (Huber-like).
+        infl = max(1.0, nis / c.gnss_gate)
+        self._update(nu, H, np.eye(2) * sigma**2 * infl)
+        self._reject_since = None
+        self.stats["gnss_accepted"] += 1
+        if not out or out[-1].decision is not Decision.ACCEPTED:
+            out.append(Gating(t, self.name, "gnss", Decision.ACCEPTED, "", nis))
+        out.extend(self._apply_map(t))
+        return out
+
+    def _jump_check(self, t: float, nu: np.ndarray, scale: float) -> str:
+        """Multipath jumps: a sudden step in the innovation that the walked path does not explain.
+
+        The innovation already has the PDR motion taken out, so from one fix to the next it
+        changes only by the slow correlated error. A sudden change opens a "jump" (fixes are
+        refused while the innovation stays away from its level before the jump); it closes
+        when the innovation comes back, or after ``jump_timeout`` (then the new level is real).
+        """
+        c = self.cfg
+        prev, self._last_nu = self._last_nu, (t, nu.copy())
+        if prev is None:
+            return ""
+        dt = max(t - prev[0], 0.0)
+        # What the correlated error itself can move in dt (3 sigma), plus a floor for jitter.
+        expo = max(self._exposure(self.x[E], self.x[N]), 0.0)
+        sd = math.hypot(c.gnss_bias_sd, expo * c.facade_sigma)
+        tau = c.gnss_bias_tau + expo * (c.facade_tau - c.gnss_bias_tau)
+        tol = c.continuity_tol + 3.0 * sd * math.sqrt(2.0 * min(dt / tau, 1.0)) + 0.3 * (scale - 1.0)
+        if self._jump_base is not None:
+            t0, base = self._jump_base
+            off = float(np.hypot(*(nu - base)))
+            if off < tol or t - t0 > c.jump_timeout:
+                self._jump_base = None
+                return ""
+            return f"multipath jump: {off:.1f} m from the level before it"
+        step = float(np.hypot(*(nu - prev[1])))
+        if step > tol and dt < 2.0:
+            self._jump_base = (t, prev[1])
+            return f"multipath jump: innovation moved {step:.1f} m in {dt:.1f} s"
+        return ""
+
+    def _exposure(self, e: float, n: float) -> float:
+        """Façade exposure 0..1 from the map (-1 inside a building, 0 without a map)."""
+        if self.map is None:
+            return 0.0
+        c = self.cfg
+        d = self.map.facade_distance(e, n)
+        if d <= 0.0:
+            return -1.0
+        return min(max((c.facade_far - d) / (c.facade_far - c.facade_near), 0.0), 1.0)
+
+    def _try_init_gnss(self, t: float, e: float, n: float) -> list[Gating]:
+        """Start from the median of a few mutually consistent fixes, not from one that may be a jump."""
+        c = self.cfg
+        self._init_fixes = [f for f in self._init_fixes if t - f[0] <= c.init_window] + [(t, e, n)]
+        if len(self._init_fixes) < c.init_fixes:
+            return [Gating(t, self.name, "gnss", Decision.REJECTED, "collecting fixes to initialise")]
+        pts = np.array([f[1:] for f in self._init_fixes])
+        med = np.median(pts, axis=0)
+        spread = float(np.median(np.hypot(*(pts - med).T)))
+        if spread > c.init_spread:
+            return [Gating(t, self.name, "gnss", Decision.REJECTED, f"initial fixes disagree ({spread:.1f} m)")]
+        sd = math.hypot(c.gnss_sigma, 1.5 * spread, max(self._exposure(*med), 0.0) * c.facade_sigma)
+        self._init(t, float(med[0]), float(med[1]), max(sd, 1.0))
+        self._init_fixes = []
+        return [Gating(t, self.name, "gnss", Decision.ACCEPTED, f"initialised from {len(pts)} GNSS fixes")]
+
+    def _inflate_towards(self, e: float, n: float) -> None:
+        d2 = (e - self.x[E]) ** 2 + (n - self.x[N]) ** 2
+        self.P[E, E] += d2
+        self.P[N, N] += d2
+        if self.cfg.gnss_bias:
+            self.x[GE:] = 0.0
+            self.P[GE:, :] = 0.0
+            self.P[:, GE:] = 0.0
+            self.P[GE, GE] = self.P[GN, GN] = self.cfg.gnss_bias_sd**2
+
+    # ------------------------------------------------------------------------ UWB
+    def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:
+        if not self.cfg.tight_uwb:
+            return []
+        r, a, ids = match_anchors(msg, self.anchor_index, self.anchors)
+        if len(r) == 0:
+            return []
+        self._advance(msg.t)
+        if not self.initialised:
+            if len(r) < 3:
+                return []
+            sol = solve_position(r, a, self.ucfg, tuple(a[:, :2].mean(axis=0)))
+            if sol is None:
+                return []
+            self._init(msg.t, sol[0], sol[1], max(sol[2], 0.3))
+            self._last_uwb = msg.t
+            return [Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, "initialised from UWB trilateration")]
+        c, uc = self.cfg, self.ucfg
+        x0, P0 = self.x.copy(), self.P
+        xi = x0.copy()
+        walls = count_crossings(np.broadcast_to(x0[:2], (len(r), 2)), a[:, :2], self.walls)
+        sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
+        out: list[Gating] = []
+        for it in range(max(1, c.uwb_iterations)):
+            pred, jac = predict_ranges(xi[E], xi[N], a, uc.tag_height)
+            H = np.zeros((len(r), 6))
+            H[:, :2] = jac
+            res = r - pred
+            s_inn = np.sqrt(np.einsum("ij,jk,ik->i", H, P0, H) + sig**2)
+            w = robust_weights(res, s_inn, uc)
+            ok = np.abs(res) < c.uwb_gate * (1.0 + walls)
+            if not ok.any():
+                self.stats["uwb_outliers"] += len(r)
+                return [Gating(msg.t, self.name, "uwb", Decision.REJECTED, "every range is an outlier")]
+            Hk, Rk = H[ok], np.diag(sig[ok] ** 2 / np.maximum(w[ok], 1e-3))
+            nu = r[ok] - pred[ok] - Hk @ (x0 - xi)  # iterated EKF linearised at xi
+            S_ = Hk @ P0 @ Hk.T + Rk
+            K = np.linalg.solve(S_, Hk @ P0).T
+            xi = x0 + K @ nu
+        self.x = xi
+        IKH = np.eye(6) - K @ Hk
+        self.P = IKH @ P0 @ IKH.T + K @ Rk @ K.T
+        self.stats["uwb_updates"] += 1
+        n_out = int((~ok).sum())
+        self.stats["uwb_outliers"] += n_out
+        self._last_uwb = msg.t
+        nis = float(nu @ np.linalg.solve(S_, nu))
+        reason = f"{int(ok.sum())} ranges, mean weight {float(w[ok].mean()):.2f}" + (f", {n_out} outliers" if n_out else "")
+        out.append(Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, reason, nis))
+        out.extend(self._apply_map(msg.t))
+        return out
+
+    def uwb_position(self, pos: UwbPosition) -> list[Gating]:
+        if self.cfg.tight_uwb or pos.source == "pans":
+            return []
+        self._advance(pos.t)
+        sigma = max(pos.sigma if math.isfinite(pos.sigma) else 0.3, 0.15)
+        if not self.initialised:
+            self._init(pos.t, pos.e, pos.n, max(sigma, 0.3))
+            self._last_uwb = pos.t
+            return [Gating(pos.t, self.name, "uwb", Decision.ACCEPTED, "initialised from UWB position")]
+        H = np.zeros((2, 6))
+        H[0, E] = H[1, N] = 1.0
+        nu = np.array([pos.e - self.x[E], pos.n - self.x[N]])
+        S_ = self.P[:2, :2] + np.eye(2) * sigma**2
+        nis = float(nu @ np.linalg.solve(S_, nu))
+        scale = 1.0 if nis < 9.0 else nis / 9.0  # Huber-like inflation instead of a hard gate
+        if nis > 100.0:
+            return [Gating(pos.t, self.name, "uwb", Decision.REJECTED, f"χ² gate (NIS {nis:.1f})", nis)]
+        self._update(nu, H, np.eye(2) * sigma**2 * scale)
+        self._last_uwb = pos.t
+        return [Gating(pos.t, self.name, "uwb", Decision.ACCEPTED, "", nis)] + self._apply_map(pos.t)
+
+    # ------------------------------------------------------------------------ common
+    def _init(self, t: float, e: float, n: float, sd: float) -> None:
+        c = self.cfg
+        self.x[:] = 0.0
+        self.x[E], self.x[N], self.x[S] = e, n, 1.0
+        self.P = np.diag([sd**2, sd**2, c.init_bias_sd**2 if c.heading_bias else 0.0,
+                          c.init_scale_sd**2 if c.step_scale else 0.0,
+                          c.gnss_bias_sd**2 if c.gnss_bias else 0.0, c.gnss_bias_sd**2 if c.gnss_bias else 0.0])
+        self.t = t
+        self.initialised = True
+
+    def _update(self, nu: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
+        """Joseph-form Kalman update (keeps P symmetric positive definite)."""
+        PHt = self.P @ H.T
+        S_ = H @ PHt + R
+        K = np.linalg.solve(S_, PHt.T).T
+        self.x = self.x + K @ nu
+        IKH = np.eye(6) - K @ H
+        self.P = IKH @ self.P @ IKH.T + K @ R @ K.T
+
+    def _apply_map(self, t: float) -> list[Gating]:
+        if self.map is None:
+            return []
+        e, n, g = self.map.project_state(t, float(self.x[E]), float(self.x[N]), self.name)
+        if g is None:
+            return []
+        # The state disagreed with the map: it is less certain than P says, not more.
+        d2 = (e - self.x[E]) ** 2 + (n - self.x[N]) ** 2
+        self.x[E], self.x[N] = e, n
+        self.P[E, E] += d2
+        self.P[N, N] += d2
+        self.stats["state_projections"] += 1
+        return [g]
+
+    def estimate(self, t: float) -> Estimate | None:
+        if not self.initialised:
+            return None
+        P = self.P
+        return Estimate(t, self.name, float(self.x[E]), float(self.x[N]), (float(P[E, E]), float(P[E, N]), float(P[N, N])),
+                        float(self.psi), "ok")

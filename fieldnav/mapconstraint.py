@@ -1,0 +1,181 @@
+"""The building constraint, one module for every back-end (DESIGN.md §1).
+
+Every building interior is forbidden except the allowed (UWB) building. This module answers:
+is a point forbidden (scalar, or vectorised for particles); what to do with a GNSS fix that
+lands in a forbidden building (reject, or project to the nearest admissible boundary with
+inflated noise); where to put a state that left the feasible region; how deep a point is inside
+(a penalty for the factor graph); and how far the nearest façade is (multipath exposure).
+Every decision comes back as a :class:`~fieldnav.messages.Gating` record.
+
+Point tests use a raster (cells entirely free / entirely forbidden / on a boundary), with the
+exact shapely test only for boundary cells, so a scalar test costs well under a microsecond.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from scipy import ndimage
+from shapely.geometry import Point
+from shapely.geometry.base import BaseGeometry
+from shapely.ops import nearest_points, unary_union
+
+from fieldnav.messages import Decision, Gating
+from fieldnav.site import Site
+
+_FREE, _FORBIDDEN, _EDGE = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class FixCheck:
+    """The outcome of checking one absolute fix against the map."""
+
+    gating: Gating
+    e: float
+    n: float
+    sigma_scale: float  # multiply the measurement sigma by this (1 if accepted)
+
+    @property
+    def usable(self) -> bool:
+        return self.gating.decision is not Decision.REJECTED
+
+
+class MapConstraint:
+    """Feasibility tests and projections against the forbidden buildings of a site."""
+
+    def __init__(
+        self,
+        site: Site,
+        margin: float = 0.3,
+        mode: str = "project",
+        project_sigma_scale: float = 3.0,
+        max_projection: float = 8.0,
+        cell: float = 0.5,
+    ) -> None:
+        if mode not in ("reject", "project"):
+            raise ValueError(f"map constraint mode must be 'reject' or 'project', not {mode!r}")
+        self.mode = mode
+        self.margin = margin
+        self.project_sigma_scale = project_sigma_scale
+        self.max_projection = max_projection
+        polys = [b.polygon for b in site.forbidden]
+        self.forbidden: BaseGeometry = unary_union(polys) if polys else shapely.geometry.Polygon()
+        self.all_buildings: BaseGeometry = unary_union([b.polygon for b in site.buildings])
+        shapely.prepare(self.forbidden)
+        self._boundary = self.forbidden.boundary
+        self._build_raster(cell)
+
+    # ----------------------------------------------------------------------------- raster
+    def _build_raster(self, cell: float) -> None:
+        if self.all_buildings.is_empty:
+            self._grid = np.zeros((1, 1), np.uint8)
+            self._dist = np.full((1, 1), 1e3)
+            self._x0 = self._y0 = 0.0
+            self._cell = 1e9
+            return
+        x0, y0, x1, y1 = self.all_buildings.bounds
+        pad = 60.0
+        extent = max(x1 - x0, y1 - y0) + 2 * pad
+        cell = max(cell, extent / 3000.0)  # cap the raster at ~9 M cells for big maps
+        self._x0, self._y0, self._cell = x0 - pad, y0 - pad, cell
+        nx = int(math.ceil((x1 - x0 + 2 * pad) / cell))
+        ny = int(math.ceil((y1 - y0 + 2 * pad) / cell))
+        xs = self._x0 + (np.arange(nx) + 0.5) * cell
+        ys = self._y0 + (np.arange(ny) + 0.5) * cell
+        gx, gy = np.meshgrid(xs, ys)
+        inside = shapely.contains_xy(self.forbidden, gx, gy)
+        # A cell is "edge" if any building boundary passes within half a diagonal of its centre.
+        near = shapely.dwithin(self._boundary, shapely.points(gx.ravel(), gy.ravel()), cell * 0.75)
+        grid = np.where(inside, _FORBIDDEN, _FREE).astype(np.uint8)
+        grid[near.reshape(grid.shape)] = _EDGE
+        self._grid = grid
+        any_building = shapely.contains_xy(self.all_buildings, gx, gy)
+        self._dist = ndimage.distance_transform_edt(~any_building) * cell  # metres to any building
+
+    def _cell_index(self, e, n):
+        i = np.floor((np.asarray(n) - self._y0) / self._cell).astype(np.int64)
+        j = np.floor((np.asarray(e) - self._x0) / self._cell).astype(np.int64)
+        return i, j
+
+    # ----------------------------------------------------------------------------- tests
+    def is_forbidden(self, e: float, n: float) -> bool:
+        """True when (e, n) is inside a forbidden building."""
+        i = int((n - self._y0) // self._cell)
+        j = int((e - self._x0) // self._cell)
+        if not (0 <= i < self._grid.shape[0] and 0 <= j < self._grid.shape[1]):
+            return False
+        g = self._grid[i, j]
+        if g == _EDGE:
+            return bool(shapely.contains_xy(self.forbidden, e, n))
+        return bool(g == _FORBIDDEN)
+
+    def forbidden_mask(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """Vectorised :meth:`is_forbidden` for particle clouds."""
+        e = np.asarray(e, dtype=float)
+        n = np.asarray(n, dtype=float)
+        i, j = self._cell_index(e, n)
+        ok = (i >= 0) & (i < self._grid.shape[0]) & (j >= 0) & (j < self._grid.shape[1])
+        g = np.zeros(e.shape, np.uint8)
+        g[ok] = self._grid[i[ok], j[ok]]
+        out = g == _FORBIDDEN
+        edge = g == _EDGE
+        if edge.any():
+            out[edge] = shapely.contains_xy(self.forbidden, e[edge], n[edge])
+        return out
+
+    def facade_distance(self, e: float, n: float) -> float:
+        """Metres from (e, n) to the nearest building of any kind (0 inside one), raster accuracy."""
+        i = int((n - self._y0) // self._cell)
+        j = int((e - self._x0) // self._cell)
+        if not (0 <= i < self._dist.shape[0] and 0 <= j < self._dist.shape[1]):
+            return 1e3
+        return float(self._dist[i, j])
+
+    def penetration(self, e: float, n: float) -> float:
+        """How deep (metres) (e, n) lies inside a forbidden building; 0 outside. For FGO penalties."""
+        if not self.is_forbidden(e, n):
+            return 0.0
+        return float(self._boundary.distance(Point(e, n)))
+
+    # ----------------------------------------------------------------------------- actions
+    def nearest_admissible(self, e: float, n: float) -> tuple[float, float]:
+        """Nearest point outside every forbidden building, ``margin`` beyond its boundary."""
+        p = Point(e, n)
+        for _ in range(3):  # a push out of one building can land in a neighbour across an alley
+            q = nearest_points(self._boundary, p)[0]
+            dx, dy = q.x - p.x, q.y - p.y
+            d = math.hypot(dx, dy)
+            ux, uy = (dx / d, dy / d) if d > 1e-9 else (1.0, 0.0)
+            cand = (q.x + ux * self.margin, q.y + uy * self.margin)
+            if not self.is_forbidden(*cand):
+                return cand
+            p = Point(cand[0] + ux * self.margin, cand[1] + uy * self.margin)
+        return (float(p.x), float(p.y))
+
+    def check_fix(self, t: float, e: float, n: float, estimator: str = "", source: str = "gnss") -> FixCheck:
+        """Decide what to do with an absolute fix at (e, n)."""
+        if not self.is_forbidden(e, n):
+            return FixCheck(Gating(t, estimator, source, Decision.ACCEPTED, "outside forbidden buildings"), e, n, 1.0)
+        if self.mode == "reject":
+            return FixCheck(Gating(t, estimator, source, Decision.REJECTED, "fix inside a forbidden building"), e, n, 1.0)
+        pe, pn = self.nearest_admissible(e, n)
+        dist = math.hypot(pe - e, pn - n)
+        if dist > self.max_projection:
+            reason = f"fix {dist:.1f} m deep inside a forbidden building"
+            return FixCheck(Gating(t, estimator, source, Decision.REJECTED, reason), e, n, 1.0)
+        scale = self.project_sigma_scale * max(1.0, dist)
+        reason = f"fix projected {dist:.1f} m to the nearest admissible boundary"
+        return FixCheck(Gating(t, estimator, source, Decision.PROJECTED, reason, extra={"distance": dist}), pe, pn, scale)
+
+    def project_state(self, t: float, e: float, n: float, estimator: str = "") -> tuple[float, float, Gating | None]:
+        """Move a state that left the feasible region back to its nearest admissible point."""
+        if not self.is_forbidden(e, n):
+            return e, n, None
+        pe, pn = self.nearest_admissible(e, n)
+        dist = math.hypot(pe - e, pn - n)
+        g = Gating(t, estimator, "state", Decision.PROJECTED, f"state projected {dist:.2f} m out of a forbidden building",
+                   extra={"distance": dist})
+        return pe, pn, g

@@ -1,0 +1,192 @@
+"""The site: ENU origin, building footprints, the one allowed building, UWB anchors, walls.
+
+A site is a TOML file; footprints live beside it in any format :mod:`fieldnav.footprints`
+reads. Everything here is converted once into the local ENU frame, so the rest of fieldnav
+never sees lat/lon. Loading errors raise :class:`SiteError` with a one-line message.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString, MultiPolygon, Polygon
+from shapely.geometry.base import BaseGeometry
+
+from fieldnav.footprints import Footprint, MapFileError, load_footprints
+from fieldnav.frame import LocalFrame
+
+DEMO_SITE = Path(__file__).resolve().parent.parent / "maps" / "demo_site.toml"
+
+
+class SiteError(ValueError):
+    """A site file is unusable; the message is one line for the operator."""
+
+
+@dataclass(frozen=True)
+class Anchor:
+    """A surveyed UWB anchor in the local frame (metres)."""
+
+    id: str
+    e: float
+    n: float
+    u: float
+
+    @property
+    def xyz(self) -> tuple[float, float, float]:
+        return (self.e, self.n, self.u)
+
+
+@dataclass(frozen=True)
+class Building:
+    """A footprint converted to ENU metres."""
+
+    osm_id: str
+    polygon: BaseGeometry  # Polygon or MultiPolygon, ENU metres
+    name: str = ""
+
+
+@dataclass
+class Site:
+    """Everything fieldnav knows about where the walk happens."""
+
+    name: str
+    frame: LocalFrame
+    buildings: list[Building]
+    allowed_id: str
+    anchors: list[Anchor] = field(default_factory=list)
+    walls: list[LineString] = field(default_factory=list)  # interior walls, ENU
+    doorways: list[LineString] = field(default_factory=list)  # gaps in the allowed building's walls
+    footprints: list[Footprint] = field(default_factory=list)  # lon/lat originals, for recording
+    path: Path | None = None
+
+    @property
+    def allowed(self) -> Building:
+        return next(b for b in self.buildings if b.osm_id == self.allowed_id)
+
+    @property
+    def forbidden(self) -> list[Building]:
+        return [b for b in self.buildings if b.osm_id != self.allowed_id]
+
+    def anchor_array(self) -> np.ndarray:
+        """Anchors as an (n, 3) array in site order."""
+        return np.array([a.xyz for a in self.anchors], dtype=float).reshape(-1, 3)
+
+    def blocking_walls(self) -> list[LineString]:
+        """Lines that block UWB line of sight: building outlines (minus doorways) and interior walls."""
+        lines: list[LineString] = list(self.walls)
+        for b in self.buildings:
+            for poly in getattr(b.polygon, "geoms", [b.polygon]):
+                ring = LineString(poly.exterior.coords)
+                for door in self.doorways:
+                    ring = ring.difference(door.buffer(0.05, cap_style="flat"))
+                lines.extend(getattr(ring, "geoms", [ring]))
+        return [ln for ln in lines if isinstance(ln, LineString) and not ln.is_empty]
+
+    def wall_segments(self) -> np.ndarray:
+        """(w, 4) array of line-of-sight-blocking segments (x1, y1, x2, y2)."""
+        segs = []
+        for line in self.blocking_walls():
+            c = np.asarray(line.coords)
+            segs.extend(np.hstack([c[:-1], c[1:]]))
+        return np.array(segs, dtype=float).reshape(-1, 4)
+
+
+def load_site(path: str | Path) -> Site:
+    """Load a site TOML (see maps/demo_site.toml for every key)."""
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise SiteError(f"cannot read site file {path}: {exc.strerror or exc}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise SiteError(f"{path.name}: not valid TOML ({exc})") from None
+    try:
+        origin = doc["origin"]
+        frame = LocalFrame(float(origin["lat"]), float(origin["lon"]), float(origin.get("height", 0.0)))
+        fp_conf = doc["footprints"]
+        fp_path = path.parent / str(fp_conf["file"])
+        allowed_id = str(fp_conf.get("allowed", "")).strip()
+    except (KeyError, TypeError, ValueError) as exc:
+        raise SiteError(f"{path.name}: missing or invalid key {exc}") from None
+    try:
+        footprints = load_footprints(fp_path)
+    except MapFileError as exc:
+        raise SiteError(f"{path.name}: {exc}") from None
+    site = build_site(
+        name=str(doc.get("site", {}).get("name", path.stem)),
+        frame=frame,
+        footprints=footprints,
+        allowed_id=allowed_id,
+        anchors=_parse_anchors(doc.get("anchors", []), path.name),
+        walls=_parse_lines(doc.get("walls", []), path.name, "walls"),
+        doorways=_parse_lines(doc.get("doorways", []), path.name, "doorways"),
+    )
+    site.path = path
+    return site
+
+
+def build_site(
+    name: str,
+    frame: LocalFrame,
+    footprints: list[Footprint],
+    allowed_id: str,
+    anchors: list[Anchor] | None = None,
+    walls: list[LineString] | None = None,
+    doorways: list[LineString] | None = None,
+) -> Site:
+    """Convert footprints to ENU and check the site makes sense."""
+    if not allowed_id:
+        raise SiteError(f"site {name!r} has no allowed building (set footprints.allowed)")
+    buildings = [Building(f.osm_id, to_enu_geometry(frame, f.geometry), f.name) for f in footprints]
+    if not any(b.osm_id == allowed_id for b in buildings):
+        raise SiteError(f"site {name!r}: allowed building {allowed_id!r} is not among the footprints")
+    return Site(name, frame, buildings, allowed_id, anchors or [], walls or [], doorways or [], footprints)
+
+
+def to_enu_geometry(frame: LocalFrame, geom: BaseGeometry) -> BaseGeometry:
+    """Project a lon/lat shapely geometry into the site's ENU metres."""
+
+    def _fn(xy: np.ndarray) -> np.ndarray:
+        e, n, _ = frame.to_enu(xy[:, 1], xy[:, 0])
+        return np.column_stack([e, n])
+
+    return shapely.transform(geom, _fn)
+
+
+def _parse_anchors(items: list[dict], fname: str) -> list[Anchor]:
+    anchors = []
+    for i, a in enumerate(items):
+        try:
+            anchor = Anchor(str(a["id"]), float(a["e"]), float(a["n"]), float(a.get("u", 0.0)))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SiteError(f"{fname}: anchor {i + 1} is incomplete or invalid ({exc})") from None
+        if not all(math.isfinite(v) for v in anchor.xyz):
+            raise SiteError(f"{fname}: anchor {anchor.id} has a non-finite coordinate")
+        anchors.append(anchor)
+    ids = [a.id for a in anchors]
+    if len(set(ids)) != len(ids):
+        raise SiteError(f"{fname}: duplicate anchor ids")
+    return anchors
+
+
+def _parse_lines(items: list[dict], fname: str, what: str) -> list[LineString]:
+    lines = []
+    for i, w in enumerate(items):
+        try:
+            a, b = (float(w["from"][0]), float(w["from"][1])), (float(w["to"][0]), float(w["to"][1]))
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise SiteError(f"{fname}: {what} entry {i + 1} needs from = [e, n] and to = [e, n] ({exc})") from None
+        lines.append(LineString([a, b]))
+    return lines
+
+
+def polygons_of(geom: BaseGeometry) -> list[Polygon]:
+    """The polygons of a Polygon or MultiPolygon."""
+    if isinstance(geom, MultiPolygon):
+        return list(geom.geoms)
+    return [geom] if isinstance(geom, Polygon) else []

@@ -1,0 +1,1 @@
+"""The Textual terminal app. Depends on fieldnav, never the reverse."""

@@ -1,0 +1,48 @@
+import json
+import subprocess
+import sys
+
+from fieldnav.bench import bench, format_table
+from fieldnav.evaluation import Reference, ecdf, horizontal_errors, metrics
+
+KEYS = {"mean", "median", "rmse", "std", "max", "p95", "update_us_median", "update_us_p99"}
+ABL = {"rmse_map", "rmse_nomap", "p95_map", "p95_nomap", "inside_forbidden"}
+
+
+def test_metrics_and_interpolation():
+    import numpy as np
+
+    ref = Reference(np.array([0.0, 10.0]), np.array([0.0, 10.0]), np.array([0.0, 0.0]))
+    traj = np.array([[5.0, 5.0, 3.0], [2.0, 2.0, 4.0], [20.0, 0.0, 0.0]])  # last is outside the reference
+    err = horizontal_errors(traj, ref)
+    assert np.allclose(err, [3.0, 4.0])
+    m = metrics(err)
+    assert m["rmse"] == np.sqrt(12.5) and m["max"] == 4.0 and m["median"] == 3.5
+    x, p = ecdf(err)
+    assert list(x) == [3.0, 4.0] and list(p) == [0.5, 1.0]
+    assert np.isnan(metrics(np.array([]))["rmse"])
+
+
+def test_bench_json_schema(tmp_path):
+    res = bench(seeds=1, scenarios=("indoor",), progress=False, rt_seconds=60.0)
+    doc = json.loads(json.dumps(res))
+    assert doc["seeds"] == 1 and doc["realtime_factor"] > 1
+    table = doc["scenarios"]["indoor"]
+    assert {"eskf", "gnss_raw", "uwb_ls", "pdr_only"} <= set(table)
+    for name, row in table.items():
+        assert set(row) == KEYS, name
+    assert set(doc["ablation"]["indoor"]["eskf"]) == ABL
+    assert "paper eskf" in format_table(res)
+
+
+def test_cli_bench_writes_json(tmp_path):
+    out = tmp_path / "b.json"
+    r = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--seeds", "1", "--scenarios", "indoor",
+                        "--realtime-seconds", "0", "-q", "--json", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "indoor" in r.stdout and json.loads(out.read_text())["scenarios"]["indoor"]["eskf"]["rmse"] > 0
+    bad = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--scenarios", "mars"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "unknown scenario" in bad.stderr and "Traceback" not in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--site", str(tmp_path / "none.toml")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "cannot read site file" in bad.stderr and "Traceback" not in bad.stderr

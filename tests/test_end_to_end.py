@@ -1,0 +1,14 @@
+import numpy as np
+
+from fieldnav.bench import run_walk
+
+
+def test_short_seamless_walk_end_to_end(demo_site, demo_map):
+    """Street → doorway → indoor loops → plaza: the ESKF stays close, never inside a forbidden building."""
+    r = run_walk("seamless", 7, demo_site, demo_map)
+    eskf = r.errors["eskf"]
+    assert len(eskf) > 1000
+    assert np.sqrt(np.mean(eskf**2)) < np.sqrt(np.mean(r.errors["gnss_raw"] ** 2))
+    assert np.sqrt(np.mean(eskf**2)) < np.sqrt(np.mean(r.errors["pdr_only"] ** 2))
+    assert r.inside_forbidden["eskf"] == 0
+    assert np.all(np.isfinite(r.trajectories["eskf"]))

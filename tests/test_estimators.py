@@ -1,0 +1,78 @@
+import math
+
+import numpy as np
+import pytest
+
+from fieldnav.estimators import EnuFix, Eskf, EskfConfig
+from fieldnav.messages import Decision, GnssFix, Motion, UwbRange, UwbRanges
+
+
+def _fix(t, e, n):
+    return EnuFix(t, e, n, GnssFix(t, 0.0, 0.0, 0.0))
+
+
+def test_eskf_converges_on_gnss_with_biased_pdr():
+    """Straight walk north-east; the PDR heading is 8° off and its scale 10 % short."""
+    rng = np.random.default_rng(0)
+    f = Eskf(config=EskfConfig())
+    psi_true, bias, step = math.radians(45), math.radians(8), 0.7
+    pos = np.zeros(2)
+    t = 0.0
+    for k in range(5):
+        f.gnss(_fix(t, *(pos + rng.normal(0, 0.3, 2))))
+        t += 0.2
+    assert f.initialised
+    for k in range(400):
+        t += 0.5
+        pos += step * np.array([math.sin(psi_true), math.cos(psi_true)])
+        f.motion(Motion(t, step * 0.9, psi_true + bias))
+        if k % 2 == 0:
+            f.gnss(_fix(t, *(pos + rng.normal(0, 0.3, 2))))
+    est = f.estimate(t)
+    assert math.hypot(est.e - pos[0], est.n - pos[1]) < 1.0
+    assert abs(math.degrees(f.x[2] - bias)) < 2.0
+    assert f.x[3] == pytest.approx(1 / 0.9, rel=0.03)
+    assert np.all(np.isfinite(f.P)) and np.all(np.linalg.eigvalsh(f.P) > 0)
+
+
+def test_eskf_tight_uwb_robust_to_nlos():
+    anchors = np.array([[0, 0, 2.5], [20, 0, 2.5], [20, 15, 2.5], [0, 15, 2.5]], float)
+    ids = ["A", "B", "C", "D"]
+    f = Eskf(ids, anchors)
+    rng = np.random.default_rng(1)
+    truth = np.array([8.0, 6.0])
+    errs = []
+    for k in range(200):
+        d = np.sqrt(((anchors[:, :2] - truth) ** 2).sum(1) + (1.3 - anchors[:, 2]) ** 2)
+        d = d + rng.normal(0, 0.05, 4)
+        d[2] += 1.5 if k % 3 else 0.0  # anchor C is mostly behind a wall
+        f.uwb_ranges(UwbRanges(k * 0.1, tuple(UwbRange(i, float(r)) for i, r in zip(ids, d))))
+        est = f.estimate(k * 0.1)
+        errs.append(math.hypot(est.e - truth[0], est.n - truth[1]))
+    assert np.mean(errs[50:]) < 0.3
+
+
+def test_eskf_rejects_bad_input_without_nan():
+    f = Eskf()
+    out = f.gnss(_fix(0.0, float("nan"), 1.0))
+    assert out[0].decision is Decision.REJECTED
+    out = f.motion(Motion(1.0, float("inf"), 0.0))
+    assert out[0].decision is Decision.REJECTED
+    assert f.estimate(1.0) is None
+    for k in range(6):
+        f.gnss(_fix(2.0 + k * 0.2, 1.0, 2.0))
+    f.motion(Motion(4.0, float("nan"), 0.0))
+    assert np.all(np.isfinite(f.x)) and f.estimate(4.0) is not None
+
+
+def test_map_constraint_keeps_eskf_out_of_buildings(demo_site, demo_map):
+    f = Eskf(map_constraint=demo_map)
+    for k in range(6):
+        f.gnss(_fix(k * 0.2, -30.0, -2.0))  # on the sidewalk in front of the West hall
+    t = 1.2
+    for k in range(10):  # PDR walks straight north, into the hall
+        t += 0.5
+        f.motion(Motion(t, 0.7, 0.0))
+        est = f.estimate(t)
+        assert not demo_map.is_forbidden(est.e, est.n)
+    assert f.stats["state_projections"] > 0

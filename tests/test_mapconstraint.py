@@ -1,0 +1,48 @@
+import numpy as np
+
+from fieldnav.messages import Decision
+
+
+def test_point_tests_match_shapely(demo_map):
+    import shapely
+
+    rng = np.random.default_rng(1)
+    e, n = rng.uniform(-80, 100, 5000), rng.uniform(-80, 40, 5000)
+    exact = shapely.contains_xy(demo_map.forbidden, e, n)
+    assert np.array_equal(demo_map.forbidden_mask(e, n), exact)
+    assert all(demo_map.is_forbidden(a, b) == x for a, b, x in zip(e[:300], n[:300], exact[:300]))
+
+
+def test_allowed_building_is_free(demo_map):
+    assert not demo_map.is_forbidden(15.0, 10.0)  # inside the Lab
+    assert demo_map.is_forbidden(-30.0, 10.0)  # inside the West hall
+
+
+def test_projection_lands_outside_at_nearest_boundary(demo_map):
+    e, n = demo_map.nearest_admissible(-30.0, 1.0)  # 1 m inside the West hall's south façade
+    assert not demo_map.is_forbidden(e, n)
+    assert abs(e + 30.0) < 1e-3 and -0.5 < n < 0.0
+
+
+def test_fix_decisions(demo_map):
+    acc = demo_map.check_fix(1.0, 15.0, -5.0)
+    assert acc.gating.decision is Decision.ACCEPTED and acc.sigma_scale == 1.0
+    prj = demo_map.check_fix(1.0, -30.0, 2.0)
+    assert prj.gating.decision is Decision.PROJECTED and prj.sigma_scale > 1.0
+    assert not demo_map.is_forbidden(prj.e, prj.n) and "projected" in prj.gating.reason
+    deep = demo_map.check_fix(1.0, -30.0, 12.0)
+    assert deep.gating.decision is Decision.REJECTED
+    from fieldnav.mapconstraint import MapConstraint
+
+    rej = MapConstraint.__new__(MapConstraint)
+    rej.__dict__.update(demo_map.__dict__, mode="reject")
+    assert rej.check_fix(1.0, -30.0, 2.0).gating.decision is Decision.REJECTED
+
+
+def test_state_projection_and_penalty(demo_map):
+    e, n, g = demo_map.project_state(2.0, -30.0, 0.5)
+    assert g is not None and g.decision is Decision.PROJECTED and not demo_map.is_forbidden(e, n)
+    assert demo_map.project_state(2.0, 15.0, -5.0)[2] is None
+    assert demo_map.penetration(-30.0, 2.0) > 1.9
+    assert demo_map.penetration(15.0, -5.0) == 0.0
+    assert abs(demo_map.facade_distance(15.0, -10.0) - 10.0) < 1.0

@@ -1,0 +1,74 @@
+import math
+
+import numpy as np
+
+from fieldnav.estimators import EnuFix, Eskf, GnssRaw
+from fieldnav.messages import Decision, Estimate, GnssFix, Gating, ImuSample, Step, UwbRange, UwbRanges
+from fieldnav.pdr import G
+from fieldnav.pipeline import Pipeline
+
+
+def test_bad_messages_are_logged_rejections(demo_site):
+    pipe = Pipeline(demo_site.frame, [Eskf(), GnssRaw()])
+    lat, lon, h = demo_site.frame.to_geodetic(10.0, -20.0, 0.0)
+    outs = []
+    # A fix before any IMU data is fine; NaN, impossible and out-of-order messages are refused.
+    for m in [
+        GnssFix(1.0, float(lat), float(lon), float(h)),
+        GnssFix(1.2, float("nan"), float(lon), 0.0),
+        GnssFix(1.4, 123.0, float(lon), 0.0),
+        GnssFix(0.5, float(lat), float(lon), 0.0),
+        GnssFix(1.6, float(lat), float(lon), 0.0, fix_type=0),
+        ImuSample(2.0, (0.0, float("inf"), G), (0, 0, 0)),
+        UwbRanges(2.1, (UwbRange("A1", float("nan")),)),
+        ImuSample(float("nan"), (0.0, 0.0, G), (0, 0, 0)),
+        "garbage",
+    ]:
+        outs += pipe.push(m)
+    outs += pipe.flush()
+    rejections = [o for o in outs if isinstance(o, Gating) and o.estimator == "pipeline"]
+    assert len(rejections) == 8
+    assert all(o.decision is Decision.REJECTED and o.reason for o in rejections)
+    assert sum(pipe.stats.rejected.values()) == 8
+
+
+def test_fix_mid_step_gets_the_fraction_walked(demo_site):
+    """A fix halfway through a step is applied after half the step, not before or after it."""
+
+    class Recorder(Eskf):
+        def __init__(self):
+            super().__init__()
+            self.log = []
+
+        def motion(self, m):
+            self.log.append(("m", m.t, m.fraction))
+            return []
+
+        def gnss(self, fix):
+            self.log.append(("g", fix.t))
+            return []
+
+    rec = Recorder()
+    pipe = Pipeline(demo_site.frame, [rec])
+    lat, lon, h = demo_site.frame.to_geodetic(0.0, -20.0, 0.0)
+    pipe._steps.extend([Step(9.5, 0.7, 0.0, 4.0, 0), Step(10.0, 0.7, 0.0, 4.0, 1)])
+    pipe._queue(9.75, EnuFix(9.75, 0.0, -20.0, GnssFix(9.75, float(lat), float(lon), float(h))))
+    out = []
+    pipe._release(out, final=True)
+    kinds = [x[0] for x in rec.log]
+    assert kinds == ["m", "m", "g", "m"]
+    assert math.isclose(rec.log[1][2], 0.5, rel_tol=1e-6) and math.isclose(rec.log[3][2], 0.5, rel_tol=1e-6)
+
+
+def test_estimates_carry_their_own_time(demo_site):
+    from fieldnav.simulator import simulate
+
+    run = simulate("indoor", 0, demo_site)
+    pipe = Pipeline(demo_site.frame, [Eskf([a.id for a in demo_site.anchors], demo_site.anchor_array())])
+    outs = list(pipe.run(m for m in run.messages() if m.t < 40))
+    est = [o for o in outs if isinstance(o, Estimate)]
+    steps = [o for o in outs if isinstance(o, Step)]
+    assert len(steps) > 40 and len(est) > 200
+    assert all(np.isfinite([e.e, e.n]).all() for e in est)
+    ts = np.array([e.t for e in est])
+    assert np.all(np.diff(ts) >= -1e-9)  # released in event-time order
