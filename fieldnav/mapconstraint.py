@@ -18,8 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
+import shapely.affinity
 from scipy import ndimage
-from shapely.geometry import Point
+from shapely.geometry import LineString, Point
 from shapely.geometry.base import BaseGeometry
 from shapely.ops import nearest_points, unary_union
 
@@ -155,20 +156,76 @@ class MapConstraint:
             p = Point(cand[0] + ux * self.margin, cand[1] + uy * self.margin)
         return (float(p.x), float(p.y))
 
-    def check_fix(self, t: float, e: float, n: float, estimator: str = "", source: str = "gnss") -> FixCheck:
-        """Decide what to do with an absolute fix at (e, n)."""
+    def constraint_for(self, e: float, n: float, cov: np.ndarray) -> tuple[np.ndarray, float] | None:
+        """The half-plane a·p ≥ b a forbidden state should be moved onto, nearest in Mahalanobis terms.
+
+        For a state inside a building, the boundary point nearest under the state's position
+        covariance (not the Euclidean one) is where the walker most probably is: a filter whose
+        along-track uncertainty is large slides along the façade instead of being pushed
+        across it. Returns (a, b) with unit normal a, the margin included; None if not inside.
+        """
+        if not self.is_forbidden(e, n):
+            return None
+        try:
+            chol = np.linalg.cholesky(np.asarray(cov, dtype=float) + 1e-9 * np.eye(2))
+        except np.linalg.LinAlgError:
+            return None
+        w = np.linalg.inv(chol)
+        poly = next((g for g in getattr(self.forbidden, "geoms", [self.forbidden]) if g.contains(Point(e, n))), None)
+        if poly is None:
+            return None
+        whitened = shapely.affinity.affine_transform(poly.boundary, [w[0, 0], w[0, 1], w[1, 0], w[1, 1], 0.0, 0.0])
+        pw = w @ np.array([e, n])
+        qw = np.array(nearest_points(whitened, Point(*pw))[0].coords[0])
+        nw = qw - pw
+        if float(nw @ nw) < 1e-18:
+            return None
+        nw /= np.linalg.norm(nw)
+        a = w.T @ nw  # the whitened half-plane nw·y ≥ nw·qw in world coordinates
+        b = float(nw @ qw)
+        norm = float(np.linalg.norm(a))
+        return a / norm, b / norm + self.margin
+
+    def check_fix(self, t: float, e: float, n: float, estimator: str = "", source: str = "gnss",
+                  toward: tuple[float, float] | None = None) -> FixCheck:
+        """Decide what to do with an absolute fix at (e, n).
+
+        A fix inside a forbidden building is projected out of it: toward the estimator's
+        predicted position when one is given (where the building's wall lies between the two is
+        where the walker most probably is), else to the nearest boundary. Projected fixes get
+        inflated noise; one that would move too far is rejected.
+        """
         if not self.is_forbidden(e, n):
             return FixCheck(Gating(t, estimator, source, Decision.ACCEPTED, "outside forbidden buildings"), e, n, 1.0)
         if self.mode == "reject":
             return FixCheck(Gating(t, estimator, source, Decision.REJECTED, "fix inside a forbidden building"), e, n, 1.0)
-        pe, pn = self.nearest_admissible(e, n)
+        exit_pt = self._exit_toward(e, n, toward) if toward is not None else None
+        pe, pn = exit_pt if exit_pt is not None else self.nearest_admissible(e, n)
         dist = math.hypot(pe - e, pn - n)
         if dist > self.max_projection:
             reason = f"fix {dist:.1f} m deep inside a forbidden building"
             return FixCheck(Gating(t, estimator, source, Decision.REJECTED, reason), e, n, 1.0)
         scale = self.project_sigma_scale * max(1.0, dist)
-        reason = f"fix projected {dist:.1f} m to the nearest admissible boundary"
+        reason = f"fix projected {dist:.1f} m out of a forbidden building"
         return FixCheck(Gating(t, estimator, source, Decision.PROJECTED, reason, extra={"distance": dist}), pe, pn, scale)
+
+    def _exit_toward(self, e: float, n: float, toward: tuple[float, float]) -> tuple[float, float] | None:
+        """Where the segment from a point inside a building toward ``toward`` leaves it (+ margin)."""
+        te, tn = toward
+        if self.is_forbidden(te, tn) or (abs(te - e) < 1e-9 and abs(tn - n) < 1e-9):
+            return None
+        seg = LineString([(e, n), (te, tn)])
+        inside = seg.intersection(self.forbidden)
+        start = Point(e, n)
+        pieces = getattr(inside, "geoms", [inside])
+        piece = next((g for g in pieces if isinstance(g, LineString) and g.distance(start) < 1e-6), None)
+        if piece is None:
+            return None
+        far = max(piece.coords, key=lambda c: (c[0] - e) ** 2 + (c[1] - n) ** 2)
+        length = math.hypot(te - e, tn - n)
+        ue, un = (te - e) / length, (tn - n) / length
+        out = (far[0] + ue * self.margin, far[1] + un * self.margin)
+        return out if not self.is_forbidden(*out) else None
 
     def project_state(self, t: float, e: float, n: float, estimator: str = "") -> tuple[float, float, Gating | None]:
         """Move a state that left the feasible region back to its nearest admissible point."""

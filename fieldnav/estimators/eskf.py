@@ -58,6 +58,7 @@ class EskfConfig:
     gnss_bias_tau: float = 120.0  # s
     facade_sigma: float = 5.0  # m added at full façade exposure
     facade_tau: float = 20.0  # s: multipath decorrelates as the walker moves along a façade
+    trap_distance: float = 3.0  # m of blocked walking after which the jump detector lets go
     jump_timeout: float = 15.0  # s: a "jump" that lasts longer is the new truth
     facade_near: float = 3.0
     facade_far: float = 12.0
@@ -65,15 +66,18 @@ class EskfConfig:
     gnss_gate: float = 9.2  # χ²(2) 99 %: beyond it a fix's noise is inflated ...
     gnss_soft: float = 4.0  # ... and beyond gnss_gate × gnss_soft it is rejected
     init_fixes: int = 5  # consistent fixes needed to initialise from GNSS
-    init_window: float = 3.0  # s
-    init_spread: float = 5.0  # m: median distance from their median
-    uwb_wall_factor: float = 4.0  # range sigma grows by this per wall the map puts in the way
+    init_window: float = 1.0  # s of consistent fixes to initialise in the open ...
+    init_window_facade: float = 20.0  # ... and at a façade, where multipath holds for tens of seconds
+    init_spread: float = 6.0  # m: median distance of the fixes (PDR track removed) from their median
+    uwb_wall_factor: float = 6.0  # range sigma grows by this per wall the map puts in the way
     continuity_tol: float = 2.0  # m: floor of the jump detector's tolerance
     reacquire_after: float = 25.0  # s of continuous GNSS rejection before re-acquiring
     # UWB
     uwb: UwbConfig | None = None
     uwb_gate: float = 4.0  # m: farther than this from the prediction a range is an outlier
     uwb_iterations: int = 2
+    uwb_recent: float = 2.0  # s: UWB this recent holds the state; GNSS does not re-acquire it
+    uwb_wall_bias: float = 0.3  # m a range is expected to be long per wall in its way (NLOS)
     # Map
     use_map: bool = True
 
@@ -97,7 +101,9 @@ class Eskf(Estimator):
         self.anchor_index = {a: i for i, a in enumerate(anchor_ids or [])}
         self.anchors = np.asarray(anchors if anchors is not None else np.zeros((0, 3)), dtype=float).reshape(-1, 3)
         self.walls = np.zeros((0, 4)) if walls is None else np.asarray(walls, dtype=float).reshape(-1, 4)
-        self._init_fixes: list[tuple[float, float, float]] = []
+        self._init_fixes: list[tuple[float, float, float]] = []  # t, fix minus PDR track (e, n)
+        self._pdr_cum = np.zeros(2)  # PDR displacement walked before initialisation
+        self._blocked = 0.0  # metres of motion the map has pushed back since the state last moved freely
         self.x = np.zeros(6)
         self.x[S] = 1.0
         self.P = np.eye(6)
@@ -147,6 +153,8 @@ class Eskf(Estimator):
             return [Gating(m.t, self.name, "pdr", Decision.REJECTED, "non-finite step")]
         self._advance(m.t)
         if not self.initialised:
+            d = m.length * m.fraction
+            self._pdr_cum += (d * math.sin(m.psi), d * math.cos(m.psi))
             return []
         c = self.cfg
         base = m.length * m.fraction
@@ -166,7 +174,10 @@ class Eskf(Estimator):
         v = np.array([cp, -sp])
         P[:2, :2] += sa * sa * np.outer(u, u) + sc * sc * np.outer(v, v)
         self.P = P
-        return self._apply_map(m.t)
+        out = self._apply_map(m.t)
+        if not out:
+            self._blocked = 0.0
+        return out
 
     # ------------------------------------------------------------------------ GNSS
     def gnss(self, fix: EnuFix) -> list[Gating]:
@@ -175,8 +186,13 @@ class Eskf(Estimator):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
         out: list[Gating] = []
         e, n, scale = fix.e, fix.n, 1.0
+        if not self.initialised:
+            # Raw fixes, map or not: keeping only fixes that fell outside buildings would bias
+            # the start toward open space (an alley mouth, the street side).
+            self._advance(t)
+            return self._try_init_gnss(t, e, n)
         if self.map is not None:
-            chk = self.map.check_fix(t, e, n, self.name)
+            chk = self.map.check_fix(t, e, n, self.name, toward=(float(self.x[E]), float(self.x[N])))
             if not chk.usable:
                 self.stats["gnss_rejected"] += 1
                 return [chk.gating]
@@ -185,10 +201,6 @@ class Eskf(Estimator):
                 self.stats["gnss_projected"] += 1
             e, n, scale = chk.e, chk.n, chk.sigma_scale
         self._advance(t)
-        if not self.initialised:
-            if scale > 1.0:
-                return out + [Gating(t, self.name, "gnss", Decision.REJECTED, "projected fixes do not initialise")]
-            return out + self._try_init_gnss(t, e, n)
         c = self.cfg
         indoors = self._exposure(self.x[E], self.x[N]) < 0
         sigma = c.gnss_sigma * scale if not indoors else c.indoor_gnss_sigma
@@ -205,7 +217,8 @@ class Eskf(Estimator):
         if reason:
             if self._reject_since is None:
                 self._reject_since = t
-            if t - self._reject_since > c.reacquire_after and not indoors:
+            uwb_holds = t - self._last_uwb < c.uwb_recent
+            if t - self._reject_since > c.reacquire_after and not indoors and not uwb_holds:
                 # Everything has disagreed with the state for a long time: the state is what's wrong.
                 self._inflate_towards(e, n)
                 self.stats["reacquired"] += 1
@@ -219,7 +232,8 @@ class Eskf(Estimator):
         # Between the soft and the hard gate the fix counts, with its noise inflated (Huber-like).
         infl = max(1.0, nis / c.gnss_gate)
         self._update(nu, H, np.eye(2) * sigma**2 * infl)
-        self._reject_since = None
+        if infl == 1.0:
+            self._reject_since = None
         self.stats["gnss_accepted"] += 1
         if not out or out[-1].decision is not Decision.ACCEPTED:
             out.append(Gating(t, self.name, "gnss", Decision.ACCEPTED, "", nis))
@@ -258,30 +272,52 @@ class Eskf(Estimator):
         return ""
 
     def _exposure(self, e: float, n: float) -> float:
-        """Façade exposure 0..1 from the map (-1 inside a building, 0 without a map)."""
+        """Façade exposure 0..1 from the map: 1 inside a forbidden building, -1 inside the allowed
+        one (indoors, where GNSS is wild), 0 without a map."""
         if self.map is None:
             return 0.0
         c = self.cfg
         d = self.map.facade_distance(e, n)
         if d <= 0.0:
-            return -1.0
+            return 1.0 if self.map.is_forbidden(e, n) else -1.0
         return min(max((c.facade_far - d) / (c.facade_far - c.facade_near), 0.0), 1.0)
 
     def _try_init_gnss(self, t: float, e: float, n: float) -> list[Gating]:
-        """Start from the median of a few mutually consistent fixes, not from one that may be a jump."""
+        """Start from fixes that agree with the walked PDR track.
+
+        In the open a few fixes while standing are enough. Near a façade multipath holds its
+        error for tens of seconds, so the filter collects fixes over a longer window (up to
+        ``init_window_facade``) while walking and fits the PDR track onto them (rotation, scale
+        and offset, robustly): the first estimate comes later, but with its heading bias and
+        step scale already roughly known and not 15 m off.
+        """
         c = self.cfg
-        self._init_fixes = [f for f in self._init_fixes if t - f[0] <= c.init_window] + [(t, e, n)]
-        if len(self._init_fixes) < c.init_fixes:
-            return [Gating(t, self.name, "gnss", Decision.REJECTED, "collecting fixes to initialise")]
-        pts = np.array([f[1:] for f in self._init_fixes])
-        med = np.median(pts, axis=0)
-        spread = float(np.median(np.hypot(*(pts - med).T)))
+        pdr = self._pdr_cum.copy()
+        self._init_fixes.append((t, e, n, pdr[0], pdr[1]))
+        self._init_fixes = [f for f in self._init_fixes if t - f[0] <= c.init_window_facade]
+        arr = np.array(self._init_fixes)
+        fixes, track = arr[:, 1:3], arr[:, 3:5]
+        med = np.median(fixes - track, axis=0) + pdr
+        expo = max(self._exposure(med[0], med[1]), 0.0)
+        need = c.init_window + expo * (c.init_window_facade - c.init_window)
+        span = t - arr[0, 0]
+        if len(arr) < c.init_fixes or span < need:
+            return [Gating(t, self.name, "gnss", Decision.REJECTED, f"initialising: {span:.0f}/{need:.0f} s of fixes")]
+        theta, scale, offset, spread = fit_track(track, fixes, c.init_spread)
         if spread > c.init_spread:
+            self._init_fixes = self._init_fixes[len(self._init_fixes) // 2:]
             return [Gating(t, self.name, "gnss", Decision.REJECTED, f"initial fixes disagree ({spread:.1f} m)")]
-        sd = math.hypot(c.gnss_sigma, 1.5 * spread, max(self._exposure(*med), 0.0) * c.facade_sigma)
-        self._init(t, float(med[0]), float(med[1]), max(sd, 1.0))
+        ct, st = math.cos(theta), math.sin(theta)
+        pos = scale * np.array([ct * pdr[0] - st * pdr[1], st * pdr[0] + ct * pdr[1]]) + offset
+        sd = math.hypot(c.gnss_sigma, 1.5 * spread, expo * c.facade_sigma * 0.5)
+        self._init(t, float(pos[0]), float(pos[1]), max(sd, 1.0))
+        if c.heading_bias:
+            self.x[B] = theta
+        if c.step_scale:
+            self.x[S] = scale
         self._init_fixes = []
-        return [Gating(t, self.name, "gnss", Decision.ACCEPTED, f"initialised from {len(pts)} GNSS fixes")]
+        out = [Gating(t, self.name, "gnss", Decision.ACCEPTED, f"initialised from {len(arr)} GNSS fixes over {span:.0f} s")]
+        return out + self._apply_map(t)
 
     def _inflate_towards(self, e: float, n: float) -> None:
         d2 = (e - self.x[E]) ** 2 + (n - self.x[N]) ** 2
@@ -305,8 +341,8 @@ class Eskf(Estimator):
             if len(r) < 3:
                 return []
             sol = solve_position(r, a, self.ucfg, tuple(a[:, :2].mean(axis=0)))
-            if sol is None:
-                return []
+            if sol is None or (self.map is not None and self._exposure(sol[0], sol[1]) >= 0):
+                return []  # UWB is an indoor system: outside, its ranges come through walls
             self._init(msg.t, sol[0], sol[1], max(sol[2], 0.3))
             self._last_uwb = msg.t
             return [Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, "initialised from UWB trilateration")]
@@ -315,6 +351,7 @@ class Eskf(Estimator):
         xi = x0.copy()
         walls = count_crossings(np.broadcast_to(x0[:2], (len(r), 2)), a[:, :2], self.walls)
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
+        r = r - c.uwb_wall_bias * walls
         out: list[Gating] = []
         for it in range(max(1, c.uwb_iterations)):
             pred, jac = predict_ranges(xi[E], xi[N], a, uc.tag_height)
@@ -387,18 +424,35 @@ class Eskf(Estimator):
         self.P = IKH @ self.P @ IKH.T + K @ R @ K.T
 
     def _apply_map(self, t: float) -> list[Gating]:
-        if self.map is None:
+        """Constrained-Kalman projection: a state inside a forbidden building is moved onto the
+        Mahalanobis-nearest façade as a pseudo-measurement, so heading bias, scale and GNSS error
+        are corrected with it; Euclidean projection is the fall-back."""
+        if self.map is None or not self.map.is_forbidden(self.x[E], self.x[N]):
             return []
-        e, n, g = self.map.project_state(t, float(self.x[E]), float(self.x[N]), self.name)
-        if g is None:
-            return []
-        # The state disagreed with the map: it is less certain than P says, not more.
-        d2 = (e - self.x[E]) ** 2 + (n - self.x[N]) ** 2
-        self.x[E], self.x[N] = e, n
-        self.P[E, E] += d2
-        self.P[N, N] += d2
+        e0, n0 = float(self.x[E]), float(self.x[N])
+        for _ in range(3):
+            con = self.map.constraint_for(self.x[E], self.x[N], self.P[:2, :2])
+            if con is None:
+                break
+            a, b = con
+            H = np.zeros((1, 6))
+            H[0, :2] = a
+            self._update(np.array([b - float(a @ self.x[:2])]), H, np.array([[0.05**2]]))
+        if self.map.is_forbidden(self.x[E], self.x[N]):
+            e, n, _ = self.map.project_state(t, float(self.x[E]), float(self.x[N]), self.name)
+            self.x[E], self.x[N] = e, n
+        d = math.hypot(self.x[E] - e0, self.x[N] - n0)
+        # A walker does not keep walking into a wall: when the map keeps pushing the state back,
+        # the state (not the map) is wrong, so its position uncertainty grows by what was blocked.
+        self.P[E, E] += d * d
+        self.P[N, N] += d * d
+        self._blocked += d
+        if self._blocked > self.cfg.trap_distance:
+            self._jump_base = None
+            self._blocked = 0.0
         self.stats["state_projections"] += 1
-        return [g]
+        return [Gating(t, self.name, "state", Decision.PROJECTED, f"state moved {d:.2f} m out of a forbidden building",
+                       extra={"distance": d})]
 
     def estimate(self, t: float) -> Estimate | None:
         if not self.initialised:
@@ -406,3 +460,41 @@ class Eskf(Estimator):
         P = self.P
         return Estimate(t, self.name, float(self.x[E]), float(self.x[N]), (float(P[E, E]), float(P[E, N]), float(P[N, N])),
                         float(self.psi), "ok")
+
+
+def fit_track(track: np.ndarray, fixes: np.ndarray, huber: float, max_angle_sd: float = math.radians(4.0)
+              ) -> tuple[float, float, np.ndarray, float]:
+    """Robust 2-D similarity fit of a PDR track onto GNSS fixes: fixes ≈ s·R(θ)·track + t.
+
+    θ is counter-clockwise in the E–N plane, which is exactly the heading bias the ESKF
+    subtracts. Rotation and scale are only fitted when the track is long enough to show them
+    (else θ = 0, s = 1) and are refused beyond what a body misalignment or a mis-set K can be.
+    Returns (θ, s, t, median residual).
+    """
+    w = np.ones(len(track))
+    theta, scale = 0.0, 1.0
+    extent = float(np.sqrt(np.mean(((track - track.mean(0)) ** 2).sum(1))))
+    long_enough = extent > 8.0
+    for it in range(5):
+        ws = w / w.sum()
+        mp, mq = ws @ track, ws @ fixes
+        if long_enough:
+            a, b = track - mp, fixes - mq
+            sxx = float(ws @ (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
+            sxy = float(ws @ (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
+            var = float(ws @ (a * a).sum(1))
+            th = math.atan2(sxy, sxx)
+            sc = math.hypot(sxx, sxy) / max(var, 1e-9)
+            if abs(th) < math.radians(25) and 0.75 < sc < 1.33:
+                theta, scale = th, sc
+        ct, st = math.cos(theta), math.sin(theta)
+        rot = scale * (track @ np.array([[ct, st], [-st, ct]]))
+        offset = mq - scale * np.array([ct * mp[0] - st * mp[1], st * mp[0] + ct * mp[1]])
+        res = np.hypot(*(fixes - rot - offset).T)
+        w = np.where(res < huber, 1.0, huber / np.maximum(res, 1e-9))
+        # Rotation is only worth fitting when the residual scatter cannot fake it: its
+        # uncertainty is about scatter / extent (fixes minutes apart share their error, so
+        # their number does not help). A wrong angle would throw the start metres sideways.
+        if long_enough and 1.25 * float(np.median(res)) / extent > max_angle_sd:
+            long_enough, theta, scale = False, 0.0, 1.0
+    return theta, scale, offset, float(np.median(res))
