@@ -43,10 +43,10 @@ def online_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
     return [Eskf(ids, anchors, mc, EskfConfig(), name="eskf", walls=site.wall_segments())]
 
 
-def ablation_estimators(site: Site) -> list[Estimator]:
-    """The same back-ends without the map constraint."""
+def ablation_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
+    """The same back-ends without the building map (no constraint, no façade or indoor awareness)."""
     ids, anchors = [a.id for a in site.anchors], site.anchor_array()
-    return [Eskf(ids, anchors, None, EskfConfig(use_map=False), name="eskf" + NOMAP, walls=site.wall_segments())]
+    return [Eskf(ids, anchors, mc, EskfConfig(use_map=False), name="eskf" + NOMAP, walls=site.wall_segments())]
 
 
 def baseline_estimators(site: Site, run: SimRun) -> list[Estimator]:
@@ -71,7 +71,7 @@ def run_walk(scenario: str, seed: int, site: Site, mc: MapConstraint,
     run = simulate(scenario, seed, site)
     ests = make(site, mc)
     if ablation:
-        ests += ablation_estimators(site)
+        ests += ablation_estimators(site, mc)
     if baselines:
         ests += baseline_estimators(site, run)
     pipe = Pipeline(site.frame, ests, PdrConfig(k=run.k_true), timing=True)

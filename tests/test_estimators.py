@@ -18,7 +18,7 @@ def test_eskf_converges_on_gnss_with_biased_pdr():
     psi_true, bias, step = math.radians(45), math.radians(8), 0.7
     pos = np.zeros(2)
     t = 0.0
-    for k in range(5):
+    for k in range(8):  # standing still: a second of consistent fixes starts the filter
         f.gnss(_fix(t, *(pos + rng.normal(0, 0.3, 2))))
         t += 0.2
     assert f.initialised
@@ -59,7 +59,7 @@ def test_eskf_rejects_bad_input_without_nan():
     out = f.motion(Motion(1.0, float("inf"), 0.0))
     assert out[0].decision is Decision.REJECTED
     assert f.estimate(1.0) is None
-    for k in range(6):
+    for k in range(8):
         f.gnss(_fix(2.0 + k * 0.2, 1.0, 2.0))
     f.motion(Motion(4.0, float("nan"), 0.0))
     assert np.all(np.isfinite(f.x)) and f.estimate(4.0) is not None
@@ -67,12 +67,46 @@ def test_eskf_rejects_bad_input_without_nan():
 
 def test_map_constraint_keeps_eskf_out_of_buildings(demo_site, demo_map):
     f = Eskf(map_constraint=demo_map)
-    for k in range(6):
-        f.gnss(_fix(k * 0.2, -30.0, -2.0))  # on the sidewalk in front of the West hall
-    t = 1.2
+    for k in range(120):  # on the sidewalk in front of the West hall: a façade wants a longer start
+        f.gnss(_fix(k * 0.2, -30.0, -2.0))
+    assert f.initialised
+    t = 24.0
     for k in range(10):  # PDR walks straight north, into the hall
         t += 0.5
         f.motion(Motion(t, 0.7, 0.0))
         est = f.estimate(t)
         assert not demo_map.is_forbidden(est.e, est.n)
     assert f.stats["state_projections"] > 0
+
+
+def test_fit_track_recovers_rotation_scale_and_offset():
+    from fieldnav.estimators.eskf import fit_track
+
+    rng = np.random.default_rng(3)
+    track = np.column_stack([np.linspace(0, 40, 60), np.linspace(0, 10, 60)])
+    th, sc, off = math.radians(6), 1.08, np.array([5.0, -3.0])
+    rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    fixes = sc * track @ rot.T + off + rng.normal(0, 0.1, track.shape)
+    fixes[::10] += 15.0  # multipath jumps
+    t_th, t_sc, t_off, res = fit_track(track, fixes, huber=3.0)
+    assert abs(t_th - th) < math.radians(0.5) and abs(t_sc - sc) < 0.01 and np.allclose(t_off, off, atol=0.3)
+    # Scatter too large for the extent: no rotation is fitted.
+    noisy = track + off + rng.normal(0, 6.0, track.shape)
+    assert fit_track(track, noisy, huber=6.0)[0] == 0.0
+
+
+def test_multipath_jump_is_rejected_then_released():
+    f = Eskf()
+    t = 0.0
+    for k in range(8):
+        f.gnss(_fix(t, 0.0, 0.0))
+        t += 0.2
+    outs = []
+    for k in range(20):  # a 20 m jump for 4 s while standing
+        outs += f.gnss(_fix(t, 20.0, 0.0))
+        t += 0.2
+    assert all(o.decision is Decision.REJECTED and "jump" in o.reason for o in outs if o.source == "gnss")
+    back = f.gnss(_fix(t, 0.1, 0.0))
+    assert back[-1].decision is Decision.ACCEPTED
+    est = f.estimate(t)
+    assert math.hypot(est.e, est.n) < 0.5

@@ -76,10 +76,13 @@ class EskfConfig:
     uwb: UwbConfig | None = None
     uwb_gate: float = 4.0  # m: farther than this from the prediction a range is an outlier
     uwb_iterations: int = 2
+    uwb_init_residual: float = 0.3  # m RMS: UWB ranges must agree this well to start from them
+    sky_num_sv: int = 10  # a fix with this many satellites means the sky is in view ...
+    sky_recent: float = 3.0  # ... for this long (s): not indoors
     uwb_recent: float = 2.0  # s: UWB this recent holds the state; GNSS does not re-acquire it
     uwb_wall_bias: float = 0.3  # m a range is expected to be long per wall in its way (NLOS)
     # Map
-    use_map: bool = True
+    use_map: bool = True  # the building map: constraint, façade exposure, indoor detection
 
 
 class Eskf(Estimator):
@@ -97,6 +100,7 @@ class Eskf(Estimator):
         self.cfg = config or EskfConfig()
         self.ucfg = self.cfg.uwb or UwbConfig()
         self.name = name
+        # The building map serves as geometry (façade exposure, indoors) and as the constraint.
         self.map = map_constraint if self.cfg.use_map else None
         self.anchor_index = {a: i for i, a in enumerate(anchor_ids or [])}
         self.anchors = np.asarray(anchors if anchors is not None else np.zeros((0, 3)), dtype=float).reshape(-1, 3)
@@ -114,6 +118,7 @@ class Eskf(Estimator):
         self._jump_base: tuple[float, np.ndarray] | None = None  # open multipath jump: start, level
         self._reject_since: float | None = None
         self._last_uwb = -math.inf
+        self._sky_seen = -math.inf  # last GNSS fix with many satellites (open sky)
         self.stats = {"gnss_accepted": 0, "gnss_rejected": 0, "gnss_projected": 0, "uwb_updates": 0,
                       "uwb_outliers": 0, "state_projections": 0, "reacquired": 0}
 
@@ -186,6 +191,8 @@ class Eskf(Estimator):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
         out: list[Gating] = []
         e, n, scale = fix.e, fix.n, 1.0
+        if fix.raw.num_sv >= self.cfg.sky_num_sv:
+            self._sky_seen = t
         if not self.initialised:
             # Raw fixes, map or not: keeping only fixes that fell outside buildings would bias
             # the start toward open space (an alley mouth, the street side).
@@ -204,6 +211,8 @@ class Eskf(Estimator):
         c = self.cfg
         indoors = self._exposure(self.x[E], self.x[N]) < 0
         sigma = c.gnss_sigma * scale if not indoors else c.indoor_gnss_sigma
+        if self.map is None and t - self._last_uwb < c.uwb_recent:
+            sigma = max(sigma, c.indoor_gnss_sigma)  # no map: UWB in range is the best indoor hint
         H = np.zeros((2, 6))
         H[0, E] = H[1, N] = 1.0
         if c.gnss_bias:
@@ -337,12 +346,18 @@ class Eskf(Estimator):
         if len(r) == 0:
             return []
         self._advance(msg.t)
+        c = self.cfg
         if not self.initialised:
             if len(r) < 3:
                 return []
             sol = solve_position(r, a, self.ucfg, tuple(a[:, :2].mean(axis=0)))
             if sol is None or (self.map is not None and self._exposure(sol[0], sol[1]) >= 0):
                 return []  # UWB is an indoor system: outside, its ranges come through walls
+            if msg.t - self._sky_seen < c.sky_recent:
+                return []  # the receiver sees many satellites: we are not inside yet
+            pred, _ = predict_ranges(sol[0], sol[1], a, self.ucfg.tag_height)
+            if float(np.sqrt(np.mean((r - pred) ** 2))) > c.uwb_init_residual:
+                return []  # ranges that disagree (NLOS through walls): no start from them
             self._init(msg.t, sol[0], sol[1], max(sol[2], 0.3))
             self._last_uwb = msg.t
             return [Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, "initialised from UWB trilateration")]
