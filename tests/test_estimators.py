@@ -88,11 +88,11 @@ def test_fit_track_recovers_rotation_scale_and_offset():
     rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
     fixes = sc * track @ rot.T + off + rng.normal(0, 0.1, track.shape)
     fixes[::10] += 15.0  # multipath jumps
-    t_th, t_sc, t_off, res = fit_track(track, fixes, huber=3.0)
+    t_th, t_sc, t_off, res = fit_track(track, fixes, scale_m=3.0)
     assert abs(t_th - th) < math.radians(0.5) and abs(t_sc - sc) < 0.01 and np.allclose(t_off, off, atol=0.3)
     # Scatter too large for the extent: no rotation is fitted.
     noisy = track + off + rng.normal(0, 6.0, track.shape)
-    assert fit_track(track, noisy, huber=6.0)[0] == 0.0
+    assert fit_track(track, noisy, scale_m=6.0)[0] == 0.0
 
 
 def test_multipath_jump_is_rejected_then_released():

@@ -477,39 +477,37 @@ class Eskf(Estimator):
                         float(self.psi), "ok")
 
 
-def fit_track(track: np.ndarray, fixes: np.ndarray, huber: float, max_angle_sd: float = math.radians(4.0)
-              ) -> tuple[float, float, np.ndarray, float]:
+def fit_track(track: np.ndarray, fixes: np.ndarray, scale_m: float, max_angle_sd: float = math.radians(4.0),
+              rotate: bool = True) -> tuple[float, float, np.ndarray, float]:
     """Robust 2-D similarity fit of a PDR track onto GNSS fixes: fixes ≈ s·R(θ)·track + t.
 
     θ is counter-clockwise in the E–N plane, which is exactly the heading bias the ESKF
-    subtracts. Rotation and scale are only fitted when the track is long enough to show them
-    (else θ = 0, s = 1) and are refused beyond what a body misalignment or a mis-set K can be.
+    subtracts. Rotation and scale are kept only when the track is long enough to show them
+    and the residual scatter cannot fake them (the angle's uncertainty is about scatter /
+    extent: fixes minutes apart share their error, so their number does not help), and only
+    within what a body misalignment or a mis-set K can be; else θ = 0, s = 1.
     Returns (θ, s, t, median residual).
     """
     w = np.ones(len(track))
     theta, scale = 0.0, 1.0
     extent = float(np.sqrt(np.mean(((track - track.mean(0)) ** 2).sum(1))))
-    long_enough = extent > 8.0
-    for it in range(5):
+    rotate = rotate and extent > 8.0
+    for _ in range(6):
         ws = w / w.sum()
         mp, mq = ws @ track, ws @ fixes
-        if long_enough:
+        if rotate:
             a, b = track - mp, fixes - mq
             sxx = float(ws @ (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
             sxy = float(ws @ (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
-            var = float(ws @ (a * a).sum(1))
             th = math.atan2(sxy, sxx)
-            sc = math.hypot(sxx, sxy) / max(var, 1e-9)
+            sc = math.hypot(sxx, sxy) / max(float(ws @ (a * a).sum(1)), 1e-9)
             if abs(th) < math.radians(25) and 0.75 < sc < 1.33:
                 theta, scale = th, sc
         ct, st = math.cos(theta), math.sin(theta)
         rot = scale * (track @ np.array([[ct, st], [-st, ct]]))
         offset = mq - scale * np.array([ct * mp[0] - st * mp[1], st * mp[0] + ct * mp[1]])
         res = np.hypot(*(fixes - rot - offset).T)
-        w = np.where(res < huber, 1.0, huber / np.maximum(res, 1e-9))
-        # Rotation is only worth fitting when the residual scatter cannot fake it: its
-        # uncertainty is about scatter / extent (fixes minutes apart share their error, so
-        # their number does not help). A wrong angle would throw the start metres sideways.
-        if long_enough and 1.25 * float(np.median(res)) / extent > max_angle_sd:
-            long_enough, theta, scale = False, 0.0, 1.0
+        w = 1.0 / (1.0 + (res / scale_m) ** 2)  # Cauchy: multipath jumps get next to no say
+    if rotate and 1.25 * float(np.median(res)) / extent > max_angle_sd:
+        return fit_track(track, fixes, scale_m, max_angle_sd, rotate=False)
     return theta, scale, offset, float(np.median(res))
