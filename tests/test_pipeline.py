@@ -72,3 +72,29 @@ def test_estimates_carry_their_own_time(demo_site):
     assert all(np.isfinite([e.e, e.n]).all() for e in est)
     ts = np.array([e.t for e in est])
     assert np.all(np.diff(ts) >= -1e-9)  # released in event-time order
+
+
+def test_push_and_pull_are_identical_and_deterministic(demo_site, demo_map):
+    from fieldnav.bench import online_estimators
+    from fieldnav.simulator import simulate
+
+    run = simulate("seamless", 2, demo_site)
+    msgs = [m for m in run.messages() if m.t < 60]
+
+    def pulled():
+        pipe = Pipeline(demo_site.frame, online_estimators(demo_site, demo_map))
+        return [o for o in pipe.run(msgs) if isinstance(o, Estimate)]
+
+    def pushed():
+        pipe = Pipeline(demo_site.frame, online_estimators(demo_site, demo_map))
+        out = []
+        for m in msgs:
+            out += [o for o in pipe.push(m) if isinstance(o, Estimate)]
+        return out + [o for o in pipe.flush() if isinstance(o, Estimate)]
+
+    def arr(est):
+        return np.array([(x.t, x.e, x.n, *x.cov, x.psi) for x in est])
+
+    a, b, c = arr(pulled()), arr(pulled()), arr(pushed())
+    assert len(a) > 100
+    assert np.array_equal(a, b, equal_nan=True) and np.array_equal(a, c, equal_nan=True)

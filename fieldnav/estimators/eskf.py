@@ -76,7 +76,7 @@ class EskfConfig:
     uwb: UwbConfig | None = None
     uwb_gate: float = 4.0  # m: farther than this from the prediction a range is an outlier
     uwb_iterations: int = 2
-    uwb_init_residual: float = 0.3  # m RMS: UWB ranges must agree this well to start from them
+    uwb_init_residual: float = 0.5  # m RMS: UWB ranges must agree this well to start from them
     sky_num_sv: int = 10  # a fix with this many satellites means the sky is in view ...
     sky_recent: float = 3.0  # ... for this long (s): not indoors
     uwb_recent: float = 2.0  # s: UWB this recent holds the state; GNSS does not re-acquire it
@@ -307,7 +307,11 @@ class Eskf(Estimator):
         arr = np.array(self._init_fixes)
         fixes, track = arr[:, 1:3], arr[:, 3:5]
         med = np.median(fixes - track, axis=0) + pdr
-        expo = max(self._exposure(med[0], med[1]), 0.0)
+        expo = self._exposure(med[0], med[1])
+        if expo < 0 and len(self.anchors):
+            # Inside the UWB building GNSS is wild: leave the start to UWB.
+            return [Gating(t, self.name, "gnss", Decision.REJECTED, "indoors: waiting for UWB to initialise")]
+        expo = abs(expo)
         need = c.init_window + expo * (c.init_window_facade - c.init_window)
         span = t - arr[0, 0]
         if len(arr) < c.init_fixes or span < need:
