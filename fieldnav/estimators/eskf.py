@@ -209,7 +209,9 @@ class Eskf(Estimator):
             e, n, scale = chk.e, chk.n, chk.sigma_scale
         self._advance(t)
         c = self.cfg
-        indoors = self._exposure(self.x[E], self.x[N]) < 0
+        # Indoors (by the map) GNSS is wild; but a receiver that sees many satellites is not
+        # indoors, whatever the state believes.
+        indoors = self._exposure(self.x[E], self.x[N]) < 0 and t - self._sky_seen >= c.sky_recent
         sigma = c.gnss_sigma * scale if not indoors else c.indoor_gnss_sigma
         if self.map is None and t - self._last_uwb < c.uwb_recent:
             sigma = max(sigma, c.indoor_gnss_sigma)  # no map: UWB in range is the best indoor hint
