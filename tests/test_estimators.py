@@ -80,7 +80,7 @@ def test_map_constraint_keeps_eskf_out_of_buildings(demo_site, demo_map):
 
 
 def test_fit_track_recovers_rotation_scale_and_offset():
-    from fieldnav.estimators.eskf import fit_track
+    from fieldnav.estimators.gnss_policy import fit_track
 
     rng = np.random.default_rng(3)
     track = np.column_stack([np.linspace(0, 40, 60), np.linspace(0, 10, 60)])

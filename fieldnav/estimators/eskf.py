@@ -24,14 +24,15 @@ grows with façade exposure and indoors, where the receiver cannot be trusted.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from fieldnav.estimators.base import EnuFix, Estimator
+from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel, Start, Starter
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import UwbConfig, count_crossings, match_anchors, predict_ranges, robust_weights, solve_position
+from fieldnav.uwb import UwbConfig, count_crossings, match_anchors, predict_ranges, robust_weights
 
 E, N, B, S, GE, GN = range(6)
 
@@ -52,34 +53,18 @@ class EskfConfig:
     scale_rw: float = 0.01  # per sqrt(minute)
     init_bias_sd: float = math.radians(12.0)
     init_scale_sd: float = 0.12
-    # GNSS
-    gnss_sigma: float = 0.6  # m, white part of the fix noise
-    gnss_bias_sd: float = 1.5  # m, correlated part (Gauss–Markov steady-state sigma)
-    gnss_bias_tau: float = 120.0  # s
-    facade_sigma: float = 5.0  # m added at full façade exposure
-    facade_tau: float = 20.0  # s: multipath decorrelates as the walker moves along a façade
-    trap_distance: float = 3.0  # m of blocked walking after which the jump detector lets go
-    jump_timeout: float = 15.0  # s: a "jump" that lasts longer is the new truth
-    facade_near: float = 3.0
-    facade_far: float = 12.0
-    indoor_gnss_sigma: float = 15.0  # m: a fix while the state is inside the allowed building
+    # GNSS (the shared physical model) and this filter's gates
+    gnss: GnssModel = field(default_factory=GnssModel)
     gnss_gate: float = 9.2  # χ²(2) 99 %: beyond it a fix's noise is inflated ...
     gnss_soft: float = 4.0  # ... and beyond gnss_gate × gnss_soft it is rejected
-    init_fixes: int = 5  # consistent fixes needed to initialise from GNSS
-    init_window: float = 1.0  # s of consistent fixes to initialise in the open ...
-    init_window_facade: float = 20.0  # ... and at a façade, where multipath holds for tens of seconds
-    init_spread: float = 6.0  # m: median distance of the fixes (PDR track removed) from their median
-    uwb_wall_factor: float = 6.0  # range sigma grows by this per wall the map puts in the way
-    continuity_tol: float = 2.0  # m: floor of the jump detector's tolerance
     reacquire_after: float = 25.0  # s of continuous GNSS rejection before re-acquiring
+    trap_distance: float = 3.0  # m of blocked walking after which the jump detector lets go
     # UWB
     uwb: UwbConfig | None = None
     uwb_gate: float = 4.0  # m: farther than this from the prediction a range is an outlier
     uwb_iterations: int = 2
-    uwb_init_residual: float = 0.5  # m RMS: UWB ranges must agree this well to start from them
-    sky_num_sv: int = 10  # a fix with this many satellites means the sky is in view ...
-    sky_recent: float = 3.0  # ... for this long (s): not indoors
     uwb_recent: float = 2.0  # s: UWB this recent holds the state; GNSS does not re-acquire it
+    uwb_wall_factor: float = 6.0  # range sigma grows by this per wall the map puts in the way
     uwb_wall_bias: float = 0.3  # m a range is expected to be long per wall in its way (NLOS)
     # Map
     use_map: bool = True  # the building map: constraint, façade exposure, indoor detection
@@ -105,8 +90,8 @@ class Eskf(Estimator):
         self.anchor_index = {a: i for i, a in enumerate(anchor_ids or [])}
         self.anchors = np.asarray(anchors if anchors is not None else np.zeros((0, 3)), dtype=float).reshape(-1, 3)
         self.walls = np.zeros((0, 4)) if walls is None else np.asarray(walls, dtype=float).reshape(-1, 4)
-        self._init_fixes: list[tuple[float, float, float]] = []  # t, fix minus PDR track (e, n)
-        self._pdr_cum = np.zeros(2)  # PDR displacement walked before initialisation
+        self.guard = GnssGuard(self.cfg.gnss, self.map)
+        self.starter = Starter(self.cfg.gnss, self.guard, len(self.anchors) > 0, self.ucfg)
         self._blocked = 0.0  # metres of motion the map has pushed back since the state last moved freely
         self.x = np.zeros(6)
         self.x[S] = 1.0
@@ -114,11 +99,8 @@ class Eskf(Estimator):
         self.t = -math.inf
         self.initialised = False
         self.psi = float("nan")
-        self._last_nu: tuple[float, np.ndarray] | None = None  # previous GNSS fix's innovation
-        self._jump_base: tuple[float, np.ndarray] | None = None  # open multipath jump: start, level
         self._reject_since: float | None = None
         self._last_uwb = -math.inf
-        self._sky_seen = -math.inf  # last GNSS fix with many satellites (open sky)
         self.stats = {"gnss_accepted": 0, "gnss_rejected": 0, "gnss_projected": 0, "uwb_updates": 0,
                       "uwb_outliers": 0, "state_projections": 0, "reacquired": 0}
 
@@ -142,9 +124,8 @@ class Eskf(Estimator):
             # Correlated GNSS error: slow (minutes) in the open; near a façade multipath adds a
             # larger, faster-decorrelating part, so the state's sigma and time constant follow
             # the façade exposure the map gives at the current position.
-            expo = max(self._exposure(self.x[E], self.x[N]), 0.0)
-            sd2 = c.gnss_bias_sd**2 + (expo * c.facade_sigma) ** 2
-            tau = c.gnss_bias_tau + expo * (c.facade_tau - c.gnss_bias_tau)
+            sd, tau = c.gnss.correlated(self.guard.exposure(self.x[E], self.x[N]))
+            sd2 = sd * sd
             phi = math.exp(-dt / tau)
             self.x[GE:] *= phi
             self.P[GE:, :] *= phi
@@ -158,8 +139,7 @@ class Eskf(Estimator):
             return [Gating(m.t, self.name, "pdr", Decision.REJECTED, "non-finite step")]
         self._advance(m.t)
         if not self.initialised:
-            d = m.length * m.fraction
-            self._pdr_cum += (d * math.sin(m.psi), d * math.cos(m.psi))
+            self.starter.motion(m)
             return []
         c = self.cfg
         base = m.length * m.fraction
@@ -191,13 +171,13 @@ class Eskf(Estimator):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
         out: list[Gating] = []
         e, n, scale = fix.e, fix.n, 1.0
-        if fix.raw.num_sv >= self.cfg.sky_num_sv:
-            self._sky_seen = t
+        self.guard.saw(fix.raw, t)
         if not self.initialised:
-            # Raw fixes, map or not: keeping only fixes that fell outside buildings would bias
-            # the start toward open space (an alley mouth, the street side).
             self._advance(t)
-            return self._try_init_gnss(t, e, n)
+            start, why = self.starter.gnss(t, e, n)
+            if start is None:
+                return [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
+            return self._start(start)
         if self.map is not None:
             chk = self.map.check_fix(t, e, n, self.name, toward=(float(self.x[E]), float(self.x[N])))
             if not chk.usable:
@@ -211,10 +191,10 @@ class Eskf(Estimator):
         c = self.cfg
         # Indoors (by the map) GNSS is wild; but a receiver that sees many satellites is not
         # indoors, whatever the state believes.
-        indoors = self._exposure(self.x[E], self.x[N]) < 0 and t - self._sky_seen >= c.sky_recent
-        sigma = c.gnss_sigma * scale if not indoors else c.indoor_gnss_sigma
+        indoors = self.guard.indoors(self.x[E], self.x[N], t)
+        sigma = c.gnss.white_sigma * scale if not indoors else c.gnss.indoor_sigma
         if self.map is None and t - self._last_uwb < c.uwb_recent:
-            sigma = max(sigma, c.indoor_gnss_sigma)  # no map: UWB in range is the best indoor hint
+            sigma = max(sigma, c.gnss.indoor_sigma)  # no map: UWB in range is the best indoor hint
         H = np.zeros((2, 6))
         H[0, E] = H[1, N] = 1.0
         if c.gnss_bias:
@@ -222,7 +202,7 @@ class Eskf(Estimator):
         nu = np.array([e, n]) - H @ self.x
         S_ = H @ self.P @ H.T + np.eye(2) * sigma**2
         nis = float(nu @ np.linalg.solve(S_, nu))
-        reason = self._jump_check(t, nu, scale)
+        reason = self.guard.jump(t, nu, self.x[E], self.x[N], scale)
         if not reason and nis > c.gnss_gate * c.gnss_soft:
             reason = f"χ² gate (NIS {nis:.1f})"
         if reason:
@@ -233,7 +213,7 @@ class Eskf(Estimator):
                 # Everything has disagreed with the state for a long time: the state is what's wrong.
                 self._inflate_towards(e, n)
                 self.stats["reacquired"] += 1
-                self._jump_base = None
+                self.guard.reset_jump()
                 nu = np.array([e, n]) - H @ self.x
                 out.append(Gating(t, self.name, "gnss", Decision.ACCEPTED, "re-acquired after long rejection", nis))
             else:
@@ -251,88 +231,13 @@ class Eskf(Estimator):
         out.extend(self._apply_map(t))
         return out
 
-    def _jump_check(self, t: float, nu: np.ndarray, scale: float) -> str:
-        """Multipath jumps: a sudden step in the innovation that the walked path does not explain.
-
-        The innovation already has the PDR motion taken out, so from one fix to the next it
-        changes only by the slow correlated error. A sudden change opens a "jump" (fixes are
-        refused while the innovation stays away from its level before the jump); it closes
-        when the innovation comes back, or after ``jump_timeout`` (then the new level is real).
-        """
-        c = self.cfg
-        prev, self._last_nu = self._last_nu, (t, nu.copy())
-        if prev is None:
-            return ""
-        dt = max(t - prev[0], 0.0)
-        # What the correlated error itself can move in dt (3 sigma), plus a floor for jitter.
-        expo = max(self._exposure(self.x[E], self.x[N]), 0.0)
-        sd = math.hypot(c.gnss_bias_sd, expo * c.facade_sigma)
-        tau = c.gnss_bias_tau + expo * (c.facade_tau - c.gnss_bias_tau)
-        tol = c.continuity_tol + 3.0 * sd * math.sqrt(2.0 * min(dt / tau, 1.0)) + 0.3 * (scale - 1.0)
-        if self._jump_base is not None:
-            t0, base = self._jump_base
-            off = float(np.hypot(*(nu - base)))
-            if off < tol or t - t0 > c.jump_timeout:
-                self._jump_base = None
-                return ""
-            return f"multipath jump: {off:.1f} m from the level before it"
-        step = float(np.hypot(*(nu - prev[1])))
-        if step > tol and dt < 2.0:
-            self._jump_base = (t, prev[1])
-            return f"multipath jump: innovation moved {step:.1f} m in {dt:.1f} s"
-        return ""
-
-    def _exposure(self, e: float, n: float) -> float:
-        """Façade exposure 0..1 from the map: 1 inside a forbidden building, -1 inside the allowed
-        one (indoors, where GNSS is wild), 0 without a map."""
-        if self.map is None:
-            return 0.0
-        c = self.cfg
-        d = self.map.facade_distance(e, n)
-        if d <= 0.0:
-            return 1.0 if self.map.is_forbidden(e, n) else -1.0
-        return min(max((c.facade_far - d) / (c.facade_far - c.facade_near), 0.0), 1.0)
-
-    def _try_init_gnss(self, t: float, e: float, n: float) -> list[Gating]:
-        """Start from fixes that agree with the walked PDR track.
-
-        In the open a few fixes while standing are enough. Near a façade multipath holds its
-        error for tens of seconds, so the filter collects fixes over a longer window (up to
-        ``init_window_facade``) while walking and fits the PDR track onto them (rotation, scale
-        and offset, robustly): the first estimate comes later, but with its heading bias and
-        step scale already roughly known and not 15 m off.
-        """
-        c = self.cfg
-        pdr = self._pdr_cum.copy()
-        self._init_fixes.append((t, e, n, pdr[0], pdr[1]))
-        self._init_fixes = [f for f in self._init_fixes if t - f[0] <= c.init_window_facade]
-        arr = np.array(self._init_fixes)
-        fixes, track = arr[:, 1:3], arr[:, 3:5]
-        med = np.median(fixes - track, axis=0) + pdr
-        expo = self._exposure(med[0], med[1])
-        if expo < 0 and len(self.anchors):
-            # Inside the UWB building GNSS is wild: leave the start to UWB.
-            return [Gating(t, self.name, "gnss", Decision.REJECTED, "indoors: waiting for UWB to initialise")]
-        expo = abs(expo)
-        need = c.init_window + expo * (c.init_window_facade - c.init_window)
-        span = t - arr[0, 0]
-        if len(arr) < c.init_fixes or span < need:
-            return [Gating(t, self.name, "gnss", Decision.REJECTED, f"initialising: {span:.0f}/{need:.0f} s of fixes")]
-        theta, scale, offset, spread = fit_track(track, fixes, c.init_spread)
-        if spread > c.init_spread:
-            self._init_fixes = self._init_fixes[len(self._init_fixes) // 2:]
-            return [Gating(t, self.name, "gnss", Decision.REJECTED, f"initial fixes disagree ({spread:.1f} m)")]
-        ct, st = math.cos(theta), math.sin(theta)
-        pos = scale * np.array([ct * pdr[0] - st * pdr[1], st * pdr[0] + ct * pdr[1]]) + offset
-        sd = math.hypot(c.gnss_sigma, 1.5 * spread, expo * c.facade_sigma * 0.5)
-        self._init(t, float(pos[0]), float(pos[1]), max(sd, 1.0))
-        if c.heading_bias:
-            self.x[B] = theta
-        if c.step_scale:
-            self.x[S] = scale
-        self._init_fixes = []
-        out = [Gating(t, self.name, "gnss", Decision.ACCEPTED, f"initialised from {len(arr)} GNSS fixes over {span:.0f} s")]
-        return out + self._apply_map(t)
+    def _start(self, st: Start) -> list[Gating]:
+        self._init(st.t, st.e, st.n, st.sd)
+        if self.cfg.heading_bias:
+            self.x[B] = st.bias
+        if self.cfg.step_scale:
+            self.x[S] = st.scale
+        return [Gating(st.t, self.name, st.source, Decision.ACCEPTED, st.note)] + self._apply_map(st.t)
 
     def _inflate_towards(self, e: float, n: float) -> None:
         d2 = (e - self.x[E]) ** 2 + (n - self.x[N]) ** 2
@@ -342,7 +247,7 @@ class Eskf(Estimator):
             self.x[GE:] = 0.0
             self.P[GE:, :] = 0.0
             self.P[:, GE:] = 0.0
-            self.P[GE, GE] = self.P[GN, GN] = self.cfg.gnss_bias_sd**2
+            self.P[GE, GE] = self.P[GN, GN] = self.cfg.gnss.bias_sd**2
 
     # ------------------------------------------------------------------------ UWB
     def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:
@@ -352,21 +257,12 @@ class Eskf(Estimator):
         if len(r) == 0:
             return []
         self._advance(msg.t)
-        c = self.cfg
         if not self.initialised:
-            if len(r) < 3:
+            st = self.starter.uwb(msg.t, r, a)
+            if st is None:
                 return []
-            sol = solve_position(r, a, self.ucfg, tuple(a[:, :2].mean(axis=0)))
-            if sol is None or (self.map is not None and self._exposure(sol[0], sol[1]) >= 0):
-                return []  # UWB is an indoor system: outside, its ranges come through walls
-            if msg.t - self._sky_seen < c.sky_recent:
-                return []  # the receiver sees many satellites: we are not inside yet
-            pred, _ = predict_ranges(sol[0], sol[1], a, self.ucfg.tag_height)
-            if float(np.sqrt(np.mean((r - pred) ** 2))) > c.uwb_init_residual:
-                return []  # ranges that disagree (NLOS through walls): no start from them
-            self._init(msg.t, sol[0], sol[1], max(sol[2], 0.3))
             self._last_uwb = msg.t
-            return [Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, "initialised from UWB trilateration")]
+            return self._start(st)
         c, uc = self.cfg, self.ucfg
         x0, P0 = self.x.copy(), self.P
         xi = x0.copy()
@@ -431,7 +327,7 @@ class Eskf(Estimator):
         self.x[E], self.x[N], self.x[S] = e, n, 1.0
         self.P = np.diag([sd**2, sd**2, c.init_bias_sd**2 if c.heading_bias else 0.0,
                           c.init_scale_sd**2 if c.step_scale else 0.0,
-                          c.gnss_bias_sd**2 if c.gnss_bias else 0.0, c.gnss_bias_sd**2 if c.gnss_bias else 0.0])
+                          c.gnss.bias_sd**2 if c.gnss_bias else 0.0, c.gnss.bias_sd**2 if c.gnss_bias else 0.0])
         self.t = t
         self.initialised = True
 
@@ -469,7 +365,7 @@ class Eskf(Estimator):
         self.P[N, N] += d * d
         self._blocked += d
         if self._blocked > self.cfg.trap_distance:
-            self._jump_base = None
+            self.guard.reset_jump()
             self._blocked = 0.0
         self.stats["state_projections"] += 1
         return [Gating(t, self.name, "state", Decision.PROJECTED, f"state moved {d:.2f} m out of a forbidden building",
@@ -482,38 +378,3 @@ class Eskf(Estimator):
         return Estimate(t, self.name, float(self.x[E]), float(self.x[N]), (float(P[E, E]), float(P[E, N]), float(P[N, N])),
                         float(self.psi), "ok")
 
-
-def fit_track(track: np.ndarray, fixes: np.ndarray, scale_m: float, max_angle_sd: float = math.radians(4.0),
-              rotate: bool = True) -> tuple[float, float, np.ndarray, float]:
-    """Robust 2-D similarity fit of a PDR track onto GNSS fixes: fixes ≈ s·R(θ)·track + t.
-
-    θ is counter-clockwise in the E–N plane, which is exactly the heading bias the ESKF
-    subtracts. Rotation and scale are kept only when the track is long enough to show them
-    and the residual scatter cannot fake them (the angle's uncertainty is about scatter /
-    extent: fixes minutes apart share their error, so their number does not help), and only
-    within what a body misalignment or a mis-set K can be; else θ = 0, s = 1.
-    Returns (θ, s, t, median residual).
-    """
-    w = np.ones(len(track))
-    theta, scale = 0.0, 1.0
-    extent = float(np.sqrt(np.mean(((track - track.mean(0)) ** 2).sum(1))))
-    rotate = rotate and extent > 8.0
-    for _ in range(6):
-        ws = w / w.sum()
-        mp, mq = ws @ track, ws @ fixes
-        if rotate:
-            a, b = track - mp, fixes - mq
-            sxx = float(ws @ (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
-            sxy = float(ws @ (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
-            th = math.atan2(sxy, sxx)
-            sc = math.hypot(sxx, sxy) / max(float(ws @ (a * a).sum(1)), 1e-9)
-            if abs(th) < math.radians(25) and 0.75 < sc < 1.33:
-                theta, scale = th, sc
-        ct, st = math.cos(theta), math.sin(theta)
-        rot = scale * (track @ np.array([[ct, st], [-st, ct]]))
-        offset = mq - scale * np.array([ct * mp[0] - st * mp[1], st * mp[0] + ct * mp[1]])
-        res = np.hypot(*(fixes - rot - offset).T)
-        w = 1.0 / (1.0 + (res / scale_m) ** 2)  # Cauchy: multipath jumps get next to no say
-    if rotate and 1.25 * float(np.median(res)) / extent > max_angle_sd:
-        return fit_track(track, fixes, scale_m, max_angle_sd, rotate=False)
-    return theta, scale, offset, float(np.median(res))

@@ -1,0 +1,223 @@
+"""What every back-end knows about GNSS and UWB starts, in one place.
+
+* :class:`GnssModel` — the physical error model the back-ends assume (DESIGN.md §5 magnitudes:
+  a slow correlated error in the open, faster and larger multipath at façades, wild indoors).
+* :class:`GnssGuard` — per-estimator bookkeeping: façade exposure from the map, whether the
+  walker is indoors, and the multipath-jump detector.
+* :class:`Starter` — where a back-end starts: from GNSS fixes aligned with the walked PDR track
+  (long enough to average multipath), or from UWB ranges that agree, inside the UWB building.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from fieldnav.mapconstraint import MapConstraint
+from fieldnav.messages import GnssFix, Motion
+from fieldnav.uwb import UwbConfig, predict_ranges, solve_position
+
+
+@dataclass
+class GnssModel:
+    white_sigma: float = 0.6  # m, white part of the fix noise
+    bias_sd: float = 1.5  # m, correlated part in the open (Gauss–Markov steady-state sigma)
+    bias_tau: float = 120.0  # s
+    facade_sigma: float = 5.0  # m of multipath at full façade exposure
+    facade_tau: float = 20.0  # s: multipath decorrelates as the walker moves along a façade
+    facade_near: float = 3.0  # m: full exposure this close to a building
+    facade_far: float = 12.0  # m: no exposure this far away
+    indoor_sigma: float = 15.0  # m: a fix while inside the allowed building
+    sky_num_sv: int = 10  # a fix with this many satellites means the sky is in view ...
+    sky_recent: float = 3.0  # ... for this long (s): not indoors
+    continuity_tol: float = 2.0  # m: floor of the jump detector's tolerance
+    jump_timeout: float = 15.0  # s: a "jump" that lasts longer is the new truth
+    # Start
+    init_fixes: int = 5  # fixes needed to start from GNSS
+    init_window: float = 1.0  # s of consistent fixes to start in the open ...
+    init_window_facade: float = 20.0  # ... and at a façade, where multipath holds for tens of seconds
+    init_spread: float = 6.0  # m: median residual of the fixes once the PDR track is fitted
+    uwb_init_residual: float = 0.5  # m RMS: UWB ranges must agree this well to start from them
+
+    def correlated(self, exposure: float) -> tuple[float, float]:
+        """Steady-state sigma (m) and time constant (s) of the correlated error at an exposure."""
+        x = max(exposure, 0.0)
+        return math.hypot(self.bias_sd, x * self.facade_sigma), self.bias_tau + x * (self.facade_tau - self.bias_tau)
+
+
+class GnssGuard:
+    """Façade exposure, indoor test and multipath-jump detection for one estimator."""
+
+    def __init__(self, model: GnssModel, map_constraint: MapConstraint | None) -> None:
+        self.model = model
+        self.map = map_constraint
+        self.sky_seen = -math.inf  # last fix with many satellites (open sky)
+        self._last_nu: tuple[float, np.ndarray] | None = None
+        self._jump_base: tuple[float, np.ndarray] | None = None
+
+    def saw(self, fix: GnssFix, t: float) -> None:
+        if fix.num_sv >= self.model.sky_num_sv:
+            self.sky_seen = t
+
+    def exposure(self, e: float, n: float) -> float:
+        """Façade exposure 0..1 from the map: 1 inside a forbidden building, -1 inside the allowed
+        one (indoors, where GNSS is wild), 0 without a map."""
+        if self.map is None:
+            return 0.0
+        m = self.model
+        d = self.map.facade_distance(e, n)
+        if d <= 0.0:
+            return 1.0 if self.map.is_forbidden(e, n) else -1.0
+        return min(max((m.facade_far - d) / (m.facade_far - m.facade_near), 0.0), 1.0)
+
+    def indoors(self, e: float, n: float, t: float) -> bool:
+        """Inside the allowed building by the map — unless the receiver sees the sky."""
+        return self.exposure(e, n) < 0 and t - self.sky_seen >= self.model.sky_recent
+
+    def reset_jump(self) -> None:
+        self._jump_base = None
+
+    def jump(self, t: float, nu: np.ndarray, e: float, n: float, scale: float = 1.0) -> str:
+        """Multipath jumps: a sudden step in the innovation that the walked path does not explain.
+
+        The innovation (fix minus prediction) already has the PDR motion taken out, so from one
+        fix to the next it changes only by the slow correlated error. A sudden change opens a
+        "jump" (fixes are refused while the innovation stays away from its level before the
+        jump); it closes when the innovation comes back, or after ``jump_timeout``.
+        Returns the reason to refuse the fix, or "".
+        """
+        m = self.model
+        prev, self._last_nu = self._last_nu, (t, np.array(nu, dtype=float))
+        if prev is None:
+            return ""
+        dt = max(t - prev[0], 0.0)
+        sd, tau = m.correlated(self.exposure(e, n))
+        tol = m.continuity_tol + 3.0 * sd * math.sqrt(2.0 * min(dt / tau, 1.0)) + 0.3 * (scale - 1.0)
+        if self._jump_base is not None:
+            t0, base = self._jump_base
+            off = float(np.hypot(*(nu - base)))
+            if off < tol or t - t0 > m.jump_timeout:
+                self._jump_base = None
+                return ""
+            return f"multipath jump: {off:.1f} m from the level before it"
+        step = float(np.hypot(*(nu - prev[1])))
+        if step > tol and dt < 2.0:
+            self._jump_base = (t, prev[1])
+            return f"multipath jump: innovation moved {step:.1f} m in {dt:.1f} s"
+        return ""
+
+
+@dataclass(frozen=True)
+class Start:
+    """Where and how confidently a back-end starts."""
+
+    t: float
+    e: float
+    n: float
+    sd: float  # m, 1-sigma per axis
+    bias: float = 0.0  # heading bias (rad) the alignment found
+    scale: float = 1.0  # step scale the alignment found
+    source: str = "gnss"
+    note: str = ""
+
+
+class Starter:
+    """Collects what is needed to start: GNSS fixes against the PDR track, or agreeing UWB ranges."""
+
+    def __init__(self, model: GnssModel, guard: GnssGuard, has_anchors: bool, uwb: UwbConfig | None = None) -> None:
+        self.model = model
+        self.guard = guard
+        self.has_anchors = has_anchors
+        self.ucfg = uwb or UwbConfig()
+        self._fixes: list[tuple[float, float, float, float, float]] = []  # t, e, n, track e, track n
+        self.pdr = np.zeros(2)  # PDR displacement walked so far (raw heading)
+
+    def motion(self, m: Motion) -> None:
+        if math.isfinite(m.psi) and math.isfinite(m.length):
+            d = m.length * m.fraction
+            self.pdr += (d * math.sin(m.psi), d * math.cos(m.psi))
+
+    def gnss(self, t: float, e: float, n: float) -> tuple[Start | None, str]:
+        """Offer a raw fix (map or not: keeping only fixes outside buildings would bias the start
+        toward open space). Returns a Start once the window is long and consistent enough.
+
+        In the open a few fixes while standing are enough. Near a façade multipath holds its
+        error for tens of seconds, so fixes are collected over a longer window while walking and
+        the PDR track is fitted onto them (rotation, scale, offset, robustly).
+        """
+        m = self.model
+        pdr = self.pdr.copy()
+        self._fixes.append((t, e, n, pdr[0], pdr[1]))
+        self._fixes = [f for f in self._fixes if t - f[0] <= m.init_window_facade]
+        arr = np.array(self._fixes)
+        fixes, track = arr[:, 1:3], arr[:, 3:5]
+        med = np.median(fixes - track, axis=0) + pdr
+        expo = self.guard.exposure(med[0], med[1])
+        if expo < 0 and self.has_anchors:
+            return None, "indoors: waiting for UWB to initialise"
+        expo = abs(expo)
+        need = m.init_window + expo * (m.init_window_facade - m.init_window)
+        span = t - arr[0, 0]
+        if len(arr) < m.init_fixes or span < need:
+            return None, f"initialising: {span:.0f}/{need:.0f} s of fixes"
+        theta, scale, offset, spread = fit_track(track, fixes, m.init_spread)
+        if spread > m.init_spread:
+            self._fixes = self._fixes[len(self._fixes) // 2:]
+            return None, f"initial fixes disagree ({spread:.1f} m)"
+        ct, st = math.cos(theta), math.sin(theta)
+        pos = scale * np.array([ct * pdr[0] - st * pdr[1], st * pdr[0] + ct * pdr[1]]) + offset
+        sd = max(math.hypot(m.white_sigma, 1.5 * spread, expo * m.facade_sigma * 0.5), 1.0)
+        self._fixes = []
+        return Start(t, float(pos[0]), float(pos[1]), sd, theta, scale, "gnss",
+                     f"initialised from {len(arr)} GNSS fixes over {span:.0f} s"), ""
+
+    def uwb(self, t: float, r: np.ndarray, a: np.ndarray) -> Start | None:
+        """Start from UWB ranges only inside the UWB building, with the sky out of view and the
+        ranges agreeing (outside, they come through walls)."""
+        if len(r) < 3 or t - self.guard.sky_seen < self.model.sky_recent:
+            return None
+        sol = solve_position(r, a, self.ucfg, tuple(a[:, :2].mean(axis=0)))
+        if sol is None or (self.guard.map is not None and self.guard.exposure(sol[0], sol[1]) >= 0):
+            return None
+        pred, _ = predict_ranges(sol[0], sol[1], a, self.ucfg.tag_height)
+        if float(np.sqrt(np.mean((r - pred) ** 2))) > self.model.uwb_init_residual:
+            return None
+        return Start(t, sol[0], sol[1], max(sol[2], 0.3), source="uwb", note="initialised from UWB trilateration")
+
+
+def fit_track(track: np.ndarray, fixes: np.ndarray, scale_m: float, max_angle_sd: float = math.radians(4.0),
+              rotate: bool = True) -> tuple[float, float, np.ndarray, float]:
+    """Robust 2-D similarity fit of a PDR track onto GNSS fixes: fixes ≈ s·R(θ)·track + t.
+
+    θ is counter-clockwise in the E–N plane, which is exactly the heading bias the back-ends
+    subtract. Rotation and scale are kept only when the track is long enough to show them
+    and the residual scatter cannot fake them (the angle's uncertainty is about scatter /
+    extent: fixes minutes apart share their error, so their number does not help), and only
+    within what a body misalignment or a mis-set K can be; else θ = 0, s = 1.
+    Returns (θ, s, t, median residual).
+    """
+    w = np.ones(len(track))
+    theta, scale = 0.0, 1.0
+    extent = float(np.sqrt(np.mean(((track - track.mean(0)) ** 2).sum(1))))
+    rotate = rotate and extent > 8.0
+    for _ in range(6):
+        ws = w / w.sum()
+        mp, mq = ws @ track, ws @ fixes
+        if rotate:
+            a, b = track - mp, fixes - mq
+            sxx = float(ws @ (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
+            sxy = float(ws @ (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
+            th = math.atan2(sxy, sxx)
+            sc = math.hypot(sxx, sxy) / max(float(ws @ (a * a).sum(1)), 1e-9)
+            if abs(th) < math.radians(25) and 0.75 < sc < 1.33:
+                theta, scale = th, sc
+        ct, st = math.cos(theta), math.sin(theta)
+        rot = scale * (track @ np.array([[ct, st], [-st, ct]]))
+        offset = mq - scale * np.array([ct * mp[0] - st * mp[1], st * mp[0] + ct * mp[1]])
+        res = np.hypot(*(fixes - rot - offset).T)
+        w = 1.0 / (1.0 + (res / scale_m) ** 2)  # Cauchy: multipath jumps get next to no say
+    if rotate and 1.25 * float(np.median(res)) / extent > max_angle_sd:
+        return fit_track(track, fixes, scale_m, max_angle_sd, rotate=False)
+    return theta, scale, offset, float(np.median(res))
