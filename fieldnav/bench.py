@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from fieldnav.estimators import Eskf, EskfConfig, Estimator, GnssRaw, PdrOnly, UwbLs
+from fieldnav.estimators import Eskf, EskfConfig, Estimator, GnssRaw, ParticleFilter, PdrOnly, PfConfig, UwbLs
 from fieldnav.evaluation import METRICS, Reference, estimates_array, horizontal_errors, metrics
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Estimate
@@ -40,13 +40,17 @@ NOMAP = "~nomap"
 def online_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
     """The fused back-ends, each with the map constraint."""
     ids, anchors = [a.id for a in site.anchors], site.anchor_array()
-    return [Eskf(ids, anchors, mc, EskfConfig(), name="eskf", walls=site.wall_segments())]
+    walls = site.wall_segments()
+    return [Eskf(ids, anchors, mc, EskfConfig(), name="eskf", walls=walls),
+            ParticleFilter(ids, anchors, mc, PfConfig(), name="pf", walls=walls)]
 
 
 def ablation_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
     """The same back-ends without the building map (no constraint, no façade or indoor awareness)."""
     ids, anchors = [a.id for a in site.anchors], site.anchor_array()
-    return [Eskf(ids, anchors, mc, EskfConfig(use_map=False), name="eskf" + NOMAP, walls=site.wall_segments())]
+    walls = site.wall_segments()
+    return [Eskf(ids, anchors, mc, EskfConfig(use_map=False), name="eskf" + NOMAP, walls=walls),
+            ParticleFilter(ids, anchors, mc, PfConfig(use_map=False), name="pf" + NOMAP, walls=walls)]
 
 
 def baseline_estimators(site: Site, run: SimRun) -> list[Estimator]:

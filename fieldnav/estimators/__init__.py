@@ -3,5 +3,6 @@
 from fieldnav.estimators.base import EnuFix, Estimator
 from fieldnav.estimators.baselines import GnssRaw, PdrOnly, UwbLs
 from fieldnav.estimators.eskf import Eskf, EskfConfig
+from fieldnav.estimators.pf import ParticleFilter, PfConfig
 
-__all__ = ["EnuFix", "Estimator", "Eskf", "EskfConfig", "GnssRaw", "PdrOnly", "UwbLs"]
+__all__ = ["EnuFix", "Estimator", "Eskf", "EskfConfig", "GnssRaw", "ParticleFilter", "PdrOnly", "PfConfig", "UwbLs"]

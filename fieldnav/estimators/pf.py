@@ -1,0 +1,311 @@
+"""Step-driven particle filter, fully vectorised (the paper's PF, made robust).
+
+Particles carry position (e, n), heading bias b and step scale s; the PDR increment moves
+them with noise. The GNSS error's slow correlated part is Rao-Blackwellised: given a
+particle's position it is linear-Gaussian, so each particle carries its own estimate of it
+(``ge``, ``gn``) while the covariance, which depends only on time and exposure, is shared. The
+likelihoods are heavy-tailed: a Gaussian core plus an outlier floor for GNSS; for UWB also an
+exponential tail on the *long* side, because NLOS only lengthens ranges. Particles inside a
+forbidden building get a near-zero weight. Systematic resampling when the effective sample
+size drops below ``ess_threshold · N``. When no particle explains the measurements for a while
+(the cloud lost the walker), it is re-seeded around the next fix; each re-seed is counted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fieldnav.estimators.base import EnuFix, Estimator
+from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel, Start, Starter
+from fieldnav.mapconstraint import MapConstraint
+from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
+from fieldnav.uwb import UwbConfig, count_crossings, match_anchors
+
+_LOG_2PI = math.log(2 * math.pi)
+
+
+@dataclass
+class PfConfig:
+    """PF tuning; physical magnitudes as in :class:`~fieldnav.estimators.eskf.EskfConfig`."""
+
+    n: int = 2000
+    seed: int = 0
+    step_length_sd: float = 0.06  # fraction of each step
+    step_heading_sd: float = math.radians(3.0)
+    bias_rw: float = math.radians(3.0)  # rad per sqrt(minute)
+    scale_rw: float = 0.01
+    init_bias_sd: float = math.radians(12.0)
+    init_scale_sd: float = 0.12
+    gnss: GnssModel = field(default_factory=GnssModel)
+    gnss_outlier: float = 0.05  # share of fixes that are garbage (the likelihood's floor)
+    uwb: UwbConfig | None = None
+    uwb_outlier: float = 0.02
+    uwb_nlos: float = 0.25  # share of ranges on a long (NLOS) path ...
+    uwb_nlos_mean: float = 0.6  # ... with this mean excess (m)
+    uwb_wall_factor: float = 6.0
+    uwb_wall_bias: float = 0.3
+    forbidden_weight: float = 1e-3
+    ess_threshold: float = 0.5
+    roughen: float = 0.1  # m of jitter after resampling (keeps duplicates apart) ...
+    roughen_bias: float = math.radians(0.5)  # ... and of heading bias ...
+    roughen_scale: float = 0.005  # ... and of step scale
+    uwb_temper: float = 0.3  # 10 Hz ranges whose NLOS errors last ~1 s are not independent: count them less
+    lost_loglik: float = -12.0  # best particle's GNSS core log-likelihood below this: the cloud is lost
+    lost_loglik_uwb: float = -20.0  # the same for a UWB range set (about three ranges unexplained)
+    lost_after: int = 15  # consecutive lost measurements before re-seeding
+    use_map: bool = True
+
+
+class ParticleFilter(Estimator):
+    def __init__(
+        self,
+        anchor_ids: list[str] | None = None,
+        anchors: np.ndarray | None = None,
+        map_constraint: MapConstraint | None = None,
+        config: PfConfig | None = None,
+        name: str = "pf",
+        walls: np.ndarray | None = None,
+    ) -> None:
+        self.cfg = config or PfConfig()
+        self.ucfg = self.cfg.uwb or UwbConfig()
+        self.name = name
+        self.map = map_constraint if self.cfg.use_map else None
+        self.anchor_index = {a: i for i, a in enumerate(anchor_ids or [])}
+        self.anchors = np.asarray(anchors if anchors is not None else np.zeros((0, 3)), float).reshape(-1, 3)
+        self.walls = np.zeros((0, 4)) if walls is None else np.asarray(walls, float).reshape(-1, 4)
+        self.rng = np.random.default_rng(self.cfg.seed)
+        self.guard = GnssGuard(self.cfg.gnss, self.map)
+        self.starter = Starter(self.cfg.gnss, self.guard, len(self.anchors) > 0, self.ucfg)
+        self.initialised = False
+        self.t = -math.inf
+        self.psi = float("nan")
+        n = self.cfg.n
+        self.p = np.zeros((n, 2))
+        self.b = np.zeros(n)
+        self.s = np.ones(n)
+        self.g = np.zeros((n, 2))
+        self.g_var = self.cfg.gnss.bias_sd**2  # shared variance of the correlated GNSS error
+        self.logw = np.full(n, -math.log(n))
+        self._lost = 0
+        self._pending_reseed = False
+        self.stats = {"resamples": 0, "reseeds": 0, "gnss_rejected": 0, "gnss_accepted": 0, "uwb_updates": 0,
+                      "lost_measurements": 0}
+
+    # ------------------------------------------------------------------------ start and time
+    def _seed(self, st: Start) -> list[Gating]:
+        c, n = self.cfg, self.cfg.n
+        self.p = np.array([st.e, st.n]) + self.rng.normal(0, st.sd, (n, 2))
+        self.b = st.bias + self.rng.normal(0, c.init_bias_sd, n)
+        self.s = st.scale + self.rng.normal(0, c.init_scale_sd, n)
+        self.g = np.zeros((n, 2))
+        self.g_var = c.gnss.bias_sd**2
+        self.logw = np.full(n, -math.log(n))
+        self.t = st.t
+        self.initialised = True
+        self._lost = 0
+        self._apply_map()
+        return [Gating(st.t, self.name, st.source, Decision.ACCEPTED, st.note)]
+
+    def _advance(self, t: float) -> None:
+        if not self.initialised:
+            self.t = t
+            return
+        dt = t - self.t
+        if dt <= 0:
+            return
+        c = self.cfg
+        n = c.n
+        self.b += self.rng.normal(0, c.bias_rw * math.sqrt(dt / 60.0), n)
+        self.s += self.rng.normal(0, c.scale_rw * math.sqrt(dt / 60.0), n)
+        e, nn = self._mean()
+        sd, tau = c.gnss.correlated(self.guard.exposure(e, nn))
+        phi = math.exp(-dt / tau)
+        self.g *= phi
+        self.g_var = phi * phi * self.g_var + sd * sd * (1 - phi * phi)
+        self.t = t
+
+    # ------------------------------------------------------------------------ motion
+    def motion(self, m: Motion) -> list[Gating]:
+        if not (math.isfinite(m.psi) and math.isfinite(m.length)) or m.length < 0:
+            return [Gating(m.t, self.name, "pdr", Decision.REJECTED, "non-finite step")]
+        self._advance(m.t)
+        if not self.initialised:
+            self.starter.motion(m)
+            return []
+        c, n = self.cfg, self.cfg.n
+        base = m.length * m.fraction
+        d = base * self.s * (1 + self.rng.normal(0, c.step_length_sd, n))
+        psi = m.psi - self.b + self.rng.normal(0, c.step_heading_sd * math.sqrt(max(m.fraction, 1e-3)), n)
+        self.p[:, 0] += d * np.sin(psi)
+        self.p[:, 1] += d * np.cos(psi)
+        self.psi = m.psi
+        self._apply_map()
+        self._maybe_resample()
+        return []
+
+    def _apply_map(self) -> None:
+        if self.map is None:
+            return
+        bad = self.map.forbidden_mask(self.p[:, 0], self.p[:, 1])
+        if bad.any():
+            self.logw[bad] += math.log(self.cfg.forbidden_weight)
+            self._normalise()
+
+    # ------------------------------------------------------------------------ GNSS
+    def gnss(self, fix: EnuFix) -> list[Gating]:
+        t = fix.t
+        if not (math.isfinite(fix.e) and math.isfinite(fix.n)):
+            return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
+        self.guard.saw(fix.raw, t)
+        self._advance(t)
+        if not self.initialised or self._pending_reseed:
+            start, why = self.starter.gnss(t, fix.e, fix.n)
+            if start is None:
+                return [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
+            if self._pending_reseed:
+                self.stats["reseeds"] += 1
+                self._pending_reseed = False
+            return self._seed(start)
+        out: list[Gating] = []
+        e, n, scale = fix.e, fix.n, 1.0
+        me, mn = self._mean()
+        if self.map is not None:
+            chk = self.map.check_fix(t, e, n, self.name, toward=(me, mn))
+            if not chk.usable:
+                self.stats["gnss_rejected"] += 1
+                return [chk.gating]
+            if chk.gating.decision is Decision.PROJECTED:
+                out.append(chk.gating)
+            e, n, scale = chk.e, chk.n, chk.sigma_scale
+        m = self.cfg.gnss
+        sigma = m.indoor_sigma if self.guard.indoors(me, mn, t) else m.white_sigma * scale
+        w = np.exp(self.logw - self.logw.max())
+        w /= w.sum()
+        pred = w @ (self.p + self.g)
+        nu = np.array([e, n]) - pred
+        reason = self.guard.jump(t, nu, me, mn, scale)
+        if reason:
+            self.stats["gnss_rejected"] += 1
+            return out + [Gating(t, self.name, "gnss", Decision.REJECTED, reason)]
+        var = self.g_var + sigma * sigma
+        res = np.array([e, n]) - self.p - self.g
+        d2 = (res * res).sum(1) / var
+        core = -0.5 * d2 - math.log(2 * math.pi * var)
+        floor = math.log(1.0 / (100.0 * 100.0))  # uniform over a 100 m square
+        ll = np.logaddexp(math.log(1 - self.cfg.gnss_outlier) + core, math.log(self.cfg.gnss_outlier) + floor)
+        if self._update_weights(ll, float(core.max()) < self.cfg.lost_loglik):
+            # Rao-Blackwellised Kalman step for each particle's correlated GNSS error.
+            k = self.g_var / var
+            self.g += k * res
+            self.g_var *= 1 - k
+            self.stats["gnss_accepted"] += 1
+            out.append(Gating(t, self.name, "gnss", Decision.ACCEPTED, "", float(nu @ nu / var)))
+        else:
+            out.append(Gating(t, self.name, "gnss", Decision.REJECTED, "no particle explains the fix"))
+        self._maybe_resample()
+        return out
+
+    # ------------------------------------------------------------------------ UWB
+    def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:
+        r, a, _ = match_anchors(msg, self.anchor_index, self.anchors)
+        if len(r) == 0:
+            return []
+        self._advance(msg.t)
+        if not self.initialised or self._pending_reseed:
+            st = self.starter.uwb(msg.t, r, a)
+            if st is None:
+                return []
+            if self._pending_reseed:
+                self.stats["reseeds"] += 1
+                self._pending_reseed = False
+            return self._seed(st)
+        c, uc = self.cfg, self.ucfg
+        me, mn = self._mean()
+        walls = count_crossings(np.broadcast_to(np.array([me, mn]), (len(r), 2)), a[:, :2], self.walls)
+        sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
+        r = r - c.uwb_wall_bias * walls
+        dx = self.p[:, None, 0] - a[None, :, 0]
+        dy = self.p[:, None, 1] - a[None, :, 1]
+        dz = uc.tag_height - a[None, :, 2]
+        res = r[None, :] - np.sqrt(dx * dx + dy * dy + dz * dz)  # measured − predicted, (N, k)
+        core = -0.5 * (res / sig) ** 2 - np.log(sig) - 0.5 * _LOG_2PI
+        lam = 1.0 / c.uwb_nlos_mean
+        tail = np.where(res > 0, math.log(lam) - lam * res, -50.0)
+        ll = np.logaddexp(np.logaddexp(math.log(1 - c.uwb_nlos - c.uwb_outlier) + core, math.log(c.uwb_nlos) + tail),
+                          math.log(c.uwb_outlier) + math.log(1 / 30.0))
+        total = c.uwb_temper * ll.sum(1)
+        if self._update_weights(total, float(total.max()) < self.cfg.lost_loglik_uwb):
+            self.stats["uwb_updates"] += 1
+            out = [Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, f"{len(r)} ranges")]
+        else:
+            out = [Gating(msg.t, self.name, "uwb", Decision.REJECTED, "no particle explains the ranges")]
+        self._maybe_resample()
+        return out
+
+    def uwb_position(self, pos: UwbPosition) -> list[Gating]:
+        return []  # ranges are fused directly
+
+    # ------------------------------------------------------------------------ weights
+    def _update_weights(self, loglik: np.ndarray, lost: bool) -> bool:
+        """Apply a likelihood; False (and no change) when not one particle explains it."""
+        if not np.all(np.isfinite(loglik)):
+            loglik = np.nan_to_num(loglik, nan=-1e3, neginf=-1e3, posinf=0.0)
+        if lost:
+            self._lost += 1
+            self.stats["lost_measurements"] += 1
+            if self._lost >= self.cfg.lost_after:
+                self._pending_reseed = True  # re-seed around the next fix that starts a filter
+            return False
+        self._lost = 0
+        self.logw = self.logw + loglik
+        self._normalise()
+        return True
+
+    def _normalise(self) -> None:
+        m = self.logw.max()
+        if not math.isfinite(m):
+            self.logw = np.full(self.cfg.n, -math.log(self.cfg.n))
+            return
+        self.logw -= m + math.log(np.exp(self.logw - m).sum())
+
+    def _maybe_resample(self) -> None:
+        w = np.exp(self.logw)
+        ess = 1.0 / float(w @ w)
+        n = self.cfg.n
+        if ess >= self.cfg.ess_threshold * n:
+            return
+        cum = np.cumsum(w)
+        cum[-1] = 1.0
+        idx = np.searchsorted(cum, (self.rng.random() + np.arange(n)) / n)
+        c = self.cfg
+        self.p = self.p[idx] + self.rng.normal(0, c.roughen, (n, 2))
+        self.b = self.b[idx] + self.rng.normal(0, c.roughen_bias, n)
+        self.s = self.s[idx] + self.rng.normal(0, c.roughen_scale, n)
+        self.g = self.g[idx]
+        self.logw = np.full(n, -math.log(n))
+        self.stats["resamples"] += 1
+
+    # ------------------------------------------------------------------------ output
+    def _mean(self) -> tuple[float, float]:
+        w = np.exp(self.logw - self.logw.max())
+        w /= w.sum()
+        m = w @ self.p
+        return float(m[0]), float(m[1])
+
+    def estimate(self, t: float) -> Estimate | None:
+        if not self.initialised:
+            return None
+        w = np.exp(self.logw - self.logw.max())
+        w /= w.sum()
+        m = w @ self.p
+        d = self.p - m
+        cov = (w[:, None] * d).T @ d
+        psi = self.psi - float(w @ self.b) if math.isfinite(self.psi) else float("nan")
+        status = "reseeding" if self._pending_reseed else "ok"
+        return Estimate(t, self.name, float(m[0]), float(m[1]), (float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])),
+                        psi, status)
+
+
