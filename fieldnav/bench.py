@@ -15,7 +15,8 @@ from typing import Callable
 
 import numpy as np
 
-from fieldnav.estimators import Eskf, EskfConfig, Estimator, GnssRaw, ParticleFilter, PdrOnly, PfConfig, UwbLs
+from fieldnav.estimators import (BatchSmoother, Eskf, EskfConfig, Estimator, Fgo, FgoConfig, GnssRaw, ParticleFilter,
+                                 PdrOnly, PfConfig, UwbLs)
 from fieldnav.evaluation import METRICS, Reference, estimates_array, horizontal_errors, metrics
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Estimate
@@ -42,6 +43,7 @@ def online_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
     ids, anchors = [a.id for a in site.anchors], site.anchor_array()
     walls = site.wall_segments()
     return [Eskf(ids, anchors, mc, EskfConfig(), name="eskf", walls=walls),
+            Fgo(ids, anchors, mc, FgoConfig(), name="fgo", walls=walls),
             ParticleFilter(ids, anchors, mc, PfConfig(), name="pf", walls=walls)]
 
 
@@ -50,6 +52,7 @@ def ablation_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
     ids, anchors = [a.id for a in site.anchors], site.anchor_array()
     walls = site.wall_segments()
     return [Eskf(ids, anchors, mc, EskfConfig(use_map=False), name="eskf" + NOMAP, walls=walls),
+            Fgo(ids, anchors, mc, FgoConfig(use_map=False), name="fgo" + NOMAP, walls=walls),
             ParticleFilter(ids, anchors, mc, PfConfig(use_map=False), name="pf" + NOMAP, walls=walls)]
 
 

@@ -125,6 +125,8 @@ class Pipeline:
         """Release everything still held (end of a recording)."""
         out: list[Output] = []
         self._release(out, final=True)
+        for est in self.estimators:
+            out.extend(est.finish())
         return out
 
     def run(self, messages: Iterable[object]) -> Iterator[Output]:

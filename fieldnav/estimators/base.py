@@ -48,3 +48,7 @@ class Estimator(ABC):
     @abstractmethod
     def estimate(self, t: float) -> Estimate | None:
         """Current estimate stamped ``t``, or None before initialisation."""
+
+    def finish(self) -> list[Estimate]:
+        """End of the stream: an offline back-end returns its whole answer here."""
+        return []

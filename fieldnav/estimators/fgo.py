@@ -1,0 +1,458 @@
+"""Factor-graph back-ends on gtsam: the sliding-window smoother and the offline batch reference.
+
+One node ``x_k`` (``Pose2``: position and walking direction) per confirmed step, PDR between
+factors, and — unlike the paper's smoother — the same error model as the ESKF:
+
+* GNSS fixes as custom factors ``p_k + g_k = z`` with a correlated-error variable ``g_k`` per
+  node chained by Gauss–Markov factors (a fix's error lasts minutes, multipath tens of
+  seconds), robust (Huber) noise, the shared map check and multipath-jump detector;
+* UWB ranges tightly coupled as ``RangeFactor2D`` to anchors held as ``Point2`` variables with
+  tight priors (their timestamps are refreshed so the smoother never marginalises them),
+  Cauchy-robust, with the map's walls inflating the noise of NLOS ranges;
+* the building constraint as a gating factor: a node the optimiser put inside a forbidden
+  building gets a prior at the nearest admissible point.
+
+Measurements that fall between two steps are attached to the next node, corrected by the part
+of the step still to be walked after them (the pipeline hands over partial steps).
+
+``Fgo`` runs ``IncrementalFixedLagSmoother`` (window in seconds); when gtsam throws — its
+fixed-lag smoother has known marginalisation bugs — it logs, rebuilds from the last estimate and
+the walk goes on. ``BatchSmoother`` keeps every factor and solves once at the end.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from abc import abstractmethod
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from fieldnav.estimators.base import EnuFix, Estimator
+from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel, Start, Starter
+from fieldnav.mapconstraint import MapConstraint
+from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
+from fieldnav.uwb import UwbConfig, count_crossings, match_anchors
+
+log = logging.getLogger(__name__)
+
+X = lambda k: gtsam.symbol("x", k)  # noqa: E731 - step nodes
+G = lambda k: gtsam.symbol("g", k)  # noqa: E731 - correlated GNSS error at node k
+L = lambda j: gtsam.symbol("l", j)  # noqa: E731 - anchors
+
+
+@dataclass
+class FgoConfig:
+    """Factor-graph tuning; physical magnitudes as in the ESKF."""
+
+    lag: float = 20.0  # s of steps kept in the sliding window
+    step_length_sd: float = 0.06  # fraction of each step
+    step_min_sd: float = 0.03  # m
+    step_heading_sd: float = math.radians(3.0)  # cross-track, per step
+    heading_rw: float = math.radians(3.0)  # rad per sqrt(minute): drift of the heading bias
+    init_heading_sd: float = math.radians(12.0)
+    gnss: GnssModel = field(default_factory=GnssModel)
+    gnss_huber: float = 1.345
+    uwb: UwbConfig | None = None
+    uwb_cauchy: float = 1.0
+    uwb_wall_factor: float = 6.0
+    uwb_wall_bias: float = 0.3
+    anchor_sd: float = 0.02  # m, surveyed anchors
+    map_sd: float = 0.3  # m, the gating factor's pull onto the admissible boundary
+    relinearize_threshold: float = 0.05
+    use_map: bool = True
+
+
+def _gnss_error(z: np.ndarray):
+    """Custom factor error p + g − z on (Pose2, Point2), with its Jacobians."""
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
+        pose = v.atPose2(this.keys()[0])
+        g = v.atPoint2(this.keys()[1])
+        err = np.array([pose.x() + g[0] - z[0], pose.y() + g[1] - z[1]])
+        if H is not None:
+            c, s = math.cos(pose.theta()), math.sin(pose.theta())
+            H[0] = np.array([[c, -s, 0.0], [s, c, 0.0]])
+            H[1] = np.eye(2)
+        return err
+
+    return error
+
+
+class _GraphBackend(Estimator):
+    """What the sliding window and the batch share: turning steps and fixes into factors."""
+
+    def __init__(self, anchor_ids, anchors, map_constraint, config, name, walls) -> None:
+        self.cfg = config or FgoConfig()
+        self.ucfg = self.cfg.uwb or UwbConfig()
+        self.name = name
+        self.map = map_constraint if self.cfg.use_map else None
+        self.anchor_index = {a: i for i, a in enumerate(anchor_ids or [])}
+        self.anchors = np.asarray(anchors if anchors is not None else np.zeros((0, 3)), float).reshape(-1, 3)
+        self.walls = np.zeros((0, 4)) if walls is None else np.asarray(walls, float).reshape(-1, 4)
+        self.guard = GnssGuard(self.cfg.gnss, self.map)
+        self.starter = Starter(self.cfg.gnss, self.guard, len(self.anchors) > 0, self.ucfg)
+        self.initialised = False
+        self.k = 0  # index of the newest node
+        self.node_t = 0.0
+        self.pose = gtsam.Pose2()  # estimate of the newest node
+        self.g = np.zeros(2)  # estimate of the newest node's correlated GNSS error
+        self.cov = np.eye(2)
+        self._theta_prev = 0.0  # the last step's raw PDR heading as a Pose2 angle
+        self._since = np.zeros(2)  # world-frame motion since the newest node (dead reckoning)
+        self._pending: list[tuple[str, object, np.ndarray]] = []  # measurements waiting for the next node
+        self.factors = gtsam.NonlinearFactorGraph()
+        self.values = gtsam.Values()
+        self.stamps: dict[int, float] = {}
+        self.stats = {"nodes": 0, "gnss_factors": 0, "uwb_factors": 0, "map_factors": 0, "gnss_rejected": 0,
+                      "rebuilds": 0}
+
+    # ------------------------------------------------------------------------ start
+    def _start(self, st: Start) -> list[Gating]:
+        c = self.cfg
+        self.initialised = True
+        self.k = 0
+        self.node_t = st.t
+        theta = self._theta_prev + st.bias  # Pose2 angle = π/2 − (ψ − b); see motion()
+        self.pose = gtsam.Pose2(st.e, st.n, theta)
+        self.values.insert(X(0), self.pose)
+        self.factors.add(gtsam.PriorFactorPose2(X(0), self.pose, gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([st.sd, st.sd, c.init_heading_sd]))))
+        sd, _ = c.gnss.correlated(max(self.guard.exposure(st.e, st.n), 0.0))
+        self.values.insert(G(0), np.zeros(2))
+        self.factors.add(gtsam.PriorFactorPoint2(G(0), np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, sd)))
+        self.stamps[X(0)] = self.stamps[G(0)] = st.t
+        for j, a in enumerate(self.anchors):
+            self.values.insert(L(j), a[:2].copy())
+            self.factors.add(gtsam.PriorFactorPoint2(L(j), a[:2].copy(), gtsam.noiseModel.Isotropic.Sigma(2, c.anchor_sd)))
+            self.stamps[L(j)] = st.t
+        self.cov = np.eye(2) * st.sd**2
+        self._since[:] = 0.0
+        self._commit(st.t)
+        return [Gating(st.t, self.name, st.source, Decision.ACCEPTED, st.note)]
+
+    # ------------------------------------------------------------------------ motion
+    def motion(self, m: Motion) -> list[Gating]:
+        if not (math.isfinite(m.psi) and math.isfinite(m.length)) or m.length < 0:
+            return [Gating(m.t, self.name, "pdr", Decision.REJECTED, "non-finite step")]
+        theta_pdr = math.pi / 2 - m.psi  # the PDR heading as a Pose2 angle (CCW from east)
+        if not self.initialised:
+            self.starter.motion(m)
+            self._theta_prev = theta_pdr
+            return []
+        d = m.length * m.fraction
+        # Dead reckoning of the newest node's heading, turned by the PDR's relative heading.
+        th = self.pose.theta() + _wrap(theta_pdr - self._theta_prev)
+        self._since += (d * math.cos(th), d * math.sin(th))
+        if not m.step_end:
+            return []
+        return self._add_node(m, theta_pdr)
+
+    def _add_node(self, m: Motion, theta_pdr: float) -> list[Gating]:
+        c = self.cfg
+        k0, k1 = self.k, self.k + 1
+        dth = _wrap(theta_pdr - self._theta_prev)
+        self._theta_prev = theta_pdr
+        length = m.length
+        between = gtsam.Pose2(length * math.cos(dth), length * math.sin(dth), dth)
+        dt = max(m.t - self.node_t, 1e-3)
+        sig = np.array([max(c.step_length_sd * length, c.step_min_sd), max(c.step_heading_sd * length, c.step_min_sd),
+                        c.heading_rw * math.sqrt(dt / 60.0) + 1e-4])
+        self.factors.add(gtsam.BetweenFactorPose2(X(k0), X(k1), between, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        guess = self.pose.compose(between)
+        self.values.insert(X(k1), guess)
+        # Correlated GNSS error: Gauss–Markov from node to node, its sigma and time constant set
+        # by the façade exposure where the walker is.
+        sd, tau = c.gnss.correlated(self.guard.exposure(guess.x(), guess.y()))
+        phi = math.exp(-dt / tau)
+        self.values.insert(G(k1), phi * self.g)
+        self.factors.add(_gm_factor(G(k0), G(k1), phi, sd * math.sqrt(1 - phi * phi) + 1e-3))
+        self.stamps[X(k1)] = self.stamps[G(k1)] = m.t
+        for j in range(len(self.anchors)):
+            self.stamps[L(j)] = m.t  # anchors are never marginalised
+        out = self._attach(k1, guess)
+        self.k, self.node_t = k1, m.t
+        self.stats["nodes"] += 1
+        self._commit(m.t)
+        out += self._gate_map(m.t)
+        self._since[:] = 0.0
+        return out
+
+    # ------------------------------------------------------------------------ measurements
+    def gnss(self, fix: EnuFix) -> list[Gating]:
+        t = fix.t
+        if not (math.isfinite(fix.e) and math.isfinite(fix.n)):
+            return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
+        self.guard.saw(fix.raw, t)
+        if not self.initialised:
+            st, why = self.starter.gnss(t, fix.e, fix.n)
+            return self._start(st) if st is not None else [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
+        out: list[Gating] = []
+        e, n, scale = fix.e, fix.n, 1.0
+        here = self._here()
+        if self.map is not None:
+            chk = self.map.check_fix(t, e, n, self.name, toward=(float(here[0]), float(here[1])))
+            if not chk.usable:
+                self.stats["gnss_rejected"] += 1
+                return [chk.gating]
+            if chk.gating.decision is Decision.PROJECTED:
+                out.append(chk.gating)
+            e, n, scale = chk.e, chk.n, chk.sigma_scale
+        nu = np.array([e, n]) - here - self.g
+        reason = self.guard.jump(t, nu, here[0], here[1], scale)
+        if reason:
+            self.stats["gnss_rejected"] += 1
+            return out + [Gating(t, self.name, "gnss", Decision.REJECTED, reason)]
+        m = self.cfg.gnss
+        sigma = m.indoor_sigma if self.guard.indoors(here[0], here[1], t) else m.white_sigma * scale
+        self._pending.append(("gnss", (np.array([e, n]), sigma), self._since.copy()))
+        return out + [Gating(t, self.name, "gnss", Decision.ACCEPTED, "queued for the next step node")]
+
+    def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:
+        r, a, ids = match_anchors(msg, self.anchor_index, self.anchors)
+        if len(r) == 0:
+            return []
+        if not self.initialised:
+            st = self.starter.uwb(msg.t, r, a)
+            return self._start(st) if st is not None else []
+        self._pending.append(("uwb", (r, [self.anchor_index[i] for i in ids]), self._since.copy()))
+        return []
+
+    def uwb_position(self, pos: UwbPosition) -> list[Gating]:
+        return []  # ranges are fused directly
+
+    def _attach(self, k: int, guess: gtsam.Pose2) -> list[Gating]:
+        """Turn the measurements queued since the last node into factors on node k."""
+        c, uc = self.cfg, self.ucfg
+        here = np.array([guess.x(), guess.y()])
+        for kind, data, since in self._pending:
+            offset = self._since - since  # what was still walked after the measurement
+            if kind == "gnss":
+                z, sigma = data
+                noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.gnss_huber),
+                                                       gtsam.noiseModel.Isotropic.Sigma(2, sigma))
+                self.factors.add(gtsam.CustomFactor(noise, [X(k), G(k)], _gnss_error(z + offset)))
+                self.stats["gnss_factors"] += 1
+            else:
+                r, idx = data
+                a = self.anchors[idx]
+                walls = count_crossings(np.broadcast_to(here, (len(r), 2)), a[:, :2], self.walls)
+                dz = uc.tag_height - a[:, 2]
+                rh = np.sqrt(np.maximum((r - c.uwb_wall_bias * walls) ** 2 - dz * dz, 0.01))
+                u = (here - a[:, :2]) / np.maximum(np.hypot(*(here - a[:, :2]).T), 1e-3)[:, None]
+                rh = rh + u @ offset  # the range the node (a little further on) would measure
+                for j, rr, w in zip(idx, rh, walls):
+                    sigma = uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, float(np.hypot(rr, dz[0]) / max(rr, 0.5)))
+                    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
+                                                           gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+                    self.factors.add(gtsam.RangeFactor2D(X(k), L(j), float(rr), noise))
+                    self.stats["uwb_factors"] += 1
+        self._pending.clear()
+        return []
+
+    def _gate_map(self, t: float) -> list[Gating]:
+        """A node inside a forbidden building is pulled onto the nearest admissible point."""
+        if self.map is None or not self.map.is_forbidden(self.pose.x(), self.pose.y()):
+            return []
+        pe, pn = self.map.nearest_admissible(self.pose.x(), self.pose.y())
+        self.factors.add(gtsam.PoseTranslationPrior2D(X(self.k), np.array([pe, pn]),
+                                                       gtsam.noiseModel.Isotropic.Sigma(2, self.cfg.map_sd)))
+        self.stats["map_factors"] += 1
+        d = math.hypot(pe - self.pose.x(), pn - self.pose.y())
+        self._commit(t)
+        return [Gating(t, self.name, "state", Decision.PROJECTED, f"node {self.k} gated {d:.2f} m out of a building",
+                       extra={"distance": d})]
+
+    # ------------------------------------------------------------------------ output
+    def _position(self) -> np.ndarray:
+        return np.array([self.pose.x(), self.pose.y()]) + self._since
+
+    def estimate(self, t: float) -> Estimate | None:
+        if not self.initialised:
+            return None
+        p = self._position()
+        grow = float(self._since @ self._since) * self.cfg.step_length_sd**2
+        c = self.cov
+        return Estimate(t, self.name, float(p[0]), float(p[1]), (float(c[0, 0] + grow), float(c[0, 1]), float(c[1, 1] + grow)),
+                        float(_wrap(math.pi / 2 - self.pose.theta())), "ok")
+
+    @abstractmethod
+    def _commit(self, t: float) -> None:
+        """Hand the new factors and values to the solver (each back-end solves its own way)."""
+
+    def _here(self) -> np.ndarray:
+        """Current position, for gating measurements."""
+        return self._position()
+
+
+class Fgo(_GraphBackend):
+    """Sliding-window smoother: gtsam IncrementalFixedLagSmoother over the last ``lag`` seconds."""
+
+    def __init__(self, anchor_ids=None, anchors=None, map_constraint: MapConstraint | None = None,
+                 config: FgoConfig | None = None, name: str = "fgo", walls=None) -> None:
+        super().__init__(anchor_ids, anchors, map_constraint, config, name, walls)
+        self.smoother = self._new_smoother()
+
+    def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
+        params = gtsam.ISAM2Params()
+        params.relinearizeSkip = 1
+        params.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+        return gtsam.IncrementalFixedLagSmoother(self.cfg.lag, params)
+
+    def _commit(self, t: float) -> None:
+        try:
+            self.smoother.update(self.factors, self.values, self.stamps)
+            est = self.smoother.calculateEstimate()
+            self.pose = est.atPose2(X(self.k))
+            self.g = np.asarray(est.atPoint2(G(self.k)), float)
+            self.cov = np.asarray(self.smoother.marginalCovariance(X(self.k)))[:2, :2]
+            rot = np.array([[math.cos(self.pose.theta()), -math.sin(self.pose.theta())],
+                            [math.sin(self.pose.theta()), math.cos(self.pose.theta())]])
+            self.cov = rot @ self.cov @ rot.T  # Pose2 covariance is in the body frame
+        except (RuntimeError, ValueError, IndexError) as exc:
+            self._rebuild(t, exc)
+        self.factors = gtsam.NonlinearFactorGraph()
+        self.values = gtsam.Values()
+        self.stamps = {}
+
+    def _rebuild(self, t: float, exc: Exception) -> None:
+        """gtsam gave up: start a fresh smoother at the last good estimate; the walk goes on."""
+        log.warning("%s: smoother failed (%s); rebuilding from the last estimate", self.name, str(exc).splitlines()[0][:120])
+        self.stats["rebuilds"] += 1
+        c = self.cfg
+        self.smoother = self._new_smoother()
+        values, factors = gtsam.Values(), gtsam.NonlinearFactorGraph()
+        sd = math.sqrt(max(float(np.trace(self.cov)) / 2, 0.25))
+        values.insert(X(self.k), self.pose)
+        factors.add(gtsam.PriorFactorPose2(X(self.k), self.pose, gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([sd, sd, math.radians(5.0)]))))
+        gsd, _ = c.gnss.correlated(0.0)
+        values.insert(G(self.k), self.g.copy())
+        factors.add(gtsam.PriorFactorPoint2(G(self.k), self.g.copy(), gtsam.noiseModel.Isotropic.Sigma(2, gsd)))
+        stamps = {X(self.k): t, G(self.k): t}
+        for j, a in enumerate(self.anchors):
+            values.insert(L(j), a[:2].copy())
+            factors.add(gtsam.PriorFactorPoint2(L(j), a[:2].copy(), gtsam.noiseModel.Isotropic.Sigma(2, c.anchor_sd)))
+            stamps[L(j)] = t
+        try:
+            self.smoother.update(factors, values, stamps)
+        except (RuntimeError, ValueError) as exc2:  # pragma: no cover - gtsam failing on a single prior
+            log.error("%s: rebuild failed too (%s)", self.name, exc2)
+
+
+class BatchSmoother(_GraphBackend):
+    """Offline reference: every factor of the whole walk in one graph, solved once at the end.
+
+    A batch has no online estimate to gate measurements with or to linearise around, so it
+    runs an ESKF beside it for both: the batch is "every factor the filter found credible,
+    solved jointly" — the best these measurements allow.
+    """
+
+    def __init__(self, anchor_ids=None, anchors=None, map_constraint: MapConstraint | None = None,
+                 config: FgoConfig | None = None, name: str = "batch", walls=None) -> None:
+        from fieldnav.estimators.eskf import Eskf
+
+        super().__init__(anchor_ids, anchors, map_constraint, config, name, walls)
+        self.guide = Eskf(anchor_ids, anchors, map_constraint, name=name + ":guide", walls=walls)
+        self.all_factors = gtsam.NonlinearFactorGraph()
+        self.all_values = gtsam.Values()
+        self.node_times: list[float] = []
+
+    def motion(self, m: Motion) -> list[Gating]:
+        self.guide.motion(m)
+        return super().motion(m)
+
+    def gnss(self, fix: EnuFix) -> list[Gating]:
+        self.guide.gnss(fix)
+        return super().gnss(fix)
+
+    def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:
+        self.guide.uwb_ranges(msg)
+        return super().uwb_ranges(msg)
+
+    def _here(self) -> np.ndarray:
+        est = self.guide.estimate(self.guide.t)
+        return np.array([est.e, est.n]) if est is not None else self._position()
+
+    def _add_node(self, m: Motion, theta_pdr: float) -> list[Gating]:
+        out = super()._add_node(m, theta_pdr)
+        # Linearise around the guiding filter, not around dead reckoning.
+        est = self.guide.estimate(m.t)
+        key = X(self.k)
+        if est is not None and self.all_values.exists(key):
+            self.all_values.update(key, gtsam.Pose2(est.e, est.n, self.all_values.atPose2(key).theta()))
+        return out
+
+    def _gate_map(self, t: float) -> list[Gating]:
+        return []  # done on the solution, in finish()
+
+    def _commit(self, t: float) -> None:
+        self.all_factors.push_back(self.factors)
+        self.all_values.insert(self.values)
+        if self.values.exists(X(self.k)):
+            self.node_times.append(t)
+            self.pose = self.values.atPose2(X(self.k))
+        self.factors = gtsam.NonlinearFactorGraph()
+        self.values = gtsam.Values()
+        self.stamps = {}
+
+    def estimate(self, t: float) -> Estimate | None:
+        return None  # nothing online: see finish()
+
+    def finish(self) -> list[Estimate]:
+        """Solve the whole walk (twice if the map must gate nodes) and return one estimate per node."""
+        if not self.initialised or self.all_values.size() == 0:
+            return []
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(60)
+        result = self.all_values
+        for _ in range(3):
+            try:
+                result = gtsam.LevenbergMarquardtOptimizer(self.all_factors, result, params).optimize()
+            except (RuntimeError, ValueError) as exc:
+                log.warning("%s: batch solve failed (%s)", self.name, exc)
+                return []
+            if not self._gate_solution(result):
+                break
+        out = []
+        for k, t in enumerate(self.node_times):
+            if result.exists(X(k)):
+                p = result.atPose2(X(k))
+                out.append(Estimate(t, self.name, p.x(), p.y(), (0.0, 0.0, 0.0), float(_wrap(math.pi / 2 - p.theta())), "ok"))
+        return out
+
+    def _gate_solution(self, result: gtsam.Values) -> bool:
+        """Gating factors for solved nodes inside forbidden buildings; True if any was added."""
+        if self.map is None:
+            return False
+        added = False
+        for k in range(len(self.node_times)):
+            if not result.exists(X(k)):
+                continue
+            p = result.atPose2(X(k))
+            if self.map.is_forbidden(p.x(), p.y()):
+                pe, pn = self.map.nearest_admissible(p.x(), p.y())
+                self.all_factors.add(gtsam.PoseTranslationPrior2D(X(k), np.array([pe, pn]),
+                                                                   gtsam.noiseModel.Isotropic.Sigma(2, self.cfg.map_sd)))
+                self.stats["map_factors"] += 1
+                added = True
+        return added
+
+
+def _gm_factor(k0: int, k1: int, phi: float, sigma: float) -> gtsam.CustomFactor:
+    """Gauss–Markov link g1 = φ·g0 + w between two correlated-error variables."""
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
+        g0, g1 = v.atPoint2(this.keys()[0]), v.atPoint2(this.keys()[1])
+        if H is not None:
+            H[0] = -phi * np.eye(2)
+            H[1] = np.eye(2)
+        return np.asarray(g1 - phi * g0, float)
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(2, sigma), [k0, k1], error)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
