@@ -17,7 +17,7 @@ import numpy as np
 
 from fieldnav.estimators import (BatchSmoother, Eskf, EskfConfig, Estimator, Fgo, FgoConfig, GnssRaw, ParticleFilter,
                                  PdrOnly, PfConfig, UwbLs)
-from fieldnav.evaluation import METRICS, Reference, estimates_array, horizontal_errors, metrics
+from fieldnav.evaluation import METRICS, Reference, estimates_array, horizontal_errors, metrics, nees_values
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Estimate
 from fieldnav.pdr import PdrConfig
@@ -35,6 +35,7 @@ PAPER = {
                  "fgo": (2.070, 1.962, 2.302, 1.008, 5.351)},
 }
 BASELINES = ("gnss_raw", "uwb_ls", "pdr_only")
+ONLINE = ("eskf", "fgo", "pf")  # back-ends with a covariance, scored for consistency (NEES)
 NOMAP = "~nomap"
 
 
@@ -47,13 +48,20 @@ def online_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
             ParticleFilter(ids, anchors, mc, PfConfig(), name="pf", walls=walls)]
 
 
+def offline_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
+    """The batch reference: the best these measurements allow."""
+    ids, anchors = [a.id for a in site.anchors], site.anchor_array()
+    return [BatchSmoother(ids, anchors, mc, FgoConfig(), name="batch", walls=site.wall_segments())]
+
+
 def ablation_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
     """The same back-ends without the building map (no constraint, no façade or indoor awareness)."""
     ids, anchors = [a.id for a in site.anchors], site.anchor_array()
     walls = site.wall_segments()
     return [Eskf(ids, anchors, mc, EskfConfig(use_map=False), name="eskf" + NOMAP, walls=walls),
             Fgo(ids, anchors, mc, FgoConfig(use_map=False), name="fgo" + NOMAP, walls=walls),
-            ParticleFilter(ids, anchors, mc, PfConfig(use_map=False), name="pf" + NOMAP, walls=walls)]
+            ParticleFilter(ids, anchors, mc, PfConfig(use_map=False), name="pf" + NOMAP, walls=walls),
+            BatchSmoother(ids, anchors, mc, FgoConfig(use_map=False), name="batch" + NOMAP, walls=walls)]
 
 
 def baseline_estimators(site: Site, run: SimRun) -> list[Estimator]:
@@ -66,6 +74,7 @@ class WalkResult:
     scenario: str
     seed: int
     errors: dict[str, np.ndarray]
+    nees: dict[str, np.ndarray]
     inside_forbidden: dict[str, int]
     update_ns: dict[str, list[int]]
     trajectories: dict[str, np.ndarray] = field(default_factory=dict)
@@ -73,10 +82,10 @@ class WalkResult:
 
 def run_walk(scenario: str, seed: int, site: Site, mc: MapConstraint,
              make: Callable[[Site, MapConstraint], list[Estimator]] = online_estimators,
-             ablation: bool = True, baselines: bool = True) -> WalkResult:
+             ablation: bool = True, baselines: bool = True, offline: bool = True) -> WalkResult:
     """Simulate one walk and run every estimator over it in one pipeline."""
     run = simulate(scenario, seed, site)
-    ests = make(site, mc)
+    ests = make(site, mc) + (offline_estimators(site, mc) if offline else [])
     if ablation:
         ests += ablation_estimators(site, mc)
     if baselines:
@@ -87,13 +96,14 @@ def run_walk(scenario: str, seed: int, site: Site, mc: MapConstraint,
         if isinstance(out, Estimate):
             per[out.estimator].append(out)
     ref = Reference(run.truth.t, run.truth.e, run.truth.n)
-    errors, inside, trajs = {}, {}, {}
+    errors, nees, inside, trajs = {}, {}, {}, {}
     for name, lst in per.items():
         traj = estimates_array(lst)
         trajs[name] = traj
         errors[name] = horizontal_errors(traj, ref)
+        nees[name] = nees_values(lst, ref)
         inside[name] = int(mc.forbidden_mask(traj[:, 1], traj[:, 2]).sum()) if len(traj) else 0
-    return WalkResult(scenario, seed, errors, inside, pipe.update_ns, trajs)
+    return WalkResult(scenario, seed, errors, nees, inside, pipe.update_ns, trajs)
 
 
 def realtime_factor(site: Site, mc: MapConstraint, seconds: float = 3600.0, seed: int = 1000) -> float:
@@ -137,6 +147,8 @@ def summarise(results: list[WalkResult], seeds: int, rtf: float) -> dict:
             ns = np.concatenate([np.asarray(r.update_ns.get(name, []), float) for r in rs])
             m["update_us_median"] = float(np.median(ns) / 1e3) if len(ns) else float("nan")
             m["update_us_p99"] = float(np.percentile(ns, 99) / 1e3) if len(ns) else float("nan")
+            if name in ONLINE:
+                m["nees"] = float(np.mean(np.concatenate([r.nees[name] for r in rs])))
             table[name] = m
         out["scenarios"][sc] = table
         abl = {}
@@ -179,12 +191,13 @@ class _progress:
 def format_table(res: dict) -> str:
     """The paper-style table, the paper's own rows beside ours, and the ablation."""
     lines = []
-    head = f"{'estimator':<14}" + "".join(f"{m:>8}" for m in METRICS) + f"{'µs med':>9}{'µs p99':>9}"
+    head = f"{'estimator':<14}" + "".join(f"{m:>8}" for m in METRICS) + f"{'µs med':>9}{'µs p99':>9}{'NEES':>7}"
     for sc, table in res["scenarios"].items():
         lines += ["", f"{sc} — {res['seeds']} seeds, horizontal error (m)", head, "-" * len(head)]
         for name, m in table.items():
+            nees = f"{m['nees']:7.2f}" if "nees" in m else ""
             lines.append(f"{name:<14}" + "".join(f"{m[k]:8.3f}" for k in METRICS)
-                         + f"{m['update_us_median']:9.1f}{m['update_us_p99']:9.1f}")
+                         + f"{m['update_us_median']:9.1f}{m['update_us_p99']:9.1f}{nees}")
         for name, row in PAPER.get(sc, {}).items():
             mean, med, rmse, std, mx = row
             lines.append(f"{'paper ' + name:<14}{mean:8.3f}{med:8.3f}{rmse:8.3f}{std:8.3f}{mx:8.3f}{'':>8}")
@@ -194,7 +207,8 @@ def format_table(res: dict) -> str:
         for name, a in abl.items():
             lines.append(f"{sc:<10}{name:<10}{a['rmse_map']:10.3f}{a['rmse_nomap']:10.3f}{a['p95_map']:10.3f}"
                          f"{a['p95_nomap']:10.3f}{a['inside_forbidden']:8d}")
-    lines += ["", f"realtime factor (1-hour seamless walk, every back-end at once): {res['realtime_factor']:.0f}×"]
+    lines += ["", "NEES: mean of eᵀP⁻¹e over the estimates (2 = an honest 2-D covariance; larger is overconfident)",
+              f"realtime factor (1-hour seamless walk, every online back-end at once): {res['realtime_factor']:.0f}×"]
     return "\n".join(lines)
 
 

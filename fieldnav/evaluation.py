@@ -65,3 +65,17 @@ def ecdf(errors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Empirical CDF: sorted errors and the share of errors at or below each."""
     x = np.sort(np.asarray(errors, dtype=float))
     return x, np.arange(1, len(x) + 1) / max(len(x), 1)
+
+
+def nees_values(estimates: list[Estimate], ref: Reference) -> np.ndarray:
+    """Normalised estimation error squared eᵀP⁻¹e per estimate (2 on average when P is honest)."""
+    if not estimates:
+        return np.zeros(0)
+    arr = np.array([(x.t, x.e, x.n, *x.cov) for x in estimates], dtype=float)
+    re, rn, ok = ref.at(arr[:, 0])
+    ex, ey = arr[:, 1] - re, arr[:, 2] - rn
+    a, b, c = arr[:, 3], arr[:, 4], arr[:, 5]
+    det = a * c - b * b
+    good = ok & (det > 1e-12) & np.isfinite(det)
+    val = (c * ex * ex - 2 * b * ex * ey + a * ey * ey) / np.where(good, det, 1.0)
+    return val[good]

@@ -2,7 +2,6 @@ import json
 import subprocess
 import sys
 
-from fieldnav.bench import bench, format_table
 from fieldnav.evaluation import Reference, ecdf, horizontal_errors, metrics
 
 KEYS = {"mean", "median", "rmse", "std", "max", "p95", "update_us_median", "update_us_p99"}
@@ -23,24 +22,21 @@ def test_metrics_and_interpolation():
     assert np.isnan(metrics(np.array([]))["rmse"])
 
 
-def test_bench_json_schema(tmp_path):
-    res = bench(seeds=1, scenarios=("indoor",), progress=False, rt_seconds=60.0)
-    doc = json.loads(json.dumps(res))
-    assert doc["seeds"] == 1 and doc["realtime_factor"] > 1
-    table = doc["scenarios"]["indoor"]
-    assert {"eskf", "gnss_raw", "uwb_ls", "pdr_only"} <= set(table)
-    for name, row in table.items():
-        assert set(row) == KEYS, name
-    assert set(doc["ablation"]["indoor"]["eskf"]) == ABL
-    assert "paper eskf" in format_table(res)
-
-
 def test_cli_bench_writes_json(tmp_path):
     out = tmp_path / "b.json"
     r = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--seeds", "1", "--scenarios", "indoor",
                         "--realtime-seconds", "0", "-q", "--json", str(out)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert "indoor" in r.stdout and json.loads(out.read_text())["scenarios"]["indoor"]["eskf"]["rmse"] > 0
+    assert "indoor" in r.stdout and "paper eskf" in r.stdout
+    doc = json.loads(out.read_text())
+    assert doc["seeds"] == 1 and set(doc) == {"seeds", "scenarios", "ablation", "realtime_factor"}
+    table = doc["scenarios"]["indoor"]
+    assert {"eskf", "fgo", "pf", "batch", "gnss_raw", "uwb_ls", "pdr_only"} <= set(table)
+    for name, row in table.items():
+        assert set(row) == KEYS | ({"nees"} if name in ("eskf", "fgo", "pf") else set()), name
+        assert row["rmse"] > 0
+    for name in ("eskf", "fgo", "pf", "batch"):
+        assert set(doc["ablation"]["indoor"][name]) == ABL
     bad = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--scenarios", "mars"], capture_output=True, text=True)
     assert bad.returncode == 2 and "unknown scenario" in bad.stderr and "Traceback" not in bad.stderr
     bad = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--site", str(tmp_path / "none.toml")],

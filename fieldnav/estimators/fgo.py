@@ -41,6 +41,7 @@ log = logging.getLogger(__name__)
 X = lambda k: gtsam.symbol("x", k)  # noqa: E731 - step nodes
 G = lambda k: gtsam.symbol("g", k)  # noqa: E731 - correlated GNSS error at node k
 L = lambda j: gtsam.symbol("l", j)  # noqa: E731 - anchors
+S = lambda k: gtsam.symbol("s", k)  # noqa: E731 - step-length scale at node k
 
 
 @dataclass
@@ -53,6 +54,8 @@ class FgoConfig:
     step_heading_sd: float = math.radians(3.0)  # cross-track, per step
     heading_rw: float = math.radians(3.0)  # rad per sqrt(minute): drift of the heading bias
     init_heading_sd: float = math.radians(12.0)
+    init_scale_sd: float = 0.12
+    scale_rw: float = 0.01  # per sqrt(minute)
     gnss: GnssModel = field(default_factory=GnssModel)
     gnss_huber: float = 1.345
     uwb: UwbConfig | None = None
@@ -99,6 +102,7 @@ class _GraphBackend(Estimator):
         self.node_t = 0.0
         self.pose = gtsam.Pose2()  # estimate of the newest node
         self.g = np.zeros(2)  # estimate of the newest node's correlated GNSS error
+        self.scale = 1.0  # estimate of the step-length scale
         self.cov = np.eye(2)
         self._theta_prev = 0.0  # the last step's raw PDR heading as a Pose2 angle
         self._since = np.zeros(2)  # world-frame motion since the newest node (dead reckoning)
@@ -121,6 +125,10 @@ class _GraphBackend(Estimator):
         self.factors.add(gtsam.PriorFactorPose2(X(0), self.pose, gtsam.noiseModel.Diagonal.Sigmas(
             np.array([st.sd, st.sd, c.init_heading_sd]))))
         sd, _ = c.gnss.correlated(max(self.guard.exposure(st.e, st.n), 0.0))
+        self.values.insert(S(0), float(st.scale))
+        self.factors.add(gtsam.PriorFactorDouble(S(0), float(st.scale), gtsam.noiseModel.Isotropic.Sigma(1, c.init_scale_sd)))
+        self.scale = float(st.scale)
+        self.stamps[S(0)] = st.t
         self.values.insert(G(0), np.zeros(2))
         self.factors.add(gtsam.PriorFactorPoint2(G(0), np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, sd)))
         self.stamps[X(0)] = self.stamps[G(0)] = st.t
@@ -142,7 +150,7 @@ class _GraphBackend(Estimator):
             self.starter.motion(m)
             self._theta_prev = theta_pdr
             return []
-        d = m.length * m.fraction
+        d = m.length * m.fraction * self.scale
         # Dead reckoning of the newest node's heading, turned by the PDR's relative heading.
         th = self.pose.theta() + _wrap(theta_pdr - self._theta_prev)
         self._since += (d * math.cos(th), d * math.sin(th))
@@ -156,13 +164,17 @@ class _GraphBackend(Estimator):
         dth = _wrap(theta_pdr - self._theta_prev)
         self._theta_prev = theta_pdr
         length = m.length
-        between = gtsam.Pose2(length * math.cos(dth), length * math.sin(dth), dth)
         dt = max(m.t - self.node_t, 1e-3)
         sig = np.array([max(c.step_length_sd * length, c.step_min_sd), max(c.step_heading_sd * length, c.step_min_sd),
                         c.heading_rw * math.sqrt(dt / 60.0) + 1e-4])
-        self.factors.add(gtsam.BetweenFactorPose2(X(k0), X(k1), between, gtsam.noiseModel.Diagonal.Sigmas(sig)))
-        guess = self.pose.compose(between)
+        self.factors.add(_pdr_factor(X(k0), X(k1), S(k0), length, dth, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        self.factors.add(gtsam.BetweenFactorDouble(S(k0), S(k1), 0.0, gtsam.noiseModel.Isotropic.Sigma(
+            1, c.scale_rw * math.sqrt(dt / 60.0) + 1e-5)))
+        sl = self.scale * length
+        guess = self.pose.compose(gtsam.Pose2(sl * math.cos(dth), sl * math.sin(dth), dth))
         self.values.insert(X(k1), guess)
+        self.values.insert(S(k1), self.scale)
+        self.stamps[S(k1)] = m.t
         # Correlated GNSS error: Gauss–Markov from node to node, its sigma and time constant set
         # by the façade exposure where the walker is.
         sd, tau = c.gnss.correlated(self.guard.exposure(guess.x(), guess.y()))
@@ -224,32 +236,48 @@ class _GraphBackend(Estimator):
         return []  # ranges are fused directly
 
     def _attach(self, k: int, guess: gtsam.Pose2) -> list[Gating]:
-        """Turn the measurements queued since the last node into factors on node k."""
+        """Turn the measurements queued since the last node into factors on node k.
+
+        Each is first moved to the node (by what was still walked after it); then the fixes
+        of one step become one factor (their median) and so do the ranges to each anchor: the
+        information is nearly the same (their errors are correlated over a step anyway), and
+        the graph stays small enough for the Pi.
+        """
         c, uc = self.cfg, self.ucfg
         here = np.array([guess.x(), guess.y()])
+        fixes, sigmas = [], []
+        ranges: dict[int, list[float]] = {}
         for kind, data, since in self._pending:
             offset = self._since - since  # what was still walked after the measurement
             if kind == "gnss":
                 z, sigma = data
-                noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.gnss_huber),
-                                                       gtsam.noiseModel.Isotropic.Sigma(2, sigma))
-                self.factors.add(gtsam.CustomFactor(noise, [X(k), G(k)], _gnss_error(z + offset)))
-                self.stats["gnss_factors"] += 1
-            else:
-                r, idx = data
-                a = self.anchors[idx]
-                walls = count_crossings(np.broadcast_to(here, (len(r), 2)), a[:, :2], self.walls)
-                dz = uc.tag_height - a[:, 2]
-                rh = np.sqrt(np.maximum((r - c.uwb_wall_bias * walls) ** 2 - dz * dz, 0.01))
-                u = (here - a[:, :2]) / np.maximum(np.hypot(*(here - a[:, :2]).T), 1e-3)[:, None]
-                rh = rh + u @ offset  # the range the node (a little further on) would measure
-                for j, rr, w in zip(idx, rh, walls):
-                    sigma = uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, float(np.hypot(rr, dz[0]) / max(rr, 0.5)))
-                    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
-                                                           gtsam.noiseModel.Isotropic.Sigma(1, sigma))
-                    self.factors.add(gtsam.RangeFactor2D(X(k), L(j), float(rr), noise))
-                    self.stats["uwb_factors"] += 1
+                fixes.append(z + offset)
+                sigmas.append(sigma)
+                continue
+            r, idx = data
+            a = self.anchors[idx]
+            dz = uc.tag_height - a[:, 2]
+            rh = np.sqrt(np.maximum(r * r - dz * dz, 0.01))
+            u = (here - a[:, :2]) / np.maximum(np.hypot(*(here - a[:, :2]).T), 1e-3)[:, None]
+            for j, v in zip(idx, rh + u @ offset):  # the range the node would measure
+                ranges.setdefault(j, []).append(float(v))
         self._pending.clear()
+        if fixes:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.gnss_huber),
+                                                   gtsam.noiseModel.Isotropic.Sigma(2, float(np.median(sigmas))))
+            self.factors.add(gtsam.CustomFactor(noise, [X(k), G(k)], _gnss_error(np.median(fixes, axis=0))))
+            self.stats["gnss_factors"] += 1
+        if ranges:
+            ids = sorted(ranges)
+            a = self.anchors[ids]
+            walls = count_crossings(np.broadcast_to(here, (len(ids), 2)), a[:, :2], self.walls)
+            for j, w, dz in zip(ids, walls, uc.tag_height - a[:, 2]):
+                rr = max(float(np.median(ranges[j])) - c.uwb_wall_bias * w, 0.1)
+                sigma = uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5))
+                noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
+                                                       gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+                self.factors.add(gtsam.RangeFactor2D(X(k), L(j), rr, noise))
+                self.stats["uwb_factors"] += 1
         return []
 
     def _gate_map(self, t: float) -> list[Gating]:
@@ -307,6 +335,7 @@ class Fgo(_GraphBackend):
             est = self.smoother.calculateEstimate()
             self.pose = est.atPose2(X(self.k))
             self.g = np.asarray(est.atPoint2(G(self.k)), float)
+            self.scale = float(est.atDouble(S(self.k)))
             self.cov = np.asarray(self.smoother.marginalCovariance(X(self.k)))[:2, :2]
             rot = np.array([[math.cos(self.pose.theta()), -math.sin(self.pose.theta())],
                             [math.sin(self.pose.theta()), math.cos(self.pose.theta())]])
@@ -331,7 +360,9 @@ class Fgo(_GraphBackend):
         gsd, _ = c.gnss.correlated(0.0)
         values.insert(G(self.k), self.g.copy())
         factors.add(gtsam.PriorFactorPoint2(G(self.k), self.g.copy(), gtsam.noiseModel.Isotropic.Sigma(2, gsd)))
-        stamps = {X(self.k): t, G(self.k): t}
+        values.insert(S(self.k), self.scale)
+        factors.add(gtsam.PriorFactorDouble(S(self.k), self.scale, gtsam.noiseModel.Isotropic.Sigma(1, 0.03)))
+        stamps = {X(self.k): t, G(self.k): t, S(self.k): t}
         for j, a in enumerate(self.anchors):
             values.insert(L(j), a[:2].copy())
             factors.add(gtsam.PriorFactorPoint2(L(j), a[:2].copy(), gtsam.noiseModel.Isotropic.Sigma(2, c.anchor_sd)))
@@ -405,12 +436,18 @@ class BatchSmoother(_GraphBackend):
         """Solve the whole walk (twice if the map must gate nodes) and return one estimate per node."""
         if not self.initialised or self.all_values.size() == 0:
             return []
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(60)
+        # Every range factor touches an anchor: eliminate the anchors last or they make it dense.
+        ordering = gtsam.Ordering()
+        for k in range(len(self.node_times)):
+            for key in (X(k), G(k), S(k)):
+                if self.all_values.exists(key):
+                    ordering.push_back(key)
+        for j in range(len(self.anchors)):
+            ordering.push_back(L(j))
         result = self.all_values
         for _ in range(3):
             try:
-                result = gtsam.LevenbergMarquardtOptimizer(self.all_factors, result, params).optimize()
+                result = gauss_newton(self.all_factors, result, ordering)
             except (RuntimeError, ValueError) as exc:
                 log.warning("%s: batch solve failed (%s)", self.name, exc)
                 return []
@@ -439,6 +476,59 @@ class BatchSmoother(_GraphBackend):
                 self.stats["map_factors"] += 1
                 added = True
         return added
+
+
+def _pdr_factor(k0: int, k1: int, ks: int, length: float, dth: float, noise) -> gtsam.CustomFactor:
+    """A step: x1 relative to x0 is (s·L·cos Δθ, s·L·sin Δθ, Δθ), with the scale s a variable.
+
+    Analytic Jacobians in gtsam's Pose2 tangent convention (body-frame translation, then
+    rotation): d = R(θ0)ᵀ(p1 − p0), ∂d/∂δp0 = −I, ∂d/∂δθ0 = (d_y, −d_x), ∂d/∂δp1 = R(θ1 − θ0).
+    """
+    cdt, sdt = math.cos(dth), math.sin(dth)
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
+        p0, p1 = v.atPose2(this.keys()[0]), v.atPose2(this.keys()[1])
+        sc = v.atDouble(this.keys()[2])
+        c0, s0 = math.cos(p0.theta()), math.sin(p0.theta())
+        vx, vy = p1.x() - p0.x(), p1.y() - p0.y()
+        dx, dy = c0 * vx + s0 * vy, -s0 * vx + c0 * vy
+        rel = _wrap(p1.theta() - p0.theta())
+        err = np.array([dx - sc * length * cdt, dy - sc * length * sdt, _wrap(rel - dth)])
+        if H is not None:
+            cr, sr = math.cos(rel), math.sin(rel)
+            H[0] = np.array([[-1.0, 0.0, dy], [0.0, -1.0, -dx], [0.0, 0.0, -1.0]])
+            H[1] = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
+            H[2] = np.array([[-length * cdt], [-length * sdt], [0.0]])
+        return err
+
+    return gtsam.CustomFactor(noise, [k0, k1, ks], error)
+
+
+def gauss_newton(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: gtsam.Ordering,
+                 iterations: int = 30, tol: float = 1e-5) -> gtsam.Values:
+    """Gauss–Newton with step halving, driven from Python.
+
+    gtsam's own optimisers linearise on worker threads, and with Python custom factors every
+    thread then waits for the interpreter lock: measured here, 1.7 s an iteration instead of
+    50 ms for the same linearise-and-solve done from Python.
+    """
+    err = graph.error(values)
+    for _ in range(iterations):
+        delta = graph.linearize(values).optimize(ordering)
+        step = 1.0
+        while step > 1e-3:
+            trial = values.retract(delta.scale(step)) if step != 1.0 else values.retract(delta)
+            new_err = graph.error(trial)
+            if new_err <= err:
+                break
+            step *= 0.5
+        else:
+            return values
+        converged = (err - new_err) <= tol * max(err, 1e-9)
+        values, err = trial, new_err
+        if converged:
+            break
+    return values
 
 
 def _gm_factor(k0: int, k1: int, phi: float, sigma: float) -> gtsam.CustomFactor:
