@@ -8,6 +8,7 @@ scenario and estimator; update costs are per estimator call (microseconds).
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -117,6 +118,49 @@ def realtime_factor(site: Site, mc: MapConstraint, seconds: float = 3600.0, seed
     pipe.flush()
     wall = time.perf_counter() - t0
     return min(run.duration, msgs[-1].t) / wall
+
+
+def soak(hours: float = 4.0, seed: int = 2000, progress: bool = True) -> dict:
+    """A long walk through the FGO alone: does its per-update cost and memory stay flat?
+
+    Returns the median smoother-update cost (µs) of the first and last hour and the process's
+    resident memory (MiB) after each hour.
+    """
+    site = load_site(DEMO_SITE)
+    mc = MapConstraint(site)
+    run = simulate("seamless", seed, site, distance=hours * 3600.0 * 1.35)
+    ids, anchors = [a.id for a in site.anchors], site.anchor_array()
+    fgo = Fgo(ids, anchors, mc, FgoConfig(), walls=site.wall_segments())
+    pipe = Pipeline(site.frame, [fgo], PdrConfig(k=run.k_true))
+    end = hours * 3600.0
+    rss, hour = [], 1
+    with _progress(progress, int(math.ceil(hours))) as advance:
+        for m in run.messages():
+            if m.t > end:
+                break
+            pipe.push(m)
+            if m.t >= hour * 3600.0:
+                rss.append(_rss_mib())
+                advance(f"soak hour {hour}")
+                hour += 1
+    t = np.array([c[0] for c in fgo.node_cost])
+    ns = np.array([c[1] for c in fgo.node_cost], float)
+    first, last = ns[t < 3600.0], ns[t >= end - 3600.0]
+    return {"hours": hours, "nodes": len(ns), "first_hour_us_median": float(np.median(first) / 1e3),
+            "last_hour_us_median": float(np.median(last) / 1e3), "first_hour_us_p99": float(np.percentile(first, 99) / 1e3),
+            "last_hour_us_p99": float(np.percentile(last, 99) / 1e3), "rss_mib_per_hour": rss,
+            "rebuilds": fgo.stats["rebuilds"]}
+
+
+def _rss_mib() -> float:
+    """Resident memory of this process now (MiB), from /proc where there is one."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
 
 
 def bench(seeds: int = 3, scenarios: tuple[str, ...] = SCENARIOS, site_path: Path = DEMO_SITE,

@@ -25,6 +25,20 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         print("fieldnav bench: --seeds must be at least 1", file=sys.stderr)
         return 2
+    if args.soak_hours:
+        from fieldnav.bench import soak
+
+        res = soak(args.soak_hours, progress=not args.quiet)
+        print(f"FGO soak, {res['hours']:g} h simulated walk, {res['nodes']} step nodes")
+        print(f"  smoother update, median: first hour {res['first_hour_us_median']:.0f} µs, "
+              f"last hour {res['last_hour_us_median']:.0f} µs")
+        print(f"  smoother update, p99:    first hour {res['first_hour_us_p99']:.0f} µs, "
+              f"last hour {res['last_hour_us_p99']:.0f} µs")
+        print("  resident memory after each hour (MiB): " + ", ".join(f"{v:.0f}" for v in res["rss_mib_per_hour"]))
+        print(f"  smoother rebuilds: {res['rebuilds']}")
+        if args.json:
+            write_json(res, Path(args.json))
+        return 0
     res = bench(seeds=args.seeds, scenarios=scenarios, site_path=Path(args.site), progress=not args.quiet,
                 rt_seconds=args.realtime_seconds)
     print(format_table(res))
@@ -47,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--site", default=str(DEMO_SITE), help="site file (default: the demo site)")
     b.add_argument("--realtime-seconds", type=float, default=3600.0,
                    help="length of the walk that measures the realtime factor (0 skips it)")
+    b.add_argument("--soak-hours", type=float, default=0.0, metavar="H",
+                   help="instead: run the FGO alone through an H-hour walk and report first- vs last-hour cost")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_cmd_bench)
     return p

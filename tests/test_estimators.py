@@ -110,3 +110,83 @@ def test_multipath_jump_is_rejected_then_released():
     assert back[-1].decision is Decision.ACCEPTED
     est = f.estimate(t)
     assert math.hypot(est.e, est.n) < 0.5
+
+
+def _open_sky_walk(est_list, seed=5, steps=240):
+    """An easy walk in the open: good GNSS (white 0.5 m), PDR 6° off and 8 % long."""
+    rng = np.random.default_rng(seed)
+    t, pos, psi = 0.0, np.zeros(2), math.radians(30)
+    truth = []
+    for k in range(8):  # standing: a second of fixes starts every back-end
+        for f in est_list:
+            f.gnss(_fix(t, *(pos + rng.normal(0, 0.5, 2))))
+        t += 0.2
+    for k in range(steps):
+        psi += math.radians(1.0) if 80 <= k < 140 else 0.0  # a gentle curve
+        pos = pos + 0.7 * np.array([math.sin(psi), math.cos(psi)])
+        t += 0.5
+        half = Motion(t - 0.25, 0.7 * 1.08 * 0.5, psi + math.radians(6), 0.5, k, step_end=False)
+        fix = _fix(t - 0.25, *(pos - 0.35 * np.array([math.sin(psi), math.cos(psi)]) + rng.normal(0, 0.5, 2)))
+        rest = Motion(t, 0.7 * 1.08, psi + math.radians(6), 0.5, k, step_end=True)
+        for f in est_list:
+            f.motion(half)
+            f.gnss(fix)
+            f.motion(rest)
+        truth.append((t, *pos))
+    return np.array(truth)
+
+
+def test_every_back_end_converges_and_they_agree_in_the_open():
+    from fieldnav.estimators import Fgo, ParticleFilter
+
+    ests = [Eskf(), Fgo(), ParticleFilter()]
+    truth = _open_sky_walk(ests)
+    t, e, n = truth[-1]
+    finals = []
+    for f in ests:
+        est = f.estimate(t)
+        assert est is not None, f.name
+        assert math.hypot(est.e - e, est.n - n) < 1.0, f.name
+        finals.append((est.e, est.n))
+    finals = np.array(finals)
+    assert np.max(np.hypot(*(finals - finals.mean(0)).T)) < 0.8
+
+
+def test_fgo_survives_an_injected_smoother_exception():
+    from fieldnav.estimators import Fgo
+
+    class Flaky:
+        """gtsam's smoother, failing once the way its marginalisation bugs do."""
+
+        def __init__(self, inner):
+            self.inner, self.calls = inner, 0
+
+        def update(self, *args):
+            self.calls += 1
+            if self.calls == 60:
+                raise RuntimeError("Requested variable 'x42' is not in this VectorValues.")
+            return self.inner.update(*args)
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+    fgo = Fgo()
+    fgo.smoother = Flaky(fgo.smoother)
+    truth = _open_sky_walk([fgo])
+    assert fgo.stats["rebuilds"] == 1
+    est = fgo.estimate(truth[-1, 0])
+    assert math.hypot(est.e - truth[-1, 1], est.n - truth[-1, 2]) < 1.5
+
+
+def test_pf_survives_total_weight_collapse():
+    from fieldnav.estimators import ParticleFilter
+
+    pf = ParticleFilter()
+    _open_sky_walk([pf], steps=40)
+    t = 100.0
+    for k in range(40):  # the walker is suddenly 300 m away: no particle explains it
+        pf.gnss(_fix(t, 300.0, 300.0))
+        t += 0.2
+    assert pf.stats["reseeds"] >= 1
+    est = pf.estimate(t)
+    assert np.all(np.isfinite([est.e, est.n])) and math.hypot(est.e - 300.0, est.n - 300.0) < 2.0

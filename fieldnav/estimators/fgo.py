@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from abc import abstractmethod
 from dataclasses import dataclass, field
 
@@ -320,6 +321,7 @@ class Fgo(_GraphBackend):
 
     def __init__(self, anchor_ids=None, anchors=None, map_constraint: MapConstraint | None = None,
                  config: FgoConfig | None = None, name: str = "fgo", walls=None) -> None:
+        self.node_cost: list[tuple[float, int]] = []  # (time, ns) of every smoother update
         super().__init__(anchor_ids, anchors, map_constraint, config, name, walls)
         self.smoother = self._new_smoother()
 
@@ -330,6 +332,7 @@ class Fgo(_GraphBackend):
         return gtsam.IncrementalFixedLagSmoother(self.cfg.lag, params)
 
     def _commit(self, t: float) -> None:
+        t0 = time.perf_counter_ns()
         try:
             self.smoother.update(self.factors, self.values, self.stamps)
             est = self.smoother.calculateEstimate()
@@ -342,6 +345,7 @@ class Fgo(_GraphBackend):
             self.cov = rot @ self.cov @ rot.T  # Pose2 covariance is in the body frame
         except (RuntimeError, ValueError, IndexError) as exc:
             self._rebuild(t, exc)
+        self.node_cost.append((t, time.perf_counter_ns() - t0))
         self.factors = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
         self.stamps = {}
