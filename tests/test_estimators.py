@@ -190,3 +190,13 @@ def test_pf_survives_total_weight_collapse():
     assert pf.stats["reseeds"] >= 1
     est = pf.estimate(t)
     assert np.all(np.isfinite([est.e, est.n])) and math.hypot(est.e - 300.0, est.n - 300.0) < 2.0
+
+
+def test_fgo_window_in_steps():
+    from fieldnav.estimators import Fgo, FgoConfig
+
+    fgo = Fgo(config=FgoConfig(window_steps=15))
+    truth = _open_sky_walk([fgo], steps=80)
+    est = fgo.estimate(truth[-1, 0])
+    assert math.hypot(est.e - truth[-1, 1], est.n - truth[-1, 2]) < 1.0
+    assert fgo.smoother.calculateEstimate().size() < 3 * 20 + 10  # the window, not the whole walk

@@ -49,7 +49,8 @@ S = lambda k: gtsam.symbol("s", k)  # noqa: E731 - step-length scale at node k
 class FgoConfig:
     """Factor-graph tuning; physical magnitudes as in the ESKF."""
 
-    lag: float = 20.0  # s of steps kept in the sliding window
+    lag: float = 10.0  # s of steps kept in the sliding window (20 s measured no better, twice the cost) ...
+    window_steps: int | None = None  # ... or, when set, this many step nodes
     step_length_sd: float = 0.06  # fraction of each step
     step_min_sd: float = 0.03  # m
     step_heading_sd: float = math.radians(3.0)  # cross-track, per step
@@ -114,6 +115,10 @@ class _GraphBackend(Estimator):
         self.stats = {"nodes": 0, "gnss_factors": 0, "uwb_factors": 0, "map_factors": 0, "gnss_rejected": 0,
                       "rebuilds": 0}
 
+    def _stamp(self, t: float, k: int) -> float:
+        """The smoother's clock: seconds, or the node index when the window counts steps."""
+        return float(k) if self.cfg.window_steps else t
+
     # ------------------------------------------------------------------------ start
     def _start(self, st: Start) -> list[Gating]:
         c = self.cfg
@@ -129,14 +134,14 @@ class _GraphBackend(Estimator):
         self.values.insert(S(0), float(st.scale))
         self.factors.add(gtsam.PriorFactorDouble(S(0), float(st.scale), gtsam.noiseModel.Isotropic.Sigma(1, c.init_scale_sd)))
         self.scale = float(st.scale)
-        self.stamps[S(0)] = st.t
+        self.stamps[S(0)] = self._stamp(st.t, 0)
         self.values.insert(G(0), np.zeros(2))
         self.factors.add(gtsam.PriorFactorPoint2(G(0), np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, sd)))
-        self.stamps[X(0)] = self.stamps[G(0)] = st.t
+        self.stamps[X(0)] = self.stamps[G(0)] = self._stamp(st.t, 0)
         for j, a in enumerate(self.anchors):
             self.values.insert(L(j), a[:2].copy())
             self.factors.add(gtsam.PriorFactorPoint2(L(j), a[:2].copy(), gtsam.noiseModel.Isotropic.Sigma(2, c.anchor_sd)))
-            self.stamps[L(j)] = st.t
+            self.stamps[L(j)] = self._stamp(st.t, 0)
         self.cov = np.eye(2) * st.sd**2
         self._since[:] = 0.0
         self._commit(st.t)
@@ -175,16 +180,16 @@ class _GraphBackend(Estimator):
         guess = self.pose.compose(gtsam.Pose2(sl * math.cos(dth), sl * math.sin(dth), dth))
         self.values.insert(X(k1), guess)
         self.values.insert(S(k1), self.scale)
-        self.stamps[S(k1)] = m.t
+        self.stamps[S(k1)] = self._stamp(m.t, k1)
         # Correlated GNSS error: Gauss–Markov from node to node, its sigma and time constant set
         # by the façade exposure where the walker is.
         sd, tau = c.gnss.correlated(self.guard.exposure(guess.x(), guess.y()))
         phi = math.exp(-dt / tau)
         self.values.insert(G(k1), phi * self.g)
         self.factors.add(_gm_factor(G(k0), G(k1), phi, sd * math.sqrt(1 - phi * phi) + 1e-3))
-        self.stamps[X(k1)] = self.stamps[G(k1)] = m.t
+        self.stamps[X(k1)] = self.stamps[G(k1)] = self._stamp(m.t, k1)
         for j in range(len(self.anchors)):
-            self.stamps[L(j)] = m.t  # anchors are never marginalised
+            self.stamps[L(j)] = self._stamp(m.t, k1)  # anchors are never marginalised
         out = self._attach(k1, guess)
         self.k, self.node_t = k1, m.t
         self.stats["nodes"] += 1
@@ -329,7 +334,8 @@ class Fgo(_GraphBackend):
         params = gtsam.ISAM2Params()
         params.relinearizeSkip = 1
         params.setRelinearizeThreshold(self.cfg.relinearize_threshold)
-        return gtsam.IncrementalFixedLagSmoother(self.cfg.lag, params)
+        lag = float(self.cfg.window_steps) if self.cfg.window_steps else self.cfg.lag
+        return gtsam.IncrementalFixedLagSmoother(lag, params)
 
     def _commit(self, t: float) -> None:
         t0 = time.perf_counter_ns()
@@ -366,11 +372,12 @@ class Fgo(_GraphBackend):
         factors.add(gtsam.PriorFactorPoint2(G(self.k), self.g.copy(), gtsam.noiseModel.Isotropic.Sigma(2, gsd)))
         values.insert(S(self.k), self.scale)
         factors.add(gtsam.PriorFactorDouble(S(self.k), self.scale, gtsam.noiseModel.Isotropic.Sigma(1, 0.03)))
-        stamps = {X(self.k): t, G(self.k): t, S(self.k): t}
+        now = self._stamp(t, self.k)
+        stamps = {X(self.k): now, G(self.k): now, S(self.k): now}
         for j, a in enumerate(self.anchors):
             values.insert(L(j), a[:2].copy())
             factors.add(gtsam.PriorFactorPoint2(L(j), a[:2].copy(), gtsam.noiseModel.Isotropic.Sigma(2, c.anchor_sd)))
-            stamps[L(j)] = t
+            stamps[L(j)] = now
         try:
             self.smoother.update(factors, values, stamps)
         except (RuntimeError, ValueError) as exc2:  # pragma: no cover - gtsam failing on a single prior
