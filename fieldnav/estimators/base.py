@@ -11,6 +11,8 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
+import numpy as np
+
 from fieldnav.messages import Estimate, GnssFix, Gating, Motion, UwbPosition, UwbRanges
 
 
@@ -52,3 +54,22 @@ class Estimator(ABC):
     def finish(self) -> list[Estimate]:
         """End of the stream: an offline back-end returns its whole answer here."""
         return []
+
+
+class FusedEstimator(Estimator):
+    """What every fused back-end sets up alike: anchors, walls, the map, the GNSS guard, the start."""
+
+    def __init__(self, name: str, anchor_ids, anchors, map_constraint, walls, use_map: bool, gnss_model, uwb_cfg) -> None:
+        from fieldnav.estimators.gnss_policy import GnssGuard, Starter
+        from fieldnav.uwb import UwbConfig
+
+        self.name = name
+        self.ucfg = uwb_cfg or UwbConfig()
+        # The building map serves as geometry (façade exposure, indoors) and as the constraint.
+        self.map = map_constraint if use_map else None
+        self.anchor_index = {a: i for i, a in enumerate(anchor_ids or [])}
+        self.anchors = np.asarray(anchors if anchors is not None else np.zeros((0, 3)), float).reshape(-1, 3)
+        self.walls = np.zeros((0, 4)) if walls is None else np.asarray(walls, float).reshape(-1, 4)
+        self.guard = GnssGuard(gnss_model, self.map)
+        self.starter = Starter(gnss_model, self.guard, len(self.anchors) > 0, self.ucfg)
+        self.initialised = False

@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fieldnav.estimators.base import EnuFix, Estimator
-from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel, Start, Starter
+from fieldnav.estimators.base import EnuFix, FusedEstimator
+from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.uwb import UwbConfig, count_crossings, match_anchors, predict_ranges, robust_weights
@@ -70,7 +70,7 @@ class EskfConfig:
     use_map: bool = True  # the building map: constraint, façade exposure, indoor detection
 
 
-class Eskf(Estimator):
+class Eskf(FusedEstimator):
     """Planar PDR-driven ESKF; see the module docstring for its state."""
 
     def __init__(
@@ -82,22 +82,13 @@ class Eskf(Estimator):
         name: str = "eskf",
         walls: np.ndarray | None = None,
     ) -> None:
-        self.cfg = config or EskfConfig()
-        self.ucfg = self.cfg.uwb or UwbConfig()
-        self.name = name
-        # The building map serves as geometry (façade exposure, indoors) and as the constraint.
-        self.map = map_constraint if self.cfg.use_map else None
-        self.anchor_index = {a: i for i, a in enumerate(anchor_ids or [])}
-        self.anchors = np.asarray(anchors if anchors is not None else np.zeros((0, 3)), dtype=float).reshape(-1, 3)
-        self.walls = np.zeros((0, 4)) if walls is None else np.asarray(walls, dtype=float).reshape(-1, 4)
-        self.guard = GnssGuard(self.cfg.gnss, self.map)
-        self.starter = Starter(self.cfg.gnss, self.guard, len(self.anchors) > 0, self.ucfg)
+        self.cfg = c = config or EskfConfig()
+        super().__init__(name, anchor_ids, anchors, map_constraint, walls, c.use_map, c.gnss, c.uwb)
         self._blocked = 0.0  # metres of motion the map has pushed back since the state last moved freely
         self.x = np.zeros(6)
         self.x[S] = 1.0
         self.P = np.eye(6)
         self.t = -math.inf
-        self.initialised = False
         self.psi = float("nan")
         self._reject_since: float | None = None
         self._last_uwb = -math.inf
@@ -270,7 +261,7 @@ class Eskf(Estimator):
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
         r = r - c.uwb_wall_bias * walls
         out: list[Gating] = []
-        for it in range(max(1, c.uwb_iterations)):
+        for _ in range(max(1, c.uwb_iterations)):
             pred, jac = predict_ranges(xi[E], xi[N], a, uc.tag_height)
             H = np.zeros((len(r), 6))
             H[:, :2] = jac

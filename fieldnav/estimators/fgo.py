@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from fieldnav.estimators.base import EnuFix, Estimator
-from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel, Start, Starter
+from fieldnav.estimators.base import EnuFix, FusedEstimator
+from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.uwb import UwbConfig, count_crossings, match_anchors
@@ -86,20 +86,12 @@ def _gnss_error(z: np.ndarray):
     return error
 
 
-class _GraphBackend(Estimator):
+class _GraphBackend(FusedEstimator):
     """What the sliding window and the batch share: turning steps and fixes into factors."""
 
     def __init__(self, anchor_ids, anchors, map_constraint, config, name, walls) -> None:
-        self.cfg = config or FgoConfig()
-        self.ucfg = self.cfg.uwb or UwbConfig()
-        self.name = name
-        self.map = map_constraint if self.cfg.use_map else None
-        self.anchor_index = {a: i for i, a in enumerate(anchor_ids or [])}
-        self.anchors = np.asarray(anchors if anchors is not None else np.zeros((0, 3)), float).reshape(-1, 3)
-        self.walls = np.zeros((0, 4)) if walls is None else np.asarray(walls, float).reshape(-1, 4)
-        self.guard = GnssGuard(self.cfg.gnss, self.map)
-        self.starter = Starter(self.cfg.gnss, self.guard, len(self.anchors) > 0, self.ucfg)
-        self.initialised = False
+        self.cfg = c = config or FgoConfig()
+        super().__init__(name, anchor_ids, anchors, map_constraint, walls, c.use_map, c.gnss, c.uwb)
         self.k = 0  # index of the newest node
         self.node_t = 0.0
         self.pose = gtsam.Pose2()  # estimate of the newest node

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fieldnav.estimators.base import EnuFix, Estimator
-from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel, Start, Starter
+from fieldnav.estimators.base import EnuFix, FusedEstimator
+from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.uwb import UwbConfig, count_crossings, match_anchors
@@ -59,7 +59,7 @@ class PfConfig:
     use_map: bool = True
 
 
-class ParticleFilter(Estimator):
+class ParticleFilter(FusedEstimator):
     def __init__(
         self,
         anchor_ids: list[str] | None = None,
@@ -69,17 +69,9 @@ class ParticleFilter(Estimator):
         name: str = "pf",
         walls: np.ndarray | None = None,
     ) -> None:
-        self.cfg = config or PfConfig()
-        self.ucfg = self.cfg.uwb or UwbConfig()
-        self.name = name
-        self.map = map_constraint if self.cfg.use_map else None
-        self.anchor_index = {a: i for i, a in enumerate(anchor_ids or [])}
-        self.anchors = np.asarray(anchors if anchors is not None else np.zeros((0, 3)), float).reshape(-1, 3)
-        self.walls = np.zeros((0, 4)) if walls is None else np.asarray(walls, float).reshape(-1, 4)
-        self.rng = np.random.default_rng(self.cfg.seed)
-        self.guard = GnssGuard(self.cfg.gnss, self.map)
-        self.starter = Starter(self.cfg.gnss, self.guard, len(self.anchors) > 0, self.ucfg)
-        self.initialised = False
+        self.cfg = c = config or PfConfig()
+        super().__init__(name, anchor_ids, anchors, map_constraint, walls, c.use_map, c.gnss, c.uwb)
+        self.rng = np.random.default_rng(c.seed)
         self.t = -math.inf
         self.psi = float("nan")
         n = self.cfg.n
