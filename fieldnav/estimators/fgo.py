@@ -62,6 +62,7 @@ class FgoConfig:
     gnss_huber: float = 1.345
     uwb: UwbConfig | None = None
     uwb_cauchy: float = 1.0
+    group_ranges: bool = False  # one factor per anchor and step (their median) instead of one per range
     uwb_wall_factor: float = 6.0
     uwb_wall_bias: float = 0.3
     anchor_sd: float = 0.02  # m, surveyed anchors
@@ -270,12 +271,13 @@ class _GraphBackend(FusedEstimator):
             a = self.anchors[ids]
             walls = count_crossings(np.broadcast_to(here, (len(ids), 2)), a[:, :2], self.walls)
             for j, w, dz in zip(ids, walls, uc.tag_height - a[:, 2]):
-                rr = max(float(np.median(ranges[j])) - c.uwb_wall_bias * w, 0.1)
-                sigma = uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5))
-                noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
-                                                       gtsam.noiseModel.Isotropic.Sigma(1, sigma))
-                self.factors.add(gtsam.RangeFactor2D(X(k), L(j), rr, noise))
-                self.stats["uwb_factors"] += 1
+                for rng in ([float(np.median(ranges[j]))] if c.group_ranges else ranges[j]):
+                    rr = max(rng - c.uwb_wall_bias * w, 0.1)
+                    sigma = uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5))
+                    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
+                                                           gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+                    self.factors.add(gtsam.RangeFactor2D(X(k), L(j), rr, noise))
+                    self.stats["uwb_factors"] += 1
         return []
 
     def _gate_map(self, t: float) -> list[Gating]:
