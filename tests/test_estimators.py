@@ -200,3 +200,17 @@ def test_fgo_window_in_steps():
     est = fgo.estimate(truth[-1, 0])
     assert math.hypot(est.e - truth[-1, 1], est.n - truth[-1, 2]) < 1.0
     assert fgo.smoother.calculateEstimate().size() < 3 * 20 + 10  # the window, not the whole walk
+
+
+def test_batch_smoother_solves_the_whole_walk_at_the_end():
+    from fieldnav.estimators import BatchSmoother
+
+    batch = BatchSmoother()
+    truth = _open_sky_walk([batch], steps=120)
+    assert batch.estimate(truth[-1, 0]) is None  # nothing online
+    out = batch.finish()
+    assert len(out) >= 120
+    t = np.array([e.t for e in out])
+    err = np.hypot(np.array([e.e for e in out]) - np.interp(t, truth[:, 0], truth[:, 1]),
+                   np.array([e.n for e in out]) - np.interp(t, truth[:, 0], truth[:, 2]))
+    assert np.sqrt(np.mean(err[5:] ** 2)) < 0.5
