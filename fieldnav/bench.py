@@ -143,13 +143,15 @@ def soak(hours: float = 4.0, seed: int = 2000, progress: bool = True) -> dict:
                 rss.append(_rss_mib())
                 advance(f"soak hour {hour}")
                 hour += 1
+    if len(rss) < hour:
+        rss.append(_rss_mib())
     t = np.array([c[0] for c in fgo.node_cost])
     ns = np.array([c[1] for c in fgo.node_cost], float)
     first, last = ns[t < 3600.0], ns[t >= end - 3600.0]
     return {"hours": hours, "nodes": len(ns), "first_hour_us_median": float(np.median(first) / 1e3),
             "last_hour_us_median": float(np.median(last) / 1e3), "first_hour_us_p99": float(np.percentile(first, 99) / 1e3),
             "last_hour_us_p99": float(np.percentile(last, 99) / 1e3), "rss_mib_per_hour": rss,
-            "rebuilds": fgo.stats["rebuilds"]}
+            "rebuilds": fgo.stats["rebuilds"], "refreshes": fgo.stats["refreshes"]}
 
 
 def _rss_mib() -> float:

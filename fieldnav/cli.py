@@ -35,7 +35,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(f"  smoother update, p99:    first hour {res['first_hour_us_p99']:.0f} µs, "
               f"last hour {res['last_hour_us_p99']:.0f} µs")
         print("  resident memory after each hour (MiB): " + ", ".join(f"{v:.0f}" for v in res["rss_mib_per_hour"]))
-        print(f"  smoother rebuilds: {res['rebuilds']}")
+        print(f"  smoother rebuilds after a failure: {res['rebuilds']}, planned restarts: {res['refreshes']}")
         if args.json:
             write_json(res, Path(args.json))
         return 0

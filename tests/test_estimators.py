@@ -214,3 +214,13 @@ def test_batch_smoother_solves_the_whole_walk_at_the_end():
     err = np.hypot(np.array([e.e for e in out]) - np.interp(t, truth[:, 0], truth[:, 1]),
                    np.array([e.n for e in out]) - np.interp(t, truth[:, 0], truth[:, 2]))
     assert np.sqrt(np.mean(err[5:] ** 2)) < 0.5
+
+
+def test_fgo_planned_restarts_keep_it_on_track():
+    from fieldnav.estimators import Fgo, FgoConfig
+
+    fgo = Fgo(config=FgoConfig(refresh_nodes=40))
+    truth = _open_sky_walk([fgo], steps=200)
+    assert fgo.stats["refreshes"] >= 4 and fgo.stats["rebuilds"] == 0
+    est = fgo.estimate(truth[-1, 0])
+    assert math.hypot(est.e - truth[-1, 1], est.n - truth[-1, 2]) < 1.0

@@ -68,6 +68,7 @@ class FgoConfig:
     anchor_sd: float = 0.02  # m, surveyed anchors
     map_sd: float = 0.3  # m, the gating factor's pull onto the admissible boundary
     relinearize_threshold: float = 0.05
+    refresh_nodes: int = 1200  # restart the smoother from its newest node this often (~10 min)
     use_map: bool = True
 
 
@@ -106,7 +107,7 @@ class _GraphBackend(FusedEstimator):
         self.values = gtsam.Values()
         self.stamps: dict[int, float] = {}
         self.stats = {"nodes": 0, "gnss_factors": 0, "uwb_factors": 0, "map_factors": 0, "gnss_rejected": 0,
-                      "rebuilds": 0}
+                      "rebuilds": 0, "refreshes": 0}
 
     def _stamp(self, t: float, k: int) -> float:
         """The smoother's clock: seconds, or the node index when the window counts steps."""
@@ -321,6 +322,7 @@ class Fgo(_GraphBackend):
     def __init__(self, anchor_ids=None, anchors=None, map_constraint: MapConstraint | None = None,
                  config: FgoConfig | None = None, name: str = "fgo", walls=None) -> None:
         self.node_cost: list[tuple[float, int]] = []  # (time, ns) of every smoother update
+        self._last_restart = 0
         super().__init__(anchor_ids, anchors, map_constraint, config, name, walls)
         self.smoother = self._new_smoother()
 
@@ -343,6 +345,8 @@ class Fgo(_GraphBackend):
             rot = np.array([[math.cos(self.pose.theta()), -math.sin(self.pose.theta())],
                             [math.sin(self.pose.theta()), math.cos(self.pose.theta())]])
             self.cov = rot @ self.cov @ rot.T  # Pose2 covariance is in the body frame
+            if self.k - self._last_restart >= self.cfg.refresh_nodes:
+                self._refresh(t)
         except (RuntimeError, ValueError, IndexError) as exc:
             self._rebuild(t, exc)
         self.node_cost.append((t, time.perf_counter_ns() - t0))
@@ -354,18 +358,40 @@ class Fgo(_GraphBackend):
         """gtsam gave up: start a fresh smoother at the last good estimate; the walk goes on."""
         log.warning("%s: smoother failed (%s); rebuilding from the last estimate", self.name, str(exc).splitlines()[0][:120])
         self.stats["rebuilds"] += 1
+        sd = math.sqrt(max(float(np.trace(self.cov)) / 2, 0.25))
+        gsd, _ = self.cfg.gnss.correlated(0.0)
+        self._restart(t, np.diag([sd * sd, sd * sd, math.radians(5.0) ** 2]), np.eye(2) * gsd * gsd, 0.03**2)
+
+    def _refresh(self, t: float) -> None:
+        """Planned restart every ``refresh_nodes`` steps.
+
+        gtsam's fixed-lag smoother slows down over hours (measured here: 3 ms per update in the
+        first hour, 8 ms in the fourth) because its ISAM2 keeps bookkeeping for every factor it
+        ever saw. Restarting from the newest node's marginals keeps the cost flat; the window
+        refills within ``lag`` seconds.
+        """
+        try:
+            pose_cov = np.asarray(self.smoother.marginalCovariance(X(self.k)))
+            g_cov = np.asarray(self.smoother.marginalCovariance(G(self.k)))
+            s_var = float(np.asarray(self.smoother.marginalCovariance(S(self.k))).ravel()[0])
+        except (RuntimeError, ValueError, IndexError) as exc:
+            self._rebuild(t, exc)
+            return
+        self.stats["refreshes"] += 1
+        self._restart(t, pose_cov, g_cov, s_var)
+
+    def _restart(self, t: float, pose_cov: np.ndarray, g_cov: np.ndarray, s_var: float) -> None:
+        """A new smoother whose only knowledge is the newest node with these covariances."""
         c = self.cfg
         self.smoother = self._new_smoother()
+        self._last_restart = self.k
         values, factors = gtsam.Values(), gtsam.NonlinearFactorGraph()
-        sd = math.sqrt(max(float(np.trace(self.cov)) / 2, 0.25))
         values.insert(X(self.k), self.pose)
-        factors.add(gtsam.PriorFactorPose2(X(self.k), self.pose, gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([sd, sd, math.radians(5.0)]))))
-        gsd, _ = c.gnss.correlated(0.0)
+        factors.add(gtsam.PriorFactorPose2(X(self.k), self.pose, gtsam.noiseModel.Gaussian.Covariance(pose_cov)))
         values.insert(G(self.k), self.g.copy())
-        factors.add(gtsam.PriorFactorPoint2(G(self.k), self.g.copy(), gtsam.noiseModel.Isotropic.Sigma(2, gsd)))
+        factors.add(gtsam.PriorFactorPoint2(G(self.k), self.g.copy(), gtsam.noiseModel.Gaussian.Covariance(g_cov)))
         values.insert(S(self.k), self.scale)
-        factors.add(gtsam.PriorFactorDouble(S(self.k), self.scale, gtsam.noiseModel.Isotropic.Sigma(1, 0.03)))
+        factors.add(gtsam.PriorFactorDouble(S(self.k), self.scale, gtsam.noiseModel.Isotropic.Sigma(1, math.sqrt(s_var))))
         now = self._stamp(t, self.k)
         stamps = {X(self.k): now, G(self.k): now, S(self.k): now}
         for j, a in enumerate(self.anchors):
@@ -375,7 +401,7 @@ class Fgo(_GraphBackend):
         try:
             self.smoother.update(factors, values, stamps)
         except (RuntimeError, ValueError) as exc2:  # pragma: no cover - gtsam failing on a single prior
-            log.error("%s: rebuild failed too (%s)", self.name, exc2)
+            log.error("%s: restart failed too (%s)", self.name, exc2)
 
 
 class BatchSmoother(_GraphBackend):
