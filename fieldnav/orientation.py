@@ -38,6 +38,16 @@ def heading_from_quat(q, frame: str = "ENU"):
     ``frame`` is the quaternion's reference frame as the Xsens XDI says: "ENU", "NED" or "NWU".
     Accepts one quaternion or an array of them.
     """
+    if isinstance(q, tuple) and len(q) == 4:  # one sample (the 100 Hz path): plain floats, no numpy
+        w, x, y, z = q
+        c0, c1 = 1 - 2 * (y * y + z * z), 2 * (x * y + w * z)
+        if frame == "ENU":
+            return math.atan2(c0, c1)
+        if frame == "NED":
+            return math.atan2(c1, c0)
+        if frame == "NWU":
+            return math.atan2(-c1, c0)
+        raise ValueError(f"unknown orientation frame {frame!r}")
     q = np.asarray(q, dtype=float)
     w, x, y, z = np.moveaxis(q, -1, 0)
     # First column of the rotation matrix: the sensor x axis expressed in the reference frame.

@@ -73,3 +73,11 @@ class FusedEstimator(Estimator):
         self.guard = GnssGuard(gnss_model, self.map)
         self.starter = Starter(gnss_model, self.guard, len(self.anchors) > 0, self.ucfg)
         self.initialised = False
+
+    def admissible(self, e: float, n: float) -> tuple[float, float]:
+        """Where an estimate may be reported: a mean (of particles, or dead-reckoned from the
+        last node) can fall inside a building that no hypothesis is in; report its nearest
+        admissible point instead."""
+        if self.map is not None and self.map.is_forbidden(e, n):
+            return self.map.nearest_admissible(e, n)
+        return e, n

@@ -304,7 +304,8 @@ class _GraphBackend(FusedEstimator):
         p = self._position()
         grow = float(self._since @ self._since) * self.cfg.step_length_sd**2
         c = self.cov
-        return Estimate(t, self.name, float(p[0]), float(p[1]), (float(c[0, 0] + grow), float(c[0, 1]), float(c[1, 1] + grow)),
+        e, n = self.admissible(float(p[0]), float(p[1]))
+        return Estimate(t, self.name, e, n, (float(c[0, 0] + grow), float(c[0, 1]), float(c[1, 1] + grow)),
                         float(_wrap(math.pi / 2 - self.pose.theta())), "ok")
 
     @abstractmethod
@@ -488,7 +489,8 @@ class BatchSmoother(_GraphBackend):
         for k, t in enumerate(self.node_times):
             if result.exists(X(k)):
                 p = result.atPose2(X(k))
-                out.append(Estimate(t, self.name, p.x(), p.y(), (0.0, 0.0, 0.0), float(_wrap(math.pi / 2 - p.theta())), "ok"))
+                e, n = self.admissible(p.x(), p.y())
+                out.append(Estimate(t, self.name, e, n, (0.0, 0.0, 0.0), float(_wrap(math.pi / 2 - p.theta())), "ok"))
         return out
 
     def _gate_solution(self, result: gtsam.Values) -> bool:

@@ -14,7 +14,7 @@ size drops below ``ess_threshold · N``. When no particle explains the measureme
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -83,6 +83,9 @@ class ParticleFilter(FusedEstimator):
         self.logw = np.full(n, -math.log(n))
         self._lost = 0
         self._pending_reseed = False
+        self._cached: tuple[tuple, Estimate] | None = None
+        self._rw_dt = 0.0
+        self._dir: tuple[int, np.ndarray, np.ndarray] | None = None  # heading of the step under way
         self.stats = {"resamples": 0, "reseeds": 0, "gnss_rejected": 0, "gnss_accepted": 0, "uwb_updates": 0,
                       "lost_measurements": 0}
 
@@ -109,9 +112,7 @@ class ParticleFilter(FusedEstimator):
         if dt <= 0:
             return
         c = self.cfg
-        n = c.n
-        self.b += self.rng.normal(0, c.bias_rw * math.sqrt(dt / 60.0), n)
-        self.s += self.rng.normal(0, c.scale_rw * math.sqrt(dt / 60.0), n)
+        self._rw_dt += dt  # bias and scale random walks are drawn at the next step (fewer draws)
         e, nn = self._mean()
         sd, tau = c.gnss.correlated(self.guard.exposure(e, nn))
         phi = math.exp(-dt / tau)
@@ -128,11 +129,31 @@ class ParticleFilter(FusedEstimator):
             self.starter.motion(m)
             return []
         c, n = self.cfg, self.cfg.n
-        base = m.length * m.fraction
-        d = base * self.s * (1 + self.rng.normal(0, c.step_length_sd, n))
-        psi = m.psi - self.b + self.rng.normal(0, c.step_heading_sd * math.sqrt(max(m.fraction, 1e-3)), n)
+        if not m.step_end:
+            # Mid-step (a fix is due): move every particle along its own heading, no noise yet;
+            # the step's noise is drawn once, when it ends.
+            if self._dir is None or self._dir[0] != m.step_index:
+                psi = m.psi - self.b
+                self._dir = (m.step_index, np.sin(psi) * self.s, np.cos(psi) * self.s)
+            d = m.length * m.fraction
+            self.p[:, 0] += d * self._dir[1]
+            self.p[:, 1] += d * self._dir[2]
+            return []
+        if self._rw_dt > 0:
+            self.b += self.rng.normal(0, c.bias_rw * math.sqrt(self._rw_dt / 60.0), n)
+            self.s += self.rng.normal(0, c.scale_rw * math.sqrt(self._rw_dt / 60.0), n)
+            self._rw_dt = 0.0
+        d = m.length * m.fraction * self.s
+        psi = m.psi - self.b
         self.p[:, 0] += d * np.sin(psi)
         self.p[:, 1] += d * np.cos(psi)
+        # The whole step's noise, across and along it.
+        whole = m.length * self.s
+        along = whole * self.rng.normal(0, c.step_length_sd, n)
+        across = whole * self.rng.normal(0, c.step_heading_sd, n)
+        self.p[:, 0] += along * np.sin(psi) + across * np.cos(psi)
+        self.p[:, 1] += along * np.cos(psi) - across * np.sin(psi)
+        self._dir = None
         self.psi = m.psi
         self._apply_map()
         self._maybe_resample()
@@ -223,12 +244,13 @@ class ParticleFilter(FusedEstimator):
         dy = self.p[:, None, 1] - a[None, :, 1]
         dz = uc.tag_height - a[None, :, 2]
         res = r[None, :] - np.sqrt(dx * dx + dy * dy + dz * dz)  # measured − predicted, (N, k)
-        core = -0.5 * (res / sig) ** 2 - np.log(sig) - 0.5 * _LOG_2PI
+        # Mixture in linear space (one exp each, one log): Gaussian core, exponential NLOS tail
+        # on the long side, uniform outlier floor over 30 m.
         lam = 1.0 / c.uwb_nlos_mean
-        tail = np.where(res > 0, math.log(lam) - lam * res, -50.0)
-        ll = np.logaddexp(np.logaddexp(math.log(1 - c.uwb_nlos - c.uwb_outlier) + core, math.log(c.uwb_nlos) + tail),
-                          math.log(c.uwb_outlier) + math.log(1 / 30.0))
-        total = c.uwb_temper * ll.sum(1)
+        core = np.exp(-0.5 * (res / sig) ** 2) / (sig * math.sqrt(2 * math.pi))
+        tail = lam * np.exp(-lam * np.maximum(res, 0.0)) * (res > 0)
+        mix = (1 - c.uwb_nlos - c.uwb_outlier) * core + c.uwb_nlos * tail + c.uwb_outlier / 30.0
+        total = c.uwb_temper * np.log(mix).sum(1)
         if self._update_weights(total, float(total.max()) < self.cfg.lost_loglik_uwb):
             self.stats["uwb_updates"] += 1
             out = [Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, f"{len(r)} ranges")]
@@ -290,6 +312,14 @@ class ParticleFilter(FusedEstimator):
     def estimate(self, t: float) -> Estimate | None:
         if not self.initialised:
             return None
+        key = (id(self.p), float(self.p[0, 0]), float(self.logw[0]), float(self.logw[-1]), self._pending_reseed)
+        if self._cached is not None and self._cached[0] == key:
+            return replace(self._cached[1], t=t)
+        est = self._estimate(t)
+        self._cached = (key, est)
+        return est
+
+    def _estimate(self, t: float) -> Estimate:
         w = np.exp(self.logw - self.logw.max())
         w /= w.sum()
         m = w @ self.p
@@ -297,7 +327,8 @@ class ParticleFilter(FusedEstimator):
         cov = (w[:, None] * d).T @ d
         psi = self.psi - float(w @ self.b) if math.isfinite(self.psi) else float("nan")
         status = "reseeding" if self._pending_reseed else "ok"
-        return Estimate(t, self.name, float(m[0]), float(m[1]), (float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])),
+        e, n = self.admissible(float(m[0]), float(m[1]))
+        return Estimate(t, self.name, e, n, (float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])),
                         psi, status)
 
 
