@@ -73,6 +73,21 @@ class FusedEstimator(Estimator):
         self.guard = GnssGuard(gnss_model, self.map)
         self.starter = Starter(gnss_model, self.guard, len(self.anchors) > 0, self.ucfg)
         self.initialised = False
+        self._wall_cache: dict[tuple, np.ndarray] = {}
+
+    def walls_to(self, e: float, n: float, anchors: np.ndarray) -> np.ndarray:
+        """Walls between (e, n) and each anchor, cached on a 0.25 m grid (asked at 10 Hz by
+        every back-end; the walker covers a cell in a fifth of a second)."""
+        key = (round(e * 4), round(n * 4), anchors.tobytes())
+        hit = self._wall_cache.get(key)
+        if hit is None:
+            from fieldnav.uwb import count_crossings
+
+            if len(self._wall_cache) > 50_000:
+                self._wall_cache.clear()
+            hit = count_crossings(np.broadcast_to(np.array([e, n]), (len(anchors), 2)), anchors[:, :2], self.walls)
+            self._wall_cache[key] = hit
+        return hit
 
     def admissible(self, e: float, n: float) -> tuple[float, float]:
         """Where an estimate may be reported: a mean (of particles, or dead-reckoned from the

@@ -32,7 +32,7 @@ from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import UwbConfig, count_crossings, match_anchors, predict_ranges, robust_weights
+from fieldnav.uwb import UwbConfig, match_anchors, predict_ranges, robust_weights
 
 E, N, B, S, GE, GN = range(6)
 
@@ -62,7 +62,7 @@ class EskfConfig:
     # UWB
     uwb: UwbConfig | None = None
     uwb_gate: float = 4.0  # m: farther than this from the prediction a range is an outlier
-    uwb_iterations: int = 2
+    uwb_iterations: int = 1
     uwb_recent: float = 2.0  # s: UWB this recent holds the state; GNSS does not re-acquire it
     uwb_wall_factor: float = 6.0  # range sigma grows by this per wall the map puts in the way
     uwb_wall_bias: float = 0.3  # m a range is expected to be long per wall in its way (NLOS)
@@ -257,7 +257,7 @@ class Eskf(FusedEstimator):
         c, uc = self.cfg, self.ucfg
         x0, P0 = self.x.copy(), self.P
         xi = x0.copy()
-        walls = count_crossings(np.broadcast_to(x0[:2], (len(r), 2)), a[:, :2], self.walls)
+        walls = self.walls_to(float(x0[E]), float(x0[N]), a)
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
         r = r - c.uwb_wall_bias * walls
         out: list[Gating] = []

@@ -35,7 +35,7 @@ from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import UwbConfig, count_crossings, match_anchors
+from fieldnav.uwb import UwbConfig, match_anchors
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +68,7 @@ class FgoConfig:
     anchor_sd: float = 0.02  # m, surveyed anchors
     map_sd: float = 0.3  # m, the gating factor's pull onto the admissible boundary
     relinearize_threshold: float = 0.05
+    covariance_every: int = 4  # nodes between marginal-covariance computations (for the output only)
     refresh_nodes: int = 1200  # restart the smoother from its newest node this often (~10 min)
     use_map: bool = True
 
@@ -270,7 +271,7 @@ class _GraphBackend(FusedEstimator):
         if ranges:
             ids = sorted(ranges)
             a = self.anchors[ids]
-            walls = count_crossings(np.broadcast_to(here, (len(ids), 2)), a[:, :2], self.walls)
+            walls = self.walls_to(float(here[0]), float(here[1]), a)
             for j, w, dz in zip(ids, walls, uc.tag_height - a[:, 2]):
                 for rng in ([float(np.median(ranges[j]))] if c.group_ranges else ranges[j]):
                     rr = max(rng - c.uwb_wall_bias * w, 0.1)
@@ -342,10 +343,11 @@ class Fgo(_GraphBackend):
             self.pose = est.atPose2(X(self.k))
             self.g = np.asarray(est.atPoint2(G(self.k)), float)
             self.scale = float(est.atDouble(S(self.k)))
-            self.cov = np.asarray(self.smoother.marginalCovariance(X(self.k)))[:2, :2]
-            rot = np.array([[math.cos(self.pose.theta()), -math.sin(self.pose.theta())],
-                            [math.sin(self.pose.theta()), math.cos(self.pose.theta())]])
-            self.cov = rot @ self.cov @ rot.T  # Pose2 covariance is in the body frame
+            if self.k % self.cfg.covariance_every == 0:  # a marginal costs about a fifth of an update
+                cov = np.asarray(self.smoother.marginalCovariance(X(self.k)))[:2, :2]
+                rot = np.array([[math.cos(self.pose.theta()), -math.sin(self.pose.theta())],
+                                [math.sin(self.pose.theta()), math.cos(self.pose.theta())]])
+                self.cov = rot @ cov @ rot.T  # Pose2 covariance is in the body frame
             if self.k - self._last_restart >= self.cfg.refresh_nodes:
                 self._refresh(t)
         except (RuntimeError, ValueError, IndexError) as exc:

@@ -22,7 +22,7 @@ from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import UwbConfig, count_crossings, match_anchors
+from fieldnav.uwb import UwbConfig, match_anchors
 
 _LOG_2PI = math.log(2 * math.pi)
 
@@ -52,7 +52,8 @@ class PfConfig:
     roughen: float = 0.1  # m of jitter after resampling (keeps duplicates apart) ...
     roughen_bias: float = math.radians(0.5)  # ... and of heading bias ...
     roughen_scale: float = 0.005  # ... and of step scale
-    uwb_temper: float = 0.3  # 10 Hz ranges whose NLOS errors last ~1 s are not independent: count them less
+    uwb_temper: float = 0.3  # 10 Hz ranges whose NLOS errors last ~1 s are not independent: count them less ...
+    uwb_every: int = 2  # ... so weigh only every 2nd range set (counted double): the same information, half the cost
     lost_loglik: float = -12.0  # best particle's GNSS core log-likelihood below this: the cloud is lost
     lost_loglik_uwb: float = -20.0  # the same for a UWB range set (about three ranges unexplained)
     lost_after: int = 15  # consecutive lost measurements before re-seeding
@@ -85,6 +86,7 @@ class ParticleFilter(FusedEstimator):
         self._pending_reseed = False
         self._cached: tuple[tuple, Estimate] | None = None
         self._rw_dt = 0.0
+        self._uwb_seen = 0
         self._dir: tuple[int, np.ndarray, np.ndarray] | None = None  # heading of the step under way
         self.stats = {"resamples": 0, "reseeds": 0, "gnss_rejected": 0, "gnss_accepted": 0, "uwb_updates": 0,
                       "lost_measurements": 0}
@@ -236,8 +238,11 @@ class ParticleFilter(FusedEstimator):
                 self._pending_reseed = False
             return self._seed(st)
         c, uc = self.cfg, self.ucfg
+        self._uwb_seen += 1
+        if self._uwb_seen % c.uwb_every:
+            return []  # see uwb_every
         me, mn = self._mean()
-        walls = count_crossings(np.broadcast_to(np.array([me, mn]), (len(r), 2)), a[:, :2], self.walls)
+        walls = self.walls_to(me, mn, a)
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
         r = r - c.uwb_wall_bias * walls
         dx = self.p[:, None, 0] - a[None, :, 0]
@@ -250,7 +255,7 @@ class ParticleFilter(FusedEstimator):
         core = np.exp(-0.5 * (res / sig) ** 2) / (sig * math.sqrt(2 * math.pi))
         tail = lam * np.exp(-lam * np.maximum(res, 0.0)) * (res > 0)
         mix = (1 - c.uwb_nlos - c.uwb_outlier) * core + c.uwb_nlos * tail + c.uwb_outlier / 30.0
-        total = c.uwb_temper * np.log(mix).sum(1)
+        total = c.uwb_temper * c.uwb_every * np.log(mix).sum(1)
         if self._update_weights(total, float(total.max()) < self.cfg.lost_loglik_uwb):
             self.stats["uwb_updates"] += 1
             out = [Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, f"{len(r)} ranges")]
