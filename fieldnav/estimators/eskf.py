@@ -62,7 +62,7 @@ class EskfConfig:
     # UWB
     uwb: UwbConfig | None = None
     uwb_gate: float = 4.0  # m: farther than this from the prediction a range is an outlier
-    uwb_iterations: int = 1
+    uwb_iterations: int = 2
     uwb_recent: float = 2.0  # s: UWB this recent holds the state; GNSS does not re-acquire it
     uwb_wall_factor: float = 6.0  # range sigma grows by this per wall the map puts in the way
     uwb_wall_bias: float = 0.3  # m a range is expected to be long per wall in its way (NLOS)
