@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fieldnav.messages import Estimate, GnssFix, Gating, Motion, UwbPosition, UwbRanges
+from fieldnav.messages import Decision, Estimate, GnssFix, Gating, Motion, UwbPosition, UwbRanges
 
 
 @dataclass(frozen=True)
@@ -88,6 +88,21 @@ class FusedEstimator(Estimator):
             hit = count_crossings(np.broadcast_to(np.array([e, n]), (len(anchors), 2)), anchors[:, :2], self.walls)
             self._wall_cache[key] = hit
         return hit
+
+    def map_fix(self, t: float, e: float, n: float, toward: tuple[float, float]) -> tuple[list[Gating], float, float, float, bool]:
+        """The building map's verdict on a fix: (decisions, e, n, sigma scale, usable).
+
+        A fix inside a forbidden building is projected out toward the current estimate (or
+        rejected when that is too far); without a map every fix passes as it is.
+        """
+        if self.map is None:
+            return [], e, n, 1.0, True
+        chk = self.map.check_fix(t, e, n, self.name, toward=toward)
+        if not chk.usable:
+            self.stats["gnss_rejected"] = self.stats.get("gnss_rejected", 0) + 1
+            return [chk.gating], e, n, 1.0, False
+        out = [chk.gating] if chk.gating.decision is Decision.PROJECTED else []
+        return out, chk.e, chk.n, chk.sigma_scale, True
 
     def admissible(self, e: float, n: float) -> tuple[float, float]:
         """Where an estimate may be reported: a mean (of particles, or dead-reckoned from the

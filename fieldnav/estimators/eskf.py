@@ -160,7 +160,6 @@ class Eskf(FusedEstimator):
         t = fix.t
         if not (math.isfinite(fix.e) and math.isfinite(fix.n)):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
-        out: list[Gating] = []
         e, n, scale = fix.e, fix.n, 1.0
         self.guard.saw(fix.raw, t)
         if not self.initialised:
@@ -169,15 +168,10 @@ class Eskf(FusedEstimator):
             if start is None:
                 return [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
             return self._start(start)
-        if self.map is not None:
-            chk = self.map.check_fix(t, e, n, self.name, toward=(float(self.x[E]), float(self.x[N])))
-            if not chk.usable:
-                self.stats["gnss_rejected"] += 1
-                return [chk.gating]
-            if chk.gating.decision is Decision.PROJECTED:
-                out.append(chk.gating)
-                self.stats["gnss_projected"] += 1
-            e, n, scale = chk.e, chk.n, chk.sigma_scale
+        out, e, n, scale, usable = self.map_fix(t, e, n, (float(self.x[E]), float(self.x[N])))
+        if not usable:
+            return out
+        self.stats["gnss_projected"] += len(out)
         self._advance(t)
         c = self.cfg
         # Indoors (by the map) GNSS is wild; but a receiver that sees many satellites is not

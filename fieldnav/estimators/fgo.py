@@ -202,17 +202,11 @@ class _GraphBackend(FusedEstimator):
         if not self.initialised:
             st, why = self.starter.gnss(t, fix.e, fix.n)
             return self._start(st) if st is not None else [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
-        out: list[Gating] = []
         e, n, scale = fix.e, fix.n, 1.0
         here = self._here()
-        if self.map is not None:
-            chk = self.map.check_fix(t, e, n, self.name, toward=(float(here[0]), float(here[1])))
-            if not chk.usable:
-                self.stats["gnss_rejected"] += 1
-                return [chk.gating]
-            if chk.gating.decision is Decision.PROJECTED:
-                out.append(chk.gating)
-            e, n, scale = chk.e, chk.n, chk.sigma_scale
+        out, e, n, scale, usable = self.map_fix(t, e, n, (float(here[0]), float(here[1])))
+        if not usable:
+            return out
         nu = np.array([e, n]) - here - self.g
         reason = self.guard.jump(t, nu, here[0], here[1], scale)
         if reason:

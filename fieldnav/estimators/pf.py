@@ -184,17 +184,11 @@ class ParticleFilter(FusedEstimator):
                 self.stats["reseeds"] += 1
                 self._pending_reseed = False
             return self._seed(start)
-        out: list[Gating] = []
         e, n, scale = fix.e, fix.n, 1.0
         me, mn = self._mean()
-        if self.map is not None:
-            chk = self.map.check_fix(t, e, n, self.name, toward=(me, mn))
-            if not chk.usable:
-                self.stats["gnss_rejected"] += 1
-                return [chk.gating]
-            if chk.gating.decision is Decision.PROJECTED:
-                out.append(chk.gating)
-            e, n, scale = chk.e, chk.n, chk.sigma_scale
+        out, e, n, scale, usable = self.map_fix(t, e, n, (me, mn))
+        if not usable:
+            return out
         m = self.cfg.gnss
         sigma = m.indoor_sigma if self.guard.indoors(me, mn, t) else m.white_sigma * scale
         w = np.exp(self.logw - self.logw.max())
