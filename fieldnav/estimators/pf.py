@@ -24,7 +24,6 @@ from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.uwb import UwbConfig, match_anchors
 
-_LOG_2PI = math.log(2 * math.pi)
 
 
 @dataclass
