@@ -13,7 +13,9 @@ import numpy as np
 
 
 def wrap(angle):
-    """Wrap an angle (or array) to [-π, π)."""
+    """Wrap an angle (or array) to [-π, π). A Python float stays a float (the hot paths)."""
+    if isinstance(angle, float):
+        return (angle + math.pi) % (2 * math.pi) - math.pi
     return (np.asarray(angle) + math.pi) % (2 * math.pi) - math.pi
 
 

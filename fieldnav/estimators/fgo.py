@@ -35,6 +35,7 @@ from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
+from fieldnav.orientation import wrap
 from fieldnav.uwb import UwbConfig, match_anchors
 
 log = logging.getLogger(__name__)
@@ -153,7 +154,7 @@ class _GraphBackend(FusedEstimator):
             return []
         d = m.length * m.fraction * self.scale
         # Dead reckoning of the newest node's heading, turned by the PDR's relative heading.
-        th = self.pose.theta() + _wrap(theta_pdr - self._theta_prev)
+        th = self.pose.theta() + wrap(theta_pdr - self._theta_prev)
         self._since += (d * math.cos(th), d * math.sin(th))
         if not m.step_end:
             return []
@@ -162,7 +163,7 @@ class _GraphBackend(FusedEstimator):
     def _add_node(self, m: Motion, theta_pdr: float) -> list[Gating]:
         c = self.cfg
         k0, k1 = self.k, self.k + 1
-        dth = _wrap(theta_pdr - self._theta_prev)
+        dth = wrap(theta_pdr - self._theta_prev)
         self._theta_prev = theta_pdr
         length = m.length
         dt = max(m.t - self.node_t, 1e-3)
@@ -301,7 +302,7 @@ class _GraphBackend(FusedEstimator):
         c = self.cov
         e, n = self.admissible(float(p[0]), float(p[1]))
         return Estimate(t, self.name, e, n, (float(c[0, 0] + grow), float(c[0, 1]), float(c[1, 1] + grow)),
-                        float(_wrap(math.pi / 2 - self.pose.theta())), "ok")
+                        float(wrap(math.pi / 2 - self.pose.theta())), "ok")
 
     @abstractmethod
     def _commit(self, t: float) -> None:
@@ -486,7 +487,7 @@ class BatchSmoother(_GraphBackend):
             if result.exists(X(k)):
                 p = result.atPose2(X(k))
                 e, n = self.admissible(p.x(), p.y())
-                out.append(Estimate(t, self.name, e, n, (0.0, 0.0, 0.0), float(_wrap(math.pi / 2 - p.theta())), "ok"))
+                out.append(Estimate(t, self.name, e, n, (0.0, 0.0, 0.0), float(wrap(math.pi / 2 - p.theta())), "ok"))
         return out
 
     def _gate_solution(self, result: gtsam.Values) -> bool:
@@ -521,8 +522,8 @@ def _pdr_factor(k0: int, k1: int, ks: int, length: float, dth: float, noise) -> 
         c0, s0 = math.cos(p0.theta()), math.sin(p0.theta())
         vx, vy = p1.x() - p0.x(), p1.y() - p0.y()
         dx, dy = c0 * vx + s0 * vy, -s0 * vx + c0 * vy
-        rel = _wrap(p1.theta() - p0.theta())
-        err = np.array([dx - sc * length * cdt, dy - sc * length * sdt, _wrap(rel - dth)])
+        rel = wrap(p1.theta() - p0.theta())
+        err = np.array([dx - sc * length * cdt, dy - sc * length * sdt, wrap(rel - dth)])
         if H is not None:
             cr, sr = math.cos(rel), math.sin(rel)
             H[0] = np.array([[-1.0, 0.0, dy], [0.0, -1.0, -dx], [0.0, 0.0, -1.0]])
@@ -571,7 +572,3 @@ def _gm_factor(k0: int, k1: int, phi: float, sigma: float) -> gtsam.CustomFactor
         return np.asarray(g1 - phi * g0, float)
 
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(2, sigma), [k0, k1], error)
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
