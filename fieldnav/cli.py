@@ -48,6 +48,35 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_decode(args: argparse.Namespace) -> int:
+    import json
+    from collections import Counter
+
+    from drivers.capture import decode_file
+    from drivers.framing import ParseStats
+
+    path = Path(args.file)
+    if not path.is_file():
+        print(f"fieldnav decode: {path}: no such file", file=sys.stderr)
+        return 2
+    stats, kinds = ParseStats(), Counter()
+    try:
+        for rec in decode_file(args.device, path, stats):
+            kinds[rec["type"]] += 1
+            sys.stdout.write(json.dumps(rec) + "\n")
+    except BrokenPipeError:  # `fieldnav decode … | head`
+        sys.stderr.close()
+        return 0
+    except OSError as exc:
+        print(f"fieldnav decode: {path}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    what = ", ".join(f"{n} {k}" for k, n in kinds.items()) or "no records"
+    print(f"{path.name}: {stats.frames} messages framed, {what}; {stats.bytes} bytes, "
+          f"{stats.checksum_errors} checksum errors, {stats.parse_errors} parse errors, "
+          f"{stats.dropped_bytes} bytes skipped", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from fieldnav.site import DEMO_SITE
 
@@ -65,6 +94,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: run the FGO alone through an H-hour walk and report first- vs last-hour cost")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_cmd_bench)
+
+    d = sub.add_parser("decode", help="decode a device capture to JSON lines (summary on stderr)")
+    d.add_argument("--device", required=True, choices=("ublox", "xsens", "dwm1001"))
+    d.add_argument("file", help="raw bytes as the device sent them (gpsd `#` headers are skipped)")
+    d.set_defaults(func=_cmd_decode)
     return p
 
 

@@ -67,6 +67,24 @@ def heading_from_quat(q, frame: str = "ENU"):
     return float(psi) if psi.ndim == 0 else psi
 
 
+_TO_ENU = {  # quaternion of the rotation taking the named frame's axes onto ENU
+    "ENU": (1.0, 0.0, 0.0, 0.0),
+    "NED": (0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0),  # (n, e, d) -> (e, n, u): 180° about (1, 1, 0)
+    "NWU": (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)),  # (n, w, u) -> (e, n, u): +90° about up
+}
+
+
+def quat_to_enu(q: tuple[float, float, float, float], frame: str) -> tuple[float, float, float, float]:
+    """Re-express a sensor→``frame`` quaternion as sensor→ENU, the one frame ImuSample carries."""
+    try:
+        a0, a1, a2, a3 = _TO_ENU[frame]
+    except KeyError:
+        raise ValueError(f"unknown orientation frame {frame!r}") from None
+    b0, b1, b2, b3 = q
+    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3, a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
+            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1, a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
+
+
 def quat_from_euler_enu(roll, pitch, yaw_enu) -> np.ndarray:
     """Quaternion (w, x, y, z) sensor→ENU from roll, pitch and yaw (yaw CCW from east), ZYX order."""
     cr, sr = np.cos(np.asarray(roll) / 2), np.sin(np.asarray(roll) / 2)

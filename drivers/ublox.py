@@ -1,0 +1,362 @@
+"""u-blox receivers (ZED-F9P and friends): UBX, NMEA and RTCM3 in one byte stream.
+
+Decoding of each message is pyubx2's (and pynmeagps's, which it uses for NMEA); what is ours is
+the push framer in front of it. pyubx2's own stream reader pulls a fixed number of bytes per
+field from a blocking stream, so a short read from a serial port loses the frame, and a bit flip
+in a length field swallows up to 64 KiB of good data. The framer here is fed whatever bytes
+arrive, checks each frame's checksum itself, and on a failure resynchronises one byte later.
+
+Fixes come from NAV-PVT (one atomic message per epoch, DESIGN.md §4) or, on NMEA-only receivers,
+from GGA / RMC / GNS / GLL with the accuracy from GST; no fix ever waits for a second message of
+its epoch.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+import re
+from dataclasses import dataclass
+
+from pynmeagps import NMEAReader
+from pyrtcm import RTCMReader
+from pyubx2 import SET, UBXMessage, UBXReader
+
+from drivers.framing import ByteBuffer, ParseStats
+from fieldnav.messages import GnssFix
+
+_START = re.compile(rb"\xb5b|[$!]|\xd3")
+_MAX_UBX = 8192  # longest UBX payload we accept (MON-VER / RXM-RAWX fit easily)
+_MAX_NMEA = 255  # NMEA 0183 says 82; u-blox high-precision and proprietary lines run longer
+_FIX_FROM_GGA = {0: 0, 1: 3, 2: 3, 3: 3, 4: 3, 5: 3, 6: 1, 7: 0, 8: 0}
+
+
+@dataclass(frozen=True, slots=True)
+class GnssRecord:
+    """One decoded position: what ``fieldnav decode`` prints and what becomes a :class:`GnssFix`."""
+
+    source: str  # "NAV-PVT", "GGA", "RMC", ...
+    tod: float | None  # UTC seconds of day, None when the message carries no time
+    date: dt.date | None
+    lat: float
+    lon: float
+    height: float | None  # metres above the ellipsoid where known, else above mean sea level
+    h_acc: float | None  # metres, the receiver's claim
+    fix: int  # u-blox fixType: 0 none, 1 dead reckoning, 2 2-D, 3 3-D, 4 GNSS+DR, 5 time only
+    num_sv: int | None
+    itow: float | None = None  # GPS time of week, seconds (UBX only)
+
+    @property
+    def time(self) -> str | None:
+        """UTC as ISO 8601 with a ``Z`` when the date is known, else ``HH:MM:SS.sss``."""
+        if self.tod is None:
+            return None
+        ms = round(self.tod * 1000)
+        day_ms = 86_400_000
+        date = self.date
+        if ms >= day_ms:  # 23:59:59.9996 rounds into tomorrow
+            ms -= day_ms
+            date = date + dt.timedelta(days=1) if date else None
+        h, rem = divmod(ms, 3_600_000)
+        m, rem = divmod(rem, 60_000)
+        s, milli = divmod(rem, 1000)
+        clock = f"{h:02d}:{m:02d}:{s:02d}.{milli:03d}"
+        return f"{date.isoformat()}T{clock}Z" if date else clock
+
+    def to_json(self) -> dict:
+        return {"type": "gnss", "time": self.time, "lat": self.lat, "lon": self.lon, "height": self.height,
+                "h_acc": self.h_acc, "fix": self.fix, "num_sv": self.num_sv}
+
+    def to_message(self, t_host: float) -> GnssFix:
+        return GnssFix(t=t_host, lat=self.lat, lon=self.lon, height=self.height if self.height is not None else 0.0,
+                       h_acc=self.h_acc if self.h_acc is not None else math.nan, fix_type=self.fix,
+                       num_sv=self.num_sv or 0, t_device=self.itow if self.itow is not None else self.tod)
+
+
+@dataclass(frozen=True, slots=True)
+class Ack:
+    """UBX ACK-ACK / ACK-NAK for one configuration message."""
+
+    cls_id: int
+    msg_id: int
+    ok: bool
+
+
+def _fletcher(data: bytes) -> bytes:
+    a = b = 0
+    for byte in data:
+        a = (a + byte) & 0xFF
+        b = (b + a) & 0xFF
+    return bytes((a, b))
+
+
+def _nmea_checksum_ok(line: bytes) -> bool:
+    star = line.rfind(b"*")
+    if star < 0 or len(line) < star + 3:
+        return False
+    want = 0
+    for byte in line[1:star]:
+        want ^= byte
+    try:
+        return int(line[star + 1:star + 3], 16) == want
+    except ValueError:
+        return False
+
+
+def _crc24q(data: bytes) -> int:
+    crc = 0
+    for byte in data:
+        crc ^= byte << 16
+        for _ in range(8):
+            crc <<= 1
+            if crc & 0x1000000:
+                crc ^= 0x1864CFB
+    return crc & 0xFFFFFF
+
+
+class GnssFramer:
+    """Splits a u-blox byte stream into checksummed ``("ubx"|"nmea"|"rtcm3", frame)`` pairs."""
+
+    def __init__(self, stats: ParseStats | None = None, limit: int = 16384) -> None:
+        self.stats = stats or ParseStats()
+        self.buf = ByteBuffer(self.stats, limit)
+
+    def feed(self, chunk: bytes) -> list[tuple[str, bytes]]:
+        out: list[tuple[str, bytes]] = []
+        for i in range(0, len(chunk), 4096):
+            self.buf.extend(chunk[i:i + 4096])
+            self._frames(out)
+        return out
+
+    def _frames(self, out: list[tuple[str, bytes]]) -> None:
+        data = self.buf.data
+        while data:
+            m = _START.search(data)
+            if m is None:
+                self.buf.skip(len(data) - (1 if data[-1:] == b"\xb5" else 0))
+                break
+            if m.start():
+                self.buf.skip(m.start())
+            kind, size = self._frame_at_start()
+            if size == 0:  # incomplete: wait for more bytes
+                break
+            if kind is None:  # bad frame: resynchronise one byte later
+                self.buf.skip(1)
+                continue
+            out.append((kind, bytes(data[:size])))
+            self.buf.consume(size)
+            self.stats.frames += 1
+
+    def _frame_at_start(self) -> tuple[str | None, int]:
+        """(kind, size) of the frame at the buffer's start; size 0 = need more; kind None = bad."""
+        data = self.buf.data
+        first = data[0]
+        if first == 0xB5:
+            if len(data) < 6:
+                return None, 0
+            length = data[4] | data[5] << 8
+            if length > _MAX_UBX:
+                return None, 1
+            size = 8 + length
+            if len(data) < size:
+                return None, 0
+            if _fletcher(data[2:size - 2]) != data[size - 2:size]:
+                self.stats.checksum_errors += 1
+                return None, 1
+            return "ubx", size
+        if first == 0xD3:
+            if len(data) < 3:
+                return None, 0
+            if data[1] & 0xFC:
+                return None, 1
+            size = 6 + ((data[1] & 0x03) << 8 | data[2])
+            if len(data) < size:
+                return None, 0
+            if _crc24q(bytes(data[:size - 3])) != int.from_bytes(data[size - 3:size], "big"):
+                self.stats.checksum_errors += 1
+                return None, 1
+            return "rtcm3", size
+        end = data.find(b"\n", 1, _MAX_NMEA + 1)
+        if end < 0:
+            return (None, 1) if len(data) > _MAX_NMEA else (None, 0)
+        line = bytes(data[:end + 1])
+        if not all(32 <= c < 127 for c in line.rstrip(b"\r\n")):
+            return None, 1
+        if not _nmea_checksum_ok(line.rstrip(b"\r\n")):
+            self.stats.checksum_errors += 1
+            return None, 1
+        return "nmea", end + 1
+
+
+def _tod(t: dt.time | str | None) -> float | None:
+    if not isinstance(t, dt.time):
+        return None
+    return t.hour * 3600 + t.minute * 60 + t.second + t.microsecond * 1e-6
+
+
+def _num(v: object) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+
+class GnssDecoder:
+    """Frames and decodes a u-blox stream; keeps the little state NMEA needs (date, 2-D/3-D, GST)."""
+
+    def __init__(self, stats: ParseStats | None = None) -> None:
+        self.stats = stats or ParseStats()
+        self.framer = GnssFramer(self.stats)
+        self.acks: list[Ack] = []
+        self.last_ubx_pvt = False
+        self._date: dt.date | None = None
+        self._date_tod: float = 0.0
+        self._nav_mode: int | None = None  # from GSA: 1 none, 2 2-D, 3 3-D
+        self._gst: tuple[float, float] | None = None  # (tod, h_acc)
+
+    def feed(self, chunk: bytes) -> list[GnssRecord]:
+        out: list[GnssRecord] = []
+        for kind, frame in self.framer.feed(chunk):
+            try:
+                rec = self._decode(kind, frame)
+            except Exception:  # noqa: BLE001 - pyubx2/pynmeagps raise many types on odd content
+                self.stats.parse_errors += 1
+                continue
+            if rec is not None:
+                self.stats.messages += 1
+                out.append(rec)
+        return out
+
+    def _decode(self, kind: str, frame: bytes) -> GnssRecord | None:
+        if kind == "ubx":
+            return self._ubx(UBXReader.parse(frame, msgmode=SET if frame[2:4] == b"\x06\x8a" else 0))
+        if kind == "nmea":
+            return self._nmea(NMEAReader.parse(frame))
+        RTCMReader.parse(frame)  # corrections pass through; decoding proves the frame is sane
+        return None
+
+    # -- UBX ---------------------------------------------------------------------------------
+    def _ubx(self, msg: UBXMessage) -> GnssRecord | None:
+        ident = msg.identity
+        if ident in ("ACK-ACK", "ACK-NAK"):
+            self.acks.append(Ack(msg.clsID, msg.msgID, ident == "ACK-ACK"))
+            return None
+        if ident != "NAV-PVT":
+            return None
+        date = None
+        if msg.validDate:
+            date = dt.date(msg.year, msg.month, msg.day)
+        tod = msg.hour * 3600 + msg.min * 60 + msg.second + msg.nano * 1e-9 if msg.validTime else None
+        fix = int(msg.fixType) if msg.gnssFixOk else 0
+        return GnssRecord("NAV-PVT", tod, date, float(msg.lat), float(msg.lon), msg.height / 1000.0,
+                          msg.hAcc / 1000.0, fix, int(msg.numSV), itow=msg.iTOW / 1000.0)
+
+    # -- NMEA --------------------------------------------------------------------------------
+    def _nmea(self, msg) -> GnssRecord | None:
+        mid = msg.msgID
+        tod = _tod(getattr(msg, "time", None))
+        if mid == "GSA":
+            self._nav_mode = int(msg.navMode) if isinstance(msg.navMode, int) else None
+            return None
+        if mid == "GST":
+            lat_e, lon_e = _num(msg.stdLat), _num(msg.stdLong)
+            if lat_e is not None and lon_e is not None and tod is not None:
+                self._gst = (tod, math.hypot(lat_e, lon_e))
+            return None
+        if mid in ("RMC", "ZDA"):
+            self._remember_date(msg, tod)
+        if mid not in ("GGA", "RMC", "GNS", "GLL"):
+            return None
+        lat, lon = _num(msg.lat), _num(msg.lon)
+        if lat is None or lon is None or (lat == 0.0 and lon == 0.0):
+            return None
+        return GnssRecord(mid, tod, self._date_for(tod), lat, lon, self._height(msg), self._h_acc(tod),
+                          self._fix(msg), int(msg.numSV) if isinstance(getattr(msg, "numSV", None), int) else None)
+
+    def _remember_date(self, msg, tod: float | None) -> None:
+        if msg.msgID == "RMC" and isinstance(msg.date, dt.date):
+            self._date = msg.date
+        elif msg.msgID == "ZDA" and all(isinstance(getattr(msg, k, None), int) and getattr(msg, k) for k in ("day", "month", "year")):
+            try:
+                self._date = dt.date(msg.year, msg.month, msg.day)
+            except ValueError:
+                return
+        else:
+            return
+        self._date_tod = tod or 0.0
+
+    def _date_for(self, tod: float | None) -> dt.date | None:
+        if self._date is None or tod is None:
+            return None
+        if tod < self._date_tod - 43_200:  # crossed midnight since the date was read
+            return self._date + dt.timedelta(days=1)
+        return self._date
+
+    def _height(self, msg) -> float | None:
+        alt = _num(getattr(msg, "alt", None))
+        if alt is None:
+            return None
+        sep = _num(getattr(msg, "sep", None))
+        return alt + sep if sep is not None else alt
+
+    def _h_acc(self, tod: float | None) -> float | None:
+        if self._gst is None or tod is None or abs(tod - self._gst[0]) > 2.0:
+            return None
+        return self._gst[1]
+
+    def _fix(self, msg) -> int:
+        mid = msg.msgID
+        if mid == "GGA":
+            base = _FIX_FROM_GGA.get(msg.quality if isinstance(msg.quality, int) else 0, 0)
+        elif mid in ("RMC", "GLL"):
+            base = 3 if msg.status == "A" else 0
+        else:  # GNS: posMode is a string of one letter per constellation
+            base = 0 if set(str(msg.posMode)) <= {"N", ""} else 3
+        if base == 3 and self._nav_mode in (1, 2):
+            return 0 if self._nav_mode == 1 else 2
+        return base
+
+
+class EpochFilter:
+    """Passes one fix per receiver epoch to the estimators, NAV-PVT in preference to NMEA.
+
+    ``fieldnav decode`` prints every message; the estimators must see each epoch once, or a
+    GGA and an RMC of the same second would count as two independent measurements.
+    """
+
+    def __init__(self, prefer_ubx_for: float = 2.0) -> None:
+        self.prefer_ubx_for = prefer_ubx_for
+        self._last_tod: float | None = None
+        self._last_ubx_host = -math.inf
+
+    def accept(self, rec: GnssRecord, t_host: float) -> bool:
+        if rec.fix < 2:
+            return False
+        if rec.source == "NAV-PVT":
+            self._last_ubx_host = t_host
+        elif t_host - self._last_ubx_host < self.prefer_ubx_for:
+            return False
+        if rec.tod is not None and self._last_tod is not None and abs(rec.tod - self._last_tod) < 1e-3:
+            return False
+        self._last_tod = rec.tod
+        return True
+
+
+# -- configuration ---------------------------------------------------------------------------
+DYNMODEL_PEDESTRIAN = 3
+
+
+def port_key(port_name: str) -> str:
+    """Which receiver interface a host port reaches: USB CDC-ACM is the F9P's USB, else UART1."""
+    return "USB" if "ACM" in port_name or "usbmodem" in port_name else "UART1"
+
+
+def config_message(rate_hz: float, interface: str) -> UBXMessage:
+    """CFG-VALSET (RAM layer): measurement rate, NAV-PVT on ``interface`` every epoch, pedestrian model."""
+    period_ms = max(25, round(1000.0 / rate_hz))
+    return UBXMessage.config_set(1, 0, [
+        ("CFG_RATE_MEAS", period_ms),
+        (f"CFG_MSGOUT_UBX_NAV_PVT_{interface}", 1),
+        ("CFG_NAVSPG_DYNMODEL", DYNMODEL_PEDESTRIAN),
+    ])
+
+
+def is_ack_for(ack: Ack, msg: UBXMessage) -> bool:
+    return ack.cls_id == msg.msg_cls[0] and ack.msg_id == msg.msg_id[0]

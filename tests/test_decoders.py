@@ -1,0 +1,260 @@
+"""The protocol decoders against real captures and their oracles (gpsd's .chk, xsens-go's golden)."""
+
+import datetime as dt
+import json
+import math
+import struct
+import subprocess
+import sys
+
+import pytest
+
+from drivers.capture import decode_bytes, decode_file, strip_comment_header
+from drivers.dwm1001 import DwmDecoder, DwmReport, LecDecoder, TlvDecoder, encode_loc_get, format_lec, parse_lec
+from drivers.framing import ParseStats
+from drivers.ublox import GnssDecoder, config_message, is_ack_for
+from drivers.xsens import XsensDecoder, decode_mtdata2, frame
+from fieldnav.messages import UwbRange
+
+
+def _gpsd_logs(realdata):
+    return sorted((realdata / "gnss" / "gpsd").glob("*.log"))
+
+
+def test_every_gnss_capture_decodes(realdata):
+    files = sorted(p for p in (realdata / "gnss").rglob("*") if p.is_file() and not p.name.endswith(".chk"))
+    assert len(files) >= 40
+    total = 0
+    for path in files:
+        stats = ParseStats()
+        recs = list(decode_file("ublox", path, stats))
+        assert stats.frames > 0, path.name
+        total += len(recs)
+    assert total > 1000
+
+
+@pytest.mark.parametrize("name", ["neo-m8n", "nmea-rtk", "ublox-f9p-hpnmea", "ublox-f9p-rtcm", "ublox-neo-m8n",
+                                  "ublox-zed-f9p-nmea", "ublox-zed-f9p-rtk"])
+def test_gpsd_tpv_fixes_are_reproduced(realdata, name):
+    """Every TPV gpsd reports: lat/lon within 2e-7°, time of day exact (gpsd's own date may be
+    week-rollover corrected, so only the clock is compared)."""
+    log = realdata / "gnss" / "gpsd" / f"{name}.log"
+    lines = log.with_suffix(".log.chk").read_text().splitlines()
+    tpvs = [json.loads(x) for x in lines if x.startswith("{\"class\":\"TPV\"")]
+    tpvs = [t for t in tpvs if "lat" in t]
+    assert tpvs
+    recs = list(decode_file("ublox", log))
+
+    def clock(rec):
+        return rec["time"][-13:-1] if rec["time"] and rec["time"].endswith("Z") else rec["time"]
+
+    for tpv in tpvs:
+        want_clock = tpv["time"][11:23] if "time" in tpv else None
+        hits = [r for r in recs if abs(r["lat"] - tpv["lat"]) <= 2e-7 and abs(r["lon"] - tpv["lon"]) <= 2e-7
+                and (want_clock is None or clock(r) == want_clock)]
+        assert hits, f"{name}: TPV {tpv.get('time')} {tpv['lat']} {tpv['lon']} not reproduced"
+
+
+def _nmea(body: str) -> bytes:
+    cs = 0
+    for c in body.encode():
+        cs ^= c
+    return f"${body}*{cs:02X}\r\n".encode()
+
+
+def test_gnss_record_schema_and_date(realdata):
+    recs = list(decode_file("ublox", realdata / "gnss" / "gpsd" / "ublox-zed-f9p-nmea.log"))
+    r = recs[0]
+    assert set(r) == {"type", "time", "lat", "lon", "height", "h_acc", "fix", "num_sv"}
+    assert r["time"] == "2019-04-12T00:39:56.000Z"
+    assert any(x["h_acc"] is not None for x in recs)  # GST accuracy attached
+    nodate = GnssDecoder().feed(_nmea("GPGGA,123519.25,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"))
+    assert nodate[0].time == "12:35:19.250"
+
+
+def test_corrupted_pyubx2_captures_count_errors(realdata):
+    for name, kind in [("pygpsdata-BADCK2.log", "checksum_errors"), ("pygpsdata-MIXED-RTCM3BADCRC.log", "checksum_errors"),
+                       ("pygpsdata-MIXED3BADCK.log", "checksum_errors")]:
+        stats = ParseStats()
+        list(decode_file("ublox", realdata / "gnss" / "pyubx2" / name, stats))
+        assert getattr(stats, kind) >= 1, name
+
+
+def test_ack_is_recognised():
+    from pyubx2 import UBXMessage
+
+    msg = config_message(5, "USB")
+    dec = GnssDecoder()
+    dec.feed(UBXMessage("ACK", "ACK-ACK", 0, clsID=0x06, msgID=0x8A).serialize())
+    assert dec.acks and dec.acks[0].ok and is_ack_for(dec.acks[0], msg)
+
+
+# -- Xsens -------------------------------------------------------------------------------------
+_GOLDEN_NAMES = {
+    "PacketCounter": "counter", "SampleTimeFine": "sample_time_fine", "SampleTimeCoarse": "sample_time_coarse",
+    "UTCTime": "utc", "StatusWord": "status_word", "StatusByte": "status_byte", "Acceleration": "acc",
+    "DeltaV": "delta_v", "RateOfTurn": "gyr", "DeltaQ": "delta_q", "MagneticField": "mag", "Quaternion": "quat",
+    "RotationMatrix": "rotation_matrix", "EulerAngles": "euler", "FreeAcceleration": "free_acc",
+    "Temperature": "temperature", "BaroPressure": "baro_pressure", "AltitudeEllipsoid": "altitude_ellipsoid",
+    "LatLon": "lat_lon", "VelocityXYZ": "velocity", "PositionECEF": "position_ecef",
+}
+_NOT_DECODED = {"GNSSPVTData", "GNSSSatInfo"}  # skipped by size: fieldnav takes GNSS from the u-blox
+
+
+def _golden(path):
+    out = []
+    for block in path.read_text().strip().split("\n\n"):
+        items, name = {}, None
+        for line in block.splitlines():
+            if line.startswith("  "):
+                items[name].append(line.strip())
+            else:
+                name = line.rstrip(":")
+                items[name] = []
+        out.append(items)
+    return out
+
+
+def _utc(text):
+    return dt.datetime.fromisoformat(text.rstrip("Z"))
+
+
+@pytest.mark.parametrize("case", ["1", "2", "3", "5"])
+def test_xsens_matches_einride_golden(realdata, case):
+    folder = realdata / "imu_xsens" / "einride_xsens-go" / case
+    dec = XsensDecoder()
+    packets = dec.feed((folder / "output.bin").read_bytes())
+    golden = _golden(folder / "output.golden")
+    assert len(packets) == len(golden) == 100
+    assert dec.stats.checksum_errors == dec.stats.parse_errors == 0
+    hex_msgs = (folder / "messages.golden").read_text().split()
+    assert len(hex_msgs) == 100
+    for pkt, want, raw in zip(packets, golden, hex_msgs):
+        assert decode_mtdata2(bytes.fromhex(raw)[4:-1]).fields == pkt.fields
+        for key, vals in want.items():
+            base = key.split("(")[0]
+            if base in _NOT_DECODED:
+                continue
+            got = pkt.get(_GOLDEN_NAMES[base])
+            if base in ("StatusWord", "StatusByte"):
+                assert got == int(vals[0], 2)
+            elif base == "UTCTime":
+                assert _utc(got) == _utc(vals[0])
+            elif base in ("PacketCounter", "SampleTimeFine", "SampleTimeCoarse", "BaroPressure"):
+                assert got == int(vals[0])
+            else:
+                assert list(got) == [float(v.split(":")[-1]) for v in vals], key
+            if "(" in key and "EastNorthUp" in key:
+                assert pkt.frame == "ENU"
+
+
+def test_markvilar_recording_starts_mid_frame_and_has_a_gap(realdata):
+    dec = XsensDecoder()
+    data = (realdata / "imu_xsens" / "markvilar_xsensmti-py" / "20260412_xsens_mti_recording.bin").read_bytes()
+    packets = []
+    for i in range(0, len(data), 1000):
+        packets += dec.feed(data[i:i + 1000])
+    assert len(packets) == 8015
+    assert dec.stats.checksum_errors == 0
+    assert dec.counter_gaps >= 1
+    assert all(p.get("quat") is not None and p.get("acc") is None for p in packets)
+    rec = packets[0].to_json()
+    assert rec["acc"] is None and len(rec["quat"]) == 4 and isinstance(rec["sample_time_fine"], int)
+
+
+def test_xsens_precisions_and_frames_decode():
+    q = (0.9, 0.1, -0.2, 0.3)
+    for prec, pack in [(0, lambda v: struct.pack(">4f", *v)), (3, lambda v: struct.pack(">4d", *v)),
+                       (1, lambda v: struct.pack(">4i", *(round(x * 2**20) for x in v)))]:
+        for frame_bits, name in [(0, "ENU"), (4, "NED"), (8, "NWU")]:
+            data = pack(q)
+            payload = struct.pack(">HB", 0x2010 | prec | frame_bits, len(data)) + data
+            pkt = decode_mtdata2(payload)
+            assert pkt.frame == name
+            assert all(abs(a - b) < 1e-6 for a, b in zip(pkt.get("quat"), q))
+    v = -7.25
+    whole, frac = math.floor(v), round((v - math.floor(v)) * 2**32)
+    data = b"".join(struct.pack(">Ih", frac, whole) for _ in range(3))
+    assert decode_mtdata2(struct.pack(">HB", 0x4022, 18) + data).get("acc") == (v, v, v)
+
+
+def test_xsens_extended_length_frame():
+    payload = b"".join(struct.pack(">HB", 0x1020, 2) + struct.pack(">H", i) for i in range(100))  # 500 bytes
+    msg = frame(0x36, payload)
+    assert msg[3] == 0xFF
+    dec = XsensDecoder()
+    assert len(dec.feed(msg)) == 1
+
+
+# -- DWM1001 -----------------------------------------------------------------------------------
+LEC = ("DIST,4,AN0,1151,5.00,8.00,2.25,6.44,AN1,0CA8,0.00,8.00,2.25,6.50,AN2,111C,5.00,0.00,2.25,3.24,"
+       "AN3,1150,0.00,0.00,2.25,3.89,POS,2.05,3.05,0.78,48")
+
+
+def test_lec_line_parses():
+    rep = parse_lec(LEC)
+    assert [r.anchor_id for r in rep.ranges] == ["1151", "0CA8", "111C", "1150"]
+    assert rep.ranges[1].range == 6.50 and rep.ranges[0].anchor == (5.0, 8.0, 2.25)
+    assert rep.pos == (2.05, 3.05, 0.78, 48)
+    assert parse_lec(LEC.split(",POS")[0]).pos is None
+
+
+@pytest.mark.parametrize("bad", [
+    LEC.replace("AN2", "AN1"),  # broken sequence
+    LEC[:60],  # truncated
+    LEC.replace("DIST,4", "DIST,5"),  # wrong count
+    LEC[:40] + LEC,  # interleaved
+    LEC.replace("6.44", "nan"),
+    LEC.replace("6.44", "-1.0"),
+    "DIST,x",
+])
+def test_garbled_lec_lines_are_dropped_and_counted(bad):
+    dec = LecDecoder()
+    assert dec.feed((bad + "\r\n" + LEC + "\r\n").encode()) == [parse_lec(LEC)]
+    assert dec.stats.parse_errors == 1 and dec.stats.messages == 1
+
+
+def test_shell_prompts_are_not_errors():
+    dec = LecDecoder()
+    out = dec.feed(b"\r\ndwm> lec\r\n" + LEC.encode() + b"\r\ndwm> ")
+    assert len(out) == 1 and dec.stats.parse_errors == 0
+
+
+def test_tlv_round_trip_and_resync():
+    rep = DwmReport((UwbRange("0A01", 3.456, 100, (0.5, 0.5, 2.3)), UwbRange("0A02", 12.0, 80, (29.5, 0.5, 2.3))),
+                    (1.234, 5.678, 1.2, 55))
+    raw = encode_loc_get(rep)
+    dec = TlvDecoder()
+    out = dec.feed(b"\x00\xff" + raw[:10]) + dec.feed(raw[10:] + b"\x40\x01\x00" + raw)
+    assert len(out) == 2
+    assert out[0].ranges[0].range == 3.456 and out[0].ranges[1].anchor_id == "0A02"
+    assert out[0].pos == (1.234, 5.678, 1.2, 55)
+
+
+def test_dwm_auto_mode_and_json():
+    rep = parse_lec(LEC)
+    lines = (format_lec(rep) * 3).encode()
+    recs = list(decode_bytes("dwm1001", lines))
+    assert len(recs) == 3 and recs[0]["ranges"][0] == {"id": "1151", "range": 6.44, "anchor": [5.0, 8.0, 2.25]}
+    assert recs[0]["pos"] == [2.05, 3.05, 0.78, 48]
+    tlv = list(decode_bytes("dwm1001", encode_loc_get(rep) * 5))
+    assert len(tlv) == 5 and tlv[0]["ranges"][0]["range"] == 6.44
+    dec = DwmDecoder(mode="tlv")
+    assert len(dec.feed(encode_loc_get(rep))) == 1
+
+
+def test_comment_header_is_stripped():
+    assert strip_comment_header(b"# a\r\n# b\n$GPGGA") == b"$GPGGA"
+    assert strip_comment_header(b"# only") == b""
+
+
+def test_decode_command(realdata, tmp_path):
+    log = realdata / "gnss" / "gpsd" / "ublox-zed-f9p-rtk.log"
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "decode", "--device", "ublox", str(log)],
+                         capture_output=True, text=True, check=True)
+    lines = [json.loads(x) for x in res.stdout.splitlines()]
+    assert len(lines) == 10 and all(x["type"] == "gnss" for x in lines)
+    assert "10 gnss" in res.stderr and "checksum errors" in res.stderr
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "decode", "--device", "xsens", str(tmp_path / "none")],
+                         capture_output=True, text=True)
+    assert res.returncode == 2 and "no such file" in res.stderr and "Traceback" not in res.stderr
