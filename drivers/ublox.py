@@ -28,6 +28,7 @@ from fieldnav.messages import GnssFix
 _START = re.compile(rb"\xb5b|[$!]|\xd3")
 _MAX_UBX = 8192  # longest UBX payload we accept (MON-VER / RXM-RAWX fit easily)
 _MAX_NMEA = 255  # NMEA 0183 says 82; u-blox high-precision and proprietary lines run longer
+_UBX_CLASSES = frozenset((0x01, 0x02, 0x04, 0x05, 0x06, 0x09, 0x0A, 0x0B, 0x0C, 0x0D, 0x10, 0x13, 0x21, 0x27, 0x28, 0x29))
 _FIX_FROM_GGA = {0: 0, 1: 3, 2: 3, 3: 3, 4: 3, 5: 3, 6: 1, 7: 0, 8: 0}
 
 
@@ -103,6 +104,13 @@ def _nmea_checksum_ok(line: bytes) -> bool:
         return False
 
 
+_PRINTABLE = bytes(range(32, 127))
+
+
+def _printable(b: bytes) -> bool:
+    return not b.translate(None, _PRINTABLE)
+
+
 def _crc24q(data: bytes) -> int:
     crc = 0
     for byte in data:
@@ -155,7 +163,7 @@ class GnssFramer:
             if len(data) < 6:
                 return None, 0
             length = data[4] | data[5] << 8
-            if length > _MAX_UBX:
+            if length > _MAX_UBX or data[2] not in _UBX_CLASSES:
                 return None, 1
             size = 8 + length
             if len(data) < size:
@@ -177,11 +185,12 @@ class GnssFramer:
                 return None, 1
             return "rtcm3", size
         end = data.find(b"\n", 1, _MAX_NMEA + 1)
+        head = bytes(data[:end if end >= 0 else _MAX_NMEA + 1]).rstrip(b"\r")
+        if not _printable(head):
+            return None, 1  # a '$' inside binary data, not a sentence: do not wait for a newline
         if end < 0:
             return (None, 1) if len(data) > _MAX_NMEA else (None, 0)
         line = bytes(data[:end + 1])
-        if not all(32 <= c < 127 for c in line.rstrip(b"\r\n")):
-            return None, 1
         if not _nmea_checksum_ok(line.rstrip(b"\r\n")):
             self.stats.checksum_errors += 1
             return None, 1
@@ -237,6 +246,7 @@ class GnssDecoder:
         ident = msg.identity
         if ident in ("ACK-ACK", "ACK-NAK"):
             self.acks.append(Ack(msg.clsID, msg.msgID, ident == "ACK-ACK"))
+            del self.acks[:-32]
             return None
         if ident != "NAV-PVT":
             return None
