@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections import deque
 from dataclasses import dataclass
 
 from drivers.framing import ByteBuffer, ParseStats
@@ -107,6 +108,11 @@ class LecDecoder:
     def __init__(self, stats: ParseStats | None = None) -> None:
         self.stats = stats or ParseStats()
         self.buf = ByteBuffer(self.stats, 4096)
+        self.text: deque[str] = deque(maxlen=16)  # recent non-report lines: echoes, answers
+
+    def shell_text(self) -> str:
+        """What the shell said lately besides reports, the unfinished line (a prompt) included."""
+        return "\n".join(self.text) + "\n" + bytes(self.buf.data[-64:]).decode("ascii", "replace")
 
     def feed(self, chunk: bytes) -> list[DwmReport]:
         out: list[DwmReport] = []
@@ -122,7 +128,8 @@ class LecDecoder:
             line = bytes(data[:end]).decode("ascii", "replace").strip().removeprefix("dwm> ")
             self.buf.consume(end + 1)
             if not (line.startswith("DIST") or line.startswith("POS")) and "DIST," not in line:
-                continue  # prompt, echo, banner
+                self.text.append(line)  # prompt, echo, banner, command answer
+                continue
             self.stats.frames += 1
             rep = parse_lec(line)
             if rep is None:

@@ -214,7 +214,7 @@ class GnssDecoder:
         self.stats = stats or ParseStats()
         self.framer = GnssFramer(self.stats)
         self.acks: list[Ack] = []
-        self.last_ubx_pvt = False
+        self.seen: set[str] = set()  # protocols framed so far: "ubx", "nmea", "rtcm3"
         self._date: dt.date | None = None
         self._date_tod: float = 0.0
         self._nav_mode: int | None = None  # from GSA: 1 none, 2 2-D, 3 3-D
@@ -223,6 +223,7 @@ class GnssDecoder:
     def feed(self, chunk: bytes) -> list[GnssRecord]:
         out: list[GnssRecord] = []
         for kind, frame in self.framer.feed(chunk):
+            self.seen.add(kind)
             try:
                 rec = self._decode(kind, frame)
             except Exception:  # noqa: BLE001 - pyubx2/pynmeagps raise many types on odd content
@@ -343,7 +344,7 @@ class EpochFilter:
             self._last_ubx_host = t_host
         elif t_host - self._last_ubx_host < self.prefer_ubx_for:
             return False
-        if rec.tod is not None and self._last_tod is not None and abs(rec.tod - self._last_tod) < 1e-3:
+        if rec.tod is not None and self._last_tod is not None and abs(rec.tod - self._last_tod) < 0.05:
             return False
         self._last_tod = rec.tod
         return True

@@ -1,0 +1,21 @@
+"""Where fieldnav keeps per-user runtime files (engine socket, the emulated-device registry)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+
+def runtime_dir() -> Path:
+    """``$FIELDNAV_RUNTIME_DIR``, else ``$XDG_RUNTIME_DIR/fieldnav``, else a per-user dir in /tmp;
+    created with mode 0700 so only its user can reach what is inside."""
+    base = os.environ.get("FIELDNAV_RUNTIME_DIR")
+    if base:
+        path = Path(base)
+    elif os.environ.get("XDG_RUNTIME_DIR"):
+        path = Path(os.environ["XDG_RUNTIME_DIR"]) / "fieldnav"
+    else:
+        path = Path(tempfile.gettempdir()) / f"fieldnav-{os.getuid()}"
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    return path
