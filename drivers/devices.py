@@ -136,7 +136,8 @@ class XsensDriver:
 class DwmDriver:
     """DWM1001 tag. ``mode="shell"``: open the shell (two CR), set the update rate for moving and
     stationary (``aurs``) and start ``lec``. ``mode="tlv"``: set the rate by TLV and poll
-    ``dwm_loc_get`` at the update rate."""
+    ``dwm_loc_get`` at twice the update rate (polling at the rate itself aliases and loses
+    epochs), dropping the repeats."""
 
     kind = "dwm1001"
 
@@ -148,6 +149,7 @@ class DwmDriver:
         self.decoder = dwm1001.DwmDecoder(self.stats, mode="lec" if mode == "shell" else "tlv")
         self.status: dict[str, object] = {"anchors": [], "quality": None, "mode": mode}
         self._next_poll = 0.0
+        self._last: dwm1001.DwmReport | None = None
 
     def setup(self, port: Port) -> Setup:
         return self._setup_shell(port) if self.mode == "shell" else self._setup_tlv(port)
@@ -182,10 +184,14 @@ class DwmDriver:
 
     def poll(self, port: Port, now: float) -> None:
         if self.mode == "tlv" and now >= self._next_poll:
-            self._next_poll = now + self.interval_s
+            self._next_poll = now + self.interval_s / 2  # twice per epoch, duplicates dropped
             port.write(dwm1001.LOC_GET)
 
     def messages(self, rep: dwm1001.DwmReport, t_host: float) -> list[SensorMessage]:
+        if self.mode == "tlv":
+            if rep == self._last:  # polled again before the tag ranged again: the same epoch
+                return []
+            self._last = rep
         self.status["anchors"] = [r.anchor_id for r in rep.ranges]
         self.status["quality"] = rep.pos[3] if rep.pos else None
         return rep.to_messages(t_host)

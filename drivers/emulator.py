@@ -70,6 +70,15 @@ def encode_nmea(fix: GnssFix, utc: dt.datetime) -> bytes:
     return b"".join(m.serialize() for m in msgs)
 
 
+def _with_checksum(body: str) -> bytes:
+    cs = 0
+    for c in body.encode():
+        cs ^= c
+    return f"${body}*{cs:02X}\r\n".encode()
+
+
+NO_FIX_NMEA = _with_checksum("GNGGA,,,,,,0,00,99.99,,,,,,") + _with_checksum("GNRMC,,V,,,,,,,,,,N,V")
+
 _ENU_TO = {"ENU": 0x0, "NED": 0x4, "NWU": 0x8}
 
 
@@ -446,11 +455,15 @@ class Emulators:
                 self._send(kind, reply)
 
     def _play(self) -> None:
-        self._go.wait()
+        while not self._go.wait(1.0):  # before the walk: what a receiver without a fix sends
+            if "ublox" in self.devices and self.devices["ublox"].nmea:
+                self._send("ublox", NO_FIX_NMEA)
         start = time.monotonic()
-        for kind, msg, t in _epochs(self._messages):
+        for kind, msg, t in device_epochs(self._messages):
             if self._stop.is_set():
                 return
+            if kind not in self.devices:
+                continue
             delay = start + t / self.speed - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
@@ -461,7 +474,7 @@ class Emulators:
         self.finished.set()
 
 
-def _epochs(messages: Iterable) -> Iterator[tuple[str, object, float]]:
+def device_epochs(messages: Iterable) -> Iterator[tuple[str, object, float]]:
     """Sensor messages → (device, message, host time); UWB ranges and the PANS position of one
     epoch become one DWM report (one ``lec`` line)."""
     pending: UwbRanges | None = None
@@ -483,3 +496,27 @@ def _epochs(messages: Iterable) -> Iterator[tuple[str, object, float]]:
             yield "dwm1001", DwmReport((), (msg.e, msg.n, msg.u, msg.quality)), msg.t
     if pending is not None:
         yield "dwm1001", DwmReport(pending.ranges), pending.t
+
+
+def endless_walk(scenario: str = "seamless", seed: int = 0) -> Iterator:
+    """The simulator's messages for ever: walk after walk (seed, seed + 1, …), clocks continued,
+    the IMU packet counter running on across walks as the real one does."""
+    import dataclasses
+
+    from fieldnav.simulator import simulate
+
+    offset, counter, k = 0.0, 0, 0
+    while True:
+        run = simulate(scenario, seed + k)
+        end = offset
+        for msg in run.messages():
+            changes: dict[str, object] = {"t": msg.t + offset}
+            if isinstance(msg, ImuSample):
+                changes["counter"] = counter % 65536
+                counter += 1
+            if getattr(msg, "t_device", None) is not None:
+                changes["t_device"] = msg.t_device + offset
+            out = dataclasses.replace(msg, **changes)
+            end = out.t
+            yield out
+        offset, k = end + 1.0, k + 1

@@ -97,7 +97,7 @@ def _listen(ser: serial.Serial, seconds: float) -> tuple[str, str] | None:
         if decoders["dwm1001"].stats.messages >= 1:
             return "dwm1001", "shell, lec streaming"
         g = decoders["ublox"]
-        if g.stats.frames >= 3:
+        if g.stats.frames >= 2:
             return "ublox", "+".join(sorted(g.seen)).upper()
     return None
 
@@ -324,7 +324,7 @@ class DeviceLink:
         if path is None:
             return False
         try:
-            ser = serial.Serial(path, self.baud, timeout=0.05, write_timeout=0.5)
+            ser = serial.Serial(path, self.baud, timeout=0.01, write_timeout=0.5)  # 10 ms: TLV polling
         except (serial.SerialException, OSError, ValueError):
             return False
         self._ser = ser

@@ -25,6 +25,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         print("fieldnav bench: --seeds must be at least 1", file=sys.stderr)
         return 2
+    if args.drivers:
+        from drivers.benchmark import bench_drivers, format_drivers
+
+        res = bench_drivers()
+        print(format_drivers(res))
+        if args.json:
+            write_json(res, Path(args.json))
+        return 0
     if args.soak_hours:
         from fieldnav.bench import soak
 
@@ -77,6 +85,55 @@ def _cmd_decode(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_devices(args: argparse.Namespace) -> int:
+    if args.emulate:
+        return _emulate(args)
+    from drivers.serialio import detect_all, discover
+
+    ports = discover()
+    if not ports:
+        print("no serial ports with a device found (USB, on-board UART, or `fieldnav devices --emulate`)")
+        return 1
+    found = {d.port.device: d for d in detect_all(ports, listen=args.listen)}
+    print(f"{'port':<22} {'VID:PID':<10} {'serial':<16} {'found':<9} {'baud':>7}  detail / description")
+    for p in ports:
+        vidpid = f"{p.vid:04x}:{p.pid:04x}" if p.vid is not None and p.pid is not None else "-"
+        d = found.get(p.device)
+        what, baud, detail = (d.kind, str(d.baud), d.detail) if d else ("nothing", "-", "no recognisable answer")
+        print(f"{p.device:<22} {vidpid:<10} {(p.serial_number or '-'):<16} {what:<9} {baud:>7}  {detail}; {p.description}")
+    return 0
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    import select
+
+    from drivers.emulator import Emulators, endless_walk
+
+    with Emulators(endless_walk(args.scenario, args.seed), speed=args.speed, nmea_only=args.nmea_only) as emu:
+        emu.start_streaming()
+        for kind, path in emu.paths.items():
+            print(f"{kind:<8} {path}  (serial {emu.devices[kind].identity.serial_number})")
+        print("emulating a", args.scenario, "walk; type `unplug KIND`, `replug KIND` or `quit` (Ctrl-C stops)", flush=True)
+        while True:
+            ready, _, _ = select.select([sys.stdin], [], [], 1.0)
+            if not ready:
+                continue
+            line = sys.stdin.readline()
+            if not line:  # stdin closed (run in the background): keep emulating until killed
+                while True:
+                    select.select([], [], [], 3600)
+            words = line.split()
+            if words[:1] == ["quit"]:
+                return 0
+            if len(words) == 2 and words[0] in ("unplug", "replug") and words[1] in emu.devices:
+                getattr(emu, words[0])(words[1])
+                print(f"{words[1]}: {words[0]}ged" + (f" at {emu.paths[words[1]]}" if words[0] == "replug" else ""),
+                      flush=True)
+            elif words:
+                print(f"unknown command {line.strip()!r}: unplug KIND | replug KIND | quit (KIND: "
+                      f"{', '.join(emu.devices)})", flush=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from fieldnav.site import DEMO_SITE
 
@@ -92,6 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="length of the walk that measures the realtime factor (0 skips it)")
     b.add_argument("--soak-hours", type=float, default=0.0, metavar="H",
                    help="instead: run the FGO alone through an H-hour walk and report first- vs last-hour cost")
+    b.add_argument("--drivers", action="store_true", help="instead: parse throughput of each device protocol, one core")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_cmd_bench)
 
@@ -99,6 +157,16 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--device", required=True, choices=("ublox", "xsens", "dwm1001"))
     d.add_argument("file", help="raw bytes as the device sent them (gpsd `#` headers are skipped)")
     d.set_defaults(func=_cmd_decode)
+
+    v = sub.add_parser("devices", help="list serial ports and identify the device on each")
+    v.add_argument("--listen", type=float, default=1.2, metavar="S", help="seconds to listen per baud rate")
+    v.add_argument("--emulate", action="store_true",
+                   help="instead: run emulated u-blox, Xsens and DWM1001 devices on ptys until interrupted")
+    v.add_argument("--scenario", default="seamless", choices=("indoor", "outdoor", "seamless"))
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--speed", type=float, default=1.0, help="emulated time per real second")
+    v.add_argument("--nmea-only", action="store_true", help="the GNSS receiver ignores UBX configuration")
+    v.set_defaults(func=_cmd_devices)
     return p
 
 

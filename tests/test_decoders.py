@@ -258,3 +258,22 @@ def test_decode_command(realdata, tmp_path):
     res = subprocess.run([sys.executable, "-m", "fieldnav", "decode", "--device", "xsens", str(tmp_path / "none")],
                          capture_output=True, text=True)
     assert res.returncode == 2 and "no such file" in res.stderr and "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize("frame_name", ["ENU", "NED", "NWU"])
+def test_xsens_orientation_frames_come_out_as_enu(frame_name):
+    """An MTi set to NED or NWU: the driver's ImuSample quaternion is still sensor→ENU."""
+    from drivers.emulator import encode_mtdata2
+    from fieldnav.messages import ImuSample
+    from fieldnav.orientation import quat_from_euler_enu, quat_to_matrix
+
+    bits = {"ENU": 0, "NED": 4, "NWU": 8}[frame_name]
+    q = tuple(float(v) for v in quat_from_euler_enu(0.1, -0.2, 2.0))
+    s = ImuSample(t=0.0, acc=(0.0, 0.0, 9.81), gyr=(0.0, 0.0, 0.0), quat=q, counter=1, t_device=1.0)
+    raw = encode_mtdata2(s, [(0x1020, 0xFFFF), (0x2010 | bits, 100), (0x4020, 100), (0x8020, 100)], 0)
+    pkt = XsensDecoder().feed(raw)[0]
+    assert pkt.frame == frame_name
+    got = pkt.to_message(5.0).quat
+    assert abs(abs(sum(a * b for a, b in zip(got, q))) - 1) < 1e-6
+    up = quat_to_matrix(got) @ [0, 0, 1.0]
+    assert abs(up[2] - quat_to_matrix(q)[2, 2]) < 1e-6

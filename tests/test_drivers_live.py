@@ -136,3 +136,52 @@ def test_unplugged_device_reconnects_while_the_others_keep_flowing(runtime, walk
     print(f"xsens reconnected {reconnect_s:.2f} s after replug; gap {h.gaps[0][1] - h.gaps[0][0]:.2f} s, "
           f"{h.status['missed_packets']} packets missed")
     assert reconnect_s < 2.0 and t_unplug < t_replug
+
+
+def test_nmea_only_receiver_and_dwm_tlv_polling(runtime, walk):
+    """A receiver that ignores UBX still delivers fixes (GGA, accuracy from GST); the DWM1001
+    polled over its TLV API delivers the same epochs as the shell would."""
+    from drivers.devices import DwmDriver
+
+    run, msgs = walk
+    msgs = [m for m in msgs if m.t < 10.0]
+    with Emulators(msgs, speed=4.0, nmea_only=True, kinds=("ublox", "dwm1001")) as emu:
+        dets = {d.kind: d for d in detect_all(discover())}
+        assert dets["dwm1001"].detail == "TLV API"
+        gnss = DeviceLink(dets["ublox"]).start()
+        uwb = DeviceLink(dets["dwm1001"], DwmDriver(mode="tlv", interval_s=0.1 / 4)).start()  # speed 4
+        deadline = time.monotonic() + 5
+        while not (gnss.health().setup and uwb.health().setup):
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        emu.start_streaming()
+        assert emu.finished.wait(10)
+        time.sleep(0.3)
+        fixes, ranges = gnss.drain(), uwb.drain()
+        g, u = gnss.health(), uwb.health()
+        gnss.stop()
+        uwb.stop()
+    assert "NMEA-only" in g.setup[0] and g.status["protocol"] == "NMEA"
+    sim = _by_kind(msgs)
+    assert len(fixes) == len(sim[GnssFix])
+    # GST follows GGA within an epoch and no fix waits for it: the accuracy is the last epoch's
+    assert all(abs(f.h_acc - s.h_acc) < 0.01 for f, s in zip(fixes[1:], sim[GnssFix]))
+    assert max(abs(f.lat - s.lat) for f, s in zip(fixes, sim[GnssFix])) < 1e-6  # NMEA's 1e-5 minutes
+    assert u.setup[0].endswith("ok")
+    got = [m for m in ranges if isinstance(m, UwbRanges)]
+    # polling at the update rate samples the latest epoch: most epochs, none invented
+    assert 0.7 * len(sim[UwbRanges]) <= len(got) <= len(sim[UwbRanges]) + 2
+
+
+def test_silent_port_is_not_identified(runtime):
+    import os
+    import pty
+
+    from drivers.serialio import PortInfo, probe
+
+    master, slave = pty.openpty()
+    try:
+        assert probe(PortInfo(os.ttyname(slave), emulated=True), listen=0.3) is None
+    finally:
+        os.close(master)
+        os.close(slave)
