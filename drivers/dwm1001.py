@@ -14,7 +14,7 @@ import struct
 from collections import deque
 from dataclasses import dataclass
 
-from drivers.framing import ByteBuffer, ParseStats
+from drivers.framing import Framer, ParseStats
 from fieldnav.messages import UwbPosition, UwbRange, UwbRanges
 
 MAX_ANCHORS = 15  # a tag reports at most 4 in practice; the TLV format allows up to 15
@@ -102,21 +102,18 @@ def format_lec(report: DwmReport) -> str:
     return ",".join(parts) + "\r\n"
 
 
-class LecDecoder:
+class LecDecoder(Framer[DwmReport]):
     """Shell-mode stream: complete lines → reports; prompts and echoes are ignored, not errors."""
 
     def __init__(self, stats: ParseStats | None = None) -> None:
-        self.stats = stats or ParseStats()
-        self.buf = ByteBuffer(self.stats, 4096)
+        super().__init__(stats, 4096)
         self.text: deque[str] = deque(maxlen=16)  # recent non-report lines: echoes, answers
 
     def shell_text(self) -> str:
         """What the shell said lately besides reports, the unfinished line (a prompt) included."""
         return "\n".join(self.text) + "\n" + bytes(self.buf.data[-64:]).decode("ascii", "replace")
 
-    def feed(self, chunk: bytes) -> list[DwmReport]:
-        out: list[DwmReport] = []
-        self.buf.extend(chunk)
+    def _frames(self, out: list[DwmReport]) -> None:
         data = self.buf.data
         while True:
             end = data.find(b"\n")
@@ -124,10 +121,10 @@ class LecDecoder:
                 if len(data) > _MAX_LINE:
                     self.buf.skip(len(data))
                     self.stats.parse_errors += 1
-                return out
+                return
             line = bytes(data[:end]).decode("ascii", "replace").strip().removeprefix("dwm> ")
             self.buf.consume(end + 1)
-            if not (line.startswith("DIST") or line.startswith("POS")) and "DIST," not in line:
+            if not line.startswith(("DIST", "POS")) and "DIST," not in line:
                 self.text.append(line)  # prompt, echo, banner, command answer
                 continue
             self.stats.frames += 1
@@ -162,38 +159,35 @@ def encode_loc_get(report: DwmReport, err: int = 0) -> bytes:
     return out + bytes((T_RANGES, len(body))) + body
 
 
-class TlvDecoder:
+class TlvDecoder(Framer[DwmReport]):
     """TLV-mode stream of ``dwm_loc_get`` responses: ``40 01 err, 41 0D pos, 49 len ranges``."""
 
     def __init__(self, stats: ParseStats | None = None) -> None:
-        self.stats = stats or ParseStats()
-        self.buf = ByteBuffer(self.stats, 4096)
+        super().__init__(stats, 4096)
         self.errors: list[int] = []  # non-zero error codes the module answered with
 
-    def feed(self, chunk: bytes) -> list[DwmReport]:
-        out: list[DwmReport] = []
-        self.buf.extend(chunk)
+    def _frames(self, out: list[DwmReport]) -> None:
         data = self.buf.data
         while True:
             start = data.find(bytes((T_ERR, 1)))
             if start < 0:
                 self.buf.skip(max(0, len(data) - 1))
-                return out
+                return
             if start:
                 self.buf.skip(start)
             if len(data) < 3:
-                return out
+                return
             if data[2] != 0 or len(data) < 5 or data[3] != T_POS:
                 if data[2] != 0:
                     self.errors.append(data[2])
                     del self.errors[:-16]
                 if len(data) < 5 and data[2] == 0:
-                    return out
+                    return
                 self.buf.consume(3)  # a bare status reply (e.g. to a rate change)
                 continue
             size = self._size()
             if size == 0:
-                return out
+                return
             if size < 0:
                 self.stats.parse_errors += 1
                 self.buf.skip(1)

@@ -20,9 +20,9 @@ import struct
 import threading
 import time
 import tty
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator
 
 from pynmeagps import NMEAMessage
 from pyubx2 import GET, UBXMessage, UBXReader
@@ -349,7 +349,7 @@ class Emulators:
     def __init__(self, messages: Iterable, speed: float = 1.0, utc0: dt.datetime | None = None,
                  kinds: Iterable[str] = ("ublox", "xsens", "dwm1001"), registry: Path | None = None,
                  nmea_only: bool = False) -> None:
-        utc0 = utc0 or dt.datetime.now(dt.timezone.utc).replace(tzinfo=None, microsecond=0)
+        utc0 = utc0 or dt.datetime.now(dt.UTC).replace(tzinfo=None, microsecond=0)
         all_devices = {"ublox": EmulatedUblox(utc0, nmea_only), "xsens": EmulatedXsens(), "dwm1001": EmulatedDwm()}
         self.devices = {k: all_devices[k] for k in kinds}
         self.ptys: dict[str, Pty | None] = {k: Pty() for k in self.devices}
@@ -405,7 +405,7 @@ class Emulators:
         except (OSError, ValueError):
             pass
 
-    def __enter__(self) -> "Emulators":
+    def __enter__(self) -> Emulators:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -9,6 +9,9 @@ health panel shows.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Generic, TypeVar
+
+F = TypeVar("F")
 
 
 @dataclass
@@ -49,3 +52,23 @@ class ByteBuffer:
         """Throw away ``n`` bytes that belong to no frame."""
         del self.data[:n]
         self.stats.dropped_bytes += n
+
+
+class Framer(Generic[F]):
+    """Base of the binary framers: feeds the buffer in pieces no larger than a quarter of its
+    limit (so one big read never pushes unframed bytes out) and collects what ``_frames`` finds."""
+
+    def __init__(self, stats: ParseStats | None = None, limit: int = 16384) -> None:
+        self.stats = stats or ParseStats()
+        self.buf = ByteBuffer(self.stats, limit)
+
+    def feed(self, chunk: bytes) -> list[F]:
+        out: list[F] = []
+        step = self.buf.limit // 4
+        for i in range(0, len(chunk), step):
+            self.buf.extend(chunk[i:i + step])
+            self._frames(out)
+        return out
+
+    def _frames(self, out: list[F]) -> None:
+        raise NotImplementedError

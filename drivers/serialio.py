@@ -18,8 +18,8 @@ import queue
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable
 
 import serial
 from serial.tools import list_ports
@@ -90,7 +90,7 @@ def _listen(ser: serial.Serial, seconds: float) -> tuple[str, str] | None:
         data = ser.read(max(1, ser.in_waiting))
         if not data:
             continue
-        for kind, dec in decoders.items():
+        for dec in decoders.values():
             dec.feed(data)
         if decoders["xsens"].stats.frames >= 2:
             return "xsens", "MTData2 streaming"
@@ -208,7 +208,7 @@ class DeviceLink:
         self._thread = threading.Thread(target=self._run, daemon=True, name=f"link-{self.kind}")
 
     # caller side ---------------------------------------------------------------------------
-    def start(self) -> "DeviceLink":
+    def start(self) -> DeviceLink:
         self._thread.start()
         return self
 

@@ -22,7 +22,7 @@ from pynmeagps import NMEAReader
 from pyrtcm import RTCMReader
 from pyubx2 import SET, UBXMessage, UBXReader
 
-from drivers.framing import ByteBuffer, ParseStats
+from drivers.framing import Framer, ParseStats
 from fieldnav.messages import GnssFix
 
 _START = re.compile(rb"\xb5b|[$!]|\xd3")
@@ -122,19 +122,8 @@ def _crc24q(data: bytes) -> int:
     return crc & 0xFFFFFF
 
 
-class GnssFramer:
+class GnssFramer(Framer[tuple[str, bytes]]):
     """Splits a u-blox byte stream into checksummed ``("ubx"|"nmea"|"rtcm3", frame)`` pairs."""
-
-    def __init__(self, stats: ParseStats | None = None, limit: int = 16384) -> None:
-        self.stats = stats or ParseStats()
-        self.buf = ByteBuffer(self.stats, limit)
-
-    def feed(self, chunk: bytes) -> list[tuple[str, bytes]]:
-        out: list[tuple[str, bytes]] = []
-        for i in range(0, len(chunk), 4096):
-            self.buf.extend(chunk[i:i + 4096])
-            self._frames(out)
-        return out
 
     def _frames(self, out: list[tuple[str, bytes]]) -> None:
         data = self.buf.data

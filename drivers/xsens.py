@@ -16,7 +16,7 @@ import datetime as dt
 import struct
 from dataclasses import dataclass, field
 
-from drivers.framing import ByteBuffer, ParseStats
+from drivers.framing import Framer, ParseStats
 from fieldnav.messages import ImuSample
 from fieldnav.orientation import quat_to_enu
 
@@ -75,19 +75,8 @@ def frame(mid: int, payload: bytes = b"") -> bytes:
     return bytes((PREAMBLE,)) + body + bytes((checksum(body),))
 
 
-class XbusFramer:
+class XbusFramer(Framer[tuple[int, bytes]]):
     """Splits an Xbus byte stream into checksummed ``(mid, payload)`` messages."""
-
-    def __init__(self, stats: ParseStats | None = None, limit: int = 16384) -> None:
-        self.stats = stats or ParseStats()
-        self.buf = ByteBuffer(self.stats, limit)
-
-    def feed(self, chunk: bytes) -> list[tuple[int, bytes]]:
-        out: list[tuple[int, bytes]] = []
-        for i in range(0, len(chunk), 4096):
-            self.buf.extend(chunk[i:i + 4096])
-            self._frames(out)
-        return out
 
     def _frames(self, out: list[tuple[int, bytes]]) -> None:
         data = self.buf.data

@@ -101,7 +101,7 @@ def test_emulated_devices_through_drivers_fuse_like_the_simulator(runtime, walk,
 
 
 def test_unplugged_device_reconnects_while_the_others_keep_flowing(runtime, walk):
-    run, msgs = walk
+    _, msgs = walk
     msgs = [m for m in msgs if m.t < 20.0]
     with Emulators(msgs, speed=4.0) as emu:
         links = _connect(emu)
@@ -143,7 +143,7 @@ def test_nmea_only_receiver_and_dwm_tlv_polling(runtime, walk):
     polled over its TLV API delivers the same epochs as the shell would."""
     from drivers.devices import DwmDriver
 
-    run, msgs = walk
+    _, msgs = walk
     msgs = [m for m in msgs if m.t < 10.0]
     with Emulators(msgs, speed=4.0, nmea_only=True, kinds=("ublox", "dwm1001")) as emu:
         dets = {d.kind: d for d in detect_all(discover())}

@@ -4,7 +4,6 @@ Nothing may escape as an exception, nothing may hang, the receive buffers stay b
 checksum failures are counted, never fatal.
 """
 
-from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
