@@ -209,7 +209,7 @@ def health_status(kind: str, status: dict[str, object]) -> str:
         return f"fix {status.get('fix')}  sv {status.get('num_sv')}  hAcc {acc_s}  {status.get('protocol') or ''}".strip()
     if kind == "xsens":
         word = status.get("status_word")
-        return f"status {word:#010x}  gaps {status.get('counter_gaps')}" if isinstance(word, int) else \
-            f"gaps {status.get('counter_gaps')}"
+        gaps = f"counter gaps {status.get('counter_gaps')} ({status.get('missed_packets')} missed)"
+        return f"status {word:#010x}  {gaps}" if isinstance(word, int) else gaps
     anchors = status.get("anchors") or []
     return f"anchors {len(anchors)} ({','.join(anchors)})  qf {status.get('quality')}"

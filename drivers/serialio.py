@@ -166,7 +166,7 @@ class Health:
     port: str
     state: str = "connecting"  # connecting, configuring, ok, degraded, lost
     rate_hz: float = 0.0
-    last_age: float = float("inf")  # seconds since the last decoded message
+    last_age: float = float("inf")  # seconds since the last valid frame
     bytes: int = 0
     messages: int = 0
     checksum_errors: int = 0
@@ -296,11 +296,16 @@ class DeviceLink:
     def _deliver(self, now: float, data: bytes) -> None:
         if self._on_bytes:
             self._on_bytes(now, data)
-        for rec in self.driver.decoder.feed(data):
+        stats = self.driver.stats
+        frames = stats.frames
+        records = self.driver.decoder.feed(data)
+        if stats.frames != frames:  # the device is talking (a receiver without a fix, too)
+            self._last = now
+        for rec in records:
             msgs = self.driver.messages(rec, now)
-            with self._lock:
-                self._times.append(now)
-                self._last = now
+            if msgs:  # the rate counts what reaches the estimators, not repeats
+                with self._lock:
+                    self._times.append(now)
             for msg in msgs:
                 if self._sink is not None:
                     self._sink(msg)

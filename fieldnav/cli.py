@@ -101,7 +101,33 @@ def _cmd_devices(args: argparse.Namespace) -> int:
         d = found.get(p.device)
         what, baud, detail = (d.kind, str(d.baud), d.detail) if d else ("nothing", "-", "no recognisable answer")
         print(f"{p.device:<22} {vidpid:<10} {(p.serial_number or '-'):<16} {what:<9} {baud:>7}  {detail}; {p.description}")
+    if args.watch and found:
+        return _watch(list(found.values()))
     return 0
+
+
+def _watch(detections) -> int:
+    """Connect and configure every detected device, then print its health once a second."""
+    import time
+
+    from drivers.devices import health_status
+    from drivers.serialio import DeviceLink
+
+    links = [DeviceLink(d).start() for d in detections]
+    try:
+        while True:
+            time.sleep(1.0)
+            for lk in links:
+                lk.drain()
+                h = lk.health()
+                age = f"{h.last_age:.1f}s" if h.last_age < 1e6 else "never"
+                print(f"{h.kind:<8} {h.state:<11} {h.rate_hz:6.1f} Hz  last {age:>6}  {h.messages} msgs  "
+                      f"{h.checksum_errors} cksum  {h.parse_errors} parse  {h.reconnects} reconnects  "
+                      f"{health_status(h.kind, h.status)}", flush=True)
+            print(flush=True)
+    finally:
+        for lk in links:
+            lk.stop()
 
 
 def _emulate(args: argparse.Namespace) -> int:
@@ -160,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("devices", help="list serial ports and identify the device on each")
     v.add_argument("--listen", type=float, default=1.2, metavar="S", help="seconds to listen per baud rate")
+    v.add_argument("--watch", action="store_true", help="then connect, configure, and print each device's health every second")
     v.add_argument("--emulate", action="store_true",
                    help="instead: run emulated u-blox, Xsens and DWM1001 devices on ptys until interrupted")
     v.add_argument("--scenario", default="seamless", choices=("indoor", "outdoor", "seamless"))
