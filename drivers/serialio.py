@@ -176,6 +176,7 @@ class Health:
     queue_drops: int = 0
     gaps: list[tuple[float, float | None]] = field(default_factory=list)  # (lost at, back at) host times
     setup: list[str] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)  # unexpected reader failures (it carried on)
     status: dict[str, object] = field(default_factory=dict)
 
 
@@ -234,7 +235,7 @@ class DeviceLink:
         now = self._clock()
         with self._lock:
             h = replace(self._health, gaps=list(self._health.gaps), setup=list(self._health.setup),
-                        status=dict(self.driver.status))
+                        errors=list(self._health.errors), status=dict(self.driver.status))
             while self._times and self._times[0] < now - 2.0:
                 self._times.popleft()
             h.rate_hz = len(self._times) / 2.0
@@ -267,19 +268,30 @@ class DeviceLink:
     # reader thread -------------------------------------------------------------------------
     def _run(self) -> None:
         while not self._stop.is_set():
-            if self._ser is None:
-                if not self._connect():
-                    self._stop.wait(self.RESCAN_S)
-                continue
-            if self._reconfigure.is_set():
-                self._reconfigure.clear()
-                self._setup()
-            self._read_once()
-            if self._ser is not None:
-                try:
-                    self.driver.poll(self, self._clock())
-                except (serial.SerialException, OSError):
-                    self._lost()
+            try:
+                self._step()
+            except Exception as exc:  # noqa: BLE001 - the reader must outlive any one bad moment
+                with self._lock:
+                    self._health.errors.append(f"{type(exc).__name__}: {exc}")
+                    del self._health.errors[:-8]
+                self._lost()
+                self._stop.wait(self.RESCAN_S)
+
+    def _step(self) -> None:
+        """One turn of the reader: (re)connect, or read, decode and poll."""
+        if self._ser is None:
+            if not self._connect():
+                self._stop.wait(self.RESCAN_S)
+            return
+        if self._reconfigure.is_set():
+            self._reconfigure.clear()
+            self._setup()
+        self._read_once()
+        if self._ser is not None:
+            try:
+                self.driver.poll(self, self._clock())
+            except (serial.SerialException, OSError):
+                self._lost()
 
     def _read_once(self) -> None:
         ser = self._ser
@@ -302,7 +314,11 @@ class DeviceLink:
         if stats.frames != frames:  # the device is talking (a receiver without a fix, too)
             self._last = now
         for rec in records:
-            msgs = self.driver.messages(rec, now)
+            try:
+                msgs = self.driver.messages(rec, now)
+            except (ValueError, TypeError, ArithmeticError):  # a record the converter cannot take
+                stats.parse_errors += 1
+                continue
             if msgs:  # the rate counts what reaches the estimators, not repeats
                 with self._lock:
                     self._times.append(now)
