@@ -16,13 +16,32 @@ from typing import Callable
 
 import numpy as np
 
-from fieldnav.estimators import (BatchSmoother, Eskf, EskfConfig, Estimator, Fgo, FgoConfig, GnssRaw, ParticleFilter,
-                                 PdrOnly, PfConfig, UwbLs)
-from fieldnav.evaluation import METRICS, Reference, estimates_array, horizontal_errors, metrics, nees_values
+from fieldnav.estimators import (
+    BatchSmoother,
+    Eskf,
+    EskfConfig,
+    Estimator,
+    Fgo,
+    FgoConfig,
+    GnssRaw,
+    ParticleFilter,
+    PdrOnly,
+    PfConfig,
+    UwbLs,
+)
+from fieldnav.evaluation import (
+    METRICS,
+    Reference,
+    estimates_array,
+    horizontal_errors,
+    metrics,
+    nees_values,
+)
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Estimate
 from fieldnav.pdr import PdrConfig
 from fieldnav.pipeline import Pipeline
+from fieldnav.settings import PipelineSettings
 from fieldnav.simulator import SCENARIOS, SimRun, simulate
 from fieldnav.site import DEMO_SITE, Site, load_site
 
@@ -41,12 +60,8 @@ NOMAP = "~nomap"
 
 
 def online_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
-    """The fused back-ends, each with the map constraint."""
-    ids, anchors = [a.id for a in site.anchors], site.anchor_array()
-    walls = site.wall_segments()
-    return [Eskf(ids, anchors, mc, EskfConfig(), name="eskf", walls=walls),
-            Fgo(ids, anchors, mc, FgoConfig(), name="fgo", walls=walls),
-            ParticleFilter(ids, anchors, mc, PfConfig(), name="pf", walls=walls)]
+    """The fused back-ends with their default settings, each with the map constraint."""
+    return PipelineSettings().build_estimators(site, mc)
 
 
 def offline_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:

@@ -194,6 +194,10 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--speed", type=float, default=1.0, help="emulated time per real second")
     v.add_argument("--nmea-only", action="store_true", help="the GNSS receiver ignores UBX configuration")
     v.set_defaults(func=_cmd_devices)
+
+    from fieldnav import cli_sessions
+
+    cli_sessions.add_parsers(sub)
     return p
 
 
@@ -206,9 +210,11 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
+    from fieldnav import cli_sessions
+
     try:
         return args.func(args)
-    except (SiteError, MapFileError) as exc:
+    except (SiteError, MapFileError, *cli_sessions.errors()) as exc:
         print(f"fieldnav: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

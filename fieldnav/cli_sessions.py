@@ -1,0 +1,226 @@
+"""Session commands: ``record --headless``, ``replay``, ``sessions``, ``eval``, ``export``, ``import``.
+
+Part of the composition root (see :mod:`fieldnav.cli`): device recording wires the drivers in
+here, lazily, so the headless core itself never imports them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import select
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+SESSIONS_DIR = Path("sessions")
+
+
+def _session_path(args: argparse.Namespace) -> Path:
+    if args.output:
+        return Path(args.output)
+    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in args.name)
+    return SESSIONS_DIR / f"{time.strftime('%Y%m%d-%H%M%S')}-{safe}.mcap"
+
+
+def _stop_on_signals(stop: threading.Event) -> None:
+    def handler(signum, frame):  # noqa: ARG001
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def _markers_from_stdin(rec, clock, stop: threading.Event, lock: threading.Lock) -> None:
+    """Each line typed while recording becomes an event marker (``doorway``, ``start of loop`` …)."""
+    if not sys.stdin or not sys.stdin.isatty():
+        return
+
+    def loop():
+        while not stop.is_set():
+            ready, _, _ = select.select([sys.stdin], [], [], 0.5)
+            if ready:
+                line = sys.stdin.readline().strip()
+                if line:
+                    with lock:
+                        rec.marker(clock(), line)
+                    print(f"  marker: {line}", flush=True)
+
+    threading.Thread(target=loop, daemon=True).start()
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    from fieldnav.recorder import Labels, Recorder, RecorderError
+    from fieldnav.runner import paced, run_into, simulated_inputs
+    from fieldnav.settings import PipelineSettings, SettingsError
+    from fieldnav.site import load_site
+
+    if not args.headless:
+        print("fieldnav record: the app records interactively; use --headless here", file=sys.stderr)
+        return 2
+    try:
+        settings = PipelineSettings(estimators=args.estimators.split(",")).with_overrides(args.set or [])
+    except SettingsError as exc:
+        print(f"fieldnav record: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    _stop_on_signals(stop)
+    cleanup = []
+    if args.simulate:
+        run, msgs = simulated_inputs(args.simulate, args.seed, args.duration)
+        site = run.site
+        settings.pdr.k = run.k_true  # the simulator knows the walker's true K
+        if not args.fast:
+            msgs = paced(msgs)
+        epoch, start_t, clock = time.time(), 0.0, None
+    else:
+        site = load_site(args.site)
+        try:
+            msgs, links, clock = _device_inputs(args, stop, cleanup)
+        except RuntimeError as exc:
+            print(f"fieldnav record: {exc}", file=sys.stderr)
+            return 1
+        epoch, start_t = None, None
+    labels = Labels(args.name, args.scenario or (args.simulate or "other"), args.operator, args.notes,
+                    settings.pdr.k, settings.pdr.k_unit)
+    path = _session_path(args)
+    try:
+        rec = Recorder(path, site, settings, labels, epoch_offset=epoch, start_t=start_t)
+    except RecorderError as exc:
+        print(f"fieldnav record: {exc}", file=sys.stderr)
+        return 1
+    lock = threading.Lock()
+    if clock is not None:
+        _markers_from_stdin(rec, clock, stop, lock)
+    if args.duration and not args.simulate:
+        threading.Timer(args.duration, stop.set).start()
+    print(f"recording {path} ({'simulated ' + args.simulate if args.simulate else 'devices'}); Ctrl-C stops",
+          flush=True)
+    try:
+        res = run_into(msgs, settings.build(site), rec, stop)
+    finally:
+        for fn in cleanup:
+            fn()
+    size = path.stat().st_size / 2**20
+    print(f"{path}: {res.seconds:.1f} s, {res.inputs} inputs, {res.outputs} outputs, {size:.1f} MiB")
+    if res.stop_reason:
+        print(f"fieldnav record: {res.stop_reason}; the file is complete up to there", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _device_inputs(args, stop: threading.Event, cleanup: list):
+    """Messages from the chest-plate devices (or emulated ones), host-time sorted per batch."""
+    from drivers.serialio import DeviceLink, detect_all, discover
+
+    if args.emulate:
+        from drivers.emulator import Emulators, endless_walk
+
+        emu = Emulators(endless_walk(args.scenario if args.scenario in ("indoor", "outdoor", "seamless") else "seamless"))
+        cleanup.append(emu.close)
+    dets = detect_all(discover())
+    if not dets:
+        raise RuntimeError("no devices found (see `fieldnav devices`)")
+    links = [DeviceLink(d).start() for d in dets]
+    cleanup.append(lambda: [lk.stop() for lk in links])
+    for d in dets:
+        print(f"  {d.kind:<8} on {d.port.device} ({d.detail})", flush=True)
+    if args.emulate:
+        emu.start_streaming()
+
+    def gen():
+        while not stop.is_set():
+            batch = []
+            for lk in links:
+                batch += lk.drain()
+            batch.sort(key=lambda m: m.t)
+            yield from batch
+            if not batch:
+                time.sleep(0.01)
+
+    return gen(), links, time.monotonic
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from fieldnav.runner import replay
+    from fieldnav.sessions import open_session
+
+    s = open_session(args.session)
+    est = args.estimators.split(",") if args.estimators else None
+    res = replay(s, Path(args.output), est, args.set or [])
+    print(f"{args.output}: replayed {res.inputs} inputs, {res.outputs} outputs over {res.seconds:.1f} s")
+    return 0
+
+
+def _cmd_sessions(args: argparse.Namespace) -> int:
+    from fieldnav.sessions import list_sessions, recover
+
+    words = list(args.words)
+    if words[:1] == ["recover"]:
+        if len(words) != 2:
+            print("usage: fieldnav sessions recover FILE", file=sys.stderr)
+            return 2
+        r = recover(words[1])
+        print(f"{words[1]}: recovered {r.messages} messages, {r.seconds:.1f} s; the damaged original is {r.backup}")
+        return 0
+    if words[:1] == ["list"]:
+        words = words[1:]
+    folder = Path(words[0] if words else SESSIONS_DIR)
+    if not folder.is_dir():
+        print(f"fieldnav sessions: {folder}: no such folder", file=sys.stderr)
+        return 2
+    infos = list_sessions(folder)
+    if not infos:
+        print(f"no sessions in {folder}/")
+        return 0
+    print(f"{'file':<40} {'name':<20} {'scenario':<9} {'operator':<10} {'duration':>8} {'MiB':>6}  sensors / health")
+    for i in infos:
+        sensors = ", ".join(f"{k} {v}" for k, v in i.sensors.items())
+        print(f"{i.path.name:<40} {i.name[:20]:<20} {i.scenario:<9} {i.operator[:10]:<10} {i.duration:>7.0f}s "
+              f"{i.size / 2**20:>6.1f}  {sensors}  [{i.health}]")
+    return 0
+
+
+def add_parsers(sub) -> None:
+    from fieldnav.site import DEMO_SITE
+
+    r = sub.add_parser("record", help="record a labelled session (headless: devices, emulated or simulated)")
+    r.add_argument("--headless", action="store_true", help="without the app (SSH shell, systemd)")
+    src = r.add_mutually_exclusive_group()
+    src.add_argument("--simulate", choices=("indoor", "outdoor", "seamless"), help="record a simulated walk")
+    src.add_argument("--emulate", action="store_true", help="record from emulated devices on ptys")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--fast", action="store_true", help="--simulate as fast as the machine can (default: real time)")
+    r.add_argument("--duration", type=float, help="stop after this many seconds")
+    r.add_argument("--name", default="session")
+    r.add_argument("--scenario", choices=("indoor", "outdoor", "seamless", "other"))
+    r.add_argument("--operator", default="")
+    r.add_argument("--notes", default="")
+    r.add_argument("--site", default=str(DEMO_SITE))
+    r.add_argument("--estimators", default="eskf,fgo,pf")
+    r.add_argument("--set", action="append", metavar="NAME=VALUE", help="a pipeline setting, e.g. pdr.k=0.47")
+    r.add_argument("-o", "--output", help="file (default sessions/DATE-TIME-NAME.mcap)")
+    r.set_defaults(func=_cmd_record)
+
+    p = sub.add_parser("replay", help="re-run the estimators on a recorded session into a new one")
+    p.add_argument("session")
+    p.add_argument("--estimators", help="comma-separated subset of eskf,fgo,pf (default: as recorded)")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE", help="change a setting, e.g. pf.n_particles=500")
+    p.add_argument("-o", "--output", required=True)
+    p.set_defaults(func=_cmd_replay)
+
+    s = sub.add_parser("sessions", help="list sessions (labels, duration, sensors, size, health), or recover one",
+                       usage="fieldnav sessions [list] [DIR] | fieldnav sessions recover FILE")
+    s.add_argument("words", nargs="*", help="[list] [DIR] (default sessions/), or: recover FILE")
+    s.set_defaults(func=_cmd_sessions)
+
+
+def errors() -> tuple[type[Exception], ...]:
+    """Exceptions these commands turn into a one-line message."""
+    from fieldnav.recorder import RecorderError
+    from fieldnav.sessions import SessionError
+    from fieldnav.settings import SettingsError
+
+    return (SessionError, SettingsError, RecorderError)

@@ -1,0 +1,389 @@
+"""The session recorder: one MCAP file per session, crash-safe, readable by Foxglove.
+
+What a session holds: the decoded sensor messages exactly as the pipeline received them (and,
+optionally, the raw device bytes), PDR steps, every estimator's estimates, every gating
+decision, ground truth when the simulator provides it, per-estimator errors against it, the
+site (attached whole, so a replay rebuilds the same map), the pipeline settings, and the labels
+as MCAP metadata. Map / 3D / Plot views get Foxglove well-known schemas (see
+:mod:`fieldnav.schemas`); ``maps/foxglove_layout.json`` opens them.
+
+Crash safety (DESIGN.md §7): 64 KiB chunks, and once a second the open chunk is closed,
+written and fsync'd, so a killed recorder loses at most about a second; the durable part of the
+file always ends on a record boundary, which ``fieldnav sessions recover`` relies on. Free space
+is checked before recording and at every flush: when it falls below the reserve the recording
+stops cleanly with a complete file; if the disk fills anyway, the file is cut back to its last
+complete flush and closed with a valid footer.
+"""
+
+from __future__ import annotations
+
+import base64
+import errno
+import json
+import math
+import os
+import shutil
+import time
+import tomllib
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from mcap.data_stream import RecordBuilder
+from mcap.records import DataEnd, Footer
+from mcap.writer import CompressionType, Writer
+
+from fieldnav import __version__
+from fieldnav.codec import encode
+from fieldnav.messages import Estimate, Gating, GnssFix, GroundTruth, ImuSample, Step, UwbPosition, UwbRanges
+from fieldnav.schemas import SCHEMAS
+from fieldnav.settings import PipelineSettings
+from fieldnav.site import Site
+
+MAGIC = bytes((137, 77, 67, 65, 80, 48, 13, 10))
+SCENARIOS = ("indoor", "outdoor", "seamless", "other")
+PROFILE = "fieldnav"
+SENSOR_TOPICS = {ImuSample: "/imu", GnssFix: "/gnss", UwbRanges: "/uwb/ranges", UwbPosition: "/uwb/position"}
+COLORS = {"eskf": (0.12, 0.47, 0.71), "fgo": (1.0, 0.5, 0.05), "pf": (0.17, 0.63, 0.17), "truth": (0.1, 0.1, 0.1),
+          "gnss": (0.84, 0.15, 0.16), "uwb": (0.58, 0.4, 0.74)}
+
+
+class RecorderError(Exception):
+    """Recording cannot start or go on; the message is one line for the operator."""
+
+
+@dataclass
+class Labels:
+    """What the operator says about a session (MCAP metadata ``fieldnav.labels``)."""
+
+    name: str
+    scenario: str = "other"
+    operator: str = ""
+    notes: str = ""
+    k: float = 0.45
+    k_unit: str = "m/s2"
+    devices: dict = field(default_factory=dict)  # device configuration as set up
+    software_version: str = __version__
+
+    def __post_init__(self) -> None:
+        if self.scenario not in SCENARIOS:
+            raise RecorderError(f"scenario must be one of {', '.join(SCENARIOS)}, not {self.scenario!r}")
+        if not self.name.strip():
+            raise RecorderError("a session needs a name")
+
+    def as_metadata(self) -> dict[str, str]:
+        return {k: v if isinstance(v, str) else json.dumps(v) for k, v in asdict(self).items()}
+
+
+def ns(seconds: float) -> int:
+    return max(0, int(round(seconds * 1e9)))
+
+
+def stamp(seconds: float) -> dict:
+    n = ns(seconds)
+    return {"sec": n // 1_000_000_000, "nsec": n % 1_000_000_000}
+
+
+class DurableFile:
+    """What the MCAP writer writes into: bytes stay in memory until ``flush``, which writes them
+    and fsyncs, so the file on disk always ends where a flush ended (a record boundary)."""
+
+    def __init__(self, path: Path, fsync: bool = True) -> None:
+        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self.buf = bytearray()
+        self.durable = 0  # bytes on disk, ending on a record boundary
+        self.fsync = fsync
+
+    def write(self, data: bytes) -> int:
+        self.buf += data
+        return len(data)
+
+    def tell(self) -> int:
+        return self.durable + len(self.buf)
+
+    def pending(self) -> int:
+        return len(self.buf)
+
+    def flush(self) -> None:
+        data, done = bytes(self.buf), 0
+        while done < len(data):
+            done += os.write(self.fd, data[done:])
+        if self.fsync:
+            os.fsync(self.fd)
+        self.durable += len(self.buf)
+        self.buf.clear()
+
+    def salvage(self) -> None:
+        """After a failed flush: cut back to the last complete flush and close with a footer."""
+        self.buf.clear()
+        tail = RecordBuilder()
+        DataEnd(0).write(tail)
+        Footer(0, 0, 0).write(tail)
+        os.ftruncate(self.fd, self.durable)
+        os.pwrite(self.fd, tail.end() + MAGIC, self.durable)
+        os.fsync(self.fd)
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+class Recorder:
+    """Writes one session. ``write()`` takes any sensor message, Step, Estimate, Gating or
+    GroundTruth; after a stop (disk full) it ignores them and ``stop_reason`` says why."""
+
+    def __init__(self, path: str | Path, site: Site, settings: PipelineSettings, labels: Labels,
+                 epoch_offset: float | None = None, reserve_mib: float = 32.0, flush_every: float = 1.0,
+                 fsync: bool = True, truth_map_hz: float = 5.0, start_t: float | None = None) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.reserve = int(reserve_mib * 2**20)
+        free = shutil.disk_usage(self.path.parent).free
+        if free < 2 * self.reserve:
+            raise RecorderError(f"only {free / 2**20:.0f} MiB free on {self.path.parent}: "
+                                f"need at least {2 * self.reserve / 2**20:.0f} MiB to start a recording")
+        self.site = site
+        self.frame = site.frame
+        self.epoch_offset = time.time() - time.monotonic() if epoch_offset is None else epoch_offset
+        self.flush_every = flush_every
+        self.stop_reason: str | None = None
+        self.counts: dict[str, int] = {}
+        self._file = DurableFile(self.path, fsync)
+        self._writer = Writer(self._file, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library=f"fieldnav {__version__}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq = 0
+        self._last_flush = time.monotonic()
+        self._truth: deque[tuple[float, float, float]] = deque(maxlen=6000)
+        self._truth_map_dt = 1.0 / truth_map_hz
+        self._last_truth_map = -math.inf
+        self._closed = False
+        self.start_t = time.monotonic() if start_t is None else start_t
+        self._guard(lambda: self._start(settings, labels))
+
+    # -- public ---------------------------------------------------------------------------
+    @property
+    def active(self) -> bool:
+        return self.stop_reason is None and not self._closed
+
+    def write(self, item) -> None:
+        if self.active:
+            self._guard(lambda: self._write(item))
+
+    def marker(self, t: float, text: str) -> None:
+        """An event marker ("doorway", "start of loop", free text) at host time ``t``."""
+        if self.active:
+            self._guard(lambda: self._log(t, text, "marker"))
+
+    def raw(self, t: float, device: str, data: bytes) -> None:
+        if self.active:
+            self._guard(lambda: self._msg(f"/raw/{device}", "fieldnav.RawBytes", t, {
+                "t": t, "device": device, "data_base64": base64.b64encode(data).decode("ascii")}))
+
+    def size(self) -> int:
+        return self._file.tell()
+
+    def close(self) -> None:
+        """Finish the file (summary and footer). Safe to call twice, and after a stop."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._file is None:
+            return
+        try:
+            if self.stop_reason != "the disk filled up":
+                self._writer.finish()
+                self._file.flush()
+        except OSError as exc:
+            self._disk_failed(exc)
+        finally:
+            self._file.close()
+
+    # -- writing ----------------------------------------------------------------------------
+    def _guard(self, fn) -> None:
+        try:
+            fn()
+            if time.monotonic() - self._last_flush >= self.flush_every:
+                self._flush()
+        except OSError as exc:
+            self._disk_failed(exc)
+
+    def _disk_failed(self, exc: OSError) -> None:
+        self.stop_reason = "the disk filled up" if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG) else \
+            f"cannot write {self.path.name}: {exc.strerror or exc}"
+        try:
+            self._file.salvage()
+        except OSError:
+            pass
+
+    def _flush(self) -> None:
+        self._last_flush = time.monotonic()
+        free = shutil.disk_usage(self.path.parent).free
+        if free - self._file.pending() < self.reserve:
+            self.stop_reason = (f"free disk space fell below {self.reserve / 2**20:.0f} MiB "
+                                f"({free / 2**20:.0f} MiB left): recording stopped")
+            self._writer.finish()
+            self._file.flush()
+            self._closed = True
+            self._file.close()
+            return
+        self._writer.flush()
+
+    def _channel(self, topic: str, schema: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            sid = self._schemas.get(schema)
+            if sid is None:
+                sid = self._writer.register_schema(schema, "jsonschema", json.dumps(SCHEMAS[schema]).encode())
+                self._schemas[schema] = sid
+            cid = self._writer.register_channel(topic, "json", sid)
+            self._channels[topic] = cid
+        return cid
+
+    def _msg(self, topic: str, schema: str, t: float, data: dict) -> None:
+        cid = self._channel(topic, schema)
+        when = ns(self.epoch_offset + t)
+        self._writer.add_message(cid, when, json.dumps(data, separators=(",", ":")).encode(), when, self._seq)
+        self._seq += 1
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def _start(self, settings: PipelineSettings, labels: Labels) -> None:
+        self._writer.add_metadata("fieldnav.labels", labels.as_metadata())
+        self._writer.add_metadata("fieldnav.settings", {"json": json.dumps(settings.to_dict())})
+        f = self.frame
+        self._writer.add_metadata("fieldnav.session", {
+            "epoch_offset": repr(self.epoch_offset), "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "site": self.site.name, "origin": json.dumps([f.lat0, f.lon0, f.h0]), "allowed": self.site.allowed_id,
+            "software_version": __version__})
+        for name, data in site_files(self.site).items():
+            self._writer.add_attachment(ns(self.epoch_offset), ns(self.epoch_offset), name, "text/plain", data)
+        t0 = self.start_t
+        self._msg("/site/footprints", "foxglove.GeoJSON", t0, {"geojson": json.dumps(footprints_geojson(self.site))})
+        self._msg("/3d/site", "foxglove.SceneUpdate", t0, site_scene(self.site, stamp(self.epoch_offset + t0)))
+
+    def _write(self, item) -> None:
+        topic = SENSOR_TOPICS.get(type(item))
+        if topic is not None:
+            self._msg(topic, f"fieldnav.{type(item).__name__}", item.t, encode(item))
+            if isinstance(item, GnssFix):
+                self._fix("/map/gnss", item.t, item.lat, item.lon, item.height, item.h_acc ** 2, 0.0, item.h_acc ** 2,
+                          "gnss")
+            elif isinstance(item, UwbPosition):
+                self._enu_fix("/map/uwb", item.t, item.e, item.n, (0.09, 0.0, 0.09), "uwb")
+        elif isinstance(item, Estimate):
+            self._estimate(item)
+        elif isinstance(item, Gating):
+            self._msg("/gating", "fieldnav.Gating", item.t, encode(item))
+        elif isinstance(item, Step):
+            self._msg("/pdr/steps", "fieldnav.Step", item.t, encode(item))
+        elif isinstance(item, GroundTruth):
+            self._msg("/truth", "fieldnav.GroundTruth", item.t, encode(item))
+            self._truth.append((item.t, item.e, item.n))
+            if item.t - self._last_truth_map >= self._truth_map_dt:
+                self._last_truth_map = item.t
+                self._enu_fix("/map/truth", item.t, item.e, item.n, (0.0, 0.0, 0.0), "truth")
+
+    def _estimate(self, est: Estimate) -> None:
+        self._msg(f"/estimates/{est.estimator}", "fieldnav.Estimate", est.t, encode(est))
+        self._enu_fix(f"/map/{est.estimator}", est.t, est.e, est.n, est.cov, est.estimator)
+        psi = est.psi if math.isfinite(est.psi) else 0.0
+        yaw = math.pi / 2 - psi  # ENU yaw, counter-clockwise from east
+        self._msg(f"/3d/{est.estimator}", "foxglove.PoseInFrame", est.t, {
+            "timestamp": stamp(self.epoch_offset + est.t), "frame_id": "enu",
+            "pose": {"position": {"x": est.e, "y": est.n, "z": 0.0},
+                     "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}}})
+        err = self._error(est)
+        if err is not None:
+            self._msg("/errors", "fieldnav.Error", est.t, {"timestamp": stamp(self.epoch_offset + est.t), "t": est.t,
+                                                           "estimator": est.estimator, "error": err})
+
+    def _error(self, est: Estimate) -> float | None:
+        tr = self._truth
+        if len(tr) < 2 or not tr[0][0] <= est.t <= tr[-1][0]:
+            return None
+        lo, hi = 0, len(tr) - 1
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            lo, hi = (mid, hi) if tr[mid][0] <= est.t else (lo, mid)
+        (t0, e0, n0), (t1, e1, n1) = tr[lo], tr[hi]
+        w = (est.t - t0) / (t1 - t0) if t1 > t0 else 0.0
+        return math.hypot(est.e - (e0 + w * (e1 - e0)), est.n - (n0 + w * (n1 - n0)))
+
+    def _enu_fix(self, topic: str, t: float, e: float, n: float, cov, source: str) -> None:
+        lat, lon, h = self.frame.to_geodetic(e, n, 0.0)
+        self._fix(topic, t, float(lat), float(lon), float(h), cov[0], cov[1], cov[2], source)
+
+    def _fix(self, topic, t, lat, lon, h, var_e, cov_en, var_n, source) -> None:
+        finite = all(math.isfinite(v) for v in (var_e, cov_en, var_n))
+        cov = [var_e, cov_en, 0.0, cov_en, var_n, 0.0, 0.0, 0.0, 0.0] if finite else [0.0] * 9
+        r, g, b = COLORS.get(source, (0.5, 0.5, 0.5))
+        self._msg(topic, "foxglove.LocationFix", t, {
+            "timestamp": stamp(self.epoch_offset + t), "frame_id": source, "latitude": lat, "longitude": lon,
+            "altitude": h, "position_covariance": cov, "position_covariance_type": 3 if finite else 0,
+            "color": {"r": r, "g": g, "b": b, "a": 1.0}})
+
+    def _log(self, t: float, text: str, name: str) -> None:
+        self._msg("/events", "foxglove.Log", t, {"timestamp": stamp(self.epoch_offset + t), "level": 2,
+                                                 "message": text, "name": name, "file": "", "line": 0})
+
+
+# -- the site, as files and as pictures --------------------------------------------------------
+def site_files(site: Site) -> dict[str, bytes]:
+    """The site TOML and its footprint file, attached so a replay loads the very same site."""
+    if site.path is None:
+        return {}
+    doc = tomllib.loads(site.path.read_text(encoding="utf-8"))
+    fp = site.path.parent / str(doc["footprints"]["file"])
+    return {f"site/{site.path.name}": site.path.read_bytes(), f"site/{fp.name}": fp.read_bytes()}
+
+
+def footprints_geojson(site: Site) -> dict:
+    feats = []
+    for b in site.buildings:
+        polys = getattr(b.polygon, "geoms", [b.polygon])
+        for poly in polys:
+            rings = [poly.exterior, *poly.interiors]
+            coords = []
+            for ring in rings:
+                xs, ys = ring.coords.xy
+                lat, lon, _ = site.frame.to_geodetic(list(xs), list(ys), [0.0] * len(xs))
+                coords.append([[float(a), float(b_)] for a, b_ in zip(lon, lat)])
+            feats.append({"type": "Feature", "geometry": {"type": "Polygon", "coordinates": coords},
+                          "properties": {"id": b.osm_id, "allowed": b.osm_id == site.allowed_id}})
+    for a in site.anchors:
+        lat, lon, _ = site.frame.to_geodetic(a.e, a.n, a.u)
+        feats.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [float(lon), float(lat)]},
+                      "properties": {"anchor": a.id}})
+    return {"type": "FeatureCollection", "features": feats}
+
+
+def site_scene(site: Site, ts: dict) -> dict:
+    """Footprints as line loops, walls as lines, anchors as labelled cubes, in the ``enu`` frame."""
+    ident = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+
+    def entity(eid: str, **prims) -> dict:
+        base = {"timestamp": ts, "frame_id": "enu", "id": eid, "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
+                "metadata": [], "arrows": [], "cubes": [], "spheres": [], "cylinders": [], "lines": [], "triangles": [],
+                "texts": [], "models": []}
+        base.update(prims)
+        return base
+
+    def line(points, color, kind=0) -> dict:
+        return {"type": kind, "pose": ident, "thickness": 0.15, "scale_invariant": False,
+                "points": [{"x": float(x), "y": float(y), "z": 0.0} for x, y in points], "color": color, "colors": [],
+                "indices": []}
+
+    grey, green, dark = ({"r": 0.5, "g": 0.5, "b": 0.5, "a": 1.0}, {"r": 0.1, "g": 0.6, "b": 0.2, "a": 1.0},
+                         {"r": 0.2, "g": 0.2, "b": 0.2, "a": 1.0})
+    lines = []
+    for b in site.buildings:
+        for poly in getattr(b.polygon, "geoms", [b.polygon]):
+            lines.append(line(list(poly.exterior.coords), green if b.osm_id == site.allowed_id else grey, 1))
+    lines += [line(list(w.coords), dark) for w in site.walls]
+    cubes, texts = [], []
+    for a in site.anchors:
+        pose = {"position": {"x": a.e, "y": a.n, "z": a.u}, "orientation": ident["orientation"]}
+        cubes.append({"pose": pose, "size": {"x": 0.3, "y": 0.3, "z": 0.3}, "color": {"r": 0.58, "g": 0.4, "b": 0.74, "a": 1.0}})
+        texts.append({"pose": pose, "billboard": True, "font_size": 14.0, "scale_invariant": True, "color": dark,
+                      "text": a.id})
+    return {"deletions": [], "entities": [entity("site", lines=lines, cubes=cubes, texts=texts)]}

@@ -1,0 +1,97 @@
+"""Running the pipeline into a recorder: live (devices, emulated or simulated) and in replay.
+
+One loop for both: every input is written to the recording *before* it is pushed into the
+pipeline, and every output right after, so the file holds the pipeline's inputs in the order it
+took them. A replay reads them back in that order through a pipeline built from the recorded
+settings, which is why it reproduces the recorded estimates exactly.
+"""
+
+from __future__ import annotations
+
+import heapq
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from fieldnav.messages import GroundTruth
+from fieldnav.pipeline import Pipeline
+from fieldnav.recorder import Labels, Recorder
+from fieldnav.sessions import Session
+from fieldnav.simulator import SimRun, simulate, truth_messages
+
+
+@dataclass
+class RunResult:
+    inputs: int
+    outputs: int
+    seconds: float  # of recorded time
+    stop_reason: str | None
+
+
+def run_into(messages: Iterable, pipe: Pipeline, rec: Recorder, stop: threading.Event | None = None,
+             on_input: Callable[[object], None] | None = None) -> RunResult:
+    """Push every message through ``pipe``, recording inputs and outputs; ends at the end of the
+    messages, on ``stop``, or when the recorder stops (disk full)."""
+    n_in = n_out = 0
+    t_first = t_last = None
+    for msg in messages:
+        if (stop is not None and stop.is_set()) or not rec.active:
+            break
+        rec.write(msg)
+        n_in += 1
+        t_last = msg.t
+        t_first = msg.t if t_first is None else t_first
+        if on_input is not None:
+            on_input(msg)
+        if isinstance(msg, GroundTruth):
+            continue
+        for out in pipe.push(msg):
+            rec.write(out)
+            n_out += 1
+    for out in pipe.flush():
+        rec.write(out)
+        n_out += 1
+    reason = rec.stop_reason
+    rec.close()
+    return RunResult(n_in, n_out, (t_last - t_first) if t_first is not None else 0.0, reason)
+
+
+def simulated_inputs(scenario: str, seed: int, duration: float | None = None) -> tuple[SimRun, Iterator]:
+    """A simulated walk's sensor messages with its ground truth merged in, in host-time order;
+    ``duration`` (s) walks the scenario's loop until that long."""
+    run = simulate(scenario, seed, distance=duration * 1.6 if duration else None)
+    msgs = heapq.merge(run.messages(), truth_messages(run), key=lambda m: m.t)
+    if duration:
+        msgs = (m for m in msgs if m.t <= duration)
+    return run, msgs
+
+
+def paced(messages: Iterable, speed: float = 1.0, clock: Callable[[], float] = time.monotonic) -> Iterator:
+    """Yield messages no faster than their time stamps (as devices deliver them)."""
+    start, t0 = clock(), None
+    for m in messages:
+        t0 = m.t if t0 is None else t0
+        delay = start + (m.t - t0) / speed - clock()
+        if delay > 0:
+            time.sleep(delay)
+        yield m
+
+
+def replay(session: Session, out: Path, estimators: list[str] | None = None,
+           overrides: list[str] | None = None, name: str | None = None) -> RunResult:
+    """Re-run the pipeline on a session's recorded inputs into a new session file."""
+    settings = session.settings.with_overrides(overrides or [])
+    if estimators:
+        settings = settings.with_overrides([f"estimators={','.join(estimators)}"])
+    site = session.site()
+    lab = session.labels
+    notes = (lab.get("notes", "") + f"\nreplay of {session.path.name}" +
+             (f" with {' '.join(overrides)}" if overrides else "")).strip()
+    labels = Labels(name or f"{lab.get('name', session.path.stem)} (replay)", lab.get("scenario", "other"),
+                    lab.get("operator", ""), notes, settings.pdr.k, settings.pdr.k_unit)
+    inputs = list(session.inputs())
+    start = inputs[0].t if inputs else 0.0
+    rec = Recorder(out, site, settings, labels, epoch_offset=session.epoch_offset, start_t=start)
+    return run_into(inputs, settings.build(site), rec)

@@ -1,0 +1,139 @@
+"""Pipeline settings: which estimators run and every tunable, as one JSON-able record.
+
+The same settings build the pipeline live, in ``fieldnav bench`` and in ``fieldnav replay``;
+a recording stores them, so a replay with unchanged settings recomputes exactly what the
+operator saw. ``--set eskf.uwb_iterations=1`` style overrides reach any field, nested ones too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+
+from fieldnav.estimators.base import Estimator
+from fieldnav.estimators.eskf import Eskf, EskfConfig
+from fieldnav.estimators.fgo import Fgo, FgoConfig
+from fieldnav.estimators.pf import ParticleFilter, PfConfig
+from fieldnav.mapconstraint import MapConstraint
+from fieldnav.pdr import PdrConfig
+from fieldnav.pipeline import Pipeline
+from fieldnav.site import Site
+
+ONLINE = ("eskf", "fgo", "pf")
+_CLASSES = {"eskf": (Eskf, EskfConfig), "fgo": (Fgo, FgoConfig), "pf": (ParticleFilter, PfConfig)}
+
+
+class SettingsError(ValueError):
+    """A bad estimator list or ``--set`` override; the message is one line for the operator."""
+
+
+@dataclass
+class PipelineSettings:
+    estimators: list[str] = field(default_factory=lambda: list(ONLINE))
+    primary: str = "eskf"
+    pdr: PdrConfig = field(default_factory=PdrConfig)
+    eskf: EskfConfig = field(default_factory=EskfConfig)
+    fgo: FgoConfig = field(default_factory=FgoConfig)
+    pf: PfConfig = field(default_factory=PfConfig)
+    lag: float = 0.5
+    standing_gap: float = 1.2
+
+    def __post_init__(self) -> None:
+        bad = [e for e in self.estimators if e not in _CLASSES]
+        if bad or not self.estimators:
+            raise SettingsError(f"unknown estimator {bad[0]!r} (choose from {', '.join(ONLINE)})" if bad
+                                else "choose at least one estimator")
+        if self.primary not in self.estimators:
+            self.primary = self.estimators[0]
+
+    def build_estimators(self, site: Site, mc: MapConstraint) -> list[Estimator]:
+        ids, anchors, walls = [a.id for a in site.anchors], site.anchor_array(), site.wall_segments()
+        out = []
+        for name in self.estimators:
+            cls, _ = _CLASSES[name]
+            out.append(cls(ids, anchors, mc, getattr(self, name), name=name, walls=walls))
+        return out
+
+    def build(self, site: Site, mc: MapConstraint | None = None, timing: bool = False) -> Pipeline:
+        mc = mc or MapConstraint(site)
+        return Pipeline(site.frame, self.build_estimators(site, mc), self.pdr, lag=self.lag,
+                        standing_gap=self.standing_gap, timing=timing)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "PipelineSettings":
+        return _from_dict(cls, data)
+
+    def with_overrides(self, assignments: list[str]) -> "PipelineSettings":
+        """Apply ``NAME=VALUE`` overrides (``pdr.k=0.48``, ``pf.n_particles=500``)."""
+        data = self.to_dict()
+        for item in assignments:
+            name, sep, value = item.partition("=")
+            if not sep or not name:
+                raise SettingsError(f"--set needs NAME=VALUE, not {item!r}")
+            _assign(data, name.strip(), value.strip())
+        try:
+            return PipelineSettings.from_dict(data)
+        except (TypeError, ValueError) as exc:
+            raise SettingsError(f"--set: {exc}") from None
+
+
+def _assign(data: dict, dotted: str, text: str) -> None:
+    parts = dotted.split(".")
+    node = data
+    for p in parts[:-1]:
+        if not isinstance(node.get(p), dict):
+            raise SettingsError(f"--set: no setting {dotted!r}")
+        node = node[p]
+    key = parts[-1]
+    if key not in node:
+        raise SettingsError(f"--set: no setting {dotted!r} (in {'.'.join(parts[:-1]) or 'top level'}: "
+                            f"{', '.join(sorted(node))})")
+    node[key] = _parse(text, node[key], dotted)
+
+
+def _parse(text: str, current, name: str):
+    try:
+        if isinstance(current, bool):
+            if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                raise ValueError(text)
+            return text.lower() in ("true", "1", "yes")
+        if isinstance(current, int):
+            return int(text)
+        if isinstance(current, float):
+            return float(text)
+        if isinstance(current, (list, tuple)):
+            items = [t for t in text.strip("[]()").split(",") if t.strip()]
+            if name.endswith("estimators"):
+                return [t.strip() for t in items]
+            return [float(t) for t in items]
+        return text
+    except ValueError:
+        raise SettingsError(f"--set: {name} wants a {type(current).__name__}, not {text!r}") from None
+
+
+def _from_dict(cls, data):
+    """Rebuild a (nested) config dataclass from its asdict() form; tuples come back as tuples."""
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        value = data[f.name]
+        kwargs[f.name] = _coerce(hints.get(f.name), value)
+    return cls(**kwargs)
+
+
+def _coerce(tp, value):
+    if value is None:
+        return None
+    for cand in typing.get_args(tp) or (tp,):
+        if dataclasses.is_dataclass(cand) and isinstance(value, dict):
+            return _from_dict(cand, value)
+    origin = typing.get_origin(tp)
+    if origin is tuple and isinstance(value, list):
+        return tuple(value)
+    return value
