@@ -180,6 +180,8 @@ class Recovered:
 def recover(path: str | Path) -> Recovered:
     """Rewrite a killed recording into a complete file; the original is kept as ``*.damaged``."""
     path = Path(path)
+    if not path.is_file():
+        raise SessionError(f"{path}: no such session file")
     if _has_footer(path):
         raise SessionError(f"{path.name} is complete; nothing to recover")
     tmp = path.with_suffix(".recovering")

@@ -1,0 +1,212 @@
+"""Recording, reading, replaying and repairing sessions."""
+
+import errno
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jsonschema
+import pytest
+from mcap.reader import make_reader
+
+from fieldnav.recorder import Labels, Recorder, RecorderError
+from fieldnav.runner import replay, run_into, simulated_inputs
+from fieldnav.sessions import SessionError, list_sessions, open_session, recover
+from fieldnav.settings import PipelineSettings
+
+FOXGLOVE_NAMES = {"foxglove.LocationFix", "foxglove.PoseInFrame", "foxglove.GeoJSON", "foxglove.Log",
+                  "foxglove.SceneUpdate"}
+
+
+def record_sim(path: Path, scenario="indoor", seed=0, duration=60.0, **kw):
+    run, msgs = simulated_inputs(scenario, seed, duration)
+    settings = PipelineSettings()
+    settings.pdr.k = run.k_true
+    rec = Recorder(path, run.site, settings, Labels("t", scenario, "tester", k=run.k_true), epoch_offset=1.8e9,
+                   start_t=0.0, **kw)
+    rec.marker(1.0, "start of loop")
+    return run, run_into(msgs, settings.build(run.site), rec)
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    path = tmp_path_factory.mktemp("s") / "walk.mcap"
+    run, res = record_sim(path, "seamless", 1, 90.0)
+    return path, run, res
+
+
+def test_every_channel_has_a_known_schema_and_every_message_validates(session):
+    path, _, res = session
+    assert res.stop_reason is None and res.seconds > 89
+    validators = {}
+    topics = set()
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        for schema in summary.schemas.values():
+            assert schema.encoding == "jsonschema"
+            assert schema.name in FOXGLOVE_NAMES or schema.name.startswith("fieldnav.")
+            validators[schema.id] = jsonschema.Draft202012Validator(json.loads(schema.data))
+        for ch in summary.channels.values():
+            assert ch.message_encoding == "json" and ch.schema_id in validators
+        for schema, channel, msg in reader.iter_messages():
+            validators[schema.id].validate(json.loads(msg.data))
+            topics.add(channel.topic)
+    for t in ("/imu", "/gnss", "/uwb/ranges", "/truth", "/pdr/steps", "/gating", "/errors", "/events", "/map/gnss",
+              "/map/eskf", "/map/fgo", "/map/pf", "/3d/eskf", "/3d/site", "/site/footprints", "/estimates/pf"):
+        assert t in topics, t
+
+
+def test_labels_settings_and_site_travel_with_the_session(session):
+    path, run, _ = session
+    s = open_session(path)
+    assert s.labels["name"] == "t" and s.labels["scenario"] == "seamless" and s.labels["operator"] == "tester"
+    assert float(s.labels["k"]) == run.k_true and s.labels["k_unit"] == "m/s2"
+    assert s.settings.pdr.k == run.k_true and s.settings.estimators == ["eskf", "fgo", "pf"]
+    site = s.site()
+    assert site.allowed_id == run.site.allowed_id and [a.id for a in site.anchors] == [a.id for a in run.site.anchors]
+    assert s.complete
+    info = list_sessions(path.parent)[0]
+    assert info.health == "ok" and info.duration > 89 and info.sensors["imu"] == 9000
+
+
+def test_replay_reproduces_the_estimates_bit_for_bit(session, tmp_path):
+    path, _, _ = session
+    out = tmp_path / "replay.mcap"
+    replay(open_session(path), out)
+    a, b = open_session(path).estimates(), open_session(out).estimates()
+    assert a.keys() == b.keys() == {"eskf", "fgo", "pf"}
+    for name in a:
+        assert len(a[name]) == len(b[name]) > 100
+        for x, y in zip(a[name], b[name]):
+            assert (x.t, x.e, x.n, x.cov, x.status) == (y.t, y.e, y.n, y.cov, y.status)
+    changed = tmp_path / "changed.mcap"
+    replay(open_session(path), changed, ["eskf"], ["pdr.k=0.40"])
+    c = open_session(changed)
+    assert set(c.estimates()) == {"eskf"} and c.settings.pdr.k == 0.40
+    assert c.estimates()["eskf"][-1].e != a["eskf"][-1].e
+
+
+def test_killed_recording_is_recovered(tmp_path):
+    out = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "fieldnav", "record", "--headless", "--simulate", "indoor",
+                             "--duration", "60", "--name", "kill", "-o", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = proc.stdout.readline()
+    assert line.startswith("recording"), line + proc.stderr.read()
+    started = time.monotonic()
+    time.sleep(5.0)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    elapsed = time.monotonic() - started
+    assert out.stat().st_size > 0
+    assert list_sessions(tmp_path)[0].health.startswith("DAMAGED")
+    with pytest.raises(SessionError):
+        recover(tmp_path / "nothing.mcap")
+    r = recover(out)
+    assert r.seconds >= elapsed - 1.5, (r.seconds, elapsed)  # ~1 s flush cadence + process start-up slack
+    assert r.backup.exists()
+    s = open_session(out)
+    assert s.complete and len(list(s.inputs())) > 400
+    assert list_sessions(tmp_path)[0].health == "ok"
+
+
+def test_free_space_below_reserve_stops_cleanly(tmp_path, monkeypatch):
+    free = {"bytes": 10 * 2**20}
+    real = shutil.disk_usage
+
+    def fake(path):
+        u = real(path)
+        free["bytes"] -= 2000
+        return u._replace(free=max(0, free["bytes"]))
+
+    monkeypatch.setattr(shutil, "disk_usage", fake)
+    path = tmp_path / "full.mcap"
+    _, res = record_sim(path, duration=120.0, reserve_mib=2.0, flush_every=0.0)
+    assert res.stop_reason and "free disk space" in res.stop_reason
+    s = open_session(path)
+    assert s.complete and len(list(s.inputs())) > 100
+
+
+def test_disk_full_error_leaves_a_valid_file(tmp_path, monkeypatch):
+    path = tmp_path / "enospc.mcap"
+    real_write = os.write
+    written = {"n": 0}
+
+    def write(fd, data):
+        if fd == target["fd"]:
+            if written["n"] + len(data) > 400_000:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            written["n"] += len(data)
+        return real_write(fd, data)
+
+    target = {"fd": -1}
+    real_open = os.open
+
+    def opener(p, flags, mode=0o777):
+        fd = real_open(p, flags, mode)
+        if str(p) == str(path):
+            target["fd"] = fd
+        return fd
+
+    monkeypatch.setattr(os, "open", opener)
+    monkeypatch.setattr(os, "write", write)
+    _, res = record_sim(path, duration=120.0, flush_every=0.0)
+    monkeypatch.undo()
+    assert res.stop_reason == "the disk filled up"
+    s = open_session(path)  # readable without summary: a valid MCAP ending in a footer
+    assert path.read_bytes()[-8:] == b"\x89MCAP0\r\n"
+    assert len(list(s.inputs())) > 100
+
+
+def test_real_tmpfs_that_fills(tmp_path):
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        for reserve in (0.5, 0.0):  # clean stop at the reserve; and the disk really filling
+            path = mnt / f"r{reserve}.mcap"
+            _, res = record_sim(path, duration=200.0, reserve_mib=reserve)
+            assert res.stop_reason, reserve
+            s = open_session(path)
+            assert len(list(s.inputs())) > 100, reserve
+            path.unlink()
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
+
+
+def test_recording_refuses_to_start_without_space(tmp_path, monkeypatch):
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=10 * 2**20))
+    run, _ = simulated_inputs("indoor", 0, 1.0)
+    with pytest.raises(RecorderError, match="MiB free"):
+        Recorder(tmp_path / "x.mcap", run.site, PipelineSettings(), Labels("x"))
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_bad_labels_and_files_get_one_line_errors(tmp_path):
+    with pytest.raises(RecorderError):
+        Labels("x", scenario="mall")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap at all")
+    with pytest.raises(SessionError):
+        open_session(bad)
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "replay", str(bad), "-o", str(tmp_path / "o.mcap")],
+                         capture_output=True, text=True)
+    assert res.returncode == 2 and "Traceback" not in res.stderr and "bad.mcap" in res.stderr
+
+
+def test_nan_survives_the_round_trip():
+    from fieldnav.codec import decode, encode
+    from fieldnav.messages import GnssFix
+
+    fix = GnssFix(1.0, 60.0, 24.0, 10.0, math.nan)
+    back = decode("GnssFix", json.loads(json.dumps(encode(fix))))
+    assert math.isnan(back.h_acc) and back.lat == fix.lat
