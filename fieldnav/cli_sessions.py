@@ -7,7 +7,6 @@ here, lazily, so the headless core itself never imports them.
 from __future__ import annotations
 
 import argparse
-import queue
 import select
 import signal
 import sys
@@ -183,6 +182,66 @@ def _cmd_sessions(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    import json
+
+    from fieldnav.evaluation import ascii_cdf, plot_cdf_png
+    from fieldnav.review import evaluate, format_eval
+    from fieldnav.sessions import open_session
+
+    s = open_session(args.session)
+    res = evaluate(s, args.reference)
+    errors = res.pop("_errors")
+    print(format_eval(res))
+    print()
+    print(ascii_cdf(errors))
+    png = Path(args.plots or s.path.parent) / f"{s.path.stem}.cdf.png"
+    png.parent.mkdir(parents=True, exist_ok=True)
+    plot_cdf_png(errors, png, f"{s.labels.get('name', s.path.stem)}: error CDF against {res['reference']}")
+    print(f"\nCDF plot: {png}")
+    if args.json:
+        from fieldnav.codec import encode
+
+        Path(args.json).write_text(json.dumps(encode(res), indent=2, allow_nan=False) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from fieldnav.review import export
+    from fieldnav.sessions import open_session
+
+    s = open_session(args.session)
+    for p in export(s, args.format, Path(args.output_dir or s.path.parent)):
+        print(p)
+    return 0
+
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    from fieldnav.recorder import Labels, Recorder
+    from fieldnav.rosbag import read_bag
+    from fieldnav.runner import run_into
+    from fieldnav.settings import PipelineSettings
+    from fieldnav.site import load_site
+
+    bag = Path(args.bag)
+    if not bag.is_file():
+        print(f"fieldnav import: {bag}: no such file", file=sys.stderr)
+        return 2
+    msgs, start, mapping = read_bag(bag, args.imu, args.mag, args.gnss)
+    msgs.sort(key=lambda m: m.t)
+    settings = PipelineSettings(estimators=args.estimators.split(",")).with_overrides(args.set or [])
+    site = load_site(args.site)
+    out = Path(args.output) if args.output else SESSIONS_DIR / f"{bag.stem}.mcap"
+    used = ", ".join(f"{k} {v}" for k, v in mapping.items())
+    labels = Labels(args.name or bag.stem, args.scenario, args.operator, f"imported from {bag.name} ({used})",
+                    settings.pdr.k, settings.pdr.k_unit)
+    rec = Recorder(out, site, settings, labels, epoch_offset=start, start_t=0.0)
+    res = run_into(msgs, settings.build(site), rec)
+    print(f"{out}: {res.inputs} messages from {bag.name} ({used}), {res.seconds:.1f} s, {res.outputs} outputs")
+    return 0
+
+
 def add_parsers(sub) -> None:
     from fieldnav.site import DEMO_SITE
 
@@ -216,11 +275,40 @@ def add_parsers(sub) -> None:
     s.add_argument("words", nargs="*", help="[list] [DIR] (default sessions/), or: recover FILE")
     s.set_defaults(func=_cmd_sessions)
 
+    e = sub.add_parser("eval", help="the paper's table per estimator against a reference, with CDF plots")
+    e.add_argument("session")
+    e.add_argument("--reference", metavar="FILE|TOPIC",
+                   help="a t,lat,lon or t,e,n CSV, a TUM file, or a topic of the session (default /truth)")
+    e.add_argument("--json", metavar="PATH", help="also write the numbers (same per-estimator keys as bench)")
+    e.add_argument("--plots", metavar="DIR", help="where the CDF PNG goes (default: beside the session)")
+    e.set_defaults(func=_cmd_eval)
+
+    x = sub.add_parser("export", help="each estimator's track as TUM (evo), CSV, GeoJSON or GPX; or ROS 2 topics")
+    x.add_argument("session")
+    x.add_argument("--format", required=True, choices=("tum", "csv", "geojson", "gpx", "ros2"))
+    x.add_argument("-o", "--output-dir", help="default: beside the session")
+    x.set_defaults(func=_cmd_export)
+
+    i = sub.add_parser("import", help="a ROS 2 MCAP bag (sensor_msgs Imu, MagneticField, NavSatFix) as a session")
+    i.add_argument("bag")
+    i.add_argument("--imu", metavar="TOPIC", help="default: the first sensor_msgs/msg/Imu topic")
+    i.add_argument("--mag", metavar="TOPIC", help="default: the first sensor_msgs/msg/MagneticField topic")
+    i.add_argument("--gnss", metavar="TOPIC", help="default: the first sensor_msgs/msg/NavSatFix topic")
+    i.add_argument("--site", default=str(DEMO_SITE))
+    i.add_argument("--name")
+    i.add_argument("--scenario", default="other", choices=("indoor", "outdoor", "seamless", "other"))
+    i.add_argument("--operator", default="")
+    i.add_argument("--estimators", default="eskf,fgo,pf")
+    i.add_argument("--set", action="append", metavar="NAME=VALUE")
+    i.add_argument("-o", "--output", help="default sessions/BAG.mcap")
+    i.set_defaults(func=_cmd_import)
+
 
 def errors() -> tuple[type[Exception], ...]:
     """Exceptions these commands turn into a one-line message."""
+    from fieldnav.evaluation import ReferenceFileError
     from fieldnav.recorder import RecorderError
     from fieldnav.sessions import SessionError
     from fieldnav.settings import SettingsError
 
-    return (SessionError, SettingsError, RecorderError)
+    return (SessionError, SettingsError, RecorderError, ReferenceFileError)

@@ -12,8 +12,18 @@ import dataclasses
 import math
 from enum import Enum
 
-from fieldnav.messages import (Decision, Estimate, Gating, GnssFix, GroundTruth, ImuSample, Step, UwbPosition,
-                               UwbRange, UwbRanges)
+from fieldnav.messages import (
+    Decision,
+    Estimate,
+    Gating,
+    GnssFix,
+    GroundTruth,
+    ImuSample,
+    Step,
+    UwbPosition,
+    UwbRange,
+    UwbRanges,
+)
 
 TYPES = {cls.__name__: cls for cls in (ImuSample, GnssFix, UwbRanges, UwbPosition, GroundTruth, Step, Estimate, Gating)}
 SENSOR_TYPES = ("ImuSample", "GnssFix", "UwbRanges", "UwbPosition")

@@ -79,3 +79,90 @@ def nees_values(estimates: list[Estimate], ref: Reference) -> np.ndarray:
     good = ok & (det > 1e-12) & np.isfinite(det)
     val = (c * ex * ex - 2 * b * ex * ey + a * ey * ey) / np.where(good, det, 1.0)
     return val[good]
+
+
+# -- references from files, and the CDF as text and as a picture ---------------------------------
+class ReferenceFileError(ValueError):
+    """A reference file that cannot be used; the message is one line."""
+
+
+def _clock(t: np.ndarray, epoch_offset: float) -> np.ndarray:
+    """Reference times as session host time: UNIX seconds (> 1e8) are converted, others kept."""
+    return t - epoch_offset if len(t) and np.median(t) > 1e8 else t
+
+
+def load_reference(path, frame, epoch_offset: float) -> Reference:
+    """A CSV with a ``t,lat,lon`` or ``t,e,n`` header, or a TUM file (``t x y z qx qy qz qw``,
+    x = east, y = north). Times are session host seconds, or UNIX seconds."""
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ReferenceFileError(f"{path}: {exc.strerror or exc}") from None
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise ReferenceFileError(f"{path.name}: empty reference")
+    head = [h.strip().lower() for h in lines[0].split(",")]
+    try:
+        if {"t", "lat", "lon"} <= set(head) or {"t", "e", "n"} <= set(head):
+            rows = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]], dtype=float).reshape(-1, len(head))
+            col = {h: i for i, h in enumerate(head)}
+            t = rows[:, col["t"]]
+            if "e" in col:
+                e, n = rows[:, col["e"]], rows[:, col["n"]]
+            else:
+                e, n, _ = frame.to_enu(rows[:, col["lat"]], rows[:, col["lon"]])
+        else:
+            rows = np.array([[float(v) for v in ln.split()] for ln in lines], dtype=float)
+            if rows.ndim != 2 or rows.shape[1] != 8:
+                raise ValueError("not 8 columns")
+            t, e, n = rows[:, 0], rows[:, 1], rows[:, 2]
+    except ValueError as exc:
+        raise ReferenceFileError(f"{path.name}: not a t,lat,lon / t,e,n CSV or a TUM file ({exc})") from None
+    order = np.argsort(t)
+    if len(t) < 2:
+        raise ReferenceFileError(f"{path.name}: a reference needs at least two rows")
+    return Reference(_clock(t[order], epoch_offset), np.asarray(e)[order], np.asarray(n)[order])
+
+
+def ascii_cdf(errors: dict[str, np.ndarray], width: int = 60, height: int = 12) -> str:
+    """The error CDFs as text: one letter per estimator (its initial), x from 0 to the largest p99."""
+    curves = {k: np.sort(v[np.isfinite(v)]) for k, v in errors.items() if len(v)}
+    if not curves:
+        return "(no errors to plot)"
+    top = max(float(np.percentile(v, 99)) for v in curves.values()) or 1.0
+    grid = [[" "] * width for _ in range(height)]
+    for name, x in curves.items():
+        mark = name[0].upper() if name != "fgo" else "G"
+        for col in range(width):
+            share = np.searchsorted(x, top * (col + 1) / width, side="right") / len(x)
+            row = height - 1 - min(height - 1, int(share * (height - 1) + 0.5))
+            grid[row][col] = mark if grid[row][col] in (" ", mark) else "*"
+    lines = [("1.0 |" if r == 0 else "0.0 |" if r == height - 1 else "    |") + "".join(g) for r, g in enumerate(grid)]
+    lines.append("    +" + "-" * width)
+    lines.append(f"     0 m{' ' * (width - 14)}{top:6.2f} m")
+    legend = "  ".join(f"{(n[0].upper() if n != 'fgo' else 'G')} = {n}" for n in curves)
+    return "\n".join(lines + ["     " + legend + "   (* = overlap)"])
+
+
+def plot_cdf_png(errors: dict[str, np.ndarray], path, title: str) -> None:
+    """The error CDFs as a PNG (matplotlib, no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    for name, err in errors.items():
+        x, y = ecdf(err[np.isfinite(err)])
+        ax.plot(x, y, label=name)
+    ax.set_xlabel("horizontal error (m)")
+    ax.set_ylabel("share of estimates")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

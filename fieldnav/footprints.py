@@ -16,10 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from shapely import make_valid
-from shapely.geometry import MultiPolygon, Polygon, shape
+from shapely.geometry import LineString, MultiPolygon, Polygon, shape
 from shapely.geometry.base import BaseGeometry
 from shapely.ops import linemerge, polygonize, unary_union
-from shapely.geometry import LineString
 
 
 class MapFileError(ValueError):

@@ -23,8 +23,17 @@ from typing import Iterable, Iterator
 
 from fieldnav.estimators.base import EnuFix, Estimator
 from fieldnav.frame import LocalFrame
-from fieldnav.messages import (Decision, Estimate, GnssFix, Gating, ImuSample, Motion, Step, UwbPosition,
-                               UwbRanges)
+from fieldnav.messages import (
+    Decision,
+    Estimate,
+    Gating,
+    GnssFix,
+    ImuSample,
+    Motion,
+    Step,
+    UwbPosition,
+    UwbRanges,
+)
 from fieldnav.pdr import PdrConfig, StepDetector
 
 Output = Step | Estimate | Gating

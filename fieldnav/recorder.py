@@ -35,7 +35,16 @@ from mcap.writer import CompressionType, Writer
 
 from fieldnav import __version__
 from fieldnav.codec import encode
-from fieldnav.messages import Estimate, Gating, GnssFix, GroundTruth, ImuSample, Step, UwbPosition, UwbRanges
+from fieldnav.messages import (
+    Estimate,
+    Gating,
+    GnssFix,
+    GroundTruth,
+    ImuSample,
+    Step,
+    UwbPosition,
+    UwbRanges,
+)
 from fieldnav.schemas import SCHEMAS
 from fieldnav.settings import PipelineSettings
 from fieldnav.site import Site

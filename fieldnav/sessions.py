@@ -20,7 +20,7 @@ from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from fieldnav.codec import SENSOR_TYPES, decode
+from fieldnav.codec import decode
 from fieldnav.recorder import PROFILE, SENSOR_TOPICS
 from fieldnav.settings import PipelineSettings
 from fieldnav.site import Site, load_site

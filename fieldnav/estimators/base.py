@@ -13,7 +13,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fieldnav.messages import Decision, Estimate, GnssFix, Gating, Motion, UwbPosition, UwbRanges
+from fieldnav.messages import (
+    Decision,
+    Estimate,
+    Gating,
+    GnssFix,
+    Motion,
+    UwbPosition,
+    UwbRanges,
+)
 
 
 @dataclass(frozen=True)

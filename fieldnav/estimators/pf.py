@@ -25,7 +25,6 @@ from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, U
 from fieldnav.uwb import UwbConfig, match_anchors
 
 
-
 @dataclass
 class PfConfig:
     """PF tuning; physical magnitudes as in :class:`~fieldnav.estimators.eskf.EskfConfig`."""

@@ -15,7 +15,14 @@ import numpy as np
 import shapely
 
 from fieldnav.mapconstraint import MapConstraint
-from fieldnav.messages import GnssFix, GroundTruth, ImuSample, UwbPosition, UwbRange, UwbRanges
+from fieldnav.messages import (
+    GnssFix,
+    GroundTruth,
+    ImuSample,
+    UwbPosition,
+    UwbRange,
+    UwbRanges,
+)
 from fieldnav.simulator.gnss import GnssStream, synth_gnss
 from fieldnav.simulator.imu import ImuStream, synth_imu
 from fieldnav.simulator.params import SimParams

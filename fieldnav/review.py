@@ -1,0 +1,122 @@
+"""After the walk: evaluate a session against a reference, and export its tracks.
+
+Evaluation uses exactly the metrics and reference interpolation of ``fieldnav bench``
+(:mod:`fieldnav.evaluation`), so a simulated session evaluated against its recorded ground
+truth gives the bench's numbers for that walk and seed. Exports are per estimator: TUM (for
+evo), CSV, GeoJSON and GPX.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+from pathlib import Path
+from xml.sax.saxutils import escape
+
+import numpy as np
+
+from fieldnav.evaluation import (
+    Reference,
+    estimates_array,
+    horizontal_errors,
+    load_reference,
+    metrics,
+    nees_values,
+)
+from fieldnav.sessions import Session, SessionError
+
+EXPORT_FORMATS = ("tum", "csv", "geojson", "gpx", "ros2")
+
+
+def session_reference(session: Session, reference: str | None) -> tuple[Reference, str]:
+    """The reference: a file (CSV or TUM), else a ground-truth topic of the session (``/truth``)."""
+    if reference and (Path(reference).is_file() or not reference.startswith("/")):
+        return load_reference(reference, session.site().frame, session.epoch_offset), reference
+    topic = reference or "/truth"
+    rows = [(d["t"], d["e"], d["n"]) for _, d, _ in session.messages(topics=[topic])]
+    if len(rows) < 2:
+        raise SessionError(f"{session.path.name}: no reference: topic {topic} is empty "
+                           "(give --reference FILE, a t,lat,lon / t,e,n CSV or a TUM file)")
+    arr = np.array(rows, dtype=float)
+    return Reference(arr[:, 0], arr[:, 1], arr[:, 2]), topic
+
+
+def evaluate(session: Session, reference: str | None = None) -> dict:
+    """Per estimator the paper's metrics (same keys as ``fieldnav bench``) and the errors."""
+    ref, name = session_reference(session, reference)
+    out: dict = {"session": str(session.path), "reference": name, "estimators": {}}
+    errors: dict[str, np.ndarray] = {}
+    for est, lst in session.estimates().items():
+        err = horizontal_errors(estimates_array(lst), ref)
+        m = metrics(err)
+        m["nees"] = float(np.mean(nees_values(lst, ref))) if lst else float("nan")
+        m["count"] = int(len(err))
+        out["estimators"][est] = m
+        errors[est] = err
+    return {**out, "_errors": errors}
+
+
+def format_eval(res: dict) -> str:
+    cols = ("mean", "median", "rmse", "std", "max", "p95", "nees")
+    lines = [f"{Path(res['session']).name} against {res['reference']} (horizontal error, m)",
+             f"{'estimator':<10}" + "".join(f"{c:>9}" for c in cols) + f"{'n':>8}"]
+    for name, m in res["estimators"].items():
+        lines.append(f"{name:<10}" + "".join(f"{m[c]:>9.3f}" for c in cols) + f"{m['count']:>8d}")
+    return "\n".join(lines)
+
+
+# -- export ----------------------------------------------------------------------------------
+def export(session: Session, fmt: str, out_dir: Path) -> list[Path]:
+    """Write one file per estimator (``<session>.<estimator>.<ext>``); returns their paths."""
+    if fmt == "ros2":
+        from fieldnav.rosbag import export_ros2
+
+        return [export_ros2(session, out_dir / f"{session.path.stem}.ros2.mcap")]
+    if fmt not in EXPORT_FORMATS:
+        raise SessionError(f"unknown export format {fmt!r} (choose from {', '.join(EXPORT_FORMATS)})")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    frame, epoch = session.site().frame, session.epoch_offset
+    paths = []
+    for name, lst in session.estimates().items():
+        arr = np.array([(x.t, x.e, x.n, *x.cov, x.psi) for x in lst], dtype=float).reshape(-1, 7)
+        lat, lon, _ = frame.to_geodetic(arr[:, 1], arr[:, 2])
+        path = out_dir / f"{session.path.stem}.{name}.{fmt}"
+        writer = {"tum": _tum, "csv": _csv, "geojson": _geojson, "gpx": _gpx}[fmt]
+        path.write_text(writer(name, arr, np.atleast_1d(lat), np.atleast_1d(lon), epoch, [x.status for x in lst]))
+        paths.append(path)
+    return paths
+
+
+def _tum(name, arr, lat, lon, epoch, status) -> str:
+    out = []
+    for t, e, n, *_cov, psi in arr:
+        yaw = math.pi / 2 - psi if math.isfinite(psi) else 0.0
+        out.append(f"{epoch + t:.9f} {e:.6f} {n:.6f} 0.0 0.0 0.0 {math.sin(yaw / 2):.9f} {math.cos(yaw / 2):.9f}")
+    return "\n".join(out) + "\n"
+
+
+def _csv(name, arr, lat, lon, epoch, status) -> str:
+    out = ["t,unix_time,e,n,lat,lon,var_e,cov_en,var_n,psi,status"]
+    for row, la, lo, st in zip(arr.tolist(), lat, lon, status):
+        t, e, n, ve, cen, vn, psi = row
+        out.append(f"{t!r},{epoch + t:.6f},{e!r},{n!r},{la:.9f},{lo:.9f},{ve!r},{cen!r},{vn!r},{psi!r},{st}")
+    return "\n".join(out) + "\n"
+
+
+def _geojson(name, arr, lat, lon, epoch, status) -> str:
+    feat = {"type": "Feature", "geometry": {"type": "LineString",
+                                            "coordinates": [[float(a), float(b)] for a, b in zip(lon, lat)]},
+            "properties": {"estimator": name, "start_unix": epoch + float(arr[0, 0]) if len(arr) else None,
+                           "end_unix": epoch + float(arr[-1, 0]) if len(arr) else None}}
+    return json.dumps({"type": "FeatureCollection", "features": [feat]})
+
+
+def _gpx(name, arr, lat, lon, epoch, status) -> str:
+    pts = []
+    for (t, *_), la, lo in zip(arr, lat, lon):
+        when = dt.datetime.fromtimestamp(epoch + t, dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+        pts.append(f'      <trkpt lat="{la:.9f}" lon="{lo:.9f}"><time>{when}</time></trkpt>')
+    return ('<?xml version="1.0" encoding="UTF-8"?>\n'
+            '<gpx version="1.1" creator="fieldnav" xmlns="http://www.topografix.com/GPX/1/1">\n'
+            f"  <trk><name>{escape(name)}</name><trkseg>\n" + "\n".join(pts) + "\n  </trkseg></trk>\n</gpx>\n")

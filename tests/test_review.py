@@ -1,0 +1,137 @@
+"""Evaluation, export and ROS 2 interop of sessions."""
+
+import json
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from fieldnav.bench import online_estimators, run_walk
+from fieldnav.evaluation import metrics
+from fieldnav.recorder import Labels, Recorder
+from fieldnav.review import evaluate, export
+from fieldnav.rosbag import read_bag
+from fieldnav.runner import replay, run_into, simulated_inputs
+from fieldnav.sessions import open_session
+from fieldnav.settings import PipelineSettings
+
+
+@pytest.fixture(scope="module")
+def indoor(tmp_path_factory):
+    """The whole indoor walk of seed 0, recorded as `fieldnav record --simulate indoor --fast` does."""
+    path = tmp_path_factory.mktemp("rev") / "indoor.mcap"
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "record", "--headless", "--simulate", "indoor",
+                          "--seed", "0", "--fast", "--name", "indoor-0", "-o", str(path)],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    return path
+
+
+def test_eval_matches_bench_for_the_same_walk_and_seed(indoor, demo_site, demo_map):
+    res = evaluate(open_session(indoor))
+    walk = run_walk("indoor", 0, demo_site, demo_map, make=online_estimators, ablation=False, baselines=False,
+                    offline=False)
+    for name in ("eskf", "fgo", "pf"):
+        bench = metrics(walk.errors[name])
+        got = res["estimators"][name]
+        for key in ("mean", "median", "rmse", "std", "max", "p95"):
+            assert got[key] == bench[key], (name, key, got[key], bench[key])
+        assert got["nees"] == pytest.approx(float(np.mean(walk.nees[name])), rel=1e-12)
+
+
+def test_eval_command_json_and_plots(indoor, tmp_path):
+    out = tmp_path / "e.json"
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "eval", str(indoor), "--json", str(out), "--plots",
+                          str(tmp_path)], capture_output=True, text=True, check=True)
+    assert "rmse" in res.stdout and "E = eskf" in res.stdout
+    data = json.loads(out.read_text())
+    assert {"mean", "median", "rmse", "std", "max", "p95", "nees"} <= set(data["estimators"]["eskf"])
+    png = tmp_path / "indoor.cdf.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_file_references_give_the_same_numbers(indoor, tmp_path):
+    s = open_session(indoor)
+    truth = [(d["t"], d["e"], d["n"]) for _, d, _ in s.messages(topics=["/truth"])]
+    enu = tmp_path / "ref_enu.csv"
+    enu.write_text("t,e,n\n" + "\n".join(f"{t!r},{e!r},{n!r}" for t, e, n in truth))
+    tum = tmp_path / "ref.tum"
+    tum.write_text("\n".join(f"{t + s.epoch_offset!r} {e!r} {n!r} 0 0 0 0 1" for t, e, n in truth))
+    lat, lon, _ = s.site().frame.to_geodetic(*np.array(truth)[:, 1:].T)
+    ll = tmp_path / "ref_ll.csv"
+    ll.write_text("t,lat,lon\n" + "\n".join(f"{t!r},{a:.12f},{b:.12f}" for (t, _, _), a, b in zip(truth, lat, lon)))
+    base = evaluate(s)["estimators"]["eskf"]["rmse"]
+    assert evaluate(s, str(enu))["estimators"]["eskf"]["rmse"] == base
+    assert evaluate(s, str(ll))["estimators"]["eskf"]["rmse"] == pytest.approx(base, abs=1e-6)
+    assert evaluate(s, str(tum))["estimators"]["eskf"]["rmse"] == pytest.approx(base, abs=1e-5)  # UNIX-time rounding
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x,y\n1,2\n")
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "eval", str(indoor), "--reference", str(bad)],
+                         capture_output=True, text=True)
+    assert res.returncode == 2 and "Traceback" not in res.stderr and "bad.csv" in res.stderr
+
+
+def test_exports_are_readable(indoor, tmp_path):
+    s = open_session(indoor)
+    n = {k: len(v) for k, v in s.estimates().items()}
+    for fmt in ("tum", "csv", "geojson", "gpx"):
+        paths = export(s, fmt, tmp_path)
+        assert len(paths) == 3
+        for p in paths:
+            name = p.name.split(".")[-2]
+            text = p.read_text()
+            if fmt == "tum":
+                rows = np.loadtxt(p)
+                assert rows.shape == (n[name], 8) and np.all(np.diff(rows[:, 0]) >= 0)
+            elif fmt == "csv":
+                assert len(text.splitlines()) == n[name] + 1 and "np.float" not in text
+            elif fmt == "geojson":
+                assert len(json.loads(text)["features"][0]["geometry"]["coordinates"]) == n[name]
+            else:
+                trk = ET.fromstring(text)
+                assert len(trk.findall(".//{http://www.topografix.com/GPX/1/1}trkpt")) == n[name]
+    (ros,) = export(s, "ros2", tmp_path)
+    with open(ros, "rb") as f:
+        topics = {}
+        for _s, ch, _m, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            topics[ch.topic] = topics.get(ch.topic, 0) + 1
+            if ch.topic == "/fieldnav/eskf/fix":
+                assert 50 < msg.latitude < 70
+    assert topics["/imu"] > 10000 and topics["/fieldnav/eskf/fix"] == n["eskf"] and "/gnss/fix" in topics
+
+
+@pytest.mark.parametrize("bag", ["sparkfun_razor", "ardrone_imu"])
+def test_ros2_bags_import_and_replay(realdata, tmp_path, bag):
+    path = realdata / "ros2_mcap" / bag / f"{bag}.mcap"
+    msgs, start, mapping = read_bag(path)
+    assert set(mapping) == {"imu", "mag"} and start > 1e9
+    assert len(msgs) in (2144, 4308) and any(m.mag is not None for m in msgs)
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "import", str(path), "-o", str(tmp_path / "imp.mcap")],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    s = open_session(tmp_path / "imp.mcap")
+    assert "imported from" in s.labels["notes"] and len(list(s.inputs())) == len(msgs)
+    out = tmp_path / "re.mcap"
+    r = replay(s, out)
+    assert r.inputs == len(msgs)
+    steps_a = [d for _, d, _ in s.messages(topics=["/pdr/steps"])]
+    steps_b = [d for _, d, _ in open_session(out).messages(topics=["/pdr/steps"])]
+    assert steps_a == steps_b
+
+
+def test_ros2_import_with_navsatfix_round_trip(tmp_path):
+    """A session exported as ROS 2 comes back in through `import` with its GNSS and IMU."""
+    run, msgs = simulated_inputs("outdoor", 2, 40.0)
+    settings = PipelineSettings(estimators=["eskf"])
+    rec = Recorder(tmp_path / "a.mcap", run.site, settings, Labels("a"), epoch_offset=1.8e9, start_t=0.0)
+    run_into(msgs, settings.build(run.site), rec)
+    (ros,) = export(open_session(tmp_path / "a.mcap"), "ros2", tmp_path)
+    back, _, mapping = read_bag(ros, gnss="/gnss/fix")
+    assert mapping["gnss"] == "/gnss/fix"
+    fixes = [m for m in back if type(m).__name__ == "GnssFix"]
+    orig = [m for m in open_session(tmp_path / "a.mcap").inputs() if type(m).__name__ == "GnssFix"]
+    assert len(fixes) == len(orig) and abs(fixes[5].lat - orig[5].lat) < 1e-12
