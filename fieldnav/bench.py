@@ -275,3 +275,39 @@ def format_table(res: dict) -> str:
 
 def write_json(res: dict, path: Path) -> None:
     Path(path).write_text(json.dumps(res, indent=2) + "\n")
+
+
+def recording_cost(seconds: float = 300.0, seed: int = 0) -> dict:
+    """CPU share of one core the recorder takes at full sensor rates (100 Hz IMU, GNSS, 10 Hz
+    UWB, truth, three estimators' outputs), fsync'd once per recorded second as live."""
+    import tempfile
+
+    from fieldnav.recorder import Labels, Recorder
+    from fieldnav.runner import simulated_inputs
+
+    run, msgs = simulated_inputs("seamless", seed, seconds)
+    settings = PipelineSettings()
+    settings.pdr.k = run.k_true
+    pipe = settings.build(run.site)
+    items = []
+    for m in msgs:
+        items.append(m)
+        if type(m).__name__ != "GroundTruth":
+            items += pipe.push(m)
+    items += pipe.flush()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.mcap"
+        rec = Recorder(path, run.site, settings, Labels("bench", "seamless"), epoch_offset=1.8e9, start_t=0.0,
+                       flush_every=float("inf"))
+        next_flush = 1.0
+        c0, w0 = time.process_time(), time.perf_counter()
+        for it in items:
+            rec.write(it)
+            if it.t >= next_flush:
+                rec.flush()
+                next_flush += 1.0
+        rec.close()
+        cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+        size = path.stat().st_size
+    return {"seconds": seconds, "messages": len(items), "cpu_s": cpu, "wall_s": wall,
+            "core_percent": 100.0 * cpu / seconds, "mib_per_hour": size / 2**20 * 3600.0 / seconds}

@@ -25,6 +25,17 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         print("fieldnav bench: --seeds must be at least 1", file=sys.stderr)
         return 2
+    if args.recording:
+        from fieldnav.bench import recording_cost
+
+        r = recording_cost()
+        print(f"Recording a {r['seconds']:.0f} s seamless walk at full rates ({r['messages']} messages, "
+              f"fsync once a recorded second):")
+        print(f"  CPU {r['cpu_s']:.2f} s = {r['core_percent']:.1f} % of one core (target ≤ 10 %); "
+              f"file growth {r['mib_per_hour']:.0f} MiB per hour")
+        if args.json:
+            write_json(r, Path(args.json))
+        return 0
     if args.drivers:
         from drivers.benchmark import bench_drivers, format_drivers
 
@@ -175,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="length of the walk that measures the realtime factor (0 skips it)")
     b.add_argument("--soak-hours", type=float, default=0.0, metavar="H",
                    help="instead: run the FGO alone through an H-hour walk and report first- vs last-hour cost")
+    b.add_argument("--recording", action="store_true", help="instead: CPU cost of recording a session at full rates")
     b.add_argument("--drivers", action="store_true", help="instead: parse throughput of each device protocol, one core")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_cmd_bench)

@@ -7,6 +7,7 @@ here, lazily, so the headless core itself never imports them.
 from __future__ import annotations
 
 import argparse
+import queue
 import select
 import signal
 import sys
@@ -122,7 +123,14 @@ def _device_inputs(args, stop: threading.Event, cleanup: list):
     dets = detect_all(discover())
     if not dets:
         raise RuntimeError("no devices found (see `fieldnav devices`)")
-    links = [DeviceLink(d).start() for d in dets]
+    from fieldnav.messages import RawBytes
+
+    raw: queue.SimpleQueue = queue.SimpleQueue()
+
+    def keep(kind):
+        return (lambda t, data: raw.put(RawBytes(t, kind, data))) if args.raw else None
+
+    links = [DeviceLink(d, on_bytes=keep(d.kind)).start() for d in dets]
     cleanup.append(lambda: [lk.stop() for lk in links])
     for d in dets:
         print(f"  {d.kind:<8} on {d.port.device} ({d.detail})", flush=True)
@@ -134,6 +142,8 @@ def _device_inputs(args, stop: threading.Event, cleanup: list):
             batch = []
             for lk in links:
                 batch += lk.drain()
+            while not raw.empty():
+                batch.append(raw.get())
             batch.sort(key=lambda m: m.t)
             yield from batch
             if not batch:
@@ -258,6 +268,7 @@ def add_parsers(sub) -> None:
     r.add_argument("--operator", default="")
     r.add_argument("--notes", default="")
     r.add_argument("--site", default=str(DEMO_SITE))
+    r.add_argument("--raw", action="store_true", help="also keep the devices' raw bytes (/raw/<device>)")
     r.add_argument("--estimators", default="eskf,fgo,pf")
     r.add_argument("--set", action="append", metavar="NAME=VALUE", help="a pipeline setting, e.g. pdr.k=0.47")
     r.add_argument("-o", "--output", help="file (default sessions/DATE-TIME-NAME.mcap)")

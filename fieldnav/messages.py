@@ -158,4 +158,13 @@ class Gating:
     extra: dict[str, float] = field(default_factory=dict)
 
 
+@dataclass(frozen=True, slots=True)
+class RawBytes:
+    """Bytes exactly as a device sent them, for recordings that keep the raw stream too."""
+
+    t: float
+    device: str
+    data: bytes
+
+
 SensorMessage = ImuSample | GnssFix | UwbRanges | UwbPosition

@@ -35,16 +35,8 @@ from mcap.writer import CompressionType, Writer
 
 from fieldnav import __version__
 from fieldnav.codec import encode
-from fieldnav.messages import (
-    Estimate,
-    Gating,
-    GnssFix,
-    GroundTruth,
-    ImuSample,
-    Step,
-    UwbPosition,
-    UwbRanges,
-)
+from fieldnav.messages import (Estimate, Gating, GnssFix, GroundTruth, ImuSample, RawBytes, Step, UwbPosition,
+                               UwbRanges)
 from fieldnav.schemas import SCHEMAS
 from fieldnav.settings import PipelineSettings
 from fieldnav.site import Site
@@ -137,8 +129,8 @@ class DurableFile:
 
 
 class Recorder:
-    """Writes one session. ``write()`` takes any sensor message, Step, Estimate, Gating or
-    GroundTruth; after a stop (disk full) it ignores them and ``stop_reason`` says why."""
+    """Writes one session. ``write()`` takes any sensor message, Step, Estimate, Gating,
+    GroundTruth or RawBytes; after a stop (disk full) it ignores them and ``stop_reason`` says why."""
 
     def __init__(self, path: str | Path, site: Site, settings: PipelineSettings, labels: Labels,
                  epoch_offset: float | None = None, reserve_mib: float = 32.0, flush_every: float = 1.0,
@@ -184,10 +176,13 @@ class Recorder:
         if self.active:
             self._guard(lambda: self._log(t, text, "marker"))
 
-    def raw(self, t: float, device: str, data: bytes) -> None:
+    def flush(self) -> None:
+        """Close the open chunk and make everything so far durable (normally once a second)."""
         if self.active:
-            self._guard(lambda: self._msg(f"/raw/{device}", "fieldnav.RawBytes", t, {
-                "t": t, "device": device, "data_base64": base64.b64encode(data).decode("ascii")}))
+            try:
+                self._flush()
+            except OSError as exc:
+                self._disk_failed(exc)
 
     def size(self) -> int:
         return self._file.tell()
@@ -285,6 +280,9 @@ class Recorder:
             self._msg("/gating", "fieldnav.Gating", item.t, encode(item))
         elif isinstance(item, Step):
             self._msg("/pdr/steps", "fieldnav.Step", item.t, encode(item))
+        elif isinstance(item, RawBytes):
+            self._msg(f"/raw/{item.device}", "fieldnav.RawBytes", item.t, {
+                "t": item.t, "device": item.device, "data_base64": base64.b64encode(item.data).decode("ascii")})
         elif isinstance(item, GroundTruth):
             self._msg("/truth", "fieldnav.GroundTruth", item.t, encode(item))
             self._truth.append((item.t, item.e, item.n))

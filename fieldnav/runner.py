@@ -15,7 +15,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from fieldnav.messages import GroundTruth
+from fieldnav.messages import GroundTruth, RawBytes
 from fieldnav.pipeline import Pipeline
 from fieldnav.recorder import Labels, Recorder
 from fieldnav.sessions import Session
@@ -36,25 +36,27 @@ def run_into(messages: Iterable, pipe: Pipeline, rec: Recorder, stop: threading.
     messages, on ``stop``, or when the recorder stops (disk full)."""
     n_in = n_out = 0
     t_first = t_last = None
-    for msg in messages:
-        if (stop is not None and stop.is_set()) or not rec.active:
-            break
-        rec.write(msg)
-        n_in += 1
-        t_last = msg.t
-        t_first = msg.t if t_first is None else t_first
-        if on_input is not None:
-            on_input(msg)
-        if isinstance(msg, GroundTruth):
-            continue
-        for out in pipe.push(msg):
+    try:
+        for msg in messages:
+            if (stop is not None and stop.is_set()) or not rec.active:
+                break
+            rec.write(msg)
+            n_in += 1
+            t_last = msg.t
+            t_first = msg.t if t_first is None else t_first
+            if on_input is not None:
+                on_input(msg)
+            if isinstance(msg, (GroundTruth, RawBytes)):  # recorded, not estimated from
+                continue
+            for out in pipe.push(msg):
+                rec.write(out)
+                n_out += 1
+        for out in pipe.flush():
             rec.write(out)
             n_out += 1
-    for out in pipe.flush():
-        rec.write(out)
-        n_out += 1
-    reason = rec.stop_reason
-    rec.close()
+    finally:  # whatever happens, the file gets its summary and footer
+        reason = rec.stop_reason
+        rec.close()
     return RunResult(n_in, n_out, (t_last - t_first) if t_first is not None else 0.0, reason)
 
 
