@@ -210,3 +210,21 @@ def test_nan_survives_the_round_trip():
     fix = GnssFix(1.0, 60.0, 24.0, 10.0, math.nan)
     back = decode("GnssFix", json.loads(json.dumps(encode(fix))))
     assert math.isnan(back.h_acc) and back.lat == fix.lat
+
+
+def test_foxglove_layout_shows_recorded_topics(session):
+    """The shipped layout's panels (Map, 3D, Plot, Log) all point at topics sessions contain."""
+    import re
+
+    path, _, _ = session
+    layout = json.loads((Path(__file__).parent.parent / "maps" / "foxglove_layout.json").read_text())
+    panels = layout["configById"]
+    assert {k.split("!")[0] for k in panels} == {"map", "3D", "Plot", "RosOut"}
+    wanted = set()
+    for cfg in panels.values():
+        wanted |= set(cfg.get("topicColors", {})) | set(cfg.get("topics", {}))
+        wanted |= {re.match(r"(/[\w/]+)", p["value"]).group(1) for p in cfg.get("paths", [])}
+        wanted |= {cfg[k] for k in ("followTopic", "topicToRender") if k in cfg}
+    with open(path, "rb") as f:
+        recorded = {ch.topic for ch in make_reader(f).get_summary().channels.values()}
+    assert wanted <= recorded, wanted - recorded
