@@ -74,7 +74,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
         settings.pdr.k = run.k_true  # the simulator knows the walker's true K
         if not args.fast:
             msgs = paced(msgs)
-        epoch, start_t, clock = time.time(), 0.0, None
+        epoch, start_t, clock, links = time.time(), 0.0, None, []
     else:
         site = load_site(args.site)
         try:
@@ -83,8 +83,9 @@ def _cmd_record(args: argparse.Namespace) -> int:
             print(f"fieldnav record: {exc}", file=sys.stderr)
             return 1
         epoch, start_t = None, None
+    devices = {"simulator": {"scenario": args.simulate, "seed": args.seed}} if args.simulate else _device_setup(links)
     labels = Labels(args.name, args.scenario or (args.simulate or "other"), args.operator, args.notes,
-                    settings.pdr.k, settings.pdr.k_unit)
+                    settings.pdr.k, settings.pdr.k_unit, devices)
     path = _session_path(args)
     try:
         rec = Recorder(path, site, settings, labels, epoch_offset=epoch, start_t=start_t)
@@ -109,6 +110,18 @@ def _cmd_record(args: argparse.Namespace) -> int:
         print(f"fieldnav record: {res.stop_reason}; the file is complete up to there", file=sys.stderr)
         return 1
     return 0
+
+
+def _device_setup(links, wait: float = 6.0) -> dict:
+    """Each device's port and its answer to configuration, for the recording's labels."""
+    end = time.monotonic() + wait
+    while time.monotonic() < end and any(lk.health().state in ("connecting", "configuring") for lk in links):
+        time.sleep(0.05)
+    out = {}
+    for lk in links:
+        h = lk.health()
+        out[lk.kind] = {"port": h.port, "serial_number": lk.port.serial_number, "baud": lk.baud, "setup": h.setup}
+    return out
 
 
 def _device_inputs(args, stop: threading.Event, cleanup: list):
