@@ -46,6 +46,10 @@ class Driver(Protocol):
 
     def setup(self, port: Port) -> Setup: ...
 
+    def settings(self) -> dict: ...
+
+    def apply(self, settings: dict) -> None: ...
+
     def poll(self, port: Port, now: float) -> None: ...
 
     def messages(self, record, t_host: float) -> list[SensorMessage]: ...
@@ -77,6 +81,17 @@ class UbloxDriver:
         ack = next(a for a in self.decoder.acks if ublox.is_ack_for(a, msg))
         self.status["protocol"] = "UBX" if ack.ok else "NMEA"
         return Setup(ack.ok, [f"CFG-VALSET {self.rate_hz:g} Hz, NAV-PVT, pedestrian: {'ACK' if ack.ok else 'NAK'}"])
+
+    def settings(self) -> dict:
+        return {"rate_hz": self.rate_hz, "interface": self.interface or "auto"}
+
+    def apply(self, settings: dict) -> None:
+        rate = float(settings.get("rate_hz", self.rate_hz))
+        if not 0.1 <= rate <= 25:
+            raise ValueError("u-blox rate must be 0.1–25 Hz")
+        self.rate_hz = self.expected_rate = rate
+        iface = settings.get("interface", self.interface or "auto")
+        self.interface = None if iface == "auto" else str(iface)
 
     def poll(self, port: Port, now: float) -> None:
         return None
@@ -123,6 +138,15 @@ class XsensDriver:
                 steps.append("GoToMeasurement (to keep the stream running)")
                 break
         return Setup(ok, steps)
+
+    def settings(self) -> dict:
+        return {"rate_hz": self.rate_hz}
+
+    def apply(self, settings: dict) -> None:
+        rate = int(settings.get("rate_hz", self.rate_hz))
+        if rate not in (1, 2, 5, 10, 20, 25, 40, 50, 80, 100, 200, 400):
+            raise ValueError("MTi output rate must divide 400 Hz (e.g. 50, 100, 200)")
+        self.rate_hz, self.expected_rate = rate, float(rate)
 
     def poll(self, port: Port, now: float) -> None:
         return None
@@ -182,6 +206,18 @@ class DwmDriver:
         port.write(dwm1001.update_rate_set(self.interval_s, self.interval_s))
         ok = port.wait_for(lambda: self.stats.bytes >= before + 3, 1.0) and not tlv.errors
         return Setup(ok, [f"dwm_upd_rate_set {self.interval_s:g} s / {self.interval_s:g} s: {'ok' if ok else 'no answer'}"])
+
+    def settings(self) -> dict:
+        return {"mode": self.mode, "interval_s": self.interval_s}
+
+    def apply(self, settings: dict) -> None:
+        mode = str(settings.get("mode", self.mode))
+        interval = float(settings.get("interval_s", self.interval_s))
+        if mode not in ("shell", "tlv") or not 0.1 <= interval <= 60:
+            raise ValueError("DWM1001 mode is shell or tlv; interval 0.1–60 s")
+        self.mode, self.interval_s, self.expected_rate = mode, interval, 1.0 / interval
+        self.decoder.mode = "lec" if mode == "shell" else "tlv"
+        self.status["mode"] = mode
 
     def poll(self, port: Port, now: float) -> None:
         if self.mode == "tlv" and now >= self._next_poll:

@@ -1,0 +1,394 @@
+"""The engine: one headless owner of the devices, the pipeline, the estimators and the recorder.
+
+Like gpsd and cgps (DESIGN.md §2), the app is only a client: closing it, or losing the SSH link,
+never stops a recording. The engine's state lives here; :mod:`fieldnav.engine_server` puts it on
+a Unix socket. Everything runs on one thread (the server's event loop calls :meth:`Engine.pump`
+and :meth:`Engine.command`), so the pipeline and the recorder are never touched concurrently,
+while the device reader threads stamp host time on their own — a slow client cannot distort a
+sample's time.
+
+Sources are injected (the CLI wires drivers in): anything with ``kind``, ``drain()`` and
+``health()``; :class:`CannedSource` replays a message list on a given clock for tests.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import shutil
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+from fieldnav.messages import (
+    Decision,
+    Estimate,
+    Gating,
+    GnssFix,
+    GroundTruth,
+    RawBytes,
+    Step,
+    UwbPosition,
+    UwbRanges,
+)
+from fieldnav.recorder import Labels, Recorder, RecorderError
+from fieldnav.settings import ONLINE, PipelineSettings, SettingsError
+from fieldnav.site import Site, SiteError, load_site
+from fieldnav.uwb import Trilateration
+
+TRACK_MAX = 6000  # points kept per track (about 20 min at 5 Hz)
+TRACK_DT = 0.2  # s between kept track points
+PREROLL_S = 30.0  # inputs kept so a recording can start with warm estimators
+
+
+class Source(Protocol):
+    kind: str
+
+    def drain(self) -> list: ...
+
+    def health(self) -> dict: ...
+
+
+class DeviceManager(Protocol):
+    """What the engine asks of the device side (the CLI provides one built on the drivers)."""
+
+    def sources(self) -> list[Source]: ...
+
+    def scan(self) -> list[dict]: ...
+
+    def assign(self, port: str, kind: str) -> str: ...
+
+    def configure(self, kind: str, settings: dict) -> str: ...
+
+    def close(self) -> None: ...
+
+
+class CannedSource:
+    """A fixed list of messages released as ``clock()`` passes their time stamps (tests, demos)."""
+
+    def __init__(self, kind: str, messages: list, clock: Callable[[], float]) -> None:
+        self.kind = kind
+        self._msgs = deque(messages)
+        self._clock = clock
+        self._n = 0
+
+    def drain(self) -> list:
+        now, out = self._clock(), []
+        while self._msgs and self._msgs[0].t <= now:
+            out.append(self._msgs.popleft())
+        self._n += len(out)
+        return out
+
+    def health(self) -> dict:
+        return {"kind": self.kind, "port": "canned", "state": "ok" if self._msgs else "lost", "rate_hz": 0.0,
+                "last_age": 0.0, "messages": self._n, "checksum_errors": 0, "parse_errors": 0, "reconnects": 0,
+                "gaps": [], "setup": ["canned data"], "status": {}}
+
+
+@dataclass
+class Track:
+    points: list[tuple[float, float, float]] = field(default_factory=list)  # t, e, n
+    base: int = 0  # index of points[0] in the whole history (points drop off the front)
+
+    def add(self, t: float, e: float, n: float, min_dt: float = TRACK_DT) -> None:
+        if self.points and t - self.points[-1][0] < min_dt:
+            return
+        self.points.append((t, e, n))
+        if len(self.points) > TRACK_MAX:
+            drop = len(self.points) - TRACK_MAX
+            del self.points[:drop]
+            self.base += drop
+
+    def since(self, index: int) -> tuple[int, list]:
+        start = max(index - self.base, 0)
+        return self.base + len(self.points), [[round(e, 3), round(n, 3)] for _, e, n in self.points[start:]]
+
+
+class Engine:
+    """Devices in, estimates out, optionally into a recording; commands from clients."""
+
+    def __init__(self, site: Site, settings: PipelineSettings | None = None, sources: list[Source] | None = None,
+                 devices: DeviceManager | None = None, sessions_dir: Path = Path("sessions"),
+                 clock: Callable[[], float] = time.monotonic, mode: str = "devices") -> None:
+        self.site = site
+        self.settings = settings or PipelineSettings()
+        self.devices = devices
+        self.sources: list[Source] = list(sources or (devices.sources() if devices else []))
+        self.sessions_dir = Path(sessions_dir)
+        self.clock = clock
+        self.mode = mode
+        self.events: deque[dict] = deque(maxlen=500)
+        self.event_seq = 0
+        self.recorder: Recorder | None = None
+        self.rec_info: dict = {}
+        self.running = True
+        self._device_states: dict[str, str] = {}
+        self.history: deque = deque()  # the last PREROLL_S of inputs
+        self._reject_times: dict[str, float] = {}
+        self._rebuild()
+
+    # -- state ------------------------------------------------------------------------------
+    def _rebuild(self) -> None:
+        self.pipe = self.settings.build(self.site)
+        self.tri = Trilateration([a.id for a in self.site.anchors], self.site.anchor_array())
+        self.latest: dict[str, dict] = {}
+        self.tracks: dict[str, Track] = {name: Track() for name in (*self.settings.estimators, "gnss", "uwb", "truth")}
+        self.gating: deque[dict] = deque(maxlen=12)
+        self.nis: dict[str, deque] = {name: deque(maxlen=60) for name in self.settings.estimators}
+        self.steps = 0
+        self.distance = 0.0
+        self.inputs = 0
+        self._truth: deque[tuple[float, float, float]] = deque(maxlen=400)
+        self.last_gnss_t = -math.inf
+
+    def _event(self, kind: str, text: str, **extra) -> None:
+        self.event_seq += 1
+        self.events.append({"seq": self.event_seq, "t": self.clock(), "kind": kind, "text": text, **extra})
+
+    # -- the loop -----------------------------------------------------------------------------
+    def pump(self) -> int:
+        """Take everything the sources have, in host-time order, through recorder and pipeline."""
+        batch = []
+        for src in self.sources:
+            batch += src.drain()
+        batch.sort(key=lambda m: m.t)
+        for msg in batch:
+            self._input(msg)
+        self._watch_devices()
+        return len(batch)
+
+    def _input(self, msg) -> None:
+        rec = self.recorder
+        if rec is not None:
+            rec.write(msg)
+        elif not isinstance(msg, RawBytes):
+            self.history.append(msg)
+            while self.history and self.history[0].t < msg.t - PREROLL_S:
+                self.history.popleft()
+        self.inputs += 1
+        if isinstance(msg, RawBytes):
+            return
+        if isinstance(msg, GroundTruth):
+            self._truth.append((msg.t, msg.e, msg.n))
+            self.tracks["truth"].add(msg.t, msg.e, msg.n)
+            return
+        if isinstance(msg, GnssFix) and msg.fix_type >= 2:
+            e, n, _ = self.site.frame.to_enu(msg.lat, msg.lon, msg.height)
+            self.tracks["gnss"].add(msg.t, float(e), float(n), 0.0)
+            self.last_gnss_t = msg.t
+        elif isinstance(msg, UwbRanges):
+            fix = self.tri.solve(msg)
+            if fix is not None:
+                self.tracks["uwb"].add(msg.t, fix.e, fix.n, 0.0)
+        elif isinstance(msg, UwbPosition):
+            self.tracks["uwb"].add(msg.t, msg.e, msg.n, 0.0)
+        for out in self.pipe.push(msg):
+            if rec is not None:
+                rec.write(out)
+            self._output(out)
+        if rec is not None and not rec.active and rec.stop_reason:
+            self._stop_recording(rec.stop_reason)
+
+    def _output(self, out) -> None:
+        if isinstance(out, Estimate):
+            err = self._error(out)
+            self.latest[out.estimator] = {"t": out.t, "e": out.e, "n": out.n, "cov": list(out.cov),
+                                          "psi": out.psi if math.isfinite(out.psi) else None, "status": out.status,
+                                          "error": err}
+            self.tracks[out.estimator].add(out.t, out.e, out.n)
+        elif isinstance(out, Step):
+            self.steps += 1
+            self.distance += out.length
+        elif isinstance(out, Gating):
+            g = {"t": out.t, "estimator": out.estimator, "source": out.source, "decision": out.decision.value,
+                 "reason": out.reason, "nis": out.nis if math.isfinite(out.nis) else None}
+            self.gating.append(g)
+            if math.isfinite(out.nis) and out.estimator in self.nis:
+                self.nis[out.estimator].append(round(out.nis, 3))
+            if out.decision is Decision.REJECTED and out.t - self._reject_times.get(out.estimator, -math.inf) > 1.0:
+                self._reject_times[out.estimator] = out.t
+                self._event("rejected", f"{out.estimator} rejected {out.source}: {out.reason}", estimator=out.estimator)
+
+    def _error(self, est: Estimate) -> float | None:
+        """Live error against the reference (simulator truth), interpolated at the estimate's time."""
+        tr = self._truth
+        if len(tr) < 2 or not tr[0][0] <= est.t <= tr[-1][0]:
+            return None
+        i = bisect.bisect_left([p[0] for p in tr], est.t)
+        (t0, e0, n0), (t1, e1, n1) = tr[max(i - 1, 0)], tr[min(i, len(tr) - 1)]
+        w = (est.t - t0) / (t1 - t0) if t1 > t0 else 0.0
+        return round(math.hypot(est.e - e0 - w * (e1 - e0), est.n - n0 - w * (n1 - n0)), 3)
+
+    def _watch_devices(self) -> None:
+        for src in self.sources:
+            state = src.health().get("state", "?")
+            before = self._device_states.get(src.kind)
+            if before is not None and before != state:
+                if state == "lost":
+                    self._event("device_lost", f"{src.kind} lost", device=src.kind)
+                elif before == "lost":
+                    self._event("device_back", f"{src.kind} back", device=src.kind)
+            self._device_states[src.kind] = state
+        gnss = [s for s in self.sources if s.kind == "ublox"]
+        if gnss and math.isfinite(self.last_gnss_t) and self.clock() - self.last_gnss_t > 3.0:
+            self._event("fix_lost", "GNSS: no fix for 3 s")
+            self.last_gnss_t = math.inf  # once per outage; the next fix re-arms it
+
+    # -- snapshot -----------------------------------------------------------------------------
+    def snapshot(self, cursors: dict[str, int] | None = None) -> tuple[dict, dict[str, int]]:
+        """The state a client shows; tracks as the points after ``cursors`` (a client's own)."""
+        cursors = dict(cursors or {})
+        tracks = {}
+        for name, tr in self.tracks.items():
+            cursors[name], tracks[name] = tr.since(cursors.get(name, 0))
+        snap = {
+            "t": self.clock(), "mode": self.mode, "inputs": self.inputs,
+            "site": {"name": self.site.name, "path": str(self.site.path or ""), "allowed": self.site.allowed_id},
+            "estimators": {"selected": list(self.settings.estimators), "primary": self.settings.primary,
+                           "state": self.latest},
+            "tracks": tracks, "gating": list(self.gating), "nis": {k: list(v) for k, v in self.nis.items()},
+            "steps": self.steps, "distance": round(self.distance, 2),
+            "devices": [src.health() for src in self.sources],
+            "recording": self.recording_status(), "events_seq": self.event_seq,
+        }
+        return snap, cursors
+
+    def recording_status(self) -> dict:
+        rec = self.recorder
+        info = dict(self.rec_info)
+        free = shutil.disk_usage(self.sessions_dir if self.sessions_dir.exists() else Path(".")).free
+        info["free_mib"] = round(free / 2**20)
+        if rec is not None:
+            info.update(active=True, duration=round(self.clock() - info["started"], 1),
+                        size_mib=round(rec.size() / 2**20, 2))
+        else:
+            info["active"] = False
+        return info
+
+    # -- commands -----------------------------------------------------------------------------
+    def command(self, cmd: dict) -> dict:
+        """One client command → a reply ``{"ok": bool, "message": str, ...}``; never raises."""
+        name = cmd.get("cmd")
+        handler = getattr(self, f"_cmd_{name}", None)
+        if handler is None:
+            return {"ok": False, "message": f"unknown command {name!r}"}
+        try:
+            return handler(cmd)
+        except (SettingsError, RecorderError, SiteError, ValueError, KeyError, TypeError, OSError) as exc:
+            return {"ok": False, "message": str(exc) or type(exc).__name__}
+
+    def _cmd_status(self, cmd: dict) -> dict:
+        return {"ok": True, "message": "running", "mode": self.mode, "recording": self.recording_status()}
+
+    def _cmd_select_estimators(self, cmd: dict) -> dict:
+        names = [n for n in cmd["estimators"] if n]
+        if self.recorder is not None:
+            return {"ok": False, "message": "stop the recording before changing estimators (a session keeps one set)"}
+        bad = [n for n in names if n not in ONLINE]
+        if bad or not names:
+            return {"ok": False, "message": f"choose from {', '.join(ONLINE)}"}
+        primary = cmd.get("primary") or (self.settings.primary if self.settings.primary in names else names[0])
+        self.settings = self.settings.with_overrides([f"estimators={','.join(names)}"])
+        self.settings.primary = primary if primary in names else names[0]
+        self._rebuild()
+        return {"ok": True, "message": f"estimators {', '.join(names)}; primary {self.settings.primary}"}
+
+    def _cmd_set_primary(self, cmd: dict) -> dict:
+        if cmd["estimator"] not in self.settings.estimators:
+            return {"ok": False, "message": f"{cmd['estimator']} is not running"}
+        self.settings.primary = cmd["estimator"]
+        return {"ok": True, "message": f"primary {self.settings.primary}"}
+
+    def _cmd_load_site(self, cmd: dict) -> dict:
+        if self.recorder is not None:
+            return {"ok": False, "message": "stop the recording before changing the site"}
+        self.site = load_site(cmd["path"])
+        self._rebuild()
+        return {"ok": True, "message": f"site {self.site.name}: {len(self.site.buildings)} buildings, "
+                                       f"{len(self.site.anchors)} anchors"}
+
+    def _cmd_set_k(self, cmd: dict) -> dict:
+        if self.recorder is not None:
+            return {"ok": False, "message": "stop the recording before changing K"}
+        self.settings = self.settings.with_overrides([f"pdr.k={float(cmd['k'])}", f"pdr.k_unit={cmd.get('unit', 'm/s2')}"])
+        self._rebuild()
+        return {"ok": True, "message": f"K = {self.settings.pdr.k:g} ({self.settings.pdr.k_unit})"}
+
+    def _cmd_start_recording(self, cmd: dict) -> dict:
+        if self.recorder is not None:
+            return {"ok": False, "message": f"already recording {self.rec_info['path']}"}
+        lab = cmd.get("labels", {})
+        devices = {s.kind: {k: s.health().get(k) for k in ("port", "setup")} for s in self.sources}
+        labels = Labels(lab.get("name", "session"), lab.get("scenario", "other"), lab.get("operator", ""),
+                        lab.get("notes", ""), self.settings.pdr.k, self.settings.pdr.k_unit, devices)
+        safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in labels.name)
+        path = Path(cmd["path"]) if cmd.get("path") else self.sessions_dir / f"{time.strftime('%Y%m%d-%H%M%S')}-{safe}.mcap"
+        # A session holds every input its estimators saw, so a replay reproduces it: fresh
+        # estimators are warmed up on the last PREROLL_S of inputs, which open the recording.
+        preroll = list(self.history)
+        self.history.clear()
+        self._rebuild()
+        start = preroll[0].t if preroll else self.clock()
+        self.recorder = Recorder(path, self.site, self.settings, labels, start_t=start, **cmd.get("options", {}))
+        self.rec_info = {"path": str(path), "name": labels.name, "scenario": labels.scenario, "started": self.clock(),
+                         "stop_reason": None, "preroll_s": round(self.clock() - start, 1)}
+        for msg in preroll:
+            self._input(msg)
+        self._event("recording_started", f"recording {path.name}")
+        return {"ok": True, "message": f"recording {path}", "path": str(path)}
+
+    def _cmd_stop_recording(self, cmd: dict) -> dict:
+        if self.recorder is None:
+            return {"ok": False, "message": "not recording"}
+        path = self.rec_info["path"]
+        self._stop_recording(None)
+        return {"ok": True, "message": f"stopped; {path} is complete", "path": path}
+
+    def _stop_recording(self, reason: str | None) -> None:
+        rec, self.recorder = self.recorder, None
+        if rec is None:
+            return
+        for out in self.pipe.flush():
+            rec.write(out)
+        rec.close()
+        self.rec_info.update(active=False, stop_reason=reason or rec.stop_reason, last_path=self.rec_info.get("path"))
+        self._event("recording_stopped", f"recording stopped{': ' + reason if reason else ''}", path=self.rec_info["path"])
+
+    def _cmd_marker(self, cmd: dict) -> dict:
+        if self.recorder is None:
+            return {"ok": False, "message": "not recording"}
+        text = str(cmd.get("text") or "marker")
+        self.recorder.marker(self.clock(), text)
+        self._event("marker", text)
+        return {"ok": True, "message": f"marker: {text}"}
+
+    def _cmd_scan(self, cmd: dict) -> dict:
+        if self.devices is None:
+            return {"ok": False, "message": "no device manager (canned data)"}
+        return {"ok": True, "message": "scanned", "ports": self.devices.scan()}
+
+    def _cmd_assign(self, cmd: dict) -> dict:
+        if self.devices is None:
+            return {"ok": False, "message": "no device manager (canned data)"}
+        msg = self.devices.assign(cmd["port"], cmd["kind"])
+        self.sources = self.devices.sources()
+        return {"ok": True, "message": msg}
+
+    def _cmd_configure(self, cmd: dict) -> dict:
+        if self.devices is None:
+            return {"ok": False, "message": "no device manager (canned data)"}
+        return {"ok": True, "message": self.devices.configure(cmd["kind"], cmd.get("settings", {}))}
+
+    def _cmd_shutdown(self, cmd: dict) -> dict:
+        self.close()
+        return {"ok": True, "message": "engine shutting down"}
+
+    def close(self) -> None:
+        if self.recorder is not None:
+            self._stop_recording("engine shut down")
+        self.running = False
+        if self.devices is not None:
+            self.devices.close()

@@ -1,0 +1,289 @@
+"""The engine on a Unix-domain socket, and the clients that talk to it.
+
+The socket lives in the user's runtime directory (mode 0700) and is itself mode 0600; the
+server also checks each peer's uid (SO_PEERCRED) and closes connections from anyone else. No
+TCP port. The protocol is one JSON object per line: a client sends ``{"id": n, "cmd": ...}``
+and gets ``{"id": n, "reply": {...}}``; a subscribed client also receives ``{"snapshot": ...}``
+about ten times a second and ``{"event": ...}`` as events happen.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+from fieldnav.codec import encode
+from fieldnav.engine import Engine
+from fieldnav.paths import runtime_dir
+
+SNAPSHOT_HZ = 10.0
+PUMP_S = 0.01
+
+
+def socket_path() -> Path:
+    return runtime_dir() / "engine.sock"
+
+
+def engine_alive(path: Path | None = None) -> bool:
+    path = path or socket_path()
+    if not path.exists():
+        return False
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(1.0)
+    try:
+        s.connect(str(path))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def peer_uid(sock: socket.socket) -> int | None:
+    """The connecting process's uid (Linux SO_PEERCRED), None where the OS cannot say."""
+    try:
+        creds = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+    except (AttributeError, OSError):
+        return None
+    _pid, uid, _gid = struct.unpack("3i", creds)
+    return uid
+
+
+class Server:
+    """Serves one engine; ``run()`` blocks until a shutdown command or ``stop()``."""
+
+    def __init__(self, engine: Engine, path: Path | None = None) -> None:
+        self.engine = engine
+        self.path = path or socket_path()
+        self._stop: asyncio.Event | None = None
+        self._clients: set[asyncio.StreamWriter] = set()
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.cpu_pump_s = 0.0  # engine work, for the benchmark
+
+    def run(self) -> None:
+        asyncio.run(self._main())
+
+    def stop(self) -> None:
+        if self.loop is not None and self._stop is not None:
+            self.loop.call_soon_threadsafe(self._stop.set)
+
+    async def _main(self) -> None:
+        self.loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        if self.path.exists():
+            if engine_alive(self.path):
+                raise RuntimeError(f"an engine is already running on {self.path}")
+            self.path.unlink()
+        old = os.umask(0o177)  # the socket is born 0600: no window where others could connect
+        try:
+            server = await asyncio.start_unix_server(self._client, path=str(self.path))
+        finally:
+            os.umask(old)
+        os.chmod(self.path, 0o600)
+        pump = asyncio.create_task(self._pump())
+        try:
+            await self._stop.wait()
+        finally:
+            pump.cancel()
+            server.close()
+            for w in list(self._clients):
+                w.close()
+            self.engine.close()
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+
+    async def _pump(self) -> None:
+        while self.engine.running:
+            t0 = time.process_time()
+            self.engine.pump()
+            self.cpu_pump_s += time.process_time() - t0
+            await asyncio.sleep(PUMP_S)
+        self._stop.set()
+
+    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        sock = writer.get_extra_info("socket")
+        uid = peer_uid(sock) if sock is not None else None
+        if uid is not None and uid != os.getuid():
+            writer.close()  # another user: the socket's mode should already have stopped them
+            return
+        self._clients.add(writer)
+        feeder: asyncio.Task | None = None
+        try:
+            while not reader.at_eof():
+                line = await reader.readline()
+                if not line:
+                    break
+                try:
+                    req = json.loads(line)
+                except ValueError:
+                    await self._send(writer, {"reply": {"ok": False, "message": "not JSON"}})
+                    continue
+                if req.get("cmd") == "subscribe" and feeder is None:
+                    feeder = asyncio.create_task(self._feed(writer))
+                    await self._send(writer, {"id": req.get("id"), "reply": {"ok": True, "message": "subscribed"}})
+                    continue
+                reply = self.engine.command(req)
+                await self._send(writer, {"id": req.get("id"), "reply": reply})
+                if req.get("cmd") == "shutdown":
+                    self._stop.set()
+        except (ConnectionError, asyncio.IncompleteReadError, ValueError):
+            pass
+        finally:
+            if feeder is not None:
+                feeder.cancel()
+            self._clients.discard(writer)
+            writer.close()
+
+    async def _feed(self, writer: asyncio.StreamWriter) -> None:
+        cursors: dict[str, int] = {}
+        seen = self.engine.event_seq
+        try:
+            while True:
+                for ev in [e for e in self.engine.events if e["seq"] > seen]:
+                    await self._send(writer, {"event": ev})
+                    seen = ev["seq"]
+                snap, cursors = self.engine.snapshot(cursors)
+                await self._send(writer, {"snapshot": snap})
+                await asyncio.sleep(1.0 / SNAPSHOT_HZ)
+        except (ConnectionError, OSError):
+            return
+
+    @staticmethod
+    async def _send(writer: asyncio.StreamWriter, obj: dict) -> None:
+        writer.write((json.dumps(encode(obj), separators=(",", ":"), default=str) + "\n").encode())
+        await writer.drain()
+
+
+# -- clients -----------------------------------------------------------------------------------
+class EngineClient:
+    """A client over the socket: a reader thread keeps the latest snapshot and the events, so
+    the app's UI thread never waits on the engine except for an explicit command."""
+
+    def __init__(self, path: Path | None = None, subscribe: bool = True, timeout: float = 5.0) -> None:
+        self.path = path or socket_path()
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock.settimeout(timeout)
+        self.sock.connect(str(self.path))
+        self.sock.settimeout(None)
+        self._file = self.sock.makefile("rb")
+        self._lock = threading.Lock()
+        self._replies: dict[int, dict] = {}
+        self._reply_ready = threading.Condition(self._lock)
+        self._events: deque[dict] = deque(maxlen=200)
+        self._snapshot: dict | None = None
+        self._tracks: dict[str, list] = {}
+        self._next_id = 0
+        self.connected = True
+        threading.Thread(target=self._read, daemon=True, name="engine-client").start()
+        if subscribe:
+            self.request({"cmd": "subscribe"})
+
+    def _read(self) -> None:
+        try:
+            for line in self._file:
+                msg = json.loads(line)
+                with self._lock:
+                    if "snapshot" in msg:
+                        snap = msg["snapshot"]
+                        for name, pts in snap.pop("tracks", {}).items():
+                            tr = self._tracks.setdefault(name, [])
+                            tr.extend(pts)
+                            del tr[:-6000]
+                        self._snapshot = snap
+                    elif "event" in msg:
+                        self._events.append(msg["event"])
+                    elif "reply" in msg:
+                        self._replies[msg.get("id")] = msg["reply"]
+                        self._reply_ready.notify_all()
+        except (OSError, ValueError):
+            pass
+        with self._lock:
+            self.connected = False
+            self._reply_ready.notify_all()
+
+    def request(self, cmd: dict, timeout: float = 10.0) -> dict:
+        with self._lock:
+            self._next_id += 1
+            rid = self._next_id
+        try:
+            self.sock.sendall((json.dumps({**cmd, "id": rid}) + "\n").encode())
+        except OSError as exc:
+            return {"ok": False, "message": f"engine gone: {exc}"}
+        end = time.monotonic() + timeout
+        with self._lock:
+            while rid not in self._replies:
+                left = end - time.monotonic()
+                if left <= 0 or not self.connected:
+                    return {"ok": False, "message": "no answer from the engine"}
+                self._reply_ready.wait(left)
+            return self._replies.pop(rid)
+
+    def snapshot(self) -> tuple[dict | None, dict[str, list]]:
+        with self._lock:
+            return self._snapshot, {k: list(v) for k, v in self._tracks.items()}
+
+    def events(self) -> list[dict]:
+        with self._lock:
+            out = list(self._events)
+            self._events.clear()
+            return out
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self.sock.close()
+
+
+class LocalClient:
+    """The same interface straight onto an in-process engine: for tests (deterministic — the
+    test decides when the engine pumps) and for single-process tools."""
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self.connected = True
+        self._cursors: dict[str, int] = {}
+        self._tracks: dict[str, list] = {}
+        self._seen = engine.event_seq
+
+    def request(self, cmd: dict, timeout: float = 10.0) -> dict:
+        return self.engine.command(cmd)
+
+    def snapshot(self) -> tuple[dict | None, dict[str, list]]:
+        snap, self._cursors = self.engine.snapshot(self._cursors)
+        for name, pts in snap.pop("tracks").items():
+            self._tracks.setdefault(name, []).extend(pts)
+        return json.loads(json.dumps(encode(snap), default=str)), {k: list(v) for k, v in self._tracks.items()}
+
+    def events(self) -> list[dict]:
+        out = [e for e in self.engine.events if e["seq"] > self._seen]
+        if out:
+            self._seen = out[-1]["seq"]
+        return out
+
+    def close(self) -> None:
+        self.connected = False
+
+
+def spawn_engine(args: list[str], wait: float = 30.0) -> Path:
+    """Start ``fieldnav engine --foreground ARGS`` detached (its own session, so closing the
+    terminal or the SSH link does not stop it) and wait until its socket answers."""
+    path = socket_path()
+    log = open(runtime_dir() / "engine.log", "ab")  # noqa: SIM115 - handed to the child
+    subprocess.Popen([sys.executable, "-m", "fieldnav", "engine", "--foreground", *args], stdin=subprocess.DEVNULL,
+                     stdout=log, stderr=log, start_new_session=True, cwd=os.getcwd())
+    log.close()
+    end = time.monotonic() + wait
+    while time.monotonic() < end:
+        if engine_alive(path):
+            return path
+        time.sleep(0.1)
+    raise RuntimeError(f"the engine did not start (see {runtime_dir() / 'engine.log'})")
