@@ -68,7 +68,12 @@ class UbloxDriver:
         self.stats = ParseStats()
         self.decoder = ublox.GnssDecoder(self.stats)
         self.epochs = ublox.EpochFilter()
-        self.status: dict[str, object] = {"fix": None, "num_sv": None, "h_acc": None, "protocol": None}
+        self._status: dict[str, object] = {"fix": None, "num_sv": None, "h_acc": None, "protocol": None}
+
+    @property
+    def status(self) -> dict[str, object]:
+        """Fix, satellites, accuracy of the last fix — or no fix, when the receiver says so."""
+        return {**self._status, "fix": 0, "h_acc": None} if self.decoder.no_fix else self._status
 
     def setup(self, port: Port) -> Setup:
         msg = ublox.config_message(self.rate_hz, self.interface or ublox.port_key(port.name))
@@ -76,10 +81,10 @@ class UbloxDriver:
         port.write(msg.serialize())
         answered = port.wait_for(lambda: any(ublox.is_ack_for(a, msg) for a in self.decoder.acks), 1.5)
         if not answered:
-            self.status["protocol"] = "NMEA"
+            self._status["protocol"] = "NMEA"
             return Setup(True, [f"CFG-VALSET {self.rate_hz:g} Hz, NAV-PVT, pedestrian: no answer — running NMEA-only"])
         ack = next(a for a in self.decoder.acks if ublox.is_ack_for(a, msg))
-        self.status["protocol"] = "UBX" if ack.ok else "NMEA"
+        self._status["protocol"] = "UBX" if ack.ok else "NMEA"
         return Setup(ack.ok, [f"CFG-VALSET {self.rate_hz:g} Hz, NAV-PVT, pedestrian: {'ACK' if ack.ok else 'NAK'}"])
 
     def settings(self) -> dict:
@@ -97,9 +102,9 @@ class UbloxDriver:
         return None
 
     def messages(self, rec: ublox.GnssRecord, t_host: float) -> list[SensorMessage]:
-        self.status.update(fix=rec.fix, num_sv=rec.num_sv, h_acc=rec.h_acc)
+        self._status.update(fix=rec.fix, num_sv=rec.num_sv, h_acc=rec.h_acc)
         if rec.source == "NAV-PVT":
-            self.status["protocol"] = "UBX"
+            self._status["protocol"] = "UBX"
         return [rec.to_message(t_host)] if self.epochs.accept(rec, t_host) else []
 
 

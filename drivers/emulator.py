@@ -459,6 +459,7 @@ class Emulators:
             if "ublox" in self.devices and self.devices["ublox"].nmea:
                 self._send("ublox", NO_FIX_NMEA)
         start = time.monotonic()
+        last_gnss = None
         for kind, msg, t in device_epochs(self._messages):
             if self._stop.is_set():
                 return
@@ -467,6 +468,11 @@ class Emulators:
             delay = start + t / self.speed - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+            if "ublox" in self.devices:  # indoors the receiver has no fix but still talks, once a second
+                last_gnss = t if last_gnss is None or kind == "ublox" else last_gnss
+                if t - last_gnss >= 1.0 and self.devices["ublox"].nmea:
+                    self._send("ublox", NO_FIX_NMEA)
+                    last_gnss = t
             data = self.devices[kind].encode(msg)
             if data:
                 self.sent[kind] += 1

@@ -204,6 +204,7 @@ class GnssDecoder:
         self.framer = GnssFramer(self.stats)
         self.acks: list[Ack] = []
         self.seen: set[str] = set()  # protocols framed so far: "ubx", "nmea", "rtcm3"
+        self.no_fix = False
         self._date: dt.date | None = None
         self._date_tod: float = 0.0
         self._nav_mode: int | None = None  # from GSA: 1 none, 2 2-D, 3 3-D
@@ -245,6 +246,7 @@ class GnssDecoder:
             date = dt.date(msg.year, msg.month, msg.day)
         tod = msg.hour * 3600 + msg.min * 60 + msg.second + msg.nano * 1e-9 if msg.validTime else None
         fix = int(msg.fixType) if msg.gnssFixOk else 0
+        self.no_fix = fix == 0
         return GnssRecord("NAV-PVT", tod, date, float(msg.lat), float(msg.lon), msg.height / 1000.0,
                           msg.hAcc / 1000.0, fix, int(msg.numSV), itow=msg.iTOW / 1000.0)
 
@@ -266,7 +268,9 @@ class GnssDecoder:
             return None
         lat, lon = _num(msg.lat), _num(msg.lon)
         if lat is None or lon is None or (lat == 0.0 and lon == 0.0):
+            self.no_fix = True  # the receiver talks but has no position (cold start, indoors)
             return None
+        self.no_fix = False
         return GnssRecord(mid, tod, self._date_for(tod), lat, lon, self._height(msg), self._h_acc(tod),
                           self._fix(msg), int(msg.numSV) if isinstance(getattr(msg, "numSV", None), int) else None)
 

@@ -171,11 +171,65 @@ def _emulate(args: argparse.Namespace) -> int:
                       f"{', '.join(emu.devices)})", flush=True)
 
 
+def _cmd_engine(args: argparse.Namespace) -> int:
+    import signal
+
+    from fieldnav.engine import Engine
+    from fieldnav.engine_server import Server, engine_alive, socket_path
+    from fieldnav.site import load_site
+
+    if not args.foreground:
+        print("fieldnav engine: use --foreground (under systemd), or just run `fieldnav`, which starts one",
+              file=sys.stderr)
+        return 2
+    if engine_alive():
+        print(f"fieldnav engine: one is already running on {socket_path()}", file=sys.stderr)
+        return 1
+    site = load_site(args.site)
+    from drivers.manager import DriverManager
+
+    manager = DriverManager(emulate=args.demo, scenario=args.scenario)
+    engine = Engine(site, devices=manager, sessions_dir=Path(args.sessions), mode="demo" if args.demo else "devices")
+    server = Server(engine)
+    signal.signal(signal.SIGTERM, lambda *_: server.stop())
+    signal.signal(signal.SIGINT, lambda *_: server.stop())
+    found = ", ".join(f"{s.kind} on {s.link.port.device}" for s in manager.sources()) or "no devices"
+    print(f"fieldnav engine ({engine.mode}) on {server.path}: {found}", flush=True)
+    server.run()
+    print("fieldnav engine: stopped", flush=True)
+    return 0
+
+
+def _cmd_app(args: argparse.Namespace) -> int:
+    """`fieldnav` with no sub-command: attach to the engine (starting one if none runs) and open the app."""
+    from fieldnav.engine_server import EngineClient, engine_alive, spawn_engine
+
+    if not engine_alive():
+        demo = args.demo
+        if not demo:
+            from drivers.serialio import discover
+
+            if not discover() and sys.stdin.isatty():
+                answer = input("No devices found. Run the demo on emulated devices? [Y/n] ").strip().lower()
+                demo = answer in ("", "y", "yes")
+        spawn_engine((["--demo"] if demo else []) + ["--site", args.site])
+    from screens.app import FieldnavApp
+
+    client = EngineClient()
+    try:
+        FieldnavApp(client).run()
+    finally:
+        client.close()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from fieldnav.site import DEMO_SITE
 
     p = argparse.ArgumentParser(prog="fieldnav", description="Seamless outdoor–indoor pedestrian positioning kit.")
     p.add_argument("--version", action="version", version=f"fieldnav {__version__}")
+    p.add_argument("--demo", action="store_true", help="run on emulated devices (no hardware needed)")
+    p.add_argument("--site", default=str(DEMO_SITE), help="site file for a newly started engine")
     sub = p.add_subparsers(dest="command")
     b = sub.add_parser("bench", help="benchmark every estimator on the simulator (the paper's table)")
     b.add_argument("--seeds", type=int, default=3, help="walks per scenario (seeds 0..N-1; default 3)")
@@ -207,6 +261,14 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--nmea-only", action="store_true", help="the GNSS receiver ignores UBX configuration")
     v.set_defaults(func=_cmd_devices)
 
+    n = sub.add_parser("engine", help="the headless engine that owns devices, estimators and recordings")
+    n.add_argument("--foreground", action="store_true", help="run in this process (systemd); `fieldnav` starts one detached")
+    n.add_argument("--demo", action="store_true", help="on emulated devices")
+    n.add_argument("--scenario", default="seamless", choices=("indoor", "outdoor", "seamless"), help="the demo's walk")
+    n.add_argument("--site", default=str(DEMO_SITE))
+    n.add_argument("--sessions", default="sessions", help="where recordings go")
+    n.set_defaults(func=_cmd_engine)
+
     from fieldnav import cli_sessions
 
     cli_sessions.add_parsers(sub)
@@ -220,8 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
-        parser.print_help()
-        return 0
+        args.func = _cmd_app
     from fieldnav import cli_sessions
 
     try:

@@ -253,6 +253,7 @@ class Engine:
             "steps": self.steps, "distance": round(self.distance, 2),
             "devices": [src.health() for src in self.sources],
             "recording": self.recording_status(), "events_seq": self.event_seq,
+            "sessions_dir": str(self.sessions_dir.resolve()),
         }
         return snap, cursors
 

@@ -35,8 +35,17 @@ from mcap.writer import CompressionType, Writer
 
 from fieldnav import __version__
 from fieldnav.codec import encode
-from fieldnav.messages import (Estimate, Gating, GnssFix, GroundTruth, ImuSample, RawBytes, Step, UwbPosition,
-                               UwbRanges)
+from fieldnav.messages import (
+    Estimate,
+    Gating,
+    GnssFix,
+    GroundTruth,
+    ImuSample,
+    RawBytes,
+    Step,
+    UwbPosition,
+    UwbRanges,
+)
 from fieldnav.schemas import SCHEMAS
 from fieldnav.settings import PipelineSettings
 from fieldnav.site import Site

@@ -190,3 +190,38 @@ def polygons_of(geom: BaseGeometry) -> list[Polygon]:
     if isinstance(geom, MultiPolygon):
         return list(geom.geoms)
     return [geom] if isinstance(geom, Polygon) else []
+
+
+def site_toml(name: str, lat: float, lon: float, height: float, footprints_file: str, allowed: str,
+              anchors: list[Anchor] = (), walls: list[LineString] = (), doorways: list[LineString] = ()) -> str:
+    """A site file's text (the keys of maps/demo_site.toml)."""
+    def q(s: str) -> str:
+        return '"' + str(s).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+    out = [f"[site]\nname = {q(name)}\n", f"[origin]\nlat = {lat!r}\nlon = {lon!r}\nheight = {height!r}\n",
+           f"[footprints]\nfile = {q(footprints_file)}\nallowed = {q(allowed)}\n"]
+    for what, lines in (("doorways", doorways), ("walls", walls)):
+        for ln in lines:
+            (a, b) = list(ln.coords)[:2]
+            out.append(f"[[{what}]]\nfrom = [{a[0]!r}, {a[1]!r}]\nto = [{b[0]!r}, {b[1]!r}]\n")
+    for a in anchors:
+        out.append(f"[[anchors]]\nid = {q(a.id)}\ne = {a.e!r}\nn = {a.n!r}\nu = {a.u!r}\n")
+    return "\n".join(out)
+
+
+def save_site(path: str | Path, text: str) -> Site:
+    """Validate a site file's text by loading it, then write it (never a broken file in place)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+    except OSError as exc:
+        raise SiteError(f"cannot write {path}: {exc.strerror or exc}") from None
+    try:
+        site = load_site(tmp)
+    except SiteError:
+        tmp.unlink(missing_ok=True)
+        raise
+    tmp.replace(path)
+    site.path = path
+    return site

@@ -1,0 +1,138 @@
+"""The fieldnav terminal app: a client of the engine (DESIGN.md §2, §8).
+
+Keyboard first, usable at 80×24 over SSH, readable without colour. It never owns a device or a
+recording: quitting, or losing the terminal, leaves the engine running.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from textual.app import App, ComposeResult
+from textual.binding import Binding
+from textual.containers import Vertical
+from textual.screen import ModalScreen
+from textual.widgets import Static
+
+from screens.devices import DevicesScreen
+from screens.live import LiveScreen
+from screens.record import RecordScreen
+from screens.sessions import SessionsScreen
+from screens.site import SiteScreen
+
+HELP = """fieldnav — keys
+
+  l F2  Live      map, estimators, gating, NIS    d F3  Devices   ports, health, configuration
+  s F4  Site      load, footprints, allowed bldg  r F5  Record    labels, start / stop
+  b F6  Sessions  browse, evaluate, recover       ? F1  this help     q F10  quit
+  In a text field the letters type; escape leaves the field, F-keys always work.
+
+Live:     + / -  zoom   arrows  pan   f  follow on/off   1 2 3  ESKF / FGO / PF on/off
+          p  next primary estimator   m  event marker (while recording)
+Devices:  ctrl+f rescan ports   a  assign the selected port   ctrl+w  write staged settings
+Site:     ctrl+o load the site file   enter on footprints: import   enter on a building: allowed
+          ctrl+s validate and save
+Record:   ctrl+r start   ctrl+x stop   ctrl+m marker
+Sessions: enter evaluate   R recover a damaged one   ctrl+l reload
+
+Map letters: E ESKF  G FGO  P PF  T truth  A anchor; red dots GNSS, magenta UWB fixes.
+The engine keeps running (and recording) when the app quits or the SSH link drops.
+
+press escape to close"""
+
+
+class HelpScreen(ModalScreen):
+    BINDINGS = [Binding("escape,question_mark,q", "app.pop_screen", "close")]
+
+    def compose(self) -> ComposeResult:
+        yield Static(HELP, id="help")
+
+
+class QuitScreen(ModalScreen[str]):
+    """Asked when quitting during a recording."""
+
+    BINDINGS = [Binding("l", "choose('leave')", "leave it running"), Binding("s", "choose('stop')", "stop it"),
+                Binding("escape", "choose('cancel')", "cancel")]
+
+    def compose(self) -> ComposeResult:
+        with Vertical(id="quit"):
+            yield Static("A recording is running in the engine.\n\n"
+                         "  l  leave it running (the engine keeps recording; `fieldnav` attaches again)\n"
+                         "  s  stop the recording, then quit\n"
+                         "  escape  stay")
+
+    def action_choose(self, what: str) -> None:
+        self.dismiss(what)
+
+
+class FieldnavApp(App):
+    CSS_PATH = "app.tcss"
+    TITLE = "fieldnav"
+    # Letters when no text field has focus; F-keys always (escape leaves a text field).
+    BINDINGS = [
+        Binding("l,f2", "show('live')", "live", key_display="l"), Binding("d,f3", "show('devices')", "devices", key_display="d"),
+        Binding("s,f4", "show('site')", "site", key_display="s"), Binding("r,f5", "show('record')", "record", key_display="r"),
+        Binding("b,f6", "show('sessions')", "sessions", key_display="b"),
+        Binding("question_mark,f1", "help", "help", key_display="?"),
+        Binding("q,f10", "quit_app", "quit", key_display="q"),
+        Binding("escape", "blur", "leave field", show=False),
+    ]
+
+    def __init__(self, client, sessions_dir: Path = Path("sessions")) -> None:
+        super().__init__()
+        self.client = client
+        self.sessions_dir = sessions_dir
+        self.last_events: list[dict] = []
+
+    def on_mount(self) -> None:
+        self.install_screen(LiveScreen(), "live")
+        self.install_screen(DevicesScreen(), "devices")
+        self.install_screen(SiteScreen(), "site")
+        self.install_screen(RecordScreen(), "record")
+        self.install_screen(SessionsScreen(self.sessions_dir), "sessions")
+        self.push_screen("live")
+
+    # -- talking to the engine ----------------------------------------------------------------
+    def command(self, cmd: dict) -> dict:
+        reply = self.client.request(cmd)
+        self.notify(reply.get("message", ""), severity="information" if reply.get("ok") else "error", timeout=4)
+        return reply
+
+    def note_events(self) -> None:
+        """Device lost / back, fix lost, recording started / stopped: toasts as they happen."""
+        for ev in self.client.events():
+            self.last_events = (self.last_events + [ev])[-50:]
+            if ev["kind"] in ("device_lost", "fix_lost"):
+                self.notify(ev["text"], severity="warning", timeout=6)
+            elif ev["kind"] in ("device_back", "recording_started", "recording_stopped"):
+                self.notify(ev["text"], timeout=4)
+        if not self.client.connected:
+            self.notify("the engine is gone (fieldnav engine stopped?)", severity="error", timeout=10)
+
+    # -- actions ------------------------------------------------------------------------------
+    def action_show(self, name: str) -> None:
+        if self.screen.name != name:
+            self.switch_screen(name)
+
+    def action_blur(self) -> None:
+        self.screen.set_focus(None)
+
+    def action_help(self) -> None:
+        self.push_screen(HelpScreen())
+
+    def action_marker(self) -> None:
+        self.command({"cmd": "marker", "text": "marker"})
+
+    def action_quit_app(self) -> None:
+        snap, _ = self.client.snapshot()
+        if snap and snap.get("recording", {}).get("active"):
+            def done(choice: str | None) -> None:
+                if choice == "stop":
+                    self.client.request({"cmd": "stop_recording"})
+                    self.exit()
+                elif choice == "leave":
+                    self.exit()
+
+            self.push_screen(QuitScreen(), done)
+        else:
+            self.exit()

@@ -1,0 +1,176 @@
+"""A map drawn in Braille dots with Textual's Line API (DESIGN.md §8).
+
+World metres are rasterised with numpy into one dot grid per layer, two dots across and four
+down per cell, one scale for both axes so that metres stay square. A cell takes the colour of
+its highest layer, and letters mark what must read without colour: each track's head (E, G, P,
+T) and the anchors (A). Rows are cached as Strips; ``render_line`` is a list lookup.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from rich.segment import Segment
+from rich.style import Style
+from textual.geometry import Size
+from textual.strip import Strip
+from textual.widget import Widget
+
+# dot (row, col) inside a cell -> bit of U+2800
+_BITS = np.array([[0x01, 0x08], [0x02, 0x10], [0x04, 0x20], [0x40, 0x80]], dtype=np.uint8)
+HEAD_LETTERS = {"eskf": "E", "fgo": "G", "pf": "P", "truth": "T"}
+STYLES = {
+    "building": Style(color="grey50"), "allowed": Style(color="green"), "wall": Style(color="grey70"),
+    "gnss": Style(color="red"), "uwb": Style(color="magenta"), "truth": Style(color="white"),
+    "eskf": Style(color="cyan", bold=True), "fgo": Style(color="yellow", bold=True),
+    "pf": Style(color="bright_green", bold=True), "anchor": Style(color="magenta", bold=True),
+}
+ORDER = ("building", "allowed", "wall", "gnss", "uwb", "truth", "pf", "fgo", "eskf")  # later = on top
+
+
+def outline_points(lines: list[np.ndarray], step: float = 0.25) -> np.ndarray:
+    """Dense points along polylines (each an (k, 2) array), for drawing outlines as dots."""
+    pts = []
+    for ln in lines:
+        for a, b in zip(ln[:-1], ln[1:]):
+            n = max(2, int(np.hypot(*(b - a)) / step) + 1)
+            w = np.linspace(0.0, 1.0, n)[:, None]
+            pts.append(a + w * (b - a))
+    return np.concatenate(pts) if pts else np.zeros((0, 2))
+
+
+class BrailleCanvas:
+    """Layers of world points → rows of (text, style) runs for a ``width`` × ``height`` cell area."""
+
+    def __init__(self, width: int, height: int, center: tuple[float, float], metres_per_cell: float) -> None:
+        self.width, self.height = max(1, width), max(1, height)
+        self.center = center
+        self.mpc = metres_per_cell  # metres per cell across (a cell is two dots wide)
+
+    def _dots(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World (e, n) → dot column and row (ints), only those inside the canvas."""
+        if len(pts) == 0:
+            return np.zeros(0, int), np.zeros(0, int)
+        per_dot = self.mpc / 2.0
+        cols = np.floor((pts[:, 0] - self.center[0]) / per_dot + self.width).astype(int)
+        rows = np.floor((self.center[1] - pts[:, 1]) / per_dot + 2 * self.height).astype(int)
+        ok = (cols >= 0) & (cols < 2 * self.width) & (rows >= 0) & (rows < 4 * self.height)
+        return cols[ok], rows[ok]
+
+    def cell_of(self, e: float, n: float) -> tuple[int, int] | None:
+        c, r = self._dots(np.array([[e, n]]))
+        return (int(c[0]) // 2, int(r[0]) // 4) if len(c) else None
+
+    def render(self, layers: dict[str, np.ndarray], labels: list[tuple[float, float, str, str]]) -> list[list[tuple[str, Style]]]:
+        bits = np.zeros((self.height, self.width), np.uint8)
+        owner = np.full((self.height, self.width), -1, np.int8)
+        for rank, name in enumerate(ORDER):
+            pts = layers.get(name)
+            if pts is None or len(pts) == 0:
+                continue
+            c, r = self._dots(np.asarray(pts, dtype=float).reshape(-1, 2))
+            if len(c) == 0:
+                continue
+            np.bitwise_or.at(bits, (r // 4, c // 2), _BITS[r % 4, c % 2])
+            owner[r // 4, c // 2] = rank
+        chars = np.vectorize(lambda b: chr(0x2800 + int(b)) if b else " ")(bits) if bits.any() else \
+            np.full((self.height, self.width), " ")
+        chars = chars.astype(object)
+        styles = np.full((self.height, self.width), None, dtype=object)
+        for rank, name in enumerate(ORDER):
+            styles[owner == rank] = STYLES[name]
+        for e, n, text, style in labels:
+            cell = self.cell_of(e, n)
+            if cell is None:
+                continue
+            col, row = cell
+            for k, ch in enumerate(text):
+                if col + k < self.width:
+                    chars[row, col + k] = ch
+                    styles[row, col + k] = STYLES.get(style, Style(bold=True))
+        rows = []
+        for r in range(self.height):
+            runs: list[tuple[str, Style]] = []
+            for c in range(self.width):
+                st = styles[r, c] or Style()
+                if runs and runs[-1][1] is st:
+                    runs[-1] = (runs[-1][0] + chars[r, c], st)
+                else:
+                    runs.append((chars[r, c], st))
+            rows.append(runs)
+        return rows
+
+
+class BrailleMap(Widget, can_focus=True):
+    """The live map: footprints, walls, anchors, raw fixes and one track per estimator."""
+
+    DEFAULT_CSS = "BrailleMap { height: 1fr; width: 1fr; }"
+
+    def __init__(self, **kw) -> None:
+        super().__init__(**kw)
+        self.base_layers: dict[str, np.ndarray] = {}
+        self.anchor_marks: list[tuple[float, float, str]] = []
+        self.live_layers: dict[str, np.ndarray] = {}
+        self.heads: dict[str, tuple[float, float]] = {}
+        self.center = (15.0, 0.0)
+        self.mpc = 1.0  # metres per cell
+        self.follow: str | None = "eskf"
+        self._strips: list[Strip] = []
+        self._size = Size(0, 0)
+
+    # -- data in ---------------------------------------------------------------------------------
+    def set_site(self, buildings: list[np.ndarray], allowed: list[np.ndarray], walls: list[np.ndarray],
+                 anchors: list[tuple[float, float, str]]) -> None:
+        self.base_layers = {"building": outline_points(buildings), "allowed": outline_points(allowed),
+                       "wall": outline_points(walls)}
+        self.anchor_marks = anchors
+        self.redraw()
+
+    def set_layers(self, layers: dict[str, np.ndarray], heads: dict[str, tuple[float, float]]) -> None:
+        self.live_layers, self.heads = layers, heads
+        self._follow()
+        self.redraw()
+
+    # -- view ------------------------------------------------------------------------------------
+    def zoom(self, factor: float) -> None:
+        self.mpc = float(np.clip(self.mpc * factor, 0.1, 50.0))
+        self.redraw()
+
+    def pan(self, dx_cells: float, dy_cells: float) -> None:
+        self.follow = None
+        self.center = (self.center[0] + dx_cells * self.mpc, self.center[1] + dy_cells * self.mpc * 2)
+        self.redraw()
+
+    def _follow(self) -> None:
+        """Re-centre in jumps when the followed head nears the edge (not every frame)."""
+        head = self.heads.get(self.follow) if self.follow else None
+        if head is None:
+            return
+        w, h = max(self.size.width, 1), max(self.size.height, 1)
+        dx, dy = (head[0] - self.center[0]) / self.mpc, (head[1] - self.center[1]) / (2 * self.mpc)
+        if abs(dx) > 0.35 * w or abs(dy) > 0.35 * h:
+            self.center = head
+
+    def redraw(self) -> None:
+        w, h = self.size.width, self.size.height
+        if w <= 0 or h <= 0:
+            return
+        canvas = BrailleCanvas(w, h, self.center, self.mpc)
+        layers = {**self.base_layers, **self.live_layers}
+        labels = [(e, n, "A", "anchor") for e, n, _ in self.anchor_marks]
+        labels += [(e, n, HEAD_LETTERS.get(name, name[:1].upper()), name) for name, (e, n) in self.heads.items()]
+        rows = canvas.render(layers, labels)
+        self._strips = [Strip([Segment(text, style) for text, style in runs]) for runs in rows]
+        self._size = Size(w, h)
+        self.refresh()
+
+    def on_resize(self) -> None:
+        self.redraw()
+
+    def render_line(self, y: int) -> Strip:
+        if y < len(self._strips) and self._size == self.size:
+            return self._strips[y]
+        return Strip.blank(self.size.width)
+
+    def text_rows(self) -> list[str]:
+        """The map as plain text (tests, screenshots)."""
+        return ["".join(seg.text for seg in strip) for strip in self._strips]

@@ -1,0 +1,56 @@
+"""Pieces every screen uses: the engine snapshot poll, the status line, formatting helpers."""
+
+from __future__ import annotations
+
+from textual.screen import Screen
+from textual.widgets import Static
+
+NAMES = {"eskf": "ESKF", "fgo": "FGO", "pf": "PF"}
+LETTERS = {"eskf": "E", "fgo": "G", "pf": "P"}
+STATE_MARK = {"ok": "OK", "degraded": "DEGRADED", "lost": "LOST", "connecting": "connecting", "configuring": "configuring"}
+
+
+def fmt_num(v, spec: str = ".1f", none: str = "–") -> str:
+    return none if v is None else format(v, spec)
+
+
+def sigma(cov) -> float | None:
+    """1-σ horizontal (m) from (var_e, cov_en, var_n)."""
+    if not cov or any(c is None for c in cov):
+        return None
+    return (max(cov[0], 0.0) + max(cov[2], 0.0)) ** 0.5
+
+
+def status_line(snap: dict | None) -> str:
+    if snap is None:
+        return "fieldnav · waiting for the engine…"
+    rec = snap.get("recording", {})
+    parts = [f"fieldnav · {snap.get('mode', '?')} · {snap.get('site', {}).get('name', '')}"]
+    if rec.get("active"):
+        parts.append(f"● REC {rec.get('name')} {rec.get('duration', 0):.0f} s {rec.get('size_mib', 0):.1f} MiB")
+    else:
+        parts.append("not recording")
+    parts.append(f"free {rec.get('free_mib', 0):,} MiB")
+    return "  ·  ".join(parts)
+
+
+class EngineScreen(Screen):
+    """A screen that shows engine state: ``refresh_state()`` pulls the latest snapshot (a timer
+    owned by the screen calls it ~10×/s; tests call it directly, so they need no clock)."""
+
+    POLL_S = 0.1
+
+    def on_mount(self) -> None:
+        self.set_interval(self.POLL_S, self.refresh_state)
+
+    def refresh_state(self) -> None:
+        snap, tracks = self.app.client.snapshot()
+        self.app.note_events()
+        bar = self.query("#status")
+        if bar:
+            bar.first(Static).update(status_line(snap))
+        if snap is not None:
+            self.show(snap, tracks)
+
+    def show(self, snap: dict, tracks: dict) -> None:
+        """Render one snapshot (each screen its own part)."""

@@ -1,0 +1,137 @@
+"""Live: the Braille map following the walker, one panel per estimator, gating and NIS."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from textual.app import ComposeResult
+from textual.binding import Binding
+from textual.containers import Horizontal, Vertical
+from textual.widgets import Footer, Sparkline, Static
+
+from fieldnav.settings import ONLINE
+from fieldnav.site import SiteError, load_site
+from screens.braille import BrailleMap
+from screens.common import LETTERS, NAMES, EngineScreen, fmt_num, sigma
+
+
+class LiveScreen(EngineScreen):
+    BINDINGS = [
+        Binding("plus,equals_sign", "zoom(0.7)", "zoom in", key_display="+"),
+        Binding("minus", "zoom(1.4)", "zoom out", key_display="-"),
+        Binding("left", "pan(-8, 0)", "pan", show=False), Binding("right", "pan(8, 0)", "pan", show=False),
+        Binding("up", "pan(0, 4)", "pan", show=False), Binding("down", "pan(0, -4)", "pan", show=False),
+        Binding("f", "follow", "follow"),
+        Binding("1", "toggle('eskf')", "ESKF", show=False), Binding("2", "toggle('fgo')", "FGO", show=False),
+        Binding("3", "toggle('pf')", "PF", show=False),
+        Binding("p", "primary", "primary"),
+        Binding("m", "app.marker", "marker"),
+    ]
+
+    def __init__(self) -> None:
+        super().__init__(name="live")
+        self._site_path: str | None = None
+
+    def compose(self) -> ComposeResult:
+        yield Static(id="status", classes="status", markup=False)
+        with Horizontal():
+            yield BrailleMap(id="map")
+            with Vertical(id="side"):
+                yield Static(id="estimators", markup=False)
+                yield Static(id="walk", markup=False)
+                yield Static("NIS (primary)", classes="label")
+                yield Sparkline([0.0], id="nis")
+                yield Static(id="gating", markup=False)
+        yield Footer()
+
+    def _load_site(self, path: str) -> None:
+        """Footprints, walls and anchors for the map, from the engine's site file."""
+        self._site_path = path
+        try:
+            site = load_site(Path(path))
+        except SiteError:
+            return
+        def rings(poly):
+            return [np.asarray(poly.exterior.coords)[:, :2]]
+        buildings, allowed = [], []
+        for b in site.buildings:
+            for poly in getattr(b.polygon, "geoms", [b.polygon]):
+                (allowed if b.osm_id == site.allowed_id else buildings).extend(rings(poly))
+        walls = [np.asarray(w.coords)[:, :2] for w in site.walls]
+        m = self.query_one(BrailleMap)
+        m.set_site(buildings, allowed, walls, [(a.e, a.n, a.id) for a in site.anchors])
+        if allowed:
+            m.center = tuple(np.mean(np.concatenate(allowed), axis=0))
+
+    def show(self, snap: dict, tracks: dict) -> None:
+        site_path = snap["site"]["path"]
+        if site_path and site_path != self._site_path:
+            self._load_site(site_path)
+        est = snap["estimators"]
+        m = self.query_one(BrailleMap)
+        m.follow = est["primary"] if m.follow is not None else None
+        layers = {k: np.asarray(v, float).reshape(-1, 2) for k, v in tracks.items() if v}
+        heads = {k: (s["e"], s["n"]) for k, s in est["state"].items() if k in est["selected"]}
+        if tracks.get("truth"):
+            heads["truth"] = tuple(tracks["truth"][-1])
+        m.set_layers({k: v[-1500:] if k in ("gnss", "uwb") else v for k, v in layers.items()}, heads)
+        self.query_one("#estimators", Static).update(self._estimator_text(est))
+        self.query_one("#walk", Static).update(f"steps {snap['steps']}   distance {snap['distance']:.1f} m")
+        nis = snap["nis"].get(est["primary"]) or []
+        self.query_one("#nis", Sparkline).data = [0.0, *(min(v, 30.0) for v in nis)]  # 0 anchors the scale
+        self.query_one("#gating", Static).update(self._gating_text(snap["gating"]))
+
+    @staticmethod
+    def _estimator_text(est: dict) -> str:
+        lines = []
+        for i, name in enumerate(ONLINE, start=1):
+            on = name in est["selected"]
+            prim = " ◀ primary" if name == est["primary"] else ""
+            lines.append(f"[{'x' if on else ' '}] {i} {LETTERS[name]} {NAMES[name]}{prim}")
+            s = est["state"].get(name)
+            if on and s:
+                sd = sigma(s["cov"])
+                lines.append(f"   e {s['e']:7.1f} n {s['n']:7.1f}")
+                err = f"  err {fmt_num(s.get('error'), '.2f')} m" if s.get("error") is not None else ""
+                lines.append(f"   σ {fmt_num(sd, '.2f')} m  {s['status']}{err}")
+            elif on:
+                lines.append("   initialising…")
+        return "\n".join(lines)
+
+    @staticmethod
+    def _gating_text(gating: list[dict]) -> str:
+        out = ["gating (latest)"]
+        for g in gating[-5:][::-1]:
+            nis = f" NIS {g['nis']:.1f}" if g.get("nis") is not None else ""
+            reason = f": {g['reason']}" if g.get("reason") else ""
+            out.append(f"{LETTERS.get(g['estimator'], '?')} {g['source']} {g['decision']}{nis}{reason}"[:32])
+        return "\n".join(out)
+
+    # -- actions ---------------------------------------------------------------------------------
+    def action_zoom(self, factor: float) -> None:
+        self.query_one(BrailleMap).zoom(factor)
+
+    def action_pan(self, dx: float, dy: float) -> None:
+        self.query_one(BrailleMap).pan(dx, dy)
+
+    def action_follow(self) -> None:
+        m = self.query_one(BrailleMap)
+        m.follow = "eskf" if m.follow is None else None
+        self.notify("following the primary estimator" if m.follow else "free map (arrows pan)")
+
+    def action_toggle(self, name: str) -> None:
+        snap, _ = self.app.client.snapshot()
+        if snap is None:
+            return
+        sel = list(snap["estimators"]["selected"])
+        sel = [n for n in sel if n != name] if name in sel else [n for n in ONLINE if n in sel or n == name]
+        self.app.command({"cmd": "select_estimators", "estimators": sel})
+
+    def action_primary(self) -> None:
+        snap, _ = self.app.client.snapshot()
+        if snap is None:
+            return
+        sel = snap["estimators"]["selected"]
+        nxt = sel[(sel.index(snap["estimators"]["primary"]) + 1) % len(sel)] if snap["estimators"]["primary"] in sel else sel[0]
+        self.app.command({"cmd": "set_primary", "estimator": nxt})

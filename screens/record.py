@@ -1,0 +1,69 @@
+"""Record: start and stop a labelled recording; markers with one key while walking."""
+
+from __future__ import annotations
+
+from textual.app import ComposeResult
+from textual.binding import Binding
+from textual.containers import Horizontal, Vertical
+from textual.widgets import Footer, Input, Label, Select, Static
+
+from screens.common import EngineScreen
+
+SCENARIOS = [("indoor", "indoor"), ("outdoor", "outdoor"), ("seamless", "seamless"), ("other", "other")]
+
+
+class RecordScreen(EngineScreen):
+    BINDINGS = [
+        Binding("ctrl+r", "start", "start"),
+        Binding("ctrl+x", "stop", "stop"),
+        Binding("ctrl+m", "app.marker", "marker"),
+    ]
+
+    def __init__(self) -> None:
+        super().__init__(name="record")
+
+    def compose(self) -> ComposeResult:
+        yield Static(id="status", classes="status", markup=False)
+        with Vertical(id="labels"):
+            with Horizontal():
+                yield Label("name      ")
+                yield Input(placeholder="e.g. lab-loop-1", id="name")
+            with Horizontal():
+                yield Label("scenario  ")
+                yield Select(SCENARIOS, value="seamless", id="scenario", allow_blank=False)
+            with Horizontal():
+                yield Label("operator  ")
+                yield Input(id="operator")
+            with Horizontal():
+                yield Label("notes     ")
+                yield Input(id="notes")
+        yield Static(id="rec_state", markup=False)
+        yield Static("ctrl+r starts · ctrl+x stops · m (on Live) or ctrl+m here adds an event marker", classes="hint")
+        yield Footer()
+
+    def show(self, snap: dict, tracks: dict) -> None:
+        rec = snap["recording"]
+        if rec.get("active"):
+            text = (f"● RECORDING {rec['name']} ({rec['scenario']})\n  {rec['path']}\n"
+                    f"  {rec.get('duration', 0):.0f} s   {rec.get('size_mib', 0):.2f} MiB   "
+                    f"free {rec.get('free_mib', 0):,} MiB   (started with {rec.get('preroll_s', 0):.0f} s pre-roll)")
+        elif rec.get("last_path"):
+            why = f" — {rec['stop_reason']}" if rec.get("stop_reason") else ""
+            text = f"not recording. Last: {rec['last_path']}{why}\n  free {rec.get('free_mib', 0):,} MiB"
+        else:
+            text = f"not recording   free {rec.get('free_mib', 0):,} MiB"
+        self.query_one("#rec_state", Static).update(text)
+
+    def labels(self) -> dict:
+        return {"name": self.query_one("#name", Input).value.strip() or "session",
+                "scenario": self.query_one("#scenario", Select).value,
+                "operator": self.query_one("#operator", Input).value.strip(),
+                "notes": self.query_one("#notes", Input).value.strip()}
+
+    def action_start(self) -> None:
+        self.app.command({"cmd": "start_recording", "labels": self.labels()})
+        self.refresh_state()
+
+    def action_stop(self) -> None:
+        self.app.command({"cmd": "stop_recording"})
+        self.refresh_state()

@@ -1,0 +1,85 @@
+"""Sessions: browse recordings, evaluate one (table and ASCII CDF), recover a damaged one."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from textual.app import ComposeResult
+from textual.binding import Binding
+from textual.containers import VerticalScroll
+from textual.widgets import DataTable, Footer, Static
+
+from fieldnav.evaluation import ascii_cdf
+from fieldnav.review import evaluate, format_eval
+from fieldnav.sessions import SessionError, list_sessions, open_session, recover
+from screens.common import EngineScreen
+
+
+class SessionsScreen(EngineScreen):
+    BINDINGS = [
+        Binding("enter", "evaluate", "evaluate"),
+        Binding("R", "recover", "recover"),
+        Binding("ctrl+l", "reload", "reload"),
+    ]
+
+    def __init__(self, folder: Path = Path("sessions")) -> None:
+        super().__init__(name="sessions")
+        self.folder = folder
+        self.infos = []
+
+    def compose(self) -> ComposeResult:
+        yield Static(id="status", classes="status", markup=False)
+        yield DataTable(id="list", cursor_type="row")
+        with VerticalScroll(id="result_box"):
+            yield Static("select a session and press enter to evaluate it", id="result", markup=False)
+        yield Footer()
+
+    def on_mount(self) -> None:
+        super().on_mount()
+        self.query_one("#list", DataTable).add_columns("file", "name", "scenario", "operator", "dur", "MiB", "health")
+        self.action_reload()
+
+    def action_reload(self) -> None:
+        t = self.query_one("#list", DataTable)
+        t.clear()
+        self.infos = list_sessions(self.folder) if self.folder.is_dir() else []
+        for i in self.infos:
+            t.add_row(i.path.name[:28], i.name[:16], i.scenario, i.operator[:10], f"{i.duration:.0f}s",
+                      f"{i.size / 2**20:.1f}", "ok" if i.health == "ok" else "DAMAGED" if "DAMAGED" in i.health else "?")
+        if not self.infos:
+            self.query_one("#result", Static).update(f"no sessions in {self.folder}/ yet — record one (r)")
+
+    def show(self, snap: dict, tracks: dict) -> None:
+        folder = Path(snap.get("sessions_dir") or self.folder)
+        if folder != self.folder:  # the engine's folder, wherever the app was started
+            self.folder = folder
+            self.action_reload()
+
+    def _current(self):
+        t = self.query_one("#list", DataTable)
+        return self.infos[t.cursor_row] if self.infos and 0 <= t.cursor_row < len(self.infos) else None
+
+    def action_evaluate(self) -> None:
+        info = self._current()
+        if info is None:
+            return
+        out = self.query_one("#result", Static)
+        try:
+            res = evaluate(open_session(info.path))
+        except SessionError as exc:
+            out.update(f"cannot evaluate: {exc}")
+            return
+        errors = res.pop("_errors")
+        out.update(format_eval(res) + "\n\n" + ascii_cdf(errors, width=50, height=8))
+
+    def action_recover(self) -> None:
+        info = self._current()
+        if info is None:
+            return
+        try:
+            r = recover(info.path)
+        except SessionError as exc:
+            self.notify(str(exc), severity="warning")
+            return
+        self.notify(f"recovered {r.messages} messages ({r.seconds:.0f} s); original kept as {r.backup.name}")
+        self.action_reload()
