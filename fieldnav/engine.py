@@ -215,7 +215,7 @@ class Engine:
     def _error(self, est: Estimate) -> float | None:
         """Live error against the reference (simulator truth), interpolated at the estimate's time."""
         tr = self._truth
-        if len(tr) < 2 or not tr[0][0] <= est.t <= tr[-1][0]:
+        if len(tr) < 2 or not tr[0][0] <= est.t <= tr[-1][0] + 0.05:  # truth arrives at 100 Hz
             return None
         i = bisect.bisect_left([p[0] for p in tr], est.t)
         (t0, e0, n0), (t1, e1, n1) = tr[max(i - 1, 0)], tr[min(i, len(tr) - 1)]

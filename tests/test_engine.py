@@ -1,0 +1,193 @@
+"""The engine: commands, snapshots, recordings that outlive their client, the socket's guard."""
+
+import os
+import stat
+import subprocess
+import sys
+import time
+
+import pytest
+
+from fieldnav.engine import CannedSource, Engine
+from fieldnav.engine_server import EngineClient, LocalClient, Server, engine_alive, peer_uid
+from fieldnav.runner import replay, simulated_inputs
+from fieldnav.sessions import open_session
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@pytest.fixture()
+def canned(tmp_path):
+    run, msgs = simulated_inputs("indoor", 0, 80.0)
+    clock = Clock()
+    eng = Engine(run.site, sources=[CannedSource("sim", list(msgs), clock)], clock=clock, mode="canned",
+                 sessions_dir=tmp_path / "sessions")
+    return eng, clock
+
+
+def advance(eng, clock, seconds):
+    for _ in range(int(seconds * 10)):
+        clock.t += 0.1
+        eng.pump()
+
+
+def test_snapshot_tracks_and_estimates(canned):
+    eng, clock = canned
+    client = LocalClient(eng)
+    advance(eng, clock, 20)
+    snap, tracks = client.snapshot()
+    assert set(snap["estimators"]["state"]) == {"eskf", "fgo", "pf"}
+    assert snap["steps"] > 20 and snap["distance"] > 10
+    assert len(tracks["eskf"]) > 20 and len(tracks["uwb"]) > 50
+    n = len(tracks["eskf"])
+    advance(eng, clock, 5)
+    _, tracks = client.snapshot()
+    assert len(tracks["eskf"]) > n  # incremental: only new points travel, the client accumulates
+    assert snap["estimators"]["state"]["eskf"]["error"] is not None  # simulator truth: a live error
+
+
+def test_commands_and_their_refusals(canned):
+    eng, clock = canned
+    c = LocalClient(eng)
+    assert c.request({"cmd": "select_estimators", "estimators": ["pf", "eskf"]})["ok"]
+    advance(eng, clock, 10)
+    snap, _ = c.snapshot()
+    assert snap["estimators"]["selected"] == ["pf", "eskf"] and set(snap["estimators"]["state"]) <= {"pf", "eskf"}
+    assert not c.request({"cmd": "select_estimators", "estimators": ["kalman"]})["ok"]
+    assert not c.request({"cmd": "marker", "text": "x"})["ok"]
+    assert not c.request({"cmd": "stop_recording"})["ok"]
+    assert not c.request({"cmd": "nonsense"})["ok"]
+    assert not c.request({"cmd": "load_site", "path": "/nonexistent.toml"})["ok"]
+    assert c.request({"cmd": "set_primary", "estimator": "pf"})["ok"]
+    assert not c.request({"cmd": "set_primary", "estimator": "fgo"})["ok"]
+
+
+def test_recording_with_preroll_replays_exactly(canned, tmp_path):
+    eng, clock = canned
+    c = LocalClient(eng)
+    advance(eng, clock, 35)
+    r = c.request({"cmd": "start_recording", "labels": {"name": "lab", "scenario": "indoor", "operator": "op"}})
+    assert r["ok"]
+    assert not c.request({"cmd": "select_estimators", "estimators": ["eskf"]})["ok"]  # one set per session
+    advance(eng, clock, 10)
+    assert c.request({"cmd": "marker", "text": "doorway"})["ok"]
+    advance(eng, clock, 5)
+    snap, _ = c.snapshot()
+    assert snap["recording"]["active"] and snap["recording"]["duration"] == pytest.approx(15.0, abs=0.2)
+    assert c.request({"cmd": "stop_recording"})["ok"]
+    kinds = [e["kind"] for e in c.events()]
+    assert "recording_started" in kinds and "marker" in kinds and "recording_stopped" in kinds
+    s = open_session(r["path"])
+    assert s.complete and s.labels["operator"] == "op"
+    events = [d["message"] for _, d, _ in s.messages(topics=["/events"])]
+    assert events == ["doorway"]
+    inputs = list(s.inputs())
+    assert inputs[-1].t - inputs[0].t > 40  # 30 s pre-roll + 15 s recorded
+    out = tmp_path / "replay.mcap"
+    replay(s, out)
+    a, b = s.estimates(), open_session(out).estimates()
+    for name in a:
+        assert [(x.t, x.e, x.n) for x in a[name]] == [(x.t, x.e, x.n) for x in b[name]]
+
+
+def test_server_socket_is_private_and_serves_clients(canned, tmp_path, monkeypatch):
+    monkeypatch.setenv("FIELDNAV_RUNTIME_DIR", str(tmp_path / "rt"))
+    eng, clock = canned
+    advance(eng, clock, 5)
+    path = tmp_path / "rt" / "engine.sock"
+    (tmp_path / "rt").mkdir(mode=0o700)
+    server = Server(eng, path)
+    import threading
+
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    deadline = time.monotonic() + 5
+    while not engine_alive(path):
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert stat.S_IMODE(path.parent.stat().st_mode) == 0o700
+    client = EngineClient(path)
+    assert client.request({"cmd": "status"})["ok"]
+    deadline = time.monotonic() + 5
+    while client.snapshot()[0] is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    import socket
+
+    s = socket.socket(socket.AF_UNIX)
+    s.connect(str(path))
+    assert peer_uid(s) == os.getuid()
+    s.close()
+    assert client.request({"cmd": "shutdown"})["ok"]
+    th.join(5)
+    assert not th.is_alive() and not path.exists()
+    client.close()
+
+
+def test_other_users_are_refused():
+    """As root, connect from a child running as 'nobody' to a socket made like the engine's, in a
+    directory anyone may enter: the socket's own mode (0600) refuses it."""
+    import pwd
+    import shutil
+    import socket
+    import tempfile
+
+    py = shutil.which("python3", path="/usr/bin:/bin")
+    if os.getuid() != 0 or py is None:
+        pytest.skip("needs root (to act as another user) and a system python3")
+    nobody = pwd.getpwnam("nobody")
+    rt = tempfile.mkdtemp(prefix="fieldnav-peer-")
+    os.chmod(rt, 0o755)  # only the socket's mode stands in the way
+    try:
+        sock = os.path.join(rt, "engine.sock")
+        srv = socket.socket(socket.AF_UNIX)
+        old = os.umask(0o177)
+        srv.bind(sock)
+        os.umask(old)
+        srv.listen(1)
+        assert stat.S_IMODE(os.stat(sock).st_mode) == 0o600
+        code = ("import socket,sys\ns=socket.socket(socket.AF_UNIX)\n"
+                f"try:\n s.connect({sock!r})\n sys.exit(0)\nexcept OSError:\n sys.exit(3)\n")
+        res = subprocess.run([py, "-c", code], user=nobody.pw_uid, group=nobody.pw_gid, cwd="/")
+        srv.close()
+        assert res.returncode == 3
+    finally:
+        shutil.rmtree(rt, ignore_errors=True)
+
+
+def test_recording_survives_its_client(tmp_path):
+    """A real demo engine: start a recording from one client, drop it, attach again, stop."""
+    env = {**os.environ, "FIELDNAV_RUNTIME_DIR": str(tmp_path / "rt")}
+    eng = subprocess.Popen([sys.executable, "-m", "fieldnav", "engine", "--foreground", "--demo"], cwd=tmp_path,
+                           env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = eng.stdout.readline()
+        assert "engine (demo)" in line, line
+        path = tmp_path / "rt" / "engine.sock"
+        first = EngineClient(path)
+        r = first.request({"cmd": "start_recording", "labels": {"name": "survivor"}})
+        assert r["ok"], r
+        first.sock.close()  # the app dies mid-walk
+        time.sleep(1.5)
+        second = EngineClient(path)
+        deadline = time.monotonic() + 5
+        while (second.snapshot()[0] or {}).get("recording", {}).get("duration", 0) < 1.0:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        snap, _ = second.snapshot()
+        assert snap["recording"]["active"] and snap["recording"]["name"] == "survivor"
+        assert second.request({"cmd": "stop_recording"})["ok"]
+        s = open_session(tmp_path / r["path"])
+        assert s.complete and len(list(s.inputs())) > 100
+        second.request({"cmd": "shutdown"})
+        eng.wait(10)
+    finally:
+        if eng.poll() is None:
+            eng.kill()
