@@ -78,11 +78,15 @@ class BrailleCanvas:
         styles = np.full((self.height, self.width), None, dtype=object)
         for rank, name in enumerate(ORDER):
             styles[owner == rank] = STYLES[name]
+        taken: set[tuple[int, int]] = set()
         for e, n, text, style in labels:
             cell = self.cell_of(e, n)
             if cell is None:
                 continue
             col, row = cell
+            while (col, row) in taken and col < self.width - 1:  # heads in one cell sit side by side
+                col += 1
+            taken.add((col, row))
             for k, ch in enumerate(text):
                 if col + k < self.width:
                     chars[row, col + k] = ch

@@ -44,6 +44,8 @@ class EngineScreen(Screen):
         self.set_interval(self.POLL_S, self.refresh_state)
 
     def refresh_state(self) -> None:
+        if not self.is_current:  # switched away (or the app is closing): nothing to draw
+            return
         snap, tracks = self.app.client.snapshot()
         self.app.note_events()
         bar = self.query("#status")

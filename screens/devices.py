@@ -35,6 +35,7 @@ class DevicesScreen(EngineScreen):
     def __init__(self) -> None:
         super().__init__(name="devices")
         self._ports: list[dict] = []
+        self._last_setup: tuple | None = None
 
     def compose(self) -> ComposeResult:
         yield Static(id="status", classes="status", markup=False)
@@ -78,8 +79,10 @@ class DevicesScreen(EngineScreen):
         if t.row_count:
             t.move_cursor(row=min(row, t.row_count - 1))
         sel = self._selected(snap)
-        if sel and sel.get("setup"):
-            self.query_one("#answer", Static).update(f"{sel['kind']} answered: " + "; ".join(sel["setup"]))
+        setup = (sel["kind"], tuple(sel.get("setup") or ())) if sel else None
+        if setup and setup[1] and setup != self._last_setup:  # a new answer from the device
+            self._last_setup = setup
+            self.query_one("#answer", Static).update(f"{sel['kind']} answered: " + "; ".join(setup[1]))
 
     def _selected(self, snap: dict) -> dict | None:
         t = self.query_one("#health", DataTable)

@@ -72,6 +72,9 @@ class SessionsScreen(EngineScreen):
         errors = res.pop("_errors")
         out.update(format_eval(res) + "\n\n" + ascii_cdf(errors, width=50, height=8))
 
+    def on_data_table_row_selected(self, event: DataTable.RowSelected) -> None:
+        self.action_evaluate()  # enter on a row
+
     def action_recover(self) -> None:
         info = self._current()
         if info is None:

@@ -1,0 +1,242 @@
+"""The terminal app driven by Pilot against an engine fed canned data.
+
+No wall clock: the test advances the canned clock, pumps the engine and asks the screen to
+refresh (what its 10 Hz timer would do), then asserts on state and on the screen's text.
+"""
+
+import asyncio
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from fieldnav.engine import CannedSource, Engine
+from fieldnav.engine_server import LocalClient
+from fieldnav.runner import simulated_inputs
+from fieldnav.sessions import open_session
+from fieldnav.site import DEMO_SITE
+from screens.app import FieldnavApp, HelpScreen, QuitScreen
+from screens.braille import BrailleMap
+
+
+class Rig:
+    def __init__(self, tmp_path: Path) -> None:
+        run, msgs = simulated_inputs("indoor", 0, 90.0)
+        self.t = 0.0
+        self.engine = Engine(run.site, sources=[CannedSource("sim", list(msgs), lambda: self.t)],
+                             clock=lambda: self.t, mode="canned", sessions_dir=tmp_path / "sessions")
+        self.app = FieldnavApp(LocalClient(self.engine), sessions_dir=tmp_path / "sessions")
+
+    def advance(self, seconds: float) -> None:
+        for _ in range(int(seconds * 10)):
+            self.t += 0.1
+            self.engine.pump()
+
+    async def tick(self, pilot, seconds: float = 0.0) -> None:
+        self.advance(seconds)
+        self.app.screen.refresh_state()
+        await pilot.pause()
+
+    def text(self) -> str:
+        """Everything the screen shows, as text."""
+        scr = self.app.screen
+        parts = [str(w.render()) for w in scr.query("Static")]
+        parts += ["\n".join(m.text_rows()) for m in scr.query(BrailleMap)]
+        for t in scr.query("DataTable"):
+            parts += [" ".join(str(c) for c in t.get_row_at(i)) for i in range(t.row_count)]
+        return "\n".join(parts)
+
+
+def run_app(coro):
+    return asyncio.run(coro)
+
+
+@pytest.fixture()
+def rig(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    return Rig(tmp_path)
+
+
+def test_live_screen_shows_estimators_map_and_gating(rig):
+    async def go():
+        async with rig.app.run_test(size=(80, 24)) as pilot:
+            await rig.tick(pilot, 25)
+            text = rig.text()
+            assert "ESKF" in text and "FGO" in text and "PF" in text and "primary" in text
+            assert "steps" in text and "gating" in text
+            rows = rig.app.screen.query_one(BrailleMap).text_rows()
+            assert any("E" in r for r in rows) and any("A" in r for r in rows)  # heads and anchors, no colour needed
+            await pilot.press("2")  # FGO off
+            await rig.tick(pilot, 1)
+            assert rig.engine.settings.estimators == ["eskf", "pf"]
+            assert "[ ] 2 G FGO" in rig.text()
+            await pilot.press("p")
+            assert rig.engine.settings.primary == "pf"
+            before = rig.app.screen.query_one(BrailleMap).mpc
+            await pilot.press("plus")
+            assert rig.app.screen.query_one(BrailleMap).mpc < before
+            await pilot.press("left")
+            assert rig.app.screen.query_one(BrailleMap).follow is None
+    run_app(go())
+
+
+def test_record_label_marker_stop_then_browse_and_evaluate(rig):
+    async def go():
+        async with rig.app.run_test(size=(80, 24)) as pilot:
+            await rig.tick(pilot, 35)
+            await pilot.press("r")
+            await pilot.pause()
+            assert rig.app.screen.name == "record"
+            await pilot.click("#name")
+            await pilot.press(*"lab-loop", "tab")
+            await pilot.press("ctrl+r")
+            await rig.tick(pilot, 5)
+            assert rig.engine.recorder is not None and rig.engine.rec_info["name"] == "lab-loop"
+            assert "RECORDING lab-loop" in rig.text()
+            await pilot.press("ctrl+m")
+            await rig.tick(pilot, 5)
+            await pilot.press("ctrl+x")
+            await rig.tick(pilot)
+            assert rig.engine.recorder is None and "Last:" in rig.text()
+            path = Path(rig.engine.rec_info["last_path"])
+            s = open_session(path)
+            assert s.labels["name"] == "lab-loop"
+            assert [d["message"] for _, d, _ in s.messages(topics=["/events"])] == ["marker"]
+            await pilot.press("escape", "b")
+            await rig.tick(pilot)
+            assert rig.app.screen.name == "sessions" and "lab-loop" in rig.text()
+            await pilot.press("enter")
+            await pilot.pause()
+            text = rig.text()
+            assert "rmse" in text and "eskf" in text and "E = eskf" in text
+    run_app(go())
+
+
+def test_quitting_while_recording_asks(rig):
+    async def go():
+        async with rig.app.run_test(size=(80, 24)) as pilot:
+            await rig.tick(pilot, 2)
+            rig.app.client.request({"cmd": "start_recording", "labels": {"name": "q"}})
+            await pilot.press("q")
+            await pilot.pause()
+            assert isinstance(rig.app.screen, QuitScreen)
+            await pilot.press("escape")
+            await pilot.pause()
+            assert rig.engine.recorder is not None
+            await pilot.press("q")
+            await pilot.pause()
+            await pilot.press("l")  # leave it running
+            await pilot.pause()
+        assert rig.engine.recorder is not None  # the app is gone, the recording is not
+        rig.engine.command({"cmd": "stop_recording"})
+    run_app(go())
+
+
+def test_devices_screen_shows_health_and_refuses_without_manager(rig):
+    async def go():
+        async with rig.app.run_test(size=(80, 24)) as pilot:
+            await rig.tick(pilot, 2)
+            await pilot.press("d")
+            await rig.tick(pilot)
+            text = rig.text()
+            assert "sim" in text and "OK" in text
+            await pilot.press("ctrl+w")
+            await pilot.pause()
+            assert "no device manager" in rig.text()
+    run_app(go())
+
+
+def test_site_screen_loads_picks_and_saves(rig, tmp_path):
+    async def go():
+        async with rig.app.run_test(size=(100, 30)) as pilot:
+            await rig.tick(pilot)
+            await pilot.press("s")
+            await rig.tick(pilot)
+            scr = rig.app.screen
+            assert scr.name == "site" and "Demo campus" in rig.text()
+            assert "way/-101" in rig.text()
+            site_in = scr.query_one("#site_path")
+            site_in.value = str(tmp_path / "mysite.toml")
+            ol = scr.query_one("#buildings")
+            ol.focus()
+            await pilot.pause()
+            ol.highlighted = 1
+            await pilot.press("enter")
+            await pilot.pause()
+            chosen = str(ol.get_option_at_index(1).prompt).split()[1]
+            await pilot.press("ctrl+s")
+            await pilot.pause()
+            assert "saved" in rig.text(), rig.text()
+            assert (tmp_path / "mysite.toml").exists()
+            assert rig.engine.site.allowed_id == chosen
+            scr.query_one("#origin").value = "not, numbers"
+            await pilot.press("ctrl+s")
+            await pilot.pause()
+            assert "not saved" in rig.text()
+    run_app(go())
+
+
+def test_help_resize_and_no_color(rig, monkeypatch):
+    monkeypatch.setenv("NO_COLOR", "1")
+
+    async def go():
+        async with rig.app.run_test(size=(80, 24)) as pilot:
+            await rig.tick(pilot, 10)
+            await pilot.press("question_mark")
+            await pilot.pause()
+            assert isinstance(rig.app.screen, HelpScreen)
+            await pilot.press("escape")
+            for size in ((60, 20), (120, 40), (80, 24)):
+                await pilot.resize_terminal(*size)
+                await rig.tick(pilot, 0.5)
+            svg = rig.app.export_screenshot()
+            assert "ESKF" in svg and "primary" in svg
+            for key in "dsrbl":
+                await pilot.press(key)
+                await rig.tick(pilot)
+                assert rig.app.export_screenshot()  # every main screen renders at 80×24
+    run_app(go())
+
+
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
+def test_real_terminal_smoke(tmp_path):
+    """`fieldnav --demo` in tmux: the live screen comes up, keys switch screens, q quits."""
+    env_rt = tmp_path / "rt"
+    name = f"fn{int(time.time() * 1000) % 10**8}"
+    cmd = f"cd {tmp_path} && FIELDNAV_RUNTIME_DIR={env_rt} {sys.executable} -m fieldnav --demo"
+    subprocess.run(["tmux", "new-session", "-d", "-s", name, "-x", "100", "-y", "30", cmd], check=True)
+
+    def screen() -> str:
+        return subprocess.run(["tmux", "capture-pane", "-p", "-t", name], capture_output=True, text=True).stdout
+
+    def wait_for(text: str, timeout: float = 40.0) -> str:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            s = screen()
+            if text in s:
+                return s
+            time.sleep(0.2)
+        raise AssertionError(f"{text!r} never appeared:\n{screen()}")
+
+    try:
+        s = wait_for("fieldnav · demo")
+        assert "ESKF" in s and "steps" in s
+        subprocess.run(["tmux", "send-keys", "-t", name, "d"], check=True)
+        wait_for("ublox")
+        subprocess.run(["tmux", "send-keys", "-t", name, "?"], check=True)
+        wait_for("this help")
+        subprocess.run(["tmux", "send-keys", "-t", name, "Escape"], check=True)
+        time.sleep(0.5)
+        subprocess.run(["tmux", "send-keys", "-t", name, "q"], check=True)
+        end = time.monotonic() + 10
+        while subprocess.run(["tmux", "has-session", "-t", name], capture_output=True).returncode == 0:
+            assert time.monotonic() < end, screen()
+            time.sleep(0.2)
+    finally:
+        subprocess.run(["tmux", "kill-session", "-t", name], capture_output=True)
+        subprocess.run([sys.executable, "-c", "from fieldnav.engine_server import EngineClient as C;"
+                        "C(subscribe=False).request({'cmd': 'shutdown'})"], env={**__import__("os").environ,
+                       "FIELDNAV_RUNTIME_DIR": str(env_rt)}, capture_output=True, timeout=20)
