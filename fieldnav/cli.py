@@ -25,6 +25,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         print("fieldnav bench: --seeds must be at least 1", file=sys.stderr)
         return 2
+    if args.app:
+        from fieldnav.appbench import bench_app, format_app
+
+        r = bench_app(args.app_seconds)
+        print(format_app(r))
+        if args.json:
+            write_json(r, Path(args.json))
+        return 0
     if args.recording:
         from fieldnav.bench import recording_cost
 
@@ -240,6 +248,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="length of the walk that measures the realtime factor (0 skips it)")
     b.add_argument("--soak-hours", type=float, default=0.0, metavar="H",
                    help="instead: run the FGO alone through an H-hour walk and report first- vs last-hour cost")
+    b.add_argument("--app", action="store_true", help="instead: CPU, key latency and sample timing of app + engine")
+    b.add_argument("--app-seconds", type=float, default=30.0, help="length of each --app phase")
     b.add_argument("--recording", action="store_true", help="instead: CPU cost of recording a session at full rates")
     b.add_argument("--drivers", action="store_true", help="instead: parse throughput of each device protocol, one core")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

@@ -127,6 +127,7 @@ class Engine:
         self.running = True
         self._device_states: dict[str, str] = {}
         self.history: deque = deque()  # the last PREROLL_S of inputs
+        self.backlog: deque = deque()  # inputs waiting behind a pre-roll, taken a slice per pump
         self._reject_times: dict[str, float] = {}
         self._rebuild()
 
@@ -149,12 +150,18 @@ class Engine:
         self.events.append({"seq": self.event_seq, "t": self.clock(), "kind": kind, "text": text, **extra})
 
     # -- the loop -----------------------------------------------------------------------------
-    def pump(self) -> int:
-        """Take everything the sources have, in host-time order, through recorder and pipeline."""
+    def pump(self, slice_n: int = 400) -> int:
+        """Take everything the sources have, in host-time order, through recorder and pipeline.
+
+        A pre-roll (30 s of inputs replayed when a recording starts) goes through a slice per
+        call, so no single call holds the interpreter long enough to delay the device threads."""
         batch = []
         for src in self.sources:
             batch += src.drain()
         batch.sort(key=lambda m: m.t)
+        if self.backlog:
+            self.backlog.extend(batch)
+            batch = [self.backlog.popleft() for _ in range(min(slice_n, len(self.backlog)))]
         for msg in batch:
             self._input(msg)
         self._watch_devices()
@@ -336,10 +343,9 @@ class Engine:
         self.recorder = Recorder(path, self.site, self.settings, labels, start_t=start, **cmd.get("options", {}))
         self.rec_info = {"path": str(path), "name": labels.name, "scenario": labels.scenario, "started": self.clock(),
                          "stop_reason": None, "preroll_s": round(self.clock() - start, 1)}
-        for msg in preroll:
-            self._input(msg)
+        self.backlog.extend(preroll)  # replayed a slice per pump, ahead of anything newer
         self._event("recording_started", f"recording {path.name}")
-        return {"ok": True, "message": f"recording {path}", "path": str(path)}
+        return {"ok": True, "message": f"recording {path}", "path": str(path), "started": self.clock()}
 
     def _cmd_stop_recording(self, cmd: dict) -> dict:
         if self.recorder is None:
@@ -349,6 +355,8 @@ class Engine:
         return {"ok": True, "message": f"stopped; {path} is complete", "path": path}
 
     def _stop_recording(self, reason: str | None) -> None:
+        while self.backlog:  # a recording holds its whole pre-roll
+            self._input(self.backlog.popleft())
         rec, self.recorder = self.recorder, None
         if rec is None:
             return

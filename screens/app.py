@@ -84,13 +84,16 @@ class FieldnavApp(App):
         self.sessions_dir = sessions_dir
         self.last_events: list[dict] = []
 
-    def on_mount(self) -> None:
+    async def on_mount(self) -> None:
         self.install_screen(LiveScreen(), "live")
         self.install_screen(DevicesScreen(), "devices")
         self.install_screen(SiteScreen(), "site")
         self.install_screen(RecordScreen(), "record")
         self.install_screen(SessionsScreen(self.sessions_dir), "sessions")
-        self.push_screen("live")
+        await self.push_screen("live")
+        for name in ("devices", "site", "record", "sessions"):  # compose each once now, so the
+            await self.push_screen(name)  # first visit to a screen is as quick as the others
+            await self.pop_screen()
 
     # -- talking to the engine ----------------------------------------------------------------
     def command(self, cmd: dict) -> dict:

@@ -25,6 +25,7 @@ STYLES = {
     "pf": Style(color="bright_green", bold=True), "anchor": Style(color="magenta", bold=True),
 }
 ORDER = ("building", "allowed", "wall", "gnss", "uwb", "truth", "pf", "fgo", "eskf")  # later = on top
+_GLYPHS = np.array([" "] + [chr(0x2800 + i) for i in range(1, 256)], dtype=object)
 
 
 def outline_points(lines: list[np.ndarray], step: float = 0.25) -> np.ndarray:
@@ -62,7 +63,7 @@ class BrailleCanvas:
 
     def render(self, layers: dict[str, np.ndarray], labels: list[tuple[float, float, str, str]]) -> list[list[tuple[str, Style]]]:
         bits = np.zeros((self.height, self.width), np.uint8)
-        owner = np.full((self.height, self.width), -1, np.int8)
+        owner = np.full((self.height, self.width), -1, np.int16)
         for rank, name in enumerate(ORDER):
             pts = layers.get(name)
             if pts is None or len(pts) == 0:
@@ -72,12 +73,8 @@ class BrailleCanvas:
                 continue
             np.bitwise_or.at(bits, (r // 4, c // 2), _BITS[r % 4, c % 2])
             owner[r // 4, c // 2] = rank
-        chars = np.vectorize(lambda b: chr(0x2800 + int(b)) if b else " ")(bits) if bits.any() else \
-            np.full((self.height, self.width), " ")
-        chars = chars.astype(object)
-        styles = np.full((self.height, self.width), None, dtype=object)
-        for rank, name in enumerate(ORDER):
-            styles[owner == rank] = STYLES[name]
+        chars = _GLYPHS[bits]
+        styles = list(STYLES[name] for name in ORDER)  # owner code k -> styles[k]; -1 -> plain
         taken: set[tuple[int, int]] = set()
         for e, n, text, style in labels:
             cell = self.cell_of(e, n)
@@ -87,20 +84,19 @@ class BrailleCanvas:
             while (col, row) in taken and col < self.width - 1:  # heads in one cell sit side by side
                 col += 1
             taken.add((col, row))
-            for k, ch in enumerate(text):
-                if col + k < self.width:
-                    chars[row, col + k] = ch
-                    styles[row, col + k] = STYLES.get(style, Style(bold=True))
+            styles.append(STYLES.get(style, Style(bold=True)))
+            code = len(styles) - 1
+            for k, ch in enumerate(text[: self.width - col]):
+                chars[row, col + k] = ch
+                owner[row, col + k] = code
+        plain = Style()
         rows = []
         for r in range(self.height):
-            runs: list[tuple[str, Style]] = []
-            for c in range(self.width):
-                st = styles[r, c] or Style()
-                if runs and runs[-1][1] is st:
-                    runs[-1] = (runs[-1][0] + chars[r, c], st)
-                else:
-                    runs.append((chars[r, c], st))
-            rows.append(runs)
+            own = owner[r].astype(int)
+            cuts = [0, *(np.flatnonzero(np.diff(own)) + 1).tolist(), self.width]
+            line = chars[r]
+            rows.append([("".join(line[a:b]), styles[own[a]] if own[a] >= 0 else plain)
+                         for a, b in zip(cuts[:-1], cuts[1:])])
         return rows
 
 
@@ -119,6 +115,7 @@ class BrailleMap(Widget, can_focus=True):
         self.mpc = 1.0  # metres per cell
         self.follow: str | None = "eskf"
         self._strips: list[Strip] = []
+        self._sig: tuple = ()
         self._size = Size(0, 0)
 
     # -- data in ---------------------------------------------------------------------------------
@@ -130,6 +127,10 @@ class BrailleMap(Widget, can_focus=True):
         self.redraw()
 
     def set_layers(self, layers: dict[str, np.ndarray], heads: dict[str, tuple[float, float]]) -> None:
+        sig = (tuple((k, len(v)) for k, v in layers.items()), tuple(sorted(heads.items())))
+        if sig == self._sig:
+            return  # nothing new: keep the cached strips
+        self._sig = sig
         self.live_layers, self.heads = layers, heads
         self._follow()
         self.redraw()

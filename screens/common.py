@@ -39,6 +39,7 @@ class EngineScreen(Screen):
     owned by the screen calls it ~10×/s; tests call it directly, so they need no clock)."""
 
     POLL_S = 0.1
+    _status_text = ""
 
     def on_mount(self) -> None:
         self.set_interval(self.POLL_S, self.refresh_state)
@@ -49,8 +50,10 @@ class EngineScreen(Screen):
         snap, tracks = self.app.client.snapshot()
         self.app.note_events()
         bar = self.query("#status")
-        if bar:
-            bar.first(Static).update(status_line(snap))
+        line = status_line(snap)
+        if bar and line != self._status_text:
+            self._status_text = line
+            bar.first(Static).update(line)
         if snap is not None:
             self.show(snap, tracks)
 

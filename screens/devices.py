@@ -26,6 +26,7 @@ def device_status(kind: str, st: dict) -> str:
 
 
 class DevicesScreen(EngineScreen):
+    POLL_S = 0.5  # slow-changing: twice a second is plenty
     BINDINGS = [
         Binding("ctrl+w", "write", "write config"),
         Binding("a", "assign", "assign port"),
@@ -36,6 +37,7 @@ class DevicesScreen(EngineScreen):
         super().__init__(name="devices")
         self._ports: list[dict] = []
         self._last_setup: tuple | None = None
+        self._rows: list[tuple] = []
 
     def compose(self) -> ComposeResult:
         yield Static(id="status", classes="status", markup=False)
@@ -68,16 +70,21 @@ class DevicesScreen(EngineScreen):
 
     def show(self, snap: dict, tracks: dict) -> None:
         t = self.query_one("#health", DataTable)
-        row = t.cursor_row
-        t.clear()
+        rows = []
         for d in snap["devices"]:
             age = d.get("last_age")
-            t.add_row(d["kind"], d.get("port", ""), STATE_MARK.get(d.get("state"), d.get("state", "?")),
-                      f"{d.get('rate_hz', 0):.0f} Hz", "never" if age is None else f"{age:.1f}s",
-                      str(d.get("messages", 0)), str(d.get("checksum_errors", 0)), str(d.get("parse_errors", 0)),
-                      str(d.get("reconnects", 0)), device_status(d["kind"], d.get("status", {})), key=d["kind"])
-        if t.row_count:
-            t.move_cursor(row=min(row, t.row_count - 1))
+            rows.append((d["kind"], d.get("port", ""), STATE_MARK.get(d.get("state"), d.get("state", "?")),
+                         f"{d.get('rate_hz', 0):.0f} Hz", "never" if age is None else f"{age:.1f}s",
+                         str(d.get("messages", 0)), str(d.get("checksum_errors", 0)), str(d.get("parse_errors", 0)),
+                         str(d.get("reconnects", 0)), device_status(d["kind"], d.get("status", {}))))
+        if rows != self._rows:  # rebuild the table only when something changed
+            self._rows = rows
+            row = t.cursor_row
+            t.clear()
+            for r in rows:
+                t.add_row(*r, key=r[0])
+            if t.row_count:
+                t.move_cursor(row=min(row, t.row_count - 1))
         sel = self._selected(snap)
         setup = (sel["kind"], tuple(sel.get("setup") or ())) if sel else None
         if setup and setup[1] and setup != self._last_setup:  # a new answer from the device

@@ -32,6 +32,7 @@ class LiveScreen(EngineScreen):
     def __init__(self) -> None:
         super().__init__(name="live")
         self._site_path: str | None = None
+        self._texts: dict[str, str] = {}
 
     def compose(self) -> ComposeResult:
         yield Static(id="status", classes="status", markup=False)
@@ -76,11 +77,17 @@ class LiveScreen(EngineScreen):
         if tracks.get("truth"):
             heads["truth"] = tuple(tracks["truth"][-1])
         m.set_layers({k: v[-1500:] if k in ("gnss", "uwb") else v for k, v in layers.items()}, heads)
-        self.query_one("#estimators", Static).update(self._estimator_text(est))
-        self.query_one("#walk", Static).update(f"steps {snap['steps']}   distance {snap['distance']:.1f} m")
+        self._put("#estimators", self._estimator_text(est))
+        self._put("#walk", f"steps {snap['steps']}   distance {snap['distance']:.1f} m")
         nis = snap["nis"].get(est["primary"]) or []
         self.query_one("#nis", Sparkline).data = [0.0, *(min(v, 30.0) for v in nis)]  # 0 anchors the scale
-        self.query_one("#gating", Static).update(self._gating_text(snap["gating"]))
+        self._put("#gating", self._gating_text(snap["gating"]))
+
+    def _put(self, selector: str, text: str) -> None:
+        """Update a text panel only when its text changed (an update costs a layout pass)."""
+        if self._texts.get(selector) != text:
+            self._texts[selector] = text
+            self.query_one(selector, Static).update(text)
 
     @staticmethod
     def _estimator_text(est: dict) -> str:

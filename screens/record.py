@@ -13,6 +13,7 @@ SCENARIOS = [("indoor", "indoor"), ("outdoor", "outdoor"), ("seamless", "seamles
 
 
 class RecordScreen(EngineScreen):
+    POLL_S = 0.5  # slow-changing: twice a second is plenty
     BINDINGS = [
         Binding("ctrl+r", "start", "start"),
         Binding("ctrl+x", "stop", "stop"),

@@ -16,6 +16,7 @@ from screens.common import EngineScreen
 
 
 class SessionsScreen(EngineScreen):
+    POLL_S = 0.5  # slow-changing: twice a second is plenty
     BINDINGS = [
         Binding("enter", "evaluate", "evaluate"),
         Binding("R", "recover", "recover"),
@@ -38,6 +39,9 @@ class SessionsScreen(EngineScreen):
         super().on_mount()
         self.query_one("#list", DataTable).add_columns("file", "name", "scenario", "operator", "dur", "MiB", "health")
         self.action_reload()
+
+    def on_screen_resume(self) -> None:
+        self.action_reload()  # recordings may have landed since the last visit
 
     def action_reload(self) -> None:
         t = self.query_one("#list", DataTable)

@@ -19,6 +19,7 @@ from screens.common import EngineScreen
 
 
 class SiteScreen(EngineScreen):
+    POLL_S = 0.5  # slow-changing: twice a second is plenty
     BINDINGS = [
         Binding("ctrl+o", "load", "load site"),
         Binding("ctrl+i", "import_fp", "import footprints", show=False),

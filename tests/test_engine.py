@@ -171,6 +171,10 @@ def test_recording_survives_its_client(tmp_path):
         line = eng.stdout.readline()
         assert "engine (demo)" in line, line
         path = tmp_path / "rt" / "engine.sock"
+        deadline = time.monotonic() + 10
+        while not engine_alive(path):
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
         first = EngineClient(path)
         r = first.request({"cmd": "start_recording", "labels": {"name": "survivor"}})
         assert r["ok"], r

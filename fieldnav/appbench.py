@@ -1,0 +1,156 @@
+"""``fieldnav bench --app``: the app and the engine at full demo rates, measured from outside.
+
+A demo engine (emulated devices on ptys: IMU 100 Hz, UWB 10 Hz, GNSS 5 Hz, all three
+estimators) runs in its own process, the app in a second one on a pseudo-terminal, as over SSH.
+Measured: each process's CPU share of one core (from /proc), how long the app takes to show a
+new screen after a key, and how late sensor samples are stamped — the IMU's host time against
+its own SampleTimeFine, from a recording made meanwhile — first without the app, then with it.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import struct
+import subprocess
+import sys
+import tempfile
+import termios
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fieldnav.engine_server import EngineClient, engine_alive
+from fieldnav.sessions import open_session
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _stamp_delays(path: Path, since: float) -> np.ndarray:
+    """Host stamp minus device time of each IMU sample from host time ``since`` on (the
+    recording's own start, not its pre-roll), less the smallest: lateness in ms."""
+    rows = [(d["t"], d["t_device"]) for _, d, _ in open_session(path).messages(topics=["/imu"])
+            if d.get("t_device") is not None]
+    arr = np.array(rows, float)
+    arr = arr[arr[:, 0] >= since]
+    d = arr[:, 0] - arr[:, 1]
+    return (d - d.min()) * 1000.0
+
+
+class _Pty:
+    """The app on a pseudo-terminal; output is drained (and searched) by a thread."""
+
+    def __init__(self, env: dict, cwd: Path, cols: int = 100, rows: int = 30) -> None:
+        self.master, slave = os.openpty()
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", rows, cols, 0, 0))
+        self.proc = subprocess.Popen([sys.executable, "-m", "fieldnav"], stdin=slave, stdout=slave, stderr=slave,
+                                     env={**env, "TERM": "xterm-256color"}, cwd=cwd, start_new_session=True)
+        os.close(slave)
+        self.buf = bytearray()
+        self.lock = threading.Lock()
+        threading.Thread(target=self._drain, daemon=True).start()
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                data = os.read(self.master, 65536)
+            except OSError:
+                return
+            if not data:
+                return
+            with self.lock:
+                self.buf += data
+                del self.buf[:-200_000]
+
+    def key_latency(self, key: bytes, marker: bytes, timeout: float = 2.0) -> float:
+        with self.lock:
+            self.buf.clear()
+        t0 = time.perf_counter()
+        os.write(self.master, key)
+        while time.perf_counter() - t0 < timeout:
+            with self.lock:
+                if marker in self.buf:
+                    return time.perf_counter() - t0
+            time.sleep(0.001)
+        return float("inf")
+
+    def close(self) -> None:
+        self.proc.kill()
+        self.proc.wait(5)
+        os.close(self.master)
+
+
+def bench_app(seconds: float = 30.0) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        env = {**os.environ, "FIELDNAV_RUNTIME_DIR": str(tmp / "rt")}
+        eng = subprocess.Popen([sys.executable, "-m", "fieldnav", "engine", "--foreground", "--demo"], cwd=tmp,
+                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        sock = tmp / "rt" / "engine.sock"
+        try:
+            end = time.monotonic() + 60
+            while not engine_alive(sock):
+                if time.monotonic() > end or eng.poll() is not None:
+                    raise RuntimeError("the demo engine did not start")
+                time.sleep(0.1)
+            client = EngineClient(sock, subscribe=False)
+            time.sleep(3.0)
+            out: dict = {"seconds": seconds}
+            # 1. engine alone
+            rec = client.request({"cmd": "start_recording", "labels": {"name": "bench-alone"}})
+            c0, w0 = _cpu_s(eng.pid), time.monotonic()
+            time.sleep(seconds)
+            out["engine_alone_core_pct"] = 100 * (_cpu_s(eng.pid) - c0) / (time.monotonic() - w0)
+            client.request({"cmd": "stop_recording"})
+            alone = _stamp_delays(tmp / rec["path"], rec["started"])
+            # 2. with the app attached, switching screens once a second
+            app = _Pty(env, tmp)
+            try:
+                time.sleep(4.0)  # start-up
+                rec = client.request({"cmd": "start_recording", "labels": {"name": "bench-app"}})
+                e0, a0, w0 = _cpu_s(eng.pid), _cpu_s(app.proc.pid), time.monotonic()
+                lat = []
+                keys = [(b"d", b"u-blox rate"), (b"l", b"ESKF")]
+                while time.monotonic() - w0 < seconds:
+                    key, marker = keys[len(lat) % 2]
+                    lat.append(app.key_latency(key, marker))
+                    time.sleep(max(0.0, 1.0 - lat[-1]))
+                wall = time.monotonic() - w0
+                out["engine_core_pct"] = 100 * (_cpu_s(eng.pid) - e0) / wall
+                out["app_core_pct"] = 100 * (_cpu_s(app.proc.pid) - a0) / wall
+                client.request({"cmd": "stop_recording"})
+                with_app = _stamp_delays(tmp / rec["path"], rec["started"])
+            finally:
+                app.close()
+            lat_ms = np.array(lat) * 1000
+            out.update(key_ms_median=float(np.median(lat_ms)), key_ms_max=float(lat_ms.max()), keys=len(lat),
+                       key_ms_all=[round(float(v)) for v in lat_ms],
+                       stamp_ms_alone_p99=float(np.percentile(alone, 99)), stamp_ms_alone_max=float(alone.max()),
+                       stamp_ms_app_p99=float(np.percentile(with_app, 99)), stamp_ms_app_max=float(with_app.max()),
+                       imu_samples=int(len(with_app)))
+            client.request({"cmd": "shutdown"})
+            client.close()
+            eng.wait(15)
+            return out
+        finally:
+            if eng.poll() is None:
+                eng.kill()
+
+
+def format_app(r: dict) -> str:
+    return "\n".join([
+        f"App and engine on the demo at full rates ({r['seconds']:.0f} s each phase, this machine)",
+        f"  engine alone      {r['engine_alone_core_pct']:5.1f} % of one core",
+        f"  engine with app   {r['engine_core_pct']:5.1f} % of one core   (target ≤ 60 %)",
+        f"  app               {r['app_core_pct']:5.1f} % of one core   (target ≤ 40 %)",
+        f"  key → new screen  median {r['key_ms_median']:.0f} ms, max {r['key_ms_max']:.0f} ms over {r['keys']} keys "
+        "(target ≤ 100 ms)",
+        f"  IMU stamp lateness: alone p99 {r['stamp_ms_alone_p99']:.1f} ms, max {r['stamp_ms_alone_max']:.1f} ms; "
+        f"with the app p99 {r['stamp_ms_app_p99']:.1f} ms, max {r['stamp_ms_app_max']:.1f} ms "
+        f"({r['imu_samples']} samples; target: the app adds ≤ 20 ms)",
+    ])
