@@ -8,10 +8,12 @@ devices on ptys for ``fieldnav --demo``.
 from __future__ import annotations
 
 import dataclasses
+import queue
 
 from drivers.devices import DRIVERS
 from drivers.serialio import Detection, DeviceLink, PortInfo, detect_all, discover
 from fieldnav.codec import encode
+from fieldnav.messages import RawBytes
 
 
 class LinkSource:
@@ -30,6 +32,28 @@ class LinkSource:
         return h
 
 
+class RawSource:
+    """The devices' raw bytes as RawBytes messages, while a recording wants them."""
+
+    kind = "raw"
+
+    def __init__(self) -> None:
+        self.enabled = False
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+
+    def tap(self, kind: str):
+        def on_bytes(t: float, data: bytes) -> None:
+            if self.enabled:
+                self.queue.put(RawBytes(t, kind, data))
+        return on_bytes
+
+    def drain(self) -> list:
+        out = []
+        while not self.queue.empty():
+            out.append(self.queue.get())
+        return out
+
+
 class DriverManager:
     """Finds the devices (emulating them first when asked) and keeps one link per device kind."""
 
@@ -41,15 +65,22 @@ class DriverManager:
             self.emu = Emulators(endless_walk(scenario, seed))
         self.links: dict[str, DeviceLink] = {}
         self.detections: dict[str, Detection] = {}
+        self.raw = RawSource()
         for det in detect_all(discover()):
             if det.kind not in self.links:
-                self.links[det.kind] = DeviceLink(det).start()
+                self.links[det.kind] = DeviceLink(det, on_bytes=self.raw.tap(det.kind)).start()
                 self.detections[det.port.device] = det
         if self.emu is not None:
             self.emu.start_streaming()
 
     def sources(self) -> list[LinkSource]:
         return [LinkSource(lk) for lk in self.links.values()]
+
+    def keep_raw(self, on: bool) -> None:
+        self.raw.enabled = on
+
+    def raw_source(self) -> RawSource:
+        return self.raw
 
     def scan(self) -> list[dict]:
         """Every port, with what was detected on it and which link (if any) uses it."""
@@ -76,7 +107,7 @@ class DriverManager:
                 del self.links[k]
         det = Detection(info, kind, self.detections.get(port, Detection(info, kind, 115200, "")).baud, "assigned")
         self.detections[port] = det
-        self.links[kind] = DeviceLink(det).start()
+        self.links[kind] = DeviceLink(det, on_bytes=self.raw.tap(kind)).start()
         return f"{kind} now on {port}"
 
     def configure(self, kind: str, settings: dict) -> str:

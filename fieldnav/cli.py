@@ -186,6 +186,17 @@ def _cmd_engine(args: argparse.Namespace) -> int:
     from fieldnav.engine_server import Server, engine_alive, socket_path
     from fieldnav.site import load_site
 
+    if args.stop or args.status:
+        from fieldnav.engine_server import EngineClient
+
+        if not engine_alive():
+            print("no engine is running")
+            return 1 if args.status else 0
+        client = EngineClient(subscribe=False)
+        reply = client.request({"cmd": "shutdown" if args.stop else "status"})
+        print(reply.get("message"), reply.get("recording", "") if args.status else "")
+        client.close()
+        return 0
     if not args.foreground:
         print("fieldnav engine: use --foreground (under systemd), or just run `fieldnav`, which starts one",
               file=sys.stderr)
@@ -273,6 +284,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     n = sub.add_parser("engine", help="the headless engine that owns devices, estimators and recordings")
     n.add_argument("--foreground", action="store_true", help="run in this process (systemd); `fieldnav` starts one detached")
+    n.add_argument("--stop", action="store_true", help="stop the running engine (a recording is closed cleanly)")
+    n.add_argument("--status", action="store_true", help="is an engine running, and is it recording?")
     n.add_argument("--demo", action="store_true", help="on emulated devices")
     n.add_argument("--scenario", default="seamless", choices=("indoor", "outdoor", "seamless"), help="the demo's walk")
     n.add_argument("--site", default=str(DEMO_SITE))

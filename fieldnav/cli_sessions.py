@@ -7,7 +7,6 @@ here, lazily, so the headless core itself never imports them.
 from __future__ import annotations
 
 import argparse
-import queue
 import select
 import signal
 import sys
@@ -33,33 +32,19 @@ def _stop_on_signals(stop: threading.Event) -> None:
     signal.signal(signal.SIGINT, handler)
 
 
-def _markers_from_stdin(rec, clock, stop: threading.Event, lock: threading.Lock) -> None:
-    """Each line typed while recording becomes an event marker (``doorway``, ``start of loop`` …)."""
-    if not sys.stdin or not sys.stdin.isatty():
-        return
-
-    def loop():
-        while not stop.is_set():
-            ready, _, _ = select.select([sys.stdin], [], [], 0.5)
-            if ready:
-                line = sys.stdin.readline().strip()
-                if line:
-                    with lock:
-                        rec.marker(clock(), line)
-                    print(f"  marker: {line}", flush=True)
-
-    threading.Thread(target=loop, daemon=True).start()
-
-
 def _cmd_record(args: argparse.Namespace) -> int:
-    from fieldnav.recorder import Labels, Recorder, RecorderError
-    from fieldnav.runner import paced, run_into, simulated_inputs
-    from fieldnav.settings import PipelineSettings, SettingsError
-    from fieldnav.site import load_site
-
     if not args.headless:
         print("fieldnav record: the app records interactively; use --headless here", file=sys.stderr)
         return 2
+    return _record_simulated(args) if args.simulate else _record_with_engine(args)
+
+
+def _record_simulated(args: argparse.Namespace) -> int:
+    """A simulated walk, in this process: paced like devices, or --fast."""
+    from fieldnav.recorder import Labels, Recorder, RecorderError
+    from fieldnav.runner import paced, run_into, simulated_inputs
+    from fieldnav.settings import PipelineSettings, SettingsError
+
     try:
         settings = PipelineSettings(estimators=args.estimators.split(",")).with_overrides(args.set or [])
     except SettingsError as exc:
@@ -67,102 +52,69 @@ def _cmd_record(args: argparse.Namespace) -> int:
         return 2
     stop = threading.Event()
     _stop_on_signals(stop)
-    cleanup = []
-    if args.simulate:
-        run, msgs = simulated_inputs(args.simulate, args.seed, args.duration)
-        site = run.site
-        settings.pdr.k = run.k_true  # the simulator knows the walker's true K
-        if not args.fast:
-            msgs = paced(msgs)
-        epoch, start_t, clock, links = time.time(), 0.0, None, []
-    else:
-        site = load_site(args.site)
-        try:
-            msgs, links, clock = _device_inputs(args, stop, cleanup)
-        except RuntimeError as exc:
-            print(f"fieldnav record: {exc}", file=sys.stderr)
-            return 1
-        epoch, start_t = None, None
-    devices = {"simulator": {"scenario": args.simulate, "seed": args.seed}} if args.simulate else _device_setup(links)
-    labels = Labels(args.name, args.scenario or (args.simulate or "other"), args.operator, args.notes,
-                    settings.pdr.k, settings.pdr.k_unit, devices)
+    run, msgs = simulated_inputs(args.simulate, args.seed, args.duration)
+    settings.pdr.k = run.k_true  # the simulator knows the walker's true K
+    if not args.fast:
+        msgs = paced(msgs)
+    labels = Labels(args.name, args.scenario or args.simulate, args.operator, args.notes, settings.pdr.k,
+                    settings.pdr.k_unit, {"simulator": {"scenario": args.simulate, "seed": args.seed}})
     path = _session_path(args)
     try:
-        rec = Recorder(path, site, settings, labels, epoch_offset=epoch, start_t=start_t)
+        rec = Recorder(path, run.site, settings, labels, epoch_offset=time.time(), start_t=0.0)
     except RecorderError as exc:
         print(f"fieldnav record: {exc}", file=sys.stderr)
         return 1
-    lock = threading.Lock()
-    if clock is not None:
-        _markers_from_stdin(rec, clock, stop, lock)
-    if args.duration and not args.simulate:
-        threading.Timer(args.duration, stop.set).start()
-    print(f"recording {path} ({'simulated ' + args.simulate if args.simulate else 'devices'}); Ctrl-C stops",
-          flush=True)
-    try:
-        res = run_into(msgs, settings.build(site), rec, stop)
-    finally:
-        for fn in cleanup:
-            fn()
-    size = path.stat().st_size / 2**20
-    print(f"{path}: {res.seconds:.1f} s, {res.inputs} inputs, {res.outputs} outputs, {size:.1f} MiB")
+    print(f"recording {path} (simulated {args.simulate}); Ctrl-C stops", flush=True)
+    res = run_into(msgs, settings.build(run.site), rec, stop)
+    print(f"{path}: {res.seconds:.1f} s, {res.inputs} inputs, {res.outputs} outputs, "
+          f"{path.stat().st_size / 2**20:.1f} MiB")
     if res.stop_reason:
         print(f"fieldnav record: {res.stop_reason}; the file is complete up to there", file=sys.stderr)
         return 1
     return 0
 
 
-def _device_setup(links, wait: float = 6.0) -> dict:
-    """Each device's port and its answer to configuration, for the recording's labels."""
-    end = time.monotonic() + wait
-    while time.monotonic() < end and any(lk.health().state in ("connecting", "configuring") for lk in links):
-        time.sleep(0.05)
-    out = {}
-    for lk in links:
-        h = lk.health()
-        out[lk.kind] = {"port": h.port, "serial_number": lk.port.serial_number, "baud": lk.baud, "setup": h.setup}
-    return out
+def _record_with_engine(args: argparse.Namespace) -> int:
+    """Devices (or --emulate): a thin client of the engine, started if none runs. Ctrl-C, SIGTERM
+    or --duration stop the recording; lines typed meanwhile become event markers."""
+    from fieldnav.engine_server import EngineClient, engine_alive, spawn_engine
 
-
-def _device_inputs(args, stop: threading.Event, cleanup: list):
-    """Messages from the chest-plate devices (or emulated ones), host-time sorted per batch."""
-    from drivers.serialio import DeviceLink, detect_all, discover
-
-    if args.emulate:
-        from drivers.emulator import Emulators, endless_walk
-
-        emu = Emulators(endless_walk(args.scenario if args.scenario in ("indoor", "outdoor", "seamless") else "seamless"))
-        cleanup.append(emu.close)
-    dets = detect_all(discover())
-    if not dets:
-        raise RuntimeError("no devices found (see `fieldnav devices`)")
-    from fieldnav.messages import RawBytes
-
-    raw: queue.SimpleQueue = queue.SimpleQueue()
-
-    def keep(kind):
-        return (lambda t, data: raw.put(RawBytes(t, kind, data))) if args.raw else None
-
-    links = [DeviceLink(d, on_bytes=keep(d.kind)).start() for d in dets]
-    cleanup.append(lambda: [lk.stop() for lk in links])
-    for d in dets:
-        print(f"  {d.kind:<8} on {d.port.device} ({d.detail})", flush=True)
-    if args.emulate:
-        emu.start_streaming()
-
-    def gen():
-        while not stop.is_set():
-            batch = []
-            for lk in links:
-                batch += lk.drain()
-            while not raw.empty():
-                batch.append(raw.get())
-            batch.sort(key=lambda m: m.t)
-            yield from batch
-            if not batch:
-                time.sleep(0.01)
-
-    return gen(), links, time.monotonic
+    if not engine_alive():
+        spawn_engine((["--demo"] if args.emulate else []) + ["--site", args.site, "--sessions", str(SESSIONS_DIR)])
+    client = EngineClient(subscribe=False)
+    if args.estimators != "eskf,fgo,pf":
+        reply = client.request({"cmd": "select_estimators", "estimators": args.estimators.split(",")})
+        if not reply["ok"]:
+            print(f"fieldnav record: {reply['message']}", file=sys.stderr)
+            return 2
+    stop = threading.Event()
+    _stop_on_signals(stop)
+    labels = {"name": args.name, "scenario": args.scenario or "other", "operator": args.operator, "notes": args.notes}
+    cmd = {"cmd": "start_recording", "labels": labels, "raw": args.raw}
+    if args.output:
+        cmd["path"] = str(Path(args.output).resolve())
+    reply = client.request(cmd)
+    if not reply["ok"]:
+        print(f"fieldnav record: {reply['message']}", file=sys.stderr)
+        return 1
+    print(f"{reply['message']} (in the engine); Ctrl-C stops; type a line + Enter for an event marker", flush=True)
+    end = time.monotonic() + args.duration if args.duration else None
+    while not stop.is_set() and (end is None or time.monotonic() < end):
+        if sys.stdin and sys.stdin.isatty():
+            ready, _, _ = select.select([sys.stdin], [], [], 0.5)
+            if ready:
+                line = sys.stdin.readline().strip()
+                if line:
+                    print("  " + client.request({"cmd": "marker", "text": line})["message"], flush=True)
+        else:
+            stop.wait(0.5)
+        if not client.connected:
+            print("fieldnav record: the engine went away", file=sys.stderr)
+            return 1
+    reply = client.request({"cmd": "stop_recording"})
+    print(reply["message"])
+    client.close()
+    return 0 if reply["ok"] else 1
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:

@@ -117,6 +117,7 @@ class Engine:
         self.settings = settings or PipelineSettings()
         self.devices = devices
         self.sources: list[Source] = list(sources or (devices.sources() if devices else []))
+        self.raw = devices.raw_source() if devices is not None and hasattr(devices, "raw_source") else None
         self.sessions_dir = Path(sessions_dir)
         self.clock = clock
         self.mode = mode
@@ -158,6 +159,8 @@ class Engine:
         batch = []
         for src in self.sources:
             batch += src.drain()
+        if self.raw is not None:
+            batch += self.raw.drain()
         batch.sort(key=lambda m: m.t)
         if self.backlog:
             self.backlog.extend(batch)
@@ -342,7 +345,9 @@ class Engine:
         start = preroll[0].t if preroll else self.clock()
         self.recorder = Recorder(path, self.site, self.settings, labels, start_t=start, **cmd.get("options", {}))
         self.rec_info = {"path": str(path), "name": labels.name, "scenario": labels.scenario, "started": self.clock(),
-                         "stop_reason": None, "preroll_s": round(self.clock() - start, 1)}
+                         "stop_reason": None, "preroll_s": round(self.clock() - start, 1), "raw": bool(cmd.get("raw"))}
+        if cmd.get("raw") and self.devices is not None and hasattr(self.devices, "keep_raw"):
+            self.devices.keep_raw(True)
         self.backlog.extend(preroll)  # replayed a slice per pump, ahead of anything newer
         self._event("recording_started", f"recording {path.name}")
         return {"ok": True, "message": f"recording {path}", "path": str(path), "started": self.clock()}
@@ -355,6 +360,8 @@ class Engine:
         return {"ok": True, "message": f"stopped; {path} is complete", "path": path}
 
     def _stop_recording(self, reason: str | None) -> None:
+        if self.devices is not None and hasattr(self.devices, "keep_raw"):
+            self.devices.keep_raw(False)
         while self.backlog:  # a recording holds its whole pre-roll
             self._input(self.backlog.popleft())
         rec, self.recorder = self.recorder, None

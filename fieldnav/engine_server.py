@@ -22,6 +22,8 @@ import time
 from collections import deque
 from pathlib import Path
 
+import numpy as np
+
 from fieldnav.codec import encode
 from fieldnav.engine import Engine
 from fieldnav.paths import runtime_dir
@@ -181,7 +183,7 @@ class EngineClient:
         self._reply_ready = threading.Condition(self._lock)
         self._events: deque[dict] = deque(maxlen=200)
         self._snapshot: dict | None = None
-        self._tracks: dict[str, list] = {}
+        self._tracks: dict[str, np.ndarray] = {}
         self._next_id = 0
         self.connected = True
         threading.Thread(target=self._read, daemon=True, name="engine-client").start()
@@ -195,10 +197,7 @@ class EngineClient:
                 with self._lock:
                     if "snapshot" in msg:
                         snap = msg["snapshot"]
-                        for name, pts in snap.pop("tracks", {}).items():
-                            tr = self._tracks.setdefault(name, [])
-                            tr.extend(pts)
-                            del tr[:-6000]
+                        _extend(self._tracks, snap.pop("tracks", {}))
                         self._snapshot = snap
                     elif "event" in msg:
                         self._events.append(msg["event"])
@@ -228,9 +227,10 @@ class EngineClient:
                 self._reply_ready.wait(left)
             return self._replies.pop(rid)
 
-    def snapshot(self) -> tuple[dict | None, dict[str, list]]:
+    def snapshot(self) -> tuple[dict | None, dict[str, np.ndarray]]:
+        """The latest snapshot and every track so far as (k, 2) arrays (never modified in place)."""
         with self._lock:
-            return self._snapshot, {k: list(v) for k, v in self._tracks.items()}
+            return self._snapshot, dict(self._tracks)
 
     def events(self) -> list[dict]:
         with self._lock:
@@ -251,7 +251,7 @@ class LocalClient:
         self.engine = engine
         self.connected = True
         self._cursors: dict[str, int] = {}
-        self._tracks: dict[str, list] = {}
+        self._tracks: dict[str, np.ndarray] = {}
         self._seen = engine.event_seq
 
     def request(self, cmd: dict, timeout: float = 10.0) -> dict:
@@ -259,9 +259,8 @@ class LocalClient:
 
     def snapshot(self) -> tuple[dict | None, dict[str, list]]:
         snap, self._cursors = self.engine.snapshot(self._cursors)
-        for name, pts in snap.pop("tracks").items():
-            self._tracks.setdefault(name, []).extend(pts)
-        return json.loads(json.dumps(encode(snap), default=str)), {k: list(v) for k, v in self._tracks.items()}
+        _extend(self._tracks, snap.pop("tracks"))
+        return json.loads(json.dumps(encode(snap), default=str)), dict(self._tracks)
 
     def events(self) -> list[dict]:
         out = [e for e in self.engine.events if e["seq"] > self._seen]
@@ -271,6 +270,21 @@ class LocalClient:
 
     def close(self) -> None:
         self.connected = False
+
+
+TRACK_KEEP = 6000
+
+
+def _extend(tracks: dict[str, np.ndarray], new: dict[str, list]) -> None:
+    """Append new track points; arrays, not lists of lists (tens of thousands of small lists
+    made the garbage collector pause the UI)."""
+    for name, pts in new.items():
+        if not pts:
+            tracks.setdefault(name, np.zeros((0, 2)))
+            continue
+        arr = np.asarray(pts, dtype=float).reshape(-1, 2)
+        old = tracks.get(name)
+        tracks[name] = (np.concatenate([old, arr]) if old is not None and len(old) else arr)[-TRACK_KEEP:]
 
 
 def spawn_engine(args: list[str], wait: float = 30.0) -> Path:

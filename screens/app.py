@@ -6,6 +6,7 @@ recording: quitting, or losing the terminal, leaves the engine running.
 
 from __future__ import annotations
 
+import gc
 from pathlib import Path
 
 from textual.app import App, ComposeResult
@@ -94,6 +95,7 @@ class FieldnavApp(App):
         for name in ("devices", "site", "record", "sessions"):  # compose each once now, so the
             await self.push_screen(name)  # first visit to a screen is as quick as the others
             await self.pop_screen()
+        gc.freeze()  # the app's long-lived objects need no more collecting: shorter GC pauses
 
     # -- talking to the engine ----------------------------------------------------------------
     def command(self, cmd: dict) -> dict:

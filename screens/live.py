@@ -72,10 +72,10 @@ class LiveScreen(EngineScreen):
         est = snap["estimators"]
         m = self.query_one(BrailleMap)
         m.follow = est["primary"] if m.follow is not None else None
-        layers = {k: np.asarray(v, float).reshape(-1, 2) for k, v in tracks.items() if v}
+        layers = {k: np.asarray(v, float).reshape(-1, 2) for k, v in tracks.items() if len(v)}
         heads = {k: (s["e"], s["n"]) for k, s in est["state"].items() if k in est["selected"]}
-        if tracks.get("truth"):
-            heads["truth"] = tuple(tracks["truth"][-1])
+        if len(tracks.get("truth", ())):
+            heads["truth"] = tuple(float(v) for v in tracks["truth"][-1])
         m.set_layers({k: v[-1500:] if k in ("gnss", "uwb") else v for k, v in layers.items()}, heads)
         self._put("#estimators", self._estimator_text(est))
         self._put("#walk", f"steps {snap['steps']}   distance {snap['distance']:.1f} m")
