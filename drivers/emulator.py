@@ -459,7 +459,7 @@ class Emulators:
             if "ublox" in self.devices and self.devices["ublox"].nmea:
                 self._send("ublox", NO_FIX_NMEA)
         start = time.monotonic()
-        last_gnss = None
+        last_gnss = last_uwb = None
         for kind, msg, t in device_epochs(self._messages):
             if self._stop.is_set():
                 return
@@ -473,6 +473,12 @@ class Emulators:
                 if t - last_gnss >= 1.0 and self.devices["ublox"].nmea:
                     self._send("ublox", NO_FIX_NMEA)
                     last_gnss = t
+            if "dwm1001" in self.devices:  # out of range the tag still prints empty epochs
+                last_uwb = t if last_uwb is None or kind == "dwm1001" else last_uwb
+                dwm = self.devices["dwm1001"]
+                if t - last_uwb >= 0.1 and dwm.shell and dwm.lec:
+                    self._send("dwm1001", b"DIST,0\r\n")
+                    last_uwb = t
             data = self.devices[kind].encode(msg)
             if data:
                 self.sent[kind] += 1

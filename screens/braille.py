@@ -174,7 +174,7 @@ class BrailleMap(Widget, can_focus=True):
     def render_line(self, y: int) -> Strip:
         if y < len(self._strips) and self._size == self.size:
             return self._strips[y]
-        return Strip.blank(self.size.width)
+        return Strip.blank(self.size.width, Style())  # a style, never None: NO_COLOR filters need one
 
     def text_rows(self) -> list[str]:
         """The map as plain text (tests, screenshots)."""

@@ -22,12 +22,53 @@ from screens.app import FieldnavApp, HelpScreen, QuitScreen
 from screens.braille import BrailleMap
 
 
+class FakeDevices:
+    """A device manager that remembers what the app asked of it."""
+
+    def __init__(self, source) -> None:
+        self.source = source
+        self.calls: list[tuple] = []
+
+    def sources(self):
+        return [self.source]
+
+    def scan(self):
+        return [{"port": "/dev/ttyACM0", "serial_number": "F9P-1", "description": "u-blox GNSS receiver",
+                 "vid": 0x1546, "pid": 0x01A9, "found": "ublox", "detail": "UBX+NMEA", "assigned": "ublox"},
+                {"port": "/dev/ttyUSB0", "serial_number": "MTI-1", "description": "Xsens", "vid": 0x2639,
+                 "pid": 0x0300, "found": None, "detail": "", "assigned": None}]
+
+    def assign(self, port, kind):
+        self.calls.append(("assign", port, kind))
+        return f"{kind} now on {port}"
+
+    def configure(self, kind, settings):
+        self.calls.append(("configure", kind, settings))
+        return f"{kind}: writing {settings}"
+
+    def close(self):
+        pass
+
+
+class FlakySource(CannedSource):
+    """Canned data whose device can be 'unplugged'."""
+
+    lost = False
+
+    def health(self):
+        h = super().health()
+        h.update(kind="xsens", state="lost" if self.lost else "ok")
+        return h
+
+
 class Rig:
-    def __init__(self, tmp_path: Path) -> None:
+    def __init__(self, tmp_path: Path, devices: bool = False) -> None:
         run, msgs = simulated_inputs("indoor", 0, 90.0)
         self.t = 0.0
-        self.engine = Engine(run.site, sources=[CannedSource("sim", list(msgs), lambda: self.t)],
-                             clock=lambda: self.t, mode="canned", sessions_dir=tmp_path / "sessions")
+        self.source = FlakySource("sim", list(msgs), lambda: self.t)
+        self.devices = FakeDevices(self.source) if devices else None
+        self.engine = Engine(run.site, sources=[self.source], devices=self.devices, clock=lambda: self.t,
+                             mode="canned", sessions_dir=tmp_path / "sessions")
         self.app = FieldnavApp(LocalClient(self.engine), sessions_dir=tmp_path / "sessions")
 
     def advance(self, seconds: float) -> None:
@@ -142,7 +183,7 @@ def test_devices_screen_shows_health_and_refuses_without_manager(rig):
             await pilot.press("d")
             await rig.tick(pilot)
             text = rig.text()
-            assert "sim" in text and "OK" in text
+            assert "xsens" in text and "OK" in text
             await pilot.press("ctrl+w")
             await pilot.pause()
             assert "no device manager" in rig.text()
@@ -179,8 +220,42 @@ def test_site_screen_loads_picks_and_saves(rig, tmp_path):
     run_app(go())
 
 
-def test_help_resize_and_no_color(rig, monkeypatch):
+def test_pick_devices_and_write_configuration(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rig = Rig(tmp_path, devices=True)
+
+    async def go():
+        async with rig.app.run_test(size=(100, 30)) as pilot:
+            await rig.tick(pilot, 2)
+            await pilot.press("d")
+            await rig.tick(pilot)
+            await pilot.press("ctrl+f")
+            await pilot.pause()
+            assert "/dev/ttyUSB0" in rig.text() and "F9P-1" in rig.text()
+            ports = rig.app.screen.query_one("#ports")
+            ports.focus()
+            ports.move_cursor(row=1)
+            await pilot.press("a")
+            await pilot.pause()
+            assert ("assign", "/dev/ttyUSB0", "ublox") in rig.devices.calls
+            rig.app.screen.query_one("#health").focus()
+            await pilot.press("ctrl+w")
+            await pilot.pause()
+            assert rig.devices.calls[-1][0] == "configure" and "writing" in rig.text()
+            rig.source.lost = True  # the cable is pulled
+            await rig.tick(pilot, 0.5)
+            assert "LOST" in rig.text()
+            assert any(e["kind"] == "device_lost" for e in rig.app.last_events)
+            rig.source.lost = False
+            await rig.tick(pilot, 0.5)
+            assert "LOST" not in rig.text()
+    run_app(go())
+
+
+def test_help_resize_and_no_color(tmp_path, monkeypatch):
     monkeypatch.setenv("NO_COLOR", "1")
+    monkeypatch.chdir(tmp_path)
+    rig = Rig(tmp_path)  # built after NO_COLOR is set: Textual reads it when the app is made
 
     async def go():
         async with rig.app.run_test(size=(80, 24)) as pilot:
@@ -193,7 +268,7 @@ def test_help_resize_and_no_color(rig, monkeypatch):
                 await pilot.resize_terminal(*size)
                 await rig.tick(pilot, 0.5)
             svg = rig.app.export_screenshot()
-            assert "ESKF" in svg and "primary" in svg
+            assert rig.app.no_color and "ESKF" in svg and "primary" in svg
             for key in "dsrbl":
                 await pilot.press(key)
                 await rig.tick(pilot)
