@@ -49,9 +49,13 @@ SEAMLESS: list[Waypoint] = [
 ]
 
 
+# A calibration walk: 30 m straight along the north sidewalk, in the open (not a bench scenario).
+LINE30 = [(-25.0, -2.5, 0.0), (5.0, -2.5, 0.0)]
+
+
 def waypoints(scenario: str, repeat_to: float | None = None) -> list[Waypoint]:
     """Waypoints of a scenario; ``repeat_to`` (metres) repeats its loop until the walk is that long."""
-    base = {"indoor": INDOOR, "outdoor": OUTDOOR, "seamless": SEAMLESS}.get(scenario)
+    base = {"indoor": INDOOR, "outdoor": OUTDOOR, "seamless": SEAMLESS, "line30": LINE30}.get(scenario)
     if base is None:
         raise ValueError(f"unknown scenario {scenario!r}: choose one of {', '.join(SCENARIOS)}")
     if repeat_to is None:

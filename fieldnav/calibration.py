@@ -1,0 +1,153 @@
+"""Step-length calibration: Weinberg K from walks of known length, and operator profiles.
+
+Over a walk of known length D the detected steps' peak–valley amplitudes ΔA give
+K = D / Σ ΔA^¼ (ΔA in the profile's acceleration unit: m/s² and g differ by 9.81^¼). Several
+walks are combined by their median; a walk more than 4 % from the median of the others is
+flagged (a missed or extra step on a 40-step walk moves K by 2.5 %, a miscounted tape more).
+Profiles — K, its unit, body misalignment, notes — live in one TOML file per user.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fieldnav.pdr import _ACC_UNITS, PdrConfig, StepDetector
+
+OUTLIER = 0.04  # relative distance from the others' median that flags a walk
+MIN_DISTANCE = 5.0  # m: shorter walks cannot calibrate (too few steps)
+
+
+class CalibrationError(ValueError):
+    """Bad input to a calibration; the message is one line for the operator."""
+
+
+@dataclass(frozen=True)
+class Walk:
+    distance: float  # m
+    amplitudes: tuple[float, ...]  # m/s², as the step detector measured them
+    unit: str = "m/s2"
+
+    @property
+    def k(self) -> float:
+        return k_from_walk(self.distance, self.amplitudes, self.unit)
+
+
+def k_from_walk(distance: float, amplitudes, unit: str = "m/s2") -> float:
+    if not (isinstance(distance, (int, float)) and math.isfinite(distance) and distance >= MIN_DISTANCE):
+        raise CalibrationError(f"the walk's distance must be at least {MIN_DISTANCE:g} m, not {distance!r}")
+    if unit not in _ACC_UNITS:
+        raise CalibrationError(f"acceleration unit must be one of {', '.join(_ACC_UNITS)}, not {unit!r}")
+    amp = np.asarray(amplitudes, dtype=float)
+    amp = amp[np.isfinite(amp) & (amp > 0)]
+    if len(amp) < 5:
+        raise CalibrationError(f"only {len(amp)} steps detected: walk at least 5 steps")
+    return float(distance / np.sum((amp * _ACC_UNITS[unit]) ** 0.25))
+
+
+@dataclass
+class CalibrationResult:
+    k: float
+    unit: str
+    ks: list[float]
+    spread: float  # sample standard deviation of the kept walks' K
+    outliers: list[int] = field(default_factory=list)  # indices of flagged walks
+
+    def describe(self) -> str:
+        walks = ", ".join(f"{k:.4f}{' (outlier)' if i in self.outliers else ''}" for i, k in enumerate(self.ks))
+        return f"K = {self.k:.4f} ({self.unit}) from {len(self.ks) - len(self.outliers)} walks; " \
+               f"spread {self.spread:.4f}; walks: {walks}"
+
+
+def combine(walks: list[Walk]) -> CalibrationResult:
+    """Several walks → one K (median of the walks not flagged), their spread, the outliers."""
+    if not walks:
+        raise CalibrationError("no calibration walks yet")
+    units = {w.unit for w in walks}
+    if len(units) > 1:
+        raise CalibrationError(f"walks in different acceleration units: {', '.join(sorted(units))}")
+    ks = [w.k for w in walks]
+    outliers = []
+    if len(ks) >= 3:
+        for i, k in enumerate(ks):
+            others = np.median([x for j, x in enumerate(ks) if j != i])
+            if abs(k / others - 1) > OUTLIER:
+                outliers.append(i)
+    kept = [k for i, k in enumerate(ks) if i not in outliers] or ks
+    spread = float(np.std(kept, ddof=1)) if len(kept) > 1 else 0.0
+    return CalibrationResult(float(np.median(kept)), units.pop(), ks, spread, outliers)
+
+
+def amplitudes_from_imu(samples, config: PdrConfig | None = None) -> list[float]:
+    """Run the step detector over IMU samples; the detected steps' amplitudes."""
+    det = StepDetector(config or PdrConfig())
+    out = []
+    for s in samples:
+        step = det.push(s)
+        if step is not None:
+            out.append(step.amplitude)
+    return out
+
+
+# -- operator profiles ----------------------------------------------------------------------------
+@dataclass
+class Profile:
+    name: str
+    k: float = 0.45
+    k_unit: str = "m/s2"
+    misalignment_deg: float = 0.0  # body-to-sensor heading offset
+    notes: str = ""
+    walks: list[float] = field(default_factory=list)  # the K of each calibration walk
+
+    def __post_init__(self) -> None:
+        if not self.name.strip():
+            raise CalibrationError("a profile needs a name")
+        if not (self.k > 0 and math.isfinite(self.k)):
+            raise CalibrationError(f"K must be a positive number, not {self.k}")
+        if self.k_unit not in _ACC_UNITS:
+            raise CalibrationError(f"acceleration unit must be one of {', '.join(_ACC_UNITS)}")
+
+
+def profiles_path() -> Path:
+    base = Path(os.environ.get("FIELDNAV_CONFIG_DIR") or Path(os.environ.get("XDG_CONFIG_HOME", Path.home() / ".config"))
+                / "fieldnav")
+    return base / "profiles.toml"
+
+
+def load_profiles(path: Path | None = None) -> tuple[dict[str, Profile], str | None]:
+    """All profiles and the active one's name; a broken file is an error, a missing one empty."""
+    path = path or profiles_path()
+    if not path.exists():
+        return {}, None
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        profiles = {name: Profile(name=name, **{k: v for k, v in p.items() if k != "name"})
+                    for name, p in doc.get("profiles", {}).items()}
+    except (tomllib.TOMLDecodeError, TypeError, OSError) as exc:
+        raise CalibrationError(f"{path}: not a valid profiles file ({exc})") from None
+    active = doc.get("active")
+    return profiles, active if active in profiles else None
+
+
+def save_profiles(profiles: dict[str, Profile], active: str | None, path: Path | None = None) -> Path:
+    path = path or profiles_path()
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    def q(s: str) -> str:
+        return '"' + s.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+
+    lines = [f"active = {q(active)}" if active else "", ""]
+    for name, p in profiles.items():
+        d = asdict(p)
+        lines.append(f"[profiles.{q(name)}]")
+        lines += [f"k = {d['k']!r}", f"k_unit = {q(d['k_unit'])}", f"misalignment_deg = {d['misalignment_deg']!r}",
+                  f"notes = {q(d['notes'])}", f"walks = [{', '.join(repr(float(w)) for w in d['walks'])}]", ""]
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("\n".join(lines), encoding="utf-8")
+    tmp.replace(path)
+    return path

@@ -1,0 +1,200 @@
+"""UWB anchor surveying: tying local coordinates to the site frame, solving anchor positions from
+tag ranges at known points, and the expected geometry (HDOP) over the building.
+
+The tag-based solver is a robust (Huber) nonlinear least squares over every anchor's east,
+north and range bias at once (heights as entered: points on one floor cannot see them), with
+optional tape distances between anchors as extra equations. Each anchor's uncertainty comes
+from the Jacobian at the solution scaled by the residual variance. An anchor is flagged when
+its residuals are far above the range noise, or when the solution lies far from where the
+site file says it is — a mis-entered anchor.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+MIN_POINTS = 3
+
+
+class SurveyError(ValueError):
+    """Bad survey input (too few or collinear points, …); one line for the operator."""
+
+
+# -- 2-D similarity transform ---------------------------------------------------------------------
+@dataclass
+class Similarity:
+    scale: float
+    rotation: float  # rad, counter-clockwise
+    shift: tuple[float, float]
+    residuals: np.ndarray  # m, per control point
+
+    def apply(self, xy) -> np.ndarray:
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        c, s = math.cos(self.rotation), math.sin(self.rotation)
+        return self.scale * xy @ np.array([[c, s], [-s, c]]) + np.asarray(self.shift)
+
+
+def fit_similarity(local, enu) -> Similarity:
+    """Local survey coordinates → site ENU from ≥ 2 points known in both (Umeyama, 2-D)."""
+    a, b = np.asarray(local, float).reshape(-1, 2), np.asarray(enu, float).reshape(-1, 2)
+    if len(a) != len(b) or len(a) < 2:
+        raise SurveyError("a transform needs at least two points known in both coordinate systems")
+    ca, cb = a.mean(0), b.mean(0)
+    da, db = a - ca, b - cb
+    var = float((da ** 2).sum())
+    if var < 1e-6:
+        raise SurveyError("the control points coincide: they must be apart")
+    cov = db.T @ da / len(a)
+    u, sv, vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(u @ vt))
+    rot = u @ np.diag([1.0, d]) @ vt
+    scale = float((sv * [1.0, d]).sum() / (var / len(a)))
+    shift = cb - scale * rot @ ca
+    angle = math.atan2(rot[1, 0], rot[0, 0])
+    sim = Similarity(scale, angle, (float(shift[0]), float(shift[1])), np.zeros(len(a)))
+    sim.residuals = np.hypot(*(sim.apply(a) - b).T)
+    return sim
+
+
+# -- the tag survey ------------------------------------------------------------------------------
+@dataclass
+class AnchorResult:
+    id: str
+    e: float
+    n: float
+    u: float
+    bias: float  # m, added to every range
+    sigma: float  # m, 1-σ horizontal
+    rms: float  # m, range residual RMS
+    moved: float | None  # m from the position the site file had
+    flag: str = ""  # why this anchor is suspect ("" = fine)
+
+
+def _check_points(points: np.ndarray) -> None:
+    if len(points) < MIN_POINTS:
+        raise SurveyError(f"{len(points)} survey points: at least {MIN_POINTS} are needed (8 or more is good)")
+    xy = points[:, :2] - points[:, :2].mean(0)
+    sv = np.linalg.svd(xy, compute_uv=False)
+    if sv[-1] < 0.05 * max(sv[0], 1e-9) or sv[-1] < 0.5:
+        raise SurveyError("the survey points are (nearly) on one line: spread them over the area")
+
+
+def solve_survey(points, ranges: dict[str, np.ndarray], heights: dict[str, float],
+                 prior: dict[str, tuple[float, float]] | None = None, tapes: list[tuple[str, str, float]] = (),
+                 noise: float = 0.05, flag_rms: float = 3.0, flag_moved: float = 0.5,
+                 bias_sd: float = 0.05) -> list[AnchorResult]:
+    """``points`` (k, 3) survey points (e, n, u); ``ranges[id]`` (k,) mean range from each point
+    to anchor ``id`` (NaN where not heard); ``heights[id]`` the anchor's height; ``prior[id]`` the
+    position the site file has (start value, and the reference for a mis-entry flag); ``noise``
+    the 1-σ of the given ranges (a mean of k samples: σ/√k)."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    _check_points(pts)
+    ids = list(ranges)
+    if not ids:
+        raise SurveyError("no anchors heard at the survey points")
+    for aid in ids:
+        if np.isfinite(ranges[aid]).sum() < MIN_POINTS:
+            raise SurveyError(f"anchor {aid} was heard from {int(np.isfinite(ranges[aid]).sum())} points: "
+                              f"at least {MIN_POINTS} are needed")
+    prior = prior or {}
+    x0 = []
+    for aid in ids:
+        guess = prior.get(aid)
+        if guess is None:  # start at the point that heard it nearest
+            r = np.asarray(ranges[aid], float)
+            guess = tuple(pts[int(np.nanargmin(r)), :2])
+        x0 += [guess[0], guess[1], 0.0]
+    index = {aid: i for i, aid in enumerate(ids)}
+
+    def residuals(x):
+        out = []
+        for aid in ids:
+            e, n, b = x[3 * index[aid]:3 * index[aid] + 3]
+            r = np.asarray(ranges[aid], float)
+            ok = np.isfinite(r)
+            pred = np.sqrt((pts[ok, 0] - e) ** 2 + (pts[ok, 1] - n) ** 2 + (pts[ok, 2] - heights[aid]) ** 2) + b
+            out.append(r[ok] - pred)
+        # A prior on each bias (per-anchor DWM1001 bias ~ N(0, 5 cm), DESIGN.md §5): from points on
+        # one side of a corner anchor, bias and distance to the anchor are nearly the same unknown.
+        out.append(x[2::3] * (noise / bias_sd))
+        for a1, a2, d in tapes:
+            if a1 in index and a2 in index:
+                p1, p2 = x[3 * index[a1]:3 * index[a1] + 2], x[3 * index[a2]:3 * index[a2] + 2]
+                out.append(np.array([d - math.dist(p1, p2)]))
+        return np.concatenate(out)
+
+    sol = least_squares(residuals, np.array(x0), loss="huber", f_scale=2 * noise)
+    res = residuals(sol.x)
+    dof = max(len(res) - len(sol.x), 1)
+    s2 = max(float(res @ res) / dof, noise ** 2)
+    try:
+        cov = np.linalg.inv(sol.jac.T @ sol.jac) * s2
+    except np.linalg.LinAlgError:
+        cov = np.full((len(sol.x), len(sol.x)), np.inf)
+    out = []
+    offset = 0
+    for aid in ids:
+        i = index[aid]
+        e, n, b = sol.x[3 * i:3 * i + 3]
+        k = int(np.isfinite(ranges[aid]).sum())
+        r_a = res[offset:offset + k]
+        offset += k
+        rms = float(np.sqrt(np.mean(r_a ** 2)))
+        sigma = float(math.sqrt(max(cov[3 * i, 3 * i] + cov[3 * i + 1, 3 * i + 1], 0.0)))
+        moved = math.dist((e, n), prior[aid]) if aid in prior else None
+        flag = ""
+        if rms > flag_rms * noise:
+            flag = f"ranges fit badly (RMS {rms:.2f} m): moved, blocked or faulty?"
+        elif moved is not None and moved > flag_moved:
+            flag = f"{moved:.2f} m from where the site file has it: mis-entered?"
+        out.append(AnchorResult(aid, float(e), float(n), heights[aid], float(b), sigma, rms, moved, flag))
+    return out
+
+
+# -- geometry and live checks -------------------------------------------------------------------
+def hdop_map(site, step: float = 1.0, max_range: float = 40.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """HDOP on a grid over the allowed building from the anchors in line of sight (walls
+    block); inf where fewer than three anchors are usable. Returns (e grid, n grid, hdop)."""
+    from fieldnav.uwb import count_crossings
+
+    poly = site.allowed.polygon
+    x0, y0, x1, y1 = poly.bounds
+    es = np.arange(x0 + step / 2, x1, step)
+    ns = np.arange(y0 + step / 2, y1, step)
+    anchors = site.anchor_array()
+    segs = site.wall_segments()
+    import shapely
+
+    ee, nn = np.meshgrid(es, ns)
+    inside = shapely.contains_xy(poly, ee, nn)
+    hd = np.full(ee.shape, np.inf)
+    for (i, j) in zip(*np.nonzero(inside)):
+        p = np.array([ee[i, j], nn[i, j]])
+        d = anchors[:, :2] - p
+        dist = np.hypot(d[:, 0], d[:, 1])
+        walls = count_crossings(p[None, :].repeat(len(anchors), 0), anchors[:, :2], segs) if len(segs) else \
+            np.zeros(len(anchors))
+        use = (dist > 0.1) & (dist < max_range) & (np.asarray(walls) == 0)
+        if use.sum() < 3:
+            continue
+        h = d[use] / dist[use, None]
+        try:
+            hd[i, j] = float(np.sqrt(np.trace(np.linalg.inv(h.T @ h))))
+        except np.linalg.LinAlgError:
+            continue
+    return ee, nn, np.where(inside, hd, np.nan)
+
+
+def live_check(position, measured: dict[str, float], site) -> list[tuple[str, float, float, float]]:
+    """(anchor, measured, predicted, difference) for each range heard at ``position`` (e, n, u)."""
+    e, n, u = position
+    out = []
+    for a in site.anchors:
+        if a.id in measured:
+            pred = math.dist((e, n, u), (a.e, a.n, a.u))
+            out.append((a.id, measured[a.id], pred, measured[a.id] - pred))
+    return out

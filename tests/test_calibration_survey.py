@@ -1,0 +1,159 @@
+"""Step-length calibration and anchor surveying."""
+
+import math
+
+import numpy as np
+import pytest
+
+from fieldnav.calibration import (CalibrationError, Profile, Walk, amplitudes_from_imu, combine, k_from_walk,
+                                  load_profiles, save_profiles)
+from fieldnav.messages import ImuSample
+from fieldnav.simulator import SimParams, simulate
+from fieldnav.survey import SurveyError, fit_similarity, hdop_map, live_check, solve_survey
+
+K_TRUE = 0.47
+
+
+def calibration_walks(n=3):
+    """Three 30 m walks of one walker on one day: K known, every other error model on."""
+    p = SimParams()
+    p.imu.k_true = (K_TRUE, K_TRUE)
+    p.imu.walk_scale_sd = 0.0  # the same walker, the same day: what one calibration session sees
+    walks = []
+    for seed in range(n):
+        run = simulate("line30", seed, params=p)
+        imu = [m for m in run.messages() if isinstance(m, ImuSample)]
+        dist = float(np.sum(np.hypot(np.diff(run.truth.e), np.diff(run.truth.n))))
+        walks.append(Walk(dist, tuple(amplitudes_from_imu(imu))))
+    return walks
+
+
+def test_three_30m_walks_recover_k_within_2_percent():
+    walks = calibration_walks()
+    assert all(29.0 < w.distance < 31.0 for w in walks)
+    res = combine(walks)
+    err = abs(res.k / K_TRUE - 1)
+    print(f"K {res.k:.4f} vs {K_TRUE} ({100 * err:.2f} %), walks {[round(k, 4) for k in res.ks]}, spread {res.spread:.4f}")
+    assert err < 0.02
+    assert res.spread < 0.02
+
+
+def test_an_outlier_walk_is_flagged():
+    walks = calibration_walks()
+    wrong = Walk(walks[0].distance * 1.15, walks[0].amplitudes)  # a tape read 15 % long
+    res = combine([*walks, wrong])
+    assert res.outliers == [3] and abs(res.k / K_TRUE - 1) < 0.02
+
+
+@pytest.mark.parametrize("distance", [0.0, -3.0, float("nan"), 2.0])
+def test_bad_distance_is_refused(distance):
+    with pytest.raises(CalibrationError, match="distance"):
+        k_from_walk(distance, [3.0] * 40)
+
+
+def test_too_few_steps_and_units():
+    with pytest.raises(CalibrationError, match="steps"):
+        k_from_walk(30.0, [3.0, 3.0])
+    k_ms2 = k_from_walk(30.0, [3.0] * 40, "m/s2")
+    k_g = k_from_walk(30.0, [3.0] * 40, "g")
+    assert k_g / k_ms2 == pytest.approx(9.80665 ** 0.25, rel=1e-3)  # the unit matters: store it
+
+
+def test_profiles_persist(tmp_path):
+    path = tmp_path / "profiles.toml"
+    profiles = {"anna": Profile("anna", 0.471, "m/s2", 2.5, 'chest plate, "new" shoes', [0.47, 0.472]),
+                "ben": Profile("ben", 0.5)}
+    save_profiles(profiles, "anna", path)
+    back, active = load_profiles(path)
+    assert active == "anna" and back == profiles
+    with pytest.raises(CalibrationError):
+        Profile("x", k=0.0)
+    path.write_text("[[broken")
+    with pytest.raises(CalibrationError, match="profiles file"):
+        load_profiles(path)
+
+
+# -- survey --------------------------------------------------------------------------------------
+SURVEY_POINTS = np.array([[1.5, 1.5, 1.2], [28.5, 1.5, 1.2], [28.5, 18.5, 1.2], [1.5, 18.5, 1.2],  # by the corners
+                          [15, 10, 1.2], [8, 5, 1.2], [22, 15, 1.2], [15, 16, 1.2]], float)  # and inside
+
+
+def survey_data(demo_site, seed=0, samples=100, noise=0.05):
+    """8 marked points, 10 s standing at each (100 ranges per anchor, σ 5 cm each)."""
+    rng = np.random.default_rng(seed)
+    pts = SURVEY_POINTS
+    anchors = {a.id: np.array([a.e, a.n, a.u]) for a in demo_site.anchors}
+    bias = {aid: rng.normal(0.0, 0.05) for aid in anchors}  # per-anchor bias N(0, 5 cm), DESIGN.md §5
+    ranges = {aid: np.array([np.mean(np.linalg.norm(a - p) + bias[aid] + rng.normal(0, noise, samples))
+                             for p in pts]) for aid, a in anchors.items()}
+    return pts, anchors, bias, ranges
+
+
+def test_survey_recovers_anchors_within_5_cm(demo_site):
+    pts, anchors, bias, ranges = survey_data(demo_site)
+    heights = {aid: a[2] for aid, a in anchors.items()}
+    prior = {aid: (a[0] + 0.3, a[1] - 0.2) for aid, a in anchors.items()}  # tape-measured, roughly
+    res = solve_survey(pts, ranges, heights, prior, noise=0.05 / math.sqrt(100), flag_moved=1.0)
+    worst = max(math.dist((r.e, r.n), anchors[r.id][:2]) for r in res)
+    print(f"worst anchor error {100 * worst:.1f} cm; biases {[round(r.bias, 3) for r in res]}")
+    assert worst < 0.05
+    assert all(abs(r.bias - bias[r.id]) < 0.05 for r in res)
+    assert all(r.sigma < 0.05 and not r.flag for r in res)
+    assert all(math.dist((r.e, r.n), anchors[r.id][:2]) < 3 * r.sigma + 0.01 for r in res)  # honest σ
+
+
+def test_a_mis_entered_anchor_is_flagged(demo_site):
+    pts, anchors, _, ranges = survey_data(demo_site, seed=1)
+    heights = {aid: a[2] for aid, a in anchors.items()}
+    prior = {aid: tuple(a[:2]) for aid, a in anchors.items()}
+    prior["0A03"] = (anchors["0A03"][0] - 2.0, anchors["0A03"][1])  # typed 27.5 for 29.5
+    res = {r.id: r for r in solve_survey(pts, ranges, heights, prior, noise=0.005)}
+    assert "mis-entered" in res["0A03"].flag
+    assert not any(r.flag for aid, r in res.items() if aid != "0A03")
+    moved = dict(ranges)
+    moved["0A05"] = ranges["0A05"] + np.array([0.0, 0.9, 0.0, -0.8, 0.0, 1.1, 0.0, -0.7])  # a faulty anchor
+    res = {r.id: r for r in solve_survey(pts, moved, heights, prior, noise=0.005)}
+    assert "fit badly" in res["0A05"].flag
+
+
+def test_survey_refuses_bad_points(demo_site):
+    pts, anchors, _, ranges = survey_data(demo_site)
+    heights = {aid: a[2] for aid, a in anchors.items()}
+    with pytest.raises(SurveyError, match="at least 3"):
+        solve_survey(pts[:2], {k: v[:2] for k, v in ranges.items()}, heights)
+    line = np.array([[x, 5.0, 1.2] for x in range(2, 26, 3)], float)  # 8 points in a row
+    with pytest.raises(SurveyError, match="one line"):
+        solve_survey(line, ranges, heights)
+
+
+def test_tape_distances_join_the_solution(demo_site):
+    pts, anchors, _, ranges = survey_data(demo_site, seed=2)
+    heights = {aid: a[2] for aid, a in anchors.items()}
+    tapes = [("0A01", "0A02", 29.0), ("0A02", "0A03", 19.0)]
+    res = {r.id: r for r in solve_survey(pts, ranges, heights, tapes=tapes, noise=0.005)}
+    assert math.dist((res["0A01"].e, res["0A01"].n), (res["0A02"].e, res["0A02"].n)) == pytest.approx(29.0, abs=0.05)
+
+
+def test_similarity_transform():
+    enu = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 5.0]])
+    ang = math.radians(30)
+    rot = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
+    local = (enu - [3.0, -2.0]) @ rot  # the inverse mapping
+    sim = fit_similarity(local, enu)
+    assert np.allclose(sim.apply(local), enu, atol=1e-9) and sim.residuals.max() < 1e-9
+    assert sim.scale == pytest.approx(1.0)
+    with pytest.raises(SurveyError):
+        fit_similarity(local[:1], enu[:1])
+    with pytest.raises(SurveyError, match="coincide"):
+        fit_similarity([[1, 1], [1, 1]], [[0, 0], [1, 1]])
+
+
+def test_geometry_map_and_live_check(demo_site):
+    ee, nn, hd = hdop_map(demo_site, step=2.0)
+    inside = np.isfinite(hd) | np.isinf(hd)
+    assert inside.sum() > 50
+    good = hd[np.isfinite(hd)]
+    assert len(good) > 0.5 * inside.sum() and np.median(good) < 2.0
+    a = demo_site.anchors[0]
+    rows = live_check((a.e + 3.0, a.n + 4.0, a.u), {a.id: 5.1}, demo_site)
+    assert rows[0][0] == a.id and rows[0][2] == pytest.approx(5.0) and rows[0][3] == pytest.approx(0.1)
