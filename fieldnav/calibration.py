@@ -71,7 +71,13 @@ def combine(walks: list[Walk]) -> CalibrationResult:
     units = {w.unit for w in walks}
     if len(units) > 1:
         raise CalibrationError(f"walks in different acceleration units: {', '.join(sorted(units))}")
-    ks = [w.k for w in walks]
+    return combine_ks([w.k for w in walks], units.pop())
+
+
+def combine_ks(ks: list[float], unit: str = "m/s2") -> CalibrationResult:
+    """The K of several walks (in one unit) → the calibration."""
+    if not ks:
+        raise CalibrationError("no calibration walks yet")
     outliers = []
     if len(ks) >= 3:
         for i, k in enumerate(ks):
@@ -80,7 +86,7 @@ def combine(walks: list[Walk]) -> CalibrationResult:
                 outliers.append(i)
     kept = [k for i, k in enumerate(ks) if i not in outliers] or ks
     spread = float(np.std(kept, ddof=1)) if len(kept) > 1 else 0.0
-    return CalibrationResult(float(np.median(kept)), units.pop(), ks, spread, outliers)
+    return CalibrationResult(float(np.median(kept)), unit, list(ks), spread, outliers)
 
 
 def amplitudes_from_imu(samples, config: PdrConfig | None = None) -> list[float]:
@@ -151,3 +157,29 @@ def save_profiles(profiles: dict[str, Profile], active: str | None, path: Path |
     tmp.write_text("\n".join(lines), encoding="utf-8")
     tmp.replace(path)
     return path
+
+
+def calibrate_session(session, distance: float, unit: str = "m/s2") -> Walk:
+    """A recorded walk of known length → its calibration walk (steps detected afresh)."""
+    from fieldnav.messages import ImuSample
+
+    imu = [m for m in session.inputs() if isinstance(m, ImuSample)]
+    if not imu:
+        raise CalibrationError(f"{session.path.name}: no IMU data to count steps in")
+    walk = Walk(distance, tuple(amplitudes_from_imu(imu, session.settings.pdr)), unit)
+    walk.k  # noqa: B018 - validates distance and step count now, with the operator's message
+    return walk
+
+
+def add_walk(name: str, k: float, unit: str, path: Path | None = None) -> tuple[Profile, CalibrationResult]:
+    """Append a calibration walk to a profile (created if new), recompute its K, make it active."""
+    profiles, _ = load_profiles(path)
+    prof = profiles.get(name) or Profile(name, k, unit)
+    if prof.k_unit != unit:
+        raise CalibrationError(f"profile {name} is calibrated in {prof.k_unit}, this walk in {unit}")
+    prof.walks.append(k)
+    res = combine_ks(prof.walks, unit)
+    prof.k = res.k
+    profiles[name] = prof
+    save_profiles(profiles, name, path)
+    return prof, res

@@ -209,6 +209,15 @@ def _cmd_engine(args: argparse.Namespace) -> int:
 
     manager = DriverManager(emulate=args.demo, scenario=args.scenario)
     engine = Engine(site, devices=manager, sessions_dir=Path(args.sessions), mode="demo" if args.demo else "devices")
+    from fieldnav.calibration import CalibrationError, load_profiles
+
+    try:
+        _, active = load_profiles()
+    except CalibrationError as exc:
+        print(f"fieldnav engine: {exc}; using the default K", file=sys.stderr)
+        active = None
+    if active:
+        print("  " + engine.command({"cmd": "use_profile", "name": active})["message"], flush=True)
     server = Server(engine)
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
     signal.signal(signal.SIGINT, lambda *_: server.stop())
@@ -292,9 +301,10 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--sessions", default="sessions", help="where recordings go")
     n.set_defaults(func=_cmd_engine)
 
-    from fieldnav import cli_sessions
+    from fieldnav import cli_field, cli_sessions
 
     cli_sessions.add_parsers(sub)
+    cli_field.add_parsers(sub)
     return p
 
 
@@ -306,11 +316,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         args.func = _cmd_app
-    from fieldnav import cli_sessions
+    from fieldnav import cli_field, cli_sessions
 
     try:
         return args.func(args)
-    except (SiteError, MapFileError, *cli_sessions.errors()) as exc:
+    except (SiteError, MapFileError, *cli_sessions.errors(), *cli_field.errors()) as exc:
         print(f"fieldnav: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -128,6 +128,12 @@ class Engine:
         self.running = True
         self._device_states: dict[str, str] = {}
         self.history: deque = deque()  # the last PREROLL_S of inputs
+        self.profile: str | None = None  # operator profile in use
+        self.calib: list[float] | None = None  # amplitudes of the calibration walk under way
+        self.calib_walks: list = []
+        self.survey_point: str | None = None  # where the tag stands while ranges are collected
+        self.survey_samples: dict[str, dict[str, list[float]]] = {}
+        self.survey_results: list = []
         self.backlog: deque = deque()  # inputs waiting behind a pre-roll, taken a slice per pump
         self._reject_times: dict[str, float] = {}
         self._rebuild()
@@ -145,6 +151,7 @@ class Engine:
         self.inputs = 0
         self._truth: deque[tuple[float, float, float]] = deque(maxlen=400)
         self.last_gnss_t = -math.inf
+        self.last_ranges: dict[str, float] = {}
 
     def _event(self, kind: str, text: str, **extra) -> None:
         self.event_seq += 1
@@ -190,6 +197,11 @@ class Engine:
             self.tracks["gnss"].add(msg.t, float(e), float(n), 0.0)
             self.last_gnss_t = msg.t
         elif isinstance(msg, UwbRanges):
+            self.last_ranges = {r.anchor_id: r.range for r in msg.ranges}
+            if self.survey_point is not None:
+                pt = self.survey_samples.setdefault(self.survey_point, {})
+                for r in msg.ranges:
+                    pt.setdefault(r.anchor_id, []).append(r.range)
             fix = self.tri.solve(msg)
             if fix is not None:
                 self.tracks["uwb"].add(msg.t, fix.e, fix.n, 0.0)
@@ -212,6 +224,8 @@ class Engine:
         elif isinstance(out, Step):
             self.steps += 1
             self.distance += out.length
+            if self.calib is not None:
+                self.calib.append(out.amplitude)
         elif isinstance(out, Gating):
             g = {"t": out.t, "estimator": out.estimator, "source": out.source, "decision": out.decision.value,
                  "reason": out.reason, "nis": out.nis if math.isfinite(out.nis) else None}
@@ -264,6 +278,14 @@ class Engine:
             "devices": [src.health() for src in self.sources],
             "recording": self.recording_status(), "events_seq": self.event_seq,
             "sessions_dir": str(self.sessions_dir.resolve()),
+            "k": {"k": self.settings.pdr.k, "unit": self.settings.pdr.k_unit, "profile": self.profile},
+            "calibration": {"active": self.calib is not None, "steps": len(self.calib or []),
+                            "walks": [{"distance": w.distance, "steps": len(w.amplitudes), "k": w.k}
+                                      for w in self.calib_walks]},
+            "survey": {"point": self.survey_point,
+                       "counts": {p: {a: len(v) for a, v in d.items()} for p, d in self.survey_samples.items()},
+                       "results": [vars(r) for r in self.survey_results]},
+            "uwb_ranges": self.last_ranges,
         }
         return snap, cursors
 
@@ -289,6 +311,7 @@ class Engine:
         try:
             return handler(cmd)
         except (SettingsError, RecorderError, SiteError, ValueError, KeyError, TypeError, OSError) as exc:
+            # CalibrationError and SurveyError are ValueErrors: bad input changes nothing
             return {"ok": False, "message": str(exc) or type(exc).__name__}
 
     def _cmd_status(self, cmd: dict) -> dict:
@@ -327,6 +350,23 @@ class Engine:
         self.settings = self.settings.with_overrides([f"pdr.k={float(cmd['k'])}", f"pdr.k_unit={cmd.get('unit', 'm/s2')}"])
         self._rebuild()
         return {"ok": True, "message": f"K = {self.settings.pdr.k:g} ({self.settings.pdr.k_unit})"}
+
+    def _cmd_use_profile(self, cmd: dict) -> dict:
+        """Take an operator profile's K, unit and misalignment (and make it the active one)."""
+        from fieldnav.calibration import load_profiles, save_profiles
+
+        if self.recorder is not None:
+            return {"ok": False, "message": "stop the recording before changing the operator"}
+        profiles, _ = load_profiles()
+        prof = profiles.get(cmd.get("name"))
+        if prof is None:
+            return {"ok": False, "message": f"no profile {cmd.get('name')!r} (have: {', '.join(profiles) or 'none'})"}
+        save_profiles(profiles, prof.name)
+        self.settings = self.settings.with_overrides([
+            f"pdr.k={prof.k}", f"pdr.k_unit={prof.k_unit}", f"pdr.heading_offset={math.radians(prof.misalignment_deg)}"])
+        self.profile = prof.name
+        self._rebuild()
+        return {"ok": True, "message": f"operator {prof.name}: K = {prof.k:.4f} ({prof.k_unit})"}
 
     def _cmd_start_recording(self, cmd: dict) -> dict:
         if self.recorder is not None:
@@ -397,6 +437,90 @@ class Engine:
         if self.devices is None:
             return {"ok": False, "message": "no device manager (canned data)"}
         return {"ok": True, "message": self.devices.configure(cmd["kind"], cmd.get("settings", {}))}
+
+    # -- calibration walks (operator profiles hold the result) ------------------------------------
+    def _cmd_calib_start(self, cmd: dict) -> dict:
+        self.calib = []
+        return {"ok": True, "message": "calibration walk started: walk the measured line, then stop"}
+
+    def _cmd_calib_stop(self, cmd: dict) -> dict:
+        from fieldnav.calibration import CalibrationError, Walk
+
+        if self.calib is None:
+            return {"ok": False, "message": "no calibration walk under way"}
+        walk = Walk(float(cmd.get("distance", 0.0)), tuple(self.calib), self.settings.pdr.k_unit)
+        try:
+            k = walk.k
+        except CalibrationError as exc:
+            return {"ok": False, "message": f"{exc}; the walk is still running"}
+        self.calib = None
+        self.calib_walks.append(walk)
+        return {"ok": True, "message": f"walk {len(self.calib_walks)}: {len(walk.amplitudes)} steps over "
+                                       f"{walk.distance:g} m → K = {k:.4f}", "k": k}
+
+    def _cmd_calib_discard(self, cmd: dict) -> dict:
+        self.calib, self.calib_walks = None, []
+        return {"ok": True, "message": "calibration walks discarded"}
+
+    def _cmd_calib_save(self, cmd: dict) -> dict:
+        from fieldnav.calibration import add_walk
+
+        name = str(cmd.get("profile") or "").strip()
+        if not name or not self.calib_walks:
+            return {"ok": False, "message": "walk at least once and name the profile"}
+        for w in self.calib_walks:
+            prof, res = add_walk(name, w.k, w.unit)
+        self.calib_walks = []
+        msg = f"profile {name}: K = {prof.k:.4f} ({prof.k_unit}), {len(prof.walks)} walks, spread {res.spread:.4f}"
+        if res.outliers:
+            msg += f"; outlier walks {', '.join(str(i + 1) for i in res.outliers)} left out"
+        if self.recorder is None:
+            self._cmd_use_profile({"name": name})
+            msg += "; now in use"
+        return {"ok": True, "message": msg}
+
+    # -- anchor survey --------------------------------------------------------------------------
+    def _cmd_survey_start(self, cmd: dict) -> dict:
+        point = str(cmd.get("point") or "").strip()
+        if not point:
+            return {"ok": False, "message": "name the survey point the tag stands on"}
+        self.survey_point = point
+        self.survey_samples[point] = {}
+        if self.recorder is not None:
+            self.recorder.marker(self.clock(), f"survey {point}")
+        return {"ok": True, "message": f"collecting ranges at {point}: stand still"}
+
+    def _cmd_survey_stop(self, cmd: dict) -> dict:
+        point, self.survey_point = self.survey_point, None
+        if point is None:
+            return {"ok": False, "message": "not collecting"}
+        n = {a: len(v) for a, v in self.survey_samples.get(point, {}).items()}
+        return {"ok": True, "message": f"{point}: " + (", ".join(f"{a} {c}" for a, c in n.items()) or "no ranges")}
+
+    def _cmd_survey_solve(self, cmd: dict) -> dict:
+        from fieldnav.survey import solve_from_samples
+
+        points = {k: tuple(float(x) for x in v) for k, v in cmd.get("points", {}).items()}
+        samples = {p: d for p, d in self.survey_samples.items() if p in points and d}
+        self.survey_results = solve_from_samples(points, samples, self.site, float(cmd.get("noise", 0.05)))
+        flagged = [r.id for r in self.survey_results if r.flag]
+        return {"ok": True, "message": f"{len(self.survey_results)} anchors solved"
+                                       + (f"; check {', '.join(flagged)}" if flagged else "")}
+
+    def _cmd_survey_save(self, cmd: dict) -> dict:
+        from fieldnav.survey import save_anchors
+
+        if not self.survey_results:
+            return {"ok": False, "message": "solve the survey first"}
+        if self.recorder is not None:
+            return {"ok": False, "message": "stop the recording before changing the site"}
+        self.site = save_anchors(self.site, self.survey_results)
+        self._rebuild()
+        return {"ok": True, "message": f"anchors saved into {self.site.path}"}
+
+    def _cmd_survey_clear(self, cmd: dict) -> dict:
+        self.survey_point, self.survey_samples, self.survey_results = None, {}, []
+        return {"ok": True, "message": "survey cleared"}
 
     def _cmd_shutdown(self, cmd: dict) -> dict:
         self.close()

@@ -198,3 +198,84 @@ def live_check(position, measured: dict[str, float], site) -> list[tuple[str, fl
             pred = math.dist((e, n, u), (a.e, a.n, a.u))
             out.append((a.id, measured[a.id], pred, measured[a.id] - pred))
     return out
+
+
+# -- surveys recorded as sessions ----------------------------------------------------------------
+def read_points(path) -> dict[str, tuple[float, float, float]]:
+    """A survey points file: CSV ``name,e,n[,u]`` (local metres; u defaults to 1.2 m, a tag on a pole)."""
+    from pathlib import Path
+
+    out = {}
+    try:
+        lines = Path(path).read_text().splitlines()
+    except OSError as exc:
+        raise SurveyError(f"{path}: {exc.strerror or exc}") from None
+    for i, line in enumerate(lines, 1):
+        f = [x.strip() for x in line.split(",")]
+        if not line.strip() or line.lstrip().startswith("#") or f[0].lower() == "name":
+            continue
+        try:
+            out[f[0]] = (float(f[1]), float(f[2]), float(f[3]) if len(f) > 3 and f[3] else 1.2)
+        except (ValueError, IndexError):
+            raise SurveyError(f"{path}: line {i} is not name,e,n[,u]") from None
+    return out
+
+
+def session_ranges(session, dwell_s: float = 60.0) -> dict[str, dict[str, list[float]]]:
+    """Ranges heard at each survey point of a recorded session: the operator marks ``survey NAME``
+    on arriving at a point; ranges until the next marker (at most ``dwell_s``) belong to it."""
+    marks = []
+    for topic, d, t_ns in session.messages(topics=["/events"]):
+        words = d["message"].split()
+        if len(words) == 2 and words[0] == "survey":
+            marks.append((t_ns / 1e9 - session.epoch_offset, words[1]))
+    if not marks:
+        raise SurveyError(f"{session.path.name}: no `survey NAME` markers: nothing says where the tag stood")
+    marks.sort()
+    out: dict[str, dict[str, list[float]]] = {}
+    from fieldnav.messages import UwbRanges
+
+    ends = [t for t, _ in marks[1:]] + [float("inf")]
+    for msg in session.inputs():
+        if not isinstance(msg, UwbRanges):
+            continue
+        for (t0, name), t1 in zip(marks, ends):
+            if t0 <= msg.t < min(t1, t0 + dwell_s):
+                for r in msg.ranges:
+                    out.setdefault(name, {}).setdefault(r.anchor_id, []).append(r.range)
+    return out
+
+
+def solve_from_samples(points: dict[str, tuple[float, float, float]], samples: dict[str, dict[str, list[float]]],
+                       site, noise: float = 0.05) -> list[AnchorResult]:
+    """Per-point range samples → robust means → the survey solution against ``site``'s anchors."""
+    names = [n for n in points if n in samples]
+    missing = [n for n in samples if n not in points]
+    if missing:
+        raise SurveyError(f"ranges recorded at {', '.join(missing)}, which the points file does not have")
+    pts = np.array([points[n] for n in names], float)
+    anchors = {a.id: a for a in site.anchors}
+    ids = sorted({aid for n in names for aid in samples[n]} & anchors.keys())
+    counts = [len(samples[n].get(aid, [])) for n in names for aid in ids]
+    ranges = {aid: np.array([np.median(samples[n][aid]) if len(samples[n].get(aid, [])) >= 3 else np.nan
+                             for n in names]) for aid in ids}
+    per = max(1, int(np.median(counts))) if counts else 1
+    return solve_survey(pts, ranges, {aid: anchors[aid].u for aid in ids},
+                        {aid: (anchors[aid].e, anchors[aid].n) for aid in ids}, noise=noise / math.sqrt(per))
+
+
+def save_anchors(site, results: list[AnchorResult], path=None):
+    """Write the surveyed anchor positions into the site file (validated before it replaces it)."""
+    import tomllib
+    from pathlib import Path
+
+    from fieldnav.site import Anchor, save_site, site_toml
+
+    path = Path(path or site.path)
+    doc = tomllib.loads(Path(site.path).read_text())
+    new = {r.id: r for r in results}
+    anchors = [Anchor(a.id, new[a.id].e, new[a.id].n, a.u) if a.id in new else a for a in site.anchors]
+    f = site.frame
+    text = site_toml(site.name, f.lat0, f.lon0, f.h0, doc["footprints"]["file"], site.allowed_id, anchors,
+                     site.walls, site.doorways)
+    return save_site(path, text)

@@ -15,17 +15,20 @@ from textual.containers import Vertical
 from textual.screen import ModalScreen
 from textual.widgets import Static
 
+from screens.calibrate import CalibrateScreen
 from screens.devices import DevicesScreen
 from screens.live import LiveScreen
 from screens.record import RecordScreen
 from screens.sessions import SessionsScreen
 from screens.site import SiteScreen
+from screens.survey import SurveyScreen
 
 HELP = """fieldnav — keys
 
   l F2  Live      map, estimators, gating, NIS    d F3  Devices   ports, health, configuration
   s F4  Site      load, footprints, allowed bldg  r F5  Record    labels, start / stop
-  b F6  Sessions  browse, evaluate, recover       ? F1  this help     q F10  quit
+  b F6  Sessions  browse, evaluate, recover       k F7  Calibrate step length (K, profiles)
+  v F8  Survey    anchors, geometry, live check   ? F1  this help     q F10  quit
   In a text field the letters type; escape leaves the field, F-keys always work.
 
 Live:     + / -  zoom   arrows  pan   f  follow on/off   1 2 3  ESKF / FGO / PF on/off
@@ -35,6 +38,8 @@ Site:     ctrl+o load the site file   enter on footprints: import   enter on a b
           ctrl+s validate and save
 Record:   ctrl+r start   ctrl+x stop   ctrl+m marker
 Sessions: enter evaluate   R recover a damaged one   ctrl+l reload
+Calibrate: ctrl+b begin walk  ctrl+e end walk  ctrl+s save to profile  ctrl+d discard
+Survey:   ctrl+b at point  ctrl+e done  ctrl+o solve  ctrl+s save anchors  ctrl+g geometry
 
 Map letters: E ESKF  G FGO  P PF  T truth  A anchor; red dots GNSS, magenta UWB fixes.
 The engine keeps running (and recording) when the app quits or the SSH link drops.
@@ -74,6 +79,8 @@ class FieldnavApp(App):
         Binding("l,f2", "show('live')", "live", key_display="l"), Binding("d,f3", "show('devices')", "devices", key_display="d"),
         Binding("s,f4", "show('site')", "site", key_display="s"), Binding("r,f5", "show('record')", "record", key_display="r"),
         Binding("b,f6", "show('sessions')", "sessions", key_display="b"),
+        Binding("k,f7", "show('calibrate')", "calibrate", key_display="k"),
+        Binding("v,f8", "show('survey')", "survey", key_display="v"),
         Binding("question_mark,f1", "help", "help", key_display="?"),
         Binding("q,f10", "quit_app", "quit", key_display="q"),
         Binding("escape", "blur", "leave field", show=False),
@@ -91,8 +98,10 @@ class FieldnavApp(App):
         self.install_screen(SiteScreen(), "site")
         self.install_screen(RecordScreen(), "record")
         self.install_screen(SessionsScreen(self.sessions_dir), "sessions")
+        self.install_screen(CalibrateScreen(), "calibrate")
+        self.install_screen(SurveyScreen(), "survey")
         await self.push_screen("live")
-        for name in ("devices", "site", "record", "sessions"):  # compose each once now, so the
+        for name in ("devices", "site", "record", "sessions", "calibrate", "survey"):  # compose each once now, so the
             await self.push_screen(name)  # first visit to a screen is as quick as the others
             await self.pop_screen()
         gc.freeze()  # the app's long-lived objects need no more collecting: shorter GC pauses

@@ -28,9 +28,9 @@ def device_status(kind: str, st: dict) -> str:
 class DevicesScreen(EngineScreen):
     POLL_S = 0.5  # slow-changing: twice a second is plenty
     BINDINGS = [
-        Binding("ctrl+w", "write", "write config"),
+        Binding("ctrl+w", "write", "write config", priority=True),
         Binding("a", "assign", "assign port"),
-        Binding("ctrl+f", "scan", "rescan ports"),
+        Binding("ctrl+f", "scan", "rescan ports", priority=True),
     ]
 
     def __init__(self) -> None:

@@ -15,9 +15,9 @@ SCENARIOS = [("indoor", "indoor"), ("outdoor", "outdoor"), ("seamless", "seamles
 class RecordScreen(EngineScreen):
     POLL_S = 0.5  # slow-changing: twice a second is plenty
     BINDINGS = [
-        Binding("ctrl+r", "start", "start"),
-        Binding("ctrl+x", "stop", "stop"),
-        Binding("ctrl+m", "app.marker", "marker"),
+        Binding("ctrl+r", "start", "start", priority=True),
+        Binding("ctrl+x", "stop", "stop", priority=True),
+        Binding("ctrl+m", "app.marker", "marker", priority=True),
     ]
 
     def __init__(self) -> None:

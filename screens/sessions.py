@@ -20,7 +20,7 @@ class SessionsScreen(EngineScreen):
     BINDINGS = [
         Binding("enter", "evaluate", "evaluate"),
         Binding("R", "recover", "recover"),
-        Binding("ctrl+l", "reload", "reload"),
+        Binding("ctrl+l", "reload", "reload", priority=True),
     ]
 
     def __init__(self, folder: Path = Path("sessions")) -> None:

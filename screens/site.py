@@ -21,9 +21,9 @@ from screens.common import EngineScreen
 class SiteScreen(EngineScreen):
     POLL_S = 0.5  # slow-changing: twice a second is plenty
     BINDINGS = [
-        Binding("ctrl+o", "load", "load site"),
-        Binding("ctrl+i", "import_fp", "import footprints", show=False),
-        Binding("ctrl+s", "save", "validate & save"),
+        Binding("ctrl+o", "load", "load site", priority=True),
+        Binding("ctrl+i", "import_fp", "import footprints", show=False, priority=True),
+        Binding("ctrl+s", "save", "validate & save", priority=True),
     ]
 
     def __init__(self) -> None:

@@ -1,0 +1,115 @@
+"""Field-procedure commands: ``calibrate``, ``survey``, ``profile`` (part of the CLI composition root)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from fieldnav.calibration import add_walk, calibrate_session, combine
+    from fieldnav.sessions import open_session
+
+    walks = [calibrate_session(open_session(p), args.distance, args.unit) for p in args.sessions]
+    for p, w in zip(args.sessions, walks):
+        print(f"{Path(p).name}: {len(w.amplitudes)} steps over {w.distance:g} m → K = {w.k:.4f} ({w.unit})")
+    res = combine(walks)
+    if len(walks) > 1:
+        print(res.describe())
+    if args.profile:
+        for w in walks:
+            prof, res = add_walk(args.profile, w.k, w.unit)
+        print(f"profile {prof.name}: K = {prof.k:.4f} ({prof.k_unit}) from {len(prof.walks)} walks, "
+              f"spread {res.spread:.4f}; now the active profile")
+    return 0
+
+
+def _cmd_survey(args: argparse.Namespace) -> int:
+    from fieldnav.sessions import open_session
+    from fieldnav.survey import (
+        read_points,
+        save_anchors,
+        session_ranges,
+        solve_from_samples,
+    )
+
+    s = open_session(args.session)
+    site = s.site()
+    points = read_points(args.points)
+    samples = session_ranges(s, args.dwell)
+    results = solve_from_samples(points, samples, site, args.noise)
+    print(f"{'anchor':<8} {'e':>8} {'n':>8} {'bias':>7} {'σ':>6} {'rms':>6} {'moved':>6}  flag")
+    for r in results:
+        moved = f"{r.moved:.2f}" if r.moved is not None else "-"
+        print(f"{r.id:<8} {r.e:8.3f} {r.n:8.3f} {r.bias:7.3f} {r.sigma:6.3f} {r.rms:6.3f} {moved:>6}  {r.flag}")
+    if args.save:
+        save_anchors(site, results, Path(args.save))
+        print(f"wrote the surveyed anchors into {args.save}")
+    return 0
+
+
+def _cmd_profile(args: argparse.Namespace) -> int:
+    from fieldnav.calibration import (
+        Profile,
+        load_profiles,
+        profiles_path,
+        save_profiles,
+    )
+
+    profiles, active = load_profiles()
+    if args.action == "add":
+        if not args.name or args.k is None:
+            print("usage: fieldnav profile add NAME --k K [--unit m/s2|g] [--misalign DEG] [--notes TEXT]")
+            return 2
+        profiles[args.name] = Profile(args.name, args.k, args.unit, args.misalign, args.notes,
+                                      profiles.get(args.name, Profile(args.name)).walks)
+        save_profiles(profiles, active or args.name)
+        print(f"saved profile {args.name} in {profiles_path()}")
+    elif args.action == "use":
+        if args.name not in profiles:
+            print(f"no profile {args.name!r} (have: {', '.join(profiles) or 'none'})")
+            return 2
+        save_profiles(profiles, args.name)
+        print(f"active profile: {args.name} (K = {profiles[args.name].k:.4f} {profiles[args.name].k_unit}); "
+              "a running engine takes it at the next `fieldnav engine` start or from the app")
+    else:
+        if not profiles:
+            print(f"no operator profiles yet ({profiles_path()}); `fieldnav calibrate … --profile NAME` makes one")
+        for name, p in profiles.items():
+            mark = "*" if name == active else " "
+            print(f"{mark} {name:<16} K {p.k:.4f} ({p.k_unit})  misalignment {p.misalignment_deg:g}°  "
+                  f"{len(p.walks)} walks  {p.notes}")
+    return 0
+
+
+def add_parsers(sub) -> None:
+    c = sub.add_parser("calibrate", help="Weinberg K from recorded walks of known length")
+    c.add_argument("sessions", nargs="+", metavar="SESSION", help="one or more recorded walks")
+    c.add_argument("--distance", type=float, required=True, help="the walk's length in metres (each session)")
+    c.add_argument("--unit", default="m/s2", choices=("m/s2", "g"), help="acceleration unit of K")
+    c.add_argument("--profile", help="add the walks to this operator profile and make it active")
+    c.set_defaults(func=_cmd_calibrate)
+
+    s = sub.add_parser("survey", help="solve a recorded anchor survey (markers `survey NAME` at each point)")
+    s.add_argument("session")
+    s.add_argument("--points", required=True, help="CSV name,e,n[,u] of the marked points (site metres)")
+    s.add_argument("--dwell", type=float, default=60.0, help="seconds after each marker that belong to its point")
+    s.add_argument("--noise", type=float, default=0.05, help="1-σ of one range (m)")
+    s.add_argument("--save", metavar="SITE", help="write the surveyed anchors into this site file")
+    s.set_defaults(func=_cmd_survey)
+
+    p = sub.add_parser("profile", help="operator profiles: list, add NAME --k K, use NAME")
+    p.add_argument("action", nargs="?", default="list", choices=("list", "add", "use"))
+    p.add_argument("name", nargs="?")
+    p.add_argument("--k", type=float)
+    p.add_argument("--unit", default="m/s2", choices=("m/s2", "g"))
+    p.add_argument("--misalign", type=float, default=0.0, help="body-to-sensor heading offset (degrees)")
+    p.add_argument("--notes", default="")
+    p.set_defaults(func=_cmd_profile)
+
+
+def errors() -> tuple[type[Exception], ...]:
+    from fieldnav.calibration import CalibrationError
+    from fieldnav.survey import SurveyError
+
+    return (CalibrationError, SurveyError)
