@@ -17,7 +17,6 @@ from fieldnav.engine import CannedSource, Engine
 from fieldnav.engine_server import LocalClient
 from fieldnav.runner import simulated_inputs
 from fieldnav.sessions import open_session
-from fieldnav.site import DEMO_SITE
 from screens.app import FieldnavApp, HelpScreen, QuitScreen
 from screens.braille import BrailleMap
 

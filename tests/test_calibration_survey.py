@@ -157,3 +157,61 @@ def test_geometry_map_and_live_check(demo_site):
     a = demo_site.anchors[0]
     rows = live_check((a.e + 3.0, a.n + 4.0, a.u), {a.id: 5.1}, demo_site)
     assert rows[0][0] == a.id and rows[0][2] == pytest.approx(5.0) and rows[0][3] == pytest.approx(0.1)
+
+
+def test_calibrate_and_survey_commands_on_recorded_sessions(tmp_path, monkeypatch, demo_site):
+    """`fieldnav calibrate` on recorded walks and `fieldnav survey` on a recorded survey."""
+    import heapq
+    import shutil
+    import subprocess
+    import sys
+
+    from fieldnav.recorder import Labels, Recorder
+    from fieldnav.runner import run_into
+    from fieldnav.settings import PipelineSettings
+    from fieldnav.simulator import truth_messages
+    from fieldnav.site import DEMO_SITE, load_site
+
+    monkeypatch.setenv("FIELDNAV_CONFIG_DIR", str(tmp_path / "cfg"))
+    p = SimParams()
+    p.imu.k_true = (K_TRUE, K_TRUE)
+    p.imu.walk_scale_sd = 0.0
+    files = []
+    for seed in range(3):
+        run = simulate("line30", seed, params=p)
+        st = PipelineSettings(estimators=["eskf"])
+        f = tmp_path / f"walk{seed}.mcap"
+        rec = Recorder(f, run.site, st, Labels(f"walk{seed}"), epoch_offset=1.8e9, start_t=0.0)
+        run_into(heapq.merge(run.messages(), truth_messages(run), key=lambda m: m.t), st.build(run.site), rec)
+        files.append(str(f))
+    env = {**__import__("os").environ, "FIELDNAV_CONFIG_DIR": str(tmp_path / "cfg")}
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "calibrate", *files, "--distance", "30", "--profile", "zoe"],
+                         capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr
+    profiles, active = load_profiles(tmp_path / "cfg" / "profiles.toml")
+    assert active == "zoe" and abs(profiles["zoe"].k / K_TRUE - 1) < 0.02
+    # a survey: the tag 10 s on each marked point, a marker `survey NAME` on arrival
+    from tests.test_field_flows import SURVEY, survey_stream
+
+    for fn in ("demo_site.toml", "demo_buildings.geojson"):
+        shutil.copy(DEMO_SITE.parent / fn, tmp_path / fn)
+    site = load_site(tmp_path / "demo_site.toml")
+    msgs, true = survey_stream(site, {"0A02": (0.0, 0.7)})
+    f = tmp_path / "survey.mcap"
+    rec = Recorder(f, site, PipelineSettings(estimators=["eskf"]), Labels("survey"), epoch_offset=1.8e9, start_t=0.0)
+    for i, (name, _, _) in enumerate(SURVEY):
+        rec.marker(20.0 * i + 1.9, f"survey {name}")
+    for m in msgs:
+        rec.write(m)
+    rec.close()
+    pts = tmp_path / "points.csv"
+    pts.write_text("name,e,n\n" + "\n".join(f"{n},{e},{no}" for n, e, no in SURVEY))
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "survey", str(f), "--points", str(pts), "--dwell", "11",
+                          "--save", str(tmp_path / "demo_site.toml")], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "mis-entered" in res.stdout and "0A02" in res.stdout
+    saved = {a.id: a for a in load_site(tmp_path / "demo_site.toml").anchors}
+    assert abs(saved["0A02"].n - true["0A02"][1]) < 0.05
+    bad = subprocess.run([sys.executable, "-m", "fieldnav", "calibrate", files[0], "--distance", "0"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "distance" in bad.stderr and "Traceback" not in bad.stderr
