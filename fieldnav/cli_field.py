@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 
@@ -45,6 +46,27 @@ def _cmd_survey(args: argparse.Namespace) -> int:
     if args.save:
         save_anchors(site, results, Path(args.save))
         print(f"wrote the surveyed anchors into {args.save}")
+    return 0
+
+
+def _cmd_anchors(args: argparse.Namespace) -> int:
+    from fieldnav.site import load_site
+    from fieldnav.survey import import_anchors, read_anchor_file, read_ties
+
+    site = load_site(args.site)
+    anchors, kind = read_anchor_file(args.file, site.frame)
+    if kind == "geodetic" and args.tie:
+        print("fieldnav anchors: geodetic anchors are already in the site frame; --tie is for local coordinates")
+        return 2
+    ties = read_ties(args.tie, site.frame) if args.tie else None
+    site, sim = import_anchors(site, anchors, ties)
+    if sim is not None:
+        print(f"tie: scale {sim.scale:.5f}, rotation {math.degrees(sim.rotation):.3f}°, shift "
+              f"({sim.shift[0]:.3f}, {sim.shift[1]:.3f}) m; residuals " + ", ".join(f"{r:.3f}" for r in sim.residuals)
+              + " m")
+    for a in site.anchors:
+        print(f"  {a.id:<8} e {a.e:8.3f}  n {a.n:8.3f}  u {a.u:5.2f}")
+    print(f"wrote {len(anchors)} anchors ({kind}{', tied' if sim else ''}) into {site.path}")
     return 0
 
 
@@ -97,6 +119,12 @@ def add_parsers(sub) -> None:
     s.add_argument("--noise", type=float, default=0.05, help="1-σ of one range (m)")
     s.add_argument("--save", metavar="SITE", help="write the surveyed anchors into this site file")
     s.set_defaults(func=_cmd_survey)
+
+    a = sub.add_parser("anchors", help="enter anchors into a site from a CSV (local metres or lat/lon)")
+    a.add_argument("file", help="id,e,n[,u] (local or site metres) or id,lat,lon[,u]")
+    a.add_argument("--site", required=True, help="the site file to update")
+    a.add_argument("--tie", metavar="CSV", help="name,x,y,lat,lon: ≥ 2 points tying local coordinates to the site")
+    a.set_defaults(func=_cmd_anchors)
 
     p = sub.add_parser("profile", help="operator profiles: list, add NAME --k K, use NAME")
     p.add_argument("action", nargs="?", default="list", choices=("list", "add", "use"))

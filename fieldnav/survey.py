@@ -279,3 +279,79 @@ def save_anchors(site, results: list[AnchorResult], path=None):
     text = site_toml(site.name, f.lat0, f.lon0, f.h0, doc["footprints"]["file"], site.allowed_id, anchors,
                      site.walls, site.doorways)
     return save_site(path, text)
+
+
+def read_anchor_file(path, frame) -> tuple[dict[str, tuple[float, float, float]], str]:
+    """Anchors from a CSV: ``id,e,n[,u]`` (local metres) or ``id,lat,lon[,u]`` (degrees, by the
+    header); geodetic ones are converted to the site's ENU at once. Returns (anchors, kind)."""
+    from pathlib import Path
+
+    try:
+        lines = [ln for ln in Path(path).read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    except OSError as exc:
+        raise SurveyError(f"{path}: {exc.strerror or exc}") from None
+    if not lines:
+        raise SurveyError(f"{path}: empty")
+    head = [h.strip().lower() for h in lines[0].split(",")]
+    geo = "lat" in head and "lon" in head
+    if not geo and not ("e" in head and "n" in head):
+        raise SurveyError(f"{path}: the header must be id,e,n[,u] or id,lat,lon[,u]")
+    col = {h: i for i, h in enumerate(head)}
+    out = {}
+    for i, ln in enumerate(lines[1:], 2):
+        f = [x.strip() for x in ln.split(",")]
+        try:
+            a, b = float(f[col["lat" if geo else "e"]]), float(f[col["lon" if geo else "n"]])
+            u = float(f[col["u"]]) if "u" in col and len(f) > col["u"] and f[col["u"]] else 2.5
+        except (ValueError, IndexError, KeyError):
+            raise SurveyError(f"{path}: line {i} is not {','.join(head)}") from None
+        if geo:
+            e, n, _ = frame.to_enu(a, b)
+            a, b = float(e), float(n)
+        out[f[col.get("id", 0)]] = (a, b, u)
+    return out, "geodetic" if geo else "local"
+
+
+def read_ties(path, frame) -> tuple[np.ndarray, np.ndarray]:
+    """Tie points ``name,x,y,lat,lon``: local survey coordinates and the same points' geodetic
+    position (converted to site ENU) — for :func:`fit_similarity`."""
+    from pathlib import Path
+
+    local, enu = [], []
+    for i, ln in enumerate(Path(path).read_text().splitlines(), 1):
+        f = [x.strip() for x in ln.split(",")]
+        if not ln.strip() or ln.startswith("#") or f[0].lower() == "name":
+            continue
+        try:
+            x, y, lat, lon = (float(v) for v in f[1:5])
+        except (ValueError, IndexError):
+            raise SurveyError(f"{path}: line {i} is not name,x,y,lat,lon") from None
+        e, n, _ = frame.to_enu(lat, lon)
+        local.append((x, y))
+        enu.append((float(e), float(n)))
+    return np.array(local).reshape(-1, 2), np.array(enu).reshape(-1, 2)
+
+
+def import_anchors(site, anchors: dict[str, tuple[float, float, float]], ties=None, path=None):
+    """Put anchors (site ENU, or local coordinates tied by ``ties`` = (local, enu)) into the site
+    file; returns (site, the transform or None)."""
+    import tomllib
+    from pathlib import Path
+
+    from fieldnav.site import Anchor, save_site, site_toml
+
+    sim = None
+    pts = {k: v for k, v in anchors.items()}
+    if ties is not None:
+        sim = fit_similarity(*ties)
+        for k, (e, n, u) in anchors.items():
+            (x, y), = sim.apply([(e, n)])
+            pts[k] = (float(x), float(y), u)
+    old = {a.id: a for a in site.anchors}
+    merged = [Anchor(k, *pts[k]) if k in pts else a for k, a in old.items()]
+    merged += [Anchor(k, *v) for k, v in pts.items() if k not in old]
+    doc = tomllib.loads(Path(site.path).read_text())
+    f = site.frame
+    text = site_toml(site.name, f.lat0, f.lon0, f.h0, doc["footprints"]["file"], site.allowed_id, merged,
+                     site.walls, site.doorways)
+    return save_site(path or site.path, text), sim

@@ -215,3 +215,40 @@ def test_calibrate_and_survey_commands_on_recorded_sessions(tmp_path, monkeypatc
     bad = subprocess.run([sys.executable, "-m", "fieldnav", "calibrate", files[0], "--distance", "0"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "distance" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_anchor_import_tied_by_similarity(tmp_path):
+    """Anchors taped in a local grid, tied to the site by three points with known lat/lon."""
+    import shutil
+    import subprocess
+    import sys
+
+    from fieldnav.site import DEMO_SITE, load_site
+
+    for fn in ("demo_site.toml", "demo_buildings.geojson"):
+        shutil.copy(DEMO_SITE.parent / fn, tmp_path / fn)
+    site = load_site(tmp_path / "demo_site.toml")
+    ang = math.radians(-25.0)
+
+    def local(e, n):
+        x, y = e - 10.0, n + 4.0
+        return x * math.cos(ang) + y * math.sin(ang), -x * math.sin(ang) + y * math.cos(ang)
+
+    (tmp_path / "a.csv").write_text("id,e,n,u\n" + "\n".join(f"N{i},{local(e, n)[0]},{local(e, n)[1]},2.5"
+                                                             for i, (e, n) in enumerate([(2, 2), (28, 18)])))
+    ties = []
+    for e, n in [(0, 0), (30, 0), (30, 20)]:
+        lat, lon, _ = site.frame.to_geodetic(e, n)
+        ties.append(f"T,{local(e, n)[0]},{local(e, n)[1]},{float(lat)!r},{float(lon)!r}")
+    (tmp_path / "t.csv").write_text("name,x,y,lat,lon\n" + "\n".join(ties))
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "anchors", str(tmp_path / "a.csv"), "--site",
+                          str(tmp_path / "demo_site.toml"), "--tie", str(tmp_path / "t.csv")], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "rotation -25.000°" in res.stdout and "residuals" in res.stdout
+    got = {a.id: a for a in load_site(tmp_path / "demo_site.toml").anchors}
+    assert abs(got["N0"].e - 2) < 1e-3 and abs(got["N1"].n - 18) < 1e-3 and len(got) == 8
+    one_tie = tmp_path / "t1.csv"
+    one_tie.write_text("name,x,y,lat,lon\n" + ties[0])
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "anchors", str(tmp_path / "a.csv"), "--site",
+                          str(tmp_path / "demo_site.toml"), "--tie", str(one_tie)], capture_output=True, text=True)
+    assert res.returncode == 2 and "at least two points" in res.stderr
