@@ -518,6 +518,22 @@ class Engine:
         self._rebuild()
         return {"ok": True, "message": f"anchors saved into {self.site.path}"}
 
+    def _cmd_anchors_import(self, cmd: dict) -> dict:
+        """Anchors from a CSV (site metres, lat/lon, or a local grid tied by ≥ 2 known points)."""
+        from fieldnav.survey import import_anchors, read_anchor_file, read_ties
+
+        if self.recorder is not None:
+            return {"ok": False, "message": "stop the recording before changing the site"}
+        anchors, kind = read_anchor_file(cmd["file"], self.site.frame)
+        ties = read_ties(cmd["tie"], self.site.frame) if cmd.get("tie") else None
+        self.site, sim = import_anchors(self.site, anchors, ties)
+        self._rebuild()
+        msg = f"{len(anchors)} anchors ({kind}) written into {self.site.path}"
+        if sim is not None:
+            msg += (f"; tie: scale {sim.scale:.4f}, rotation {math.degrees(sim.rotation):.2f}°, residuals "
+                    + ", ".join(f"{r:.3f}" for r in sim.residuals) + " m")
+        return {"ok": True, "message": msg}
+
     def _cmd_survey_clear(self, cmd: dict) -> dict:
         self.survey_point, self.survey_samples, self.survey_results = None, {}, []
         return {"ok": True, "message": "survey cleared"}

@@ -40,6 +40,7 @@ Record:   ctrl+r start   ctrl+x stop   ctrl+m marker
 Sessions: enter evaluate   R recover a damaged one   ctrl+l reload
 Calibrate: ctrl+b begin walk  ctrl+e end walk  ctrl+s save to profile  ctrl+d discard
 Survey:   ctrl+b at point  ctrl+e done  ctrl+o solve  ctrl+s save anchors  ctrl+g geometry
+          ctrl+t import anchors (site metres, lat/lon, or a local grid with a tie file)
 
 Map letters: E ESKF  G FGO  P PF  T truth  A anchor; red dots GNSS, magenta UWB fixes.
 The engine keeps running (and recording) when the app quits or the SSH link drops.

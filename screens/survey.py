@@ -13,7 +13,7 @@ from fieldnav.site import SiteError, load_site
 from fieldnav.survey import SurveyError, hdop_map, live_check
 from screens.common import EngineScreen
 
-GUIDE = ("Marked points (name,e,n[,u] a line, site metres; put some near the corner anchors). Stand the tag on a "
+GUIDE = ("ctrl+t imports anchors from a file. Marked points (name,e,n[,u] a line, site metres; put some near the corner anchors). Stand the tag on a "
          "point, type its name, ctrl+b; after ~10 s ctrl+e. Then ctrl+o solves, ctrl+s saves the anchors "
          "into the site.")
 
@@ -40,6 +40,7 @@ class SurveyScreen(EngineScreen):
         Binding("ctrl+o", "solve", "solve", priority=True),
         Binding("ctrl+s", "save", "save anchors", priority=True),
         Binding("ctrl+g", "geometry", "geometry", priority=True),
+        Binding("ctrl+t", "import_anchors", "import anchors", priority=True),
     ]
 
     def __init__(self) -> None:
@@ -55,6 +56,10 @@ class SurveyScreen(EngineScreen):
                 with Horizontal(classes="row"):
                     yield Label("point ")
                     yield Input(placeholder="name", id="point")
+                yield Label("import anchors: CSV (id,e,n or id,lat,lon), tie CSV (name,x,y,lat,lon)")
+                yield Input(placeholder="anchors.csv", id="anchor_file")
+                yield Input(placeholder="ties.csv (only for a local grid)", id="tie_file")
+                yield Static(id="import_msg", markup=False)
             with Vertical():
                 yield Static(id="survey_state", markup=False)
                 yield Static("ctrl+g draws the expected HDOP over the building", id="geometry", markup=False)
@@ -113,6 +118,14 @@ class SurveyScreen(EngineScreen):
 
     def action_save(self) -> None:
         self.app.command({"cmd": "survey_save"})
+
+    def action_import_anchors(self) -> None:
+        cmd = {"cmd": "anchors_import", "file": self.query_one("#anchor_file", Input).value.strip()}
+        tie = self.query_one("#tie_file", Input).value.strip()
+        if tie:
+            cmd["tie"] = tie
+        reply = self.app.command(cmd)
+        self.query_one("#import_msg", Static).update(reply.get("message", ""))  # residuals stay in view
 
     def action_geometry(self) -> None:
         snap, _ = self.app.client.snapshot()

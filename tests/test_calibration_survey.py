@@ -5,11 +5,25 @@ import math
 import numpy as np
 import pytest
 
-from fieldnav.calibration import (CalibrationError, Profile, Walk, amplitudes_from_imu, combine, k_from_walk,
-                                  load_profiles, save_profiles)
+from fieldnav.calibration import (
+    CalibrationError,
+    Profile,
+    Walk,
+    amplitudes_from_imu,
+    combine,
+    k_from_walk,
+    load_profiles,
+    save_profiles,
+)
 from fieldnav.messages import ImuSample
 from fieldnav.simulator import SimParams, simulate
-from fieldnav.survey import SurveyError, fit_similarity, hdop_map, live_check, solve_survey
+from fieldnav.survey import (
+    SurveyError,
+    fit_similarity,
+    hdop_map,
+    live_check,
+    solve_survey,
+)
 
 K_TRUE = 0.47
 

@@ -10,7 +10,15 @@ import sys
 import pytest
 
 from drivers.capture import decode_bytes, decode_file, strip_comment_header
-from drivers.dwm1001 import DwmDecoder, DwmReport, LecDecoder, TlvDecoder, encode_loc_get, format_lec, parse_lec
+from drivers.dwm1001 import (
+    DwmDecoder,
+    DwmReport,
+    LecDecoder,
+    TlvDecoder,
+    encode_loc_get,
+    format_lec,
+    parse_lec,
+)
 from drivers.framing import ParseStats
 from drivers.ublox import GnssDecoder, config_message, is_ack_for
 from drivers.xsens import XsensDecoder, decode_mtdata2, frame

@@ -9,7 +9,13 @@ import time
 import pytest
 
 from fieldnav.engine import CannedSource, Engine
-from fieldnav.engine_server import EngineClient, LocalClient, Server, engine_alive, peer_uid
+from fieldnav.engine_server import (
+    EngineClient,
+    LocalClient,
+    Server,
+    engine_alive,
+    peer_uid,
+)
 from fieldnav.runner import replay, simulated_inputs
 from fieldnav.sessions import open_session
 

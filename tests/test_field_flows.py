@@ -161,3 +161,36 @@ def test_survey_refuses_too_few_points_and_changes_nothing(config, tmp_path):
     assert not eng.command({"cmd": "survey_start", "point": ""})["ok"]
     assert not eng.command({"cmd": "calib_stop", "distance": 30})["ok"]
     assert not eng.command({"cmd": "calib_save", "profile": ""})["ok"]
+
+
+def test_anchor_import_in_the_app_shows_the_tie_residuals(config, tmp_path):
+    for f in ("demo_site.toml", "demo_buildings.geojson"):
+        shutil.copy(Path(DEMO_SITE).parent / f, tmp_path / f)
+    site = load_site(tmp_path / "demo_site.toml")
+    (tmp_path / "a.csv").write_text("id,e,n,u\nN1,5.0,5.0,2.5\n")  # local grid = site shifted by (1, 1)
+    ties = []
+    for e, n in [(0, 0), (30, 0), (30, 20)]:
+        lat, lon, _ = site.frame.to_geodetic(e, n)
+        ties.append(f"T,{e - 1},{n - 1},{float(lat)!r},{float(lon)!r}")
+    (tmp_path / "t.csv").write_text("name,x,y,lat,lon\n" + "\n".join(ties))
+    rig = Rig(site, [], tmp_path)
+
+    async def go():
+        async with rig.app.run_test(size=(110, 36)) as pilot:
+            await pilot.press("v")
+            await rig.tick(pilot)
+            scr = rig.app.screen
+            scr.query_one("#anchor_file").value = str(tmp_path / "nothing.csv")
+            await pilot.press("ctrl+t")  # a missing file: a message, the site unchanged
+            await pilot.pause()
+            assert len(rig.engine.site.anchors) == 6
+            scr.query_one("#anchor_file").value = str(tmp_path / "a.csv")
+            scr.query_one("#tie_file").value = str(tmp_path / "t.csv")
+            await pilot.press("ctrl+t")
+            await pilot.pause()
+            assert "residuals" in rig.text()
+            n1 = next(a for a in rig.engine.site.anchors if a.id == "N1")
+            assert abs(n1.e - 6.0) < 1e-3 and abs(n1.n - 6.0) < 1e-3
+
+    asyncio.run(go())
+    assert any(a.id == "N1" for a in load_site(tmp_path / "demo_site.toml").anchors)  # persisted

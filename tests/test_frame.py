@@ -2,7 +2,12 @@ import numpy as np
 import pytest
 
 from fieldnav.frame import LocalFrame
-from fieldnav.orientation import heading_from_quat, psi_to_enu_yaw, quat_from_euler_enu, wrap
+from fieldnav.orientation import (
+    heading_from_quat,
+    psi_to_enu_yaw,
+    quat_from_euler_enu,
+    wrap,
+)
 
 
 def test_enu_round_trip_scalar_and_array():

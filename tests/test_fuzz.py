@@ -9,7 +9,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.dwm1001 import DwmDecoder, DwmReport, LecDecoder, TlvDecoder, encode_loc_get, format_lec
+from drivers.dwm1001 import (
+    DwmDecoder,
+    DwmReport,
+    LecDecoder,
+    TlvDecoder,
+    encode_loc_get,
+    format_lec,
+)
 from drivers.ublox import GnssDecoder, config_message
 from drivers.xsens import XsensDecoder, frame
 from fieldnav.messages import UwbRange

@@ -3,7 +3,16 @@ import math
 import numpy as np
 
 from fieldnav.estimators import EnuFix, Eskf, GnssRaw
-from fieldnav.messages import Decision, Estimate, GnssFix, Gating, ImuSample, Step, UwbRange, UwbRanges
+from fieldnav.messages import (
+    Decision,
+    Estimate,
+    Gating,
+    GnssFix,
+    ImuSample,
+    Step,
+    UwbRange,
+    UwbRanges,
+)
 from fieldnav.pdr import G
 from fieldnav.pipeline import Pipeline
 

@@ -52,8 +52,9 @@ def test_demo_site(demo_site):
     assert len(demo_site.forbidden) >= 4
     assert demo_site.walls and demo_site.doorways
     # The doorway is a gap in the Lab's wall: line of sight passes through it.
-    from fieldnav.uwb import count_crossings
     import numpy as np
+
+    from fieldnav.uwb import count_crossings
 
     segs = demo_site.wall_segments()
     assert count_crossings(np.array([15.0, -3.0]), np.array([15.0, 3.0]), segs) == 0
