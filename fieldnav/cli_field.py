@@ -38,7 +38,15 @@ def _cmd_survey(args: argparse.Namespace) -> int:
     site = s.site()
     points = read_points(args.points)
     samples = session_ranges(s, args.dwell)
-    results = solve_from_samples(points, samples, site, args.noise)
+    tapes = []
+    for t in args.tape or []:
+        try:
+            a, b, d = t.split(",")
+            tapes.append((a.strip(), b.strip(), float(d)))
+        except ValueError:
+            print(f"fieldnav survey: --tape wants A,B,METRES, not {t!r}")
+            return 2
+    results = solve_from_samples(points, samples, site, args.noise, tapes)
     print(f"{'anchor':<8} {'e':>8} {'n':>8} {'bias':>7} {'σ':>6} {'rms':>6} {'moved':>6}  flag")
     for r in results:
         moved = f"{r.moved:.2f}" if r.moved is not None else "-"
@@ -117,6 +125,7 @@ def add_parsers(sub) -> None:
     s.add_argument("--points", required=True, help="CSV name,e,n[,u] of the marked points (site metres)")
     s.add_argument("--dwell", type=float, default=60.0, help="seconds after each marker that belong to its point")
     s.add_argument("--noise", type=float, default=0.05, help="1-σ of one range (m)")
+    s.add_argument("--tape", action="append", metavar="A,B,METRES", help="a taped distance between two anchors")
     s.add_argument("--save", metavar="SITE", help="write the surveyed anchors into this site file")
     s.set_defaults(func=_cmd_survey)
 

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import bisect
 import math
+
+import numpy as np
 import shutil
 import time
 from collections import deque
@@ -130,6 +132,7 @@ class Engine:
         self.history: deque = deque()  # the last PREROLL_S of inputs
         self.profile: str | None = None  # operator profile in use
         self.calib: list[float] | None = None  # amplitudes of the calibration walk under way
+        self.calib_t0 = 0.0
         self.calib_walks: list = []
         self.survey_point: str | None = None  # where the tag stands while ranges are collected
         self.survey_samples: dict[str, dict[str, list[float]]] = {}
@@ -441,15 +444,36 @@ class Engine:
     # -- calibration walks (operator profiles hold the result) ------------------------------------
     def _cmd_calib_start(self, cmd: dict) -> dict:
         self.calib = []
+        self.calib_t0 = self.clock()
         return {"ok": True, "message": "calibration walk started: walk the measured line, then stop"}
+
+    def _fix_near(self, source: str, t: float, window: float = 3.0) -> tuple[float, float] | None:
+        """Mean GNSS or UWB position over the ``window`` s before ``t`` (the walker stands still)."""
+        pts = [(e, n) for ts, e, n in self.tracks[source].points if t - window <= ts <= t]
+        return tuple(np.mean(pts, axis=0)) if len(pts) >= 3 else None
+
+    def _measured_distance(self, source: str) -> float:
+        """The calibration line's length from GNSS (≥ 50 m, in the open) or UWB fixes at its ends."""
+        from fieldnav.calibration import CalibrationError
+
+        a = self._fix_near(source, self.calib_t0)
+        b = self._fix_near(source, self.clock())
+        if a is None or b is None:
+            raise CalibrationError(f"not enough {source.upper()} fixes at both ends: stand still 3 s at each")
+        d = math.dist(a, b)
+        if source == "gnss" and d < 50.0:
+            raise CalibrationError(f"GNSS measured {d:.1f} m: a GNSS calibration walk must be 50 m or more")
+        return d
 
     def _cmd_calib_stop(self, cmd: dict) -> dict:
         from fieldnav.calibration import CalibrationError, Walk
 
         if self.calib is None:
             return {"ok": False, "message": "no calibration walk under way"}
-        walk = Walk(float(cmd.get("distance", 0.0)), tuple(self.calib), self.settings.pdr.k_unit)
         try:
+            dist = cmd.get("distance", 0.0)
+            dist = self._measured_distance(dist) if dist in ("gnss", "uwb") else float(dist)
+            walk = Walk(dist, tuple(self.calib), self.settings.pdr.k_unit)
             k = walk.k
         except CalibrationError as exc:
             return {"ok": False, "message": f"{exc}; the walk is still running"}
@@ -502,7 +526,8 @@ class Engine:
 
         points = {k: tuple(float(x) for x in v) for k, v in cmd.get("points", {}).items()}
         samples = {p: d for p, d in self.survey_samples.items() if p in points and d}
-        self.survey_results = solve_from_samples(points, samples, self.site, float(cmd.get("noise", 0.05)))
+        tapes = [(str(a), str(b), float(d)) for a, b, d in cmd.get("tapes", [])]
+        self.survey_results = solve_from_samples(points, samples, self.site, float(cmd.get("noise", 0.05)), tapes)
         flagged = [r.id for r in self.survey_results if r.flag]
         return {"ok": True, "message": f"{len(self.survey_results)} anchors solved"
                                        + (f"; check {', '.join(flagged)}" if flagged else "")}

@@ -247,7 +247,7 @@ def session_ranges(session, dwell_s: float = 60.0) -> dict[str, dict[str, list[f
 
 
 def solve_from_samples(points: dict[str, tuple[float, float, float]], samples: dict[str, dict[str, list[float]]],
-                       site, noise: float = 0.05) -> list[AnchorResult]:
+                       site, noise: float = 0.05, tapes: list[tuple[str, str, float]] = ()) -> list[AnchorResult]:
     """Per-point range samples → robust means → the survey solution against ``site``'s anchors."""
     names = [n for n in points if n in samples]
     missing = [n for n in samples if n not in points]
@@ -261,7 +261,8 @@ def solve_from_samples(points: dict[str, tuple[float, float, float]], samples: d
                              for n in names]) for aid in ids}
     per = max(1, int(np.median(counts))) if counts else 1
     return solve_survey(pts, ranges, {aid: anchors[aid].u for aid in ids},
-                        {aid: (anchors[aid].e, anchors[aid].n) for aid in ids}, noise=noise / math.sqrt(per))
+                        {aid: (anchors[aid].e, anchors[aid].n) for aid in ids}, tapes=tapes,
+                        noise=noise / math.sqrt(per))
 
 
 def save_anchors(site, results: list[AnchorResult], path=None):

@@ -10,9 +10,9 @@ from textual.widgets import Footer, Input, Label, Static
 from fieldnav.calibration import CalibrationError, combine_ks
 from screens.common import EngineScreen
 
-GUIDE = """Walk a line of known length at your normal pace:
-  a taped straight line (enter its length), between two surveyed points (their distance), or
-  outdoors over 50 m or more between two GNSS-marked points.
+GUIDE = """Walk a line of known length at your normal pace: a taped straight line (enter its length);
+  or type  uwb  to measure it from UWB fixes at its ends (inside the anchors), or  gnss  outdoors
+  over 50 m or more (stand still 3 s at each end).
   ctrl+b at the start line · walk · ctrl+e at the end line (the length must be filled in)
   Walk it three times or more; the median K is kept, walks far from the others are flagged.
   ctrl+s saves the walks into the operator profile and uses its K from now on."""
@@ -35,7 +35,7 @@ class CalibrateScreen(EngineScreen):
         yield Static(GUIDE, classes="hint", markup=False)
         with Horizontal(classes="row"):
             yield Label("distance (m) ")
-            yield Input(placeholder="e.g. 30", id="distance")
+            yield Input(placeholder="e.g. 30, or uwb / gnss", id="distance")
         with Horizontal(classes="row"):
             yield Label("profile      ")
             yield Input(placeholder="operator name", id="profile")
@@ -62,11 +62,14 @@ class CalibrateScreen(EngineScreen):
         self.app.command({"cmd": "calib_start"})
 
     def action_end(self) -> None:
-        text = self.query_one("#distance", Input).value.strip()
+        text = self.query_one("#distance", Input).value.strip().lower()
+        if text in ("uwb", "gnss"):
+            self.app.command({"cmd": "calib_stop", "distance": text})
+            return
         try:
             distance = float(text)
         except ValueError:
-            self.notify(f"the walk's length must be a number of metres, not {text!r}", severity="error")
+            self.notify(f"the walk's length: metres, uwb or gnss — not {text!r}", severity="error")
             return
         self.app.command({"cmd": "calib_stop", "distance": distance})
 

@@ -194,3 +194,29 @@ def test_anchor_import_in_the_app_shows_the_tie_residuals(config, tmp_path):
 
     asyncio.run(go())
     assert any(a.id == "N1" for a in load_site(tmp_path / "demo_site.toml").anchors)  # persisted
+
+
+def test_calibration_distance_from_fixes(config, tmp_path):
+    """The line's length measured by UWB fixes at both ends; GNSS refuses a line under 50 m."""
+    run, imu = calibration_walk()
+    start, end = (-25.0, -2.5), (5.0, -2.5)  # the line's ends; the walker stands at each a few seconds
+    t_now = [0.0]
+    eng = Engine(run.site, sources=[CannedSource("sim", imu, lambda: t_now[0])], clock=lambda: t_now[0],
+                 mode="canned")
+    while t_now[0] < run.walk.t_start[0] - 0.5:  # fixes at the start (as the trilateration node gives)
+        t_now[0] += 0.1
+        eng.pump()
+        eng.tracks["uwb"].add(t_now[0], start[0], start[1], 0.0)
+        eng.tracks["gnss"].add(t_now[0], start[0], start[1], 0.0)
+    assert eng.command({"cmd": "calib_start"})["ok"]
+    while t_now[0] < run.walk.t_end[-1] + 4.0:
+        t_now[0] += 0.1
+        eng.pump()
+        if t_now[0] > run.walk.t_end[-1]:
+            eng.tracks["uwb"].add(t_now[0], end[0], end[1], 0.0)
+            eng.tracks["gnss"].add(t_now[0], end[0], end[1], 0.0)
+    reply = eng.command({"cmd": "calib_stop", "distance": "gnss"})
+    assert not reply["ok"] and "50 m" in reply["message"] and eng.calib is not None
+    reply = eng.command({"cmd": "calib_stop", "distance": "uwb"})
+    assert reply["ok"], reply
+    assert eng.calib_walks[0].distance == pytest.approx(30.0) and abs(reply["k"] / 0.47 - 1) < 0.03
