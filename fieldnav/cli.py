@@ -219,6 +219,9 @@ def _cmd_engine(args: argparse.Namespace) -> int:
     if active:
         print("  " + engine.command({"cmd": "use_profile", "name": active})["message"], flush=True)
     server = Server(engine)
+    # Device threads wait for the interpreter lock while the loop runs the estimators; a 1 ms
+    # switch interval (default 5 ms) bounds how late a sample's host stamp can get.
+    sys.setswitchinterval(0.001)
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
     signal.signal(signal.SIGINT, lambda *_: server.stop())
     found = ", ".join(f"{s.kind} on {s.link.port.device}" for s in manager.sources()) or "no devices"

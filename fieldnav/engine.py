@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import bisect
 import math
-
-import numpy as np
 import shutil
 import time
 from collections import deque
@@ -24,6 +22,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
+
+import numpy as np
 
 from fieldnav.messages import (
     Decision,

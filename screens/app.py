@@ -76,12 +76,15 @@ class FieldnavApp(App):
     CSS_PATH = "app.tcss"
     TITLE = "fieldnav"
     # Letters when no text field has focus; F-keys always (escape leaves a text field).
+    # Letters when no text field has focus; F-keys always (escape leaves a text field). The
+    # screen keys stay out of the footer (its key widgets are rebuilt on every switch, which made
+    # switching slow); the status line names them and ? lists everything.
     BINDINGS = [
-        Binding("l,f2", "show('live')", "live", key_display="l"), Binding("d,f3", "show('devices')", "devices", key_display="d"),
-        Binding("s,f4", "show('site')", "site", key_display="s"), Binding("r,f5", "show('record')", "record", key_display="r"),
-        Binding("b,f6", "show('sessions')", "sessions", key_display="b"),
-        Binding("k,f7", "show('calibrate')", "calibrate", key_display="k"),
-        Binding("v,f8", "show('survey')", "survey", key_display="v"),
+        Binding("l,f2", "show('live')", "live", show=False), Binding("d,f3", "show('devices')", "devices", show=False),
+        Binding("s,f4", "show('site')", "site", show=False), Binding("r,f5", "show('record')", "record", show=False),
+        Binding("b,f6", "show('sessions')", "sessions", show=False),
+        Binding("k,f7", "show('calibrate')", "calibrate", show=False),
+        Binding("v,f8", "show('survey')", "survey", show=False),
         Binding("question_mark,f1", "help", "help", key_display="?"),
         Binding("q,f10", "quit_app", "quit", key_display="q"),
         Binding("escape", "blur", "leave field", show=False),

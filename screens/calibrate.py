@@ -5,10 +5,10 @@ from __future__ import annotations
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal
-from textual.widgets import Footer, Input, Label, Static
+from textual.widgets import Input, Label, Static
 
 from fieldnav.calibration import CalibrationError, combine_ks
-from screens.common import EngineScreen
+from screens.common import EngineScreen, KeyHints
 
 GUIDE = """Walk a line of known length at your normal pace: a taped straight line (enter its length);
   or type  uwb  to measure it from UWB fixes at its ends (inside the anchors), or  gnss  outdoors
@@ -40,7 +40,7 @@ class CalibrateScreen(EngineScreen):
             yield Label("profile      ")
             yield Input(placeholder="operator name", id="profile")
         yield Static(id="calib_state", markup=False)
-        yield Footer()
+        yield KeyHints(markup=False)
 
     def show(self, snap: dict, tracks: dict) -> None:
         cal, k = snap.get("calibration", {}), snap.get("k", {})

@@ -5,6 +5,22 @@ from __future__ import annotations
 from textual.screen import Screen
 from textual.widgets import Static
 
+
+class KeyHints(Static):
+    """The footer of key hints: built once from the screen's bindings. (Textual's Footer rebuilds
+    its key widgets on every screen switch, a third of the switch time here.)"""
+
+    DEFAULT_CSS = "KeyHints { dock: bottom; height: 1; background: $panel; }"
+
+    def on_mount(self) -> None:
+        keys = []
+        for b in [*getattr(self.screen, "BINDINGS", []), *getattr(self.app, "BINDINGS", [])]:
+            if getattr(b, "show", True) and getattr(b, "description", ""):
+                shown = b.key_display or b.key.split(",")[0]
+                shown = shown.replace("ctrl+", "^")
+                keys.append(f"{shown} {b.description}")
+        self.update("  ".join(keys), layout=False)
+
 NAMES = {"eskf": "ESKF", "fgo": "FGO", "pf": "PF"}
 LETTERS = {"eskf": "E", "fgo": "G", "pf": "P"}
 STATE_MARK = {"ok": "OK", "degraded": "DEGRADED", "lost": "LOST", "connecting": "connecting", "configuring": "configuring"}
@@ -31,7 +47,7 @@ def status_line(snap: dict | None) -> str:
     else:
         parts.append("not recording")
     parts.append(f"free {rec.get('free_mib', 0):,} MiB")
-    return "  ·  ".join(parts)
+    return "  ·  ".join(parts) + "   [l d s r b k v]"
 
 
 class EngineScreen(Screen):

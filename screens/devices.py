@@ -5,9 +5,9 @@ from __future__ import annotations
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
-from textual.widgets import DataTable, Footer, Input, Label, Select, Static
+from textual.widgets import DataTable, Input, Label, Select, Static
 
-from screens.common import STATE_MARK, EngineScreen, fmt_num
+from screens.common import STATE_MARK, EngineScreen, KeyHints, fmt_num
 
 KINDS = ("ublox", "xsens", "dwm1001")
 
@@ -59,7 +59,7 @@ class DevicesScreen(EngineScreen):
         yield Static("staged: nothing written yet — ctrl+w writes the settings to the selected device",
                      id="answer", markup=False)
         yield DataTable(id="ports", cursor_type="row")
-        yield Footer()
+        yield KeyHints(markup=False)
 
     def on_mount(self) -> None:
         super().on_mount()

@@ -8,12 +8,12 @@ import numpy as np
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
-from textual.widgets import Footer, Sparkline, Static
+from textual.widgets import Sparkline, Static
 
 from fieldnav.settings import ONLINE
 from fieldnav.site import SiteError, load_site
 from screens.braille import BrailleMap
-from screens.common import LETTERS, NAMES, EngineScreen, fmt_num, sigma
+from screens.common import LETTERS, NAMES, EngineScreen, KeyHints, fmt_num, sigma
 
 
 class LiveScreen(EngineScreen):
@@ -44,7 +44,7 @@ class LiveScreen(EngineScreen):
                 yield Static("NIS (primary)", classes="label")
                 yield Sparkline([0.0], id="nis")
                 yield Static(id="gating", markup=False)
-        yield Footer()
+        yield KeyHints(markup=False)
 
     def _load_site(self, path: str) -> None:
         """Footprints, walls and anchors for the map, from the engine's site file."""

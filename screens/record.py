@@ -5,9 +5,9 @@ from __future__ import annotations
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
-from textual.widgets import Footer, Input, Label, Select, Static
+from textual.widgets import Input, Label, Select, Static
 
-from screens.common import EngineScreen
+from screens.common import EngineScreen, KeyHints
 
 SCENARIOS = [("indoor", "indoor"), ("outdoor", "outdoor"), ("seamless", "seamless"), ("other", "other")]
 
@@ -40,7 +40,7 @@ class RecordScreen(EngineScreen):
                 yield Input(id="notes")
         yield Static(id="rec_state", markup=False)
         yield Static("ctrl+r starts · ctrl+x stops · m (on Live) or ctrl+m here adds an event marker", classes="hint")
-        yield Footer()
+        yield KeyHints(markup=False)
 
     def show(self, snap: dict, tracks: dict) -> None:
         rec = snap["recording"]

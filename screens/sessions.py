@@ -7,12 +7,12 @@ from pathlib import Path
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import VerticalScroll
-from textual.widgets import DataTable, Footer, Static
+from textual.widgets import DataTable, Static
 
 from fieldnav.evaluation import ascii_cdf
 from fieldnav.review import evaluate, format_eval
 from fieldnav.sessions import SessionError, list_sessions, open_session, recover
-from screens.common import EngineScreen
+from screens.common import EngineScreen, KeyHints
 
 
 class SessionsScreen(EngineScreen):
@@ -33,7 +33,7 @@ class SessionsScreen(EngineScreen):
         yield DataTable(id="list", cursor_type="row")
         with VerticalScroll(id="result_box"):
             yield Static("select a session and press enter to evaluate it", id="result", markup=False)
-        yield Footer()
+        yield KeyHints(markup=False)
 
     def on_mount(self) -> None:
         super().on_mount()

@@ -9,13 +9,13 @@ import numpy as np
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
-from textual.widgets import Footer, Input, Label, OptionList, Static
+from textual.widgets import Input, Label, OptionList, Static
 
 from fieldnav.footprints import MapFileError, load_footprints
 from fieldnav.frame import LocalFrame
 from fieldnav.site import SiteError, load_site, save_site, site_toml
 from screens.braille import BrailleMap
-from screens.common import EngineScreen
+from screens.common import EngineScreen, KeyHints
 
 
 class SiteScreen(EngineScreen):
@@ -46,7 +46,7 @@ class SiteScreen(EngineScreen):
                 yield OptionList(id="buildings")
                 yield Static(id="site_msg", markup=False)
             yield BrailleMap(id="site_map")
-        yield Footer()
+        yield KeyHints(markup=False)
 
     def show(self, snap: dict, tracks: dict) -> None:
         path = snap["site"]["path"]

@@ -7,11 +7,11 @@ import numpy as np
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
-from textual.widgets import Footer, Input, Label, Static, TextArea
+from textual.widgets import Input, Label, Static, TextArea
 
 from fieldnav.site import SiteError, load_site
 from fieldnav.survey import SurveyError, hdop_map, live_check
-from screens.common import EngineScreen
+from screens.common import EngineScreen, KeyHints
 
 GUIDE = ("ctrl+t imports anchors from a file. Marked points (name,e,n[,u] a line, site metres; put some near the corner anchors). Stand the tag on a "
          "point, type its name, ctrl+b; after ~10 s ctrl+e. Then ctrl+o solves, ctrl+s saves the anchors "
@@ -63,7 +63,7 @@ class SurveyScreen(EngineScreen):
             with Vertical():
                 yield Static(id="survey_state", markup=False)
                 yield Static("ctrl+g draws the expected HDOP over the building", id="geometry", markup=False)
-        yield Footer()
+        yield KeyHints(markup=False)
 
     def points(self) -> dict[str, tuple[float, float, float]]:
         out = {}
