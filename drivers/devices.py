@@ -7,7 +7,6 @@ The set-up runs in the link's reader thread (the only reader of the port) throug
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -240,17 +239,3 @@ class DwmDriver:
 
 
 DRIVERS: dict[str, Callable[[], Driver]] = {"ublox": UbloxDriver, "xsens": XsensDriver, "dwm1001": DwmDriver}
-
-
-def health_status(kind: str, status: dict[str, object]) -> str:
-    """A one-line device status for the health panel."""
-    if kind == "ublox":
-        acc = status.get("h_acc")
-        acc_s = f"{acc:.1f} m" if isinstance(acc, float) and math.isfinite(acc) else "?"
-        return f"fix {status.get('fix')}  sv {status.get('num_sv')}  hAcc {acc_s}  {status.get('protocol') or ''}".strip()
-    if kind == "xsens":
-        word = status.get("status_word")
-        gaps = f"counter gaps {status.get('counter_gaps')} ({status.get('missed_packets')} missed)"
-        return f"status {word:#010x}  {gaps}" if isinstance(word, int) else gaps
-    anchors = status.get("anchors") or []
-    return f"anchors {len(anchors)} ({','.join(anchors)})  qf {status.get('quality')}"

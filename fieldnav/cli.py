@@ -129,8 +129,8 @@ def _watch(detections) -> int:
     """Connect and configure every detected device, then print its health once a second."""
     import time
 
-    from drivers.devices import health_status
     from drivers.serialio import DeviceLink
+    from fieldnav.health import status_text
 
     links = [DeviceLink(d).start() for d in detections]
     try:
@@ -142,7 +142,7 @@ def _watch(detections) -> int:
                 age = f"{h.last_age:.1f}s" if h.last_age < 1e6 else "never"
                 print(f"{h.kind:<8} {h.state:<11} {h.rate_hz:6.1f} Hz  last {age:>6}  {h.messages} msgs  "
                       f"{h.checksum_errors} cksum  {h.parse_errors} parse  {h.reconnects} reconnects  "
-                      f"{health_status(h.kind, h.status)}", flush=True)
+                      f"{status_text(h.kind, h.status)}", flush=True)
             print(flush=True)
     finally:
         for lk in links:

@@ -7,22 +7,10 @@ from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.widgets import DataTable, Input, Label, Select, Static
 
-from screens.common import STATE_MARK, EngineScreen, KeyHints, fmt_num
+from fieldnav.health import status_text
+from screens.common import STATE_MARK, EngineScreen, KeyHints
 
 KINDS = ("ublox", "xsens", "dwm1001")
-
-
-def device_status(kind: str, st: dict) -> str:
-    if kind == "ublox":
-        return f"fix {st.get('fix')} sv {st.get('num_sv')} hAcc {fmt_num(st.get('h_acc'), '.1f')} m {st.get('protocol') or ''}"
-    if kind == "xsens":
-        word = st.get("status_word")
-        w = f"{word:#010x}" if isinstance(word, int) else "–"
-        return f"status {w} gaps {st.get('counter_gaps', 0)} ({st.get('missed_packets', 0)} missed)"
-    if kind == "dwm1001":
-        anchors = st.get("anchors") or []
-        return f"{len(anchors)} anchors qf {fmt_num(st.get('quality'), 'd')} {st.get('mode', '')}"
-    return ""
 
 
 class DevicesScreen(EngineScreen):
@@ -76,7 +64,7 @@ class DevicesScreen(EngineScreen):
             rows.append((d["kind"], d.get("port", ""), STATE_MARK.get(d.get("state"), d.get("state", "?")),
                          f"{d.get('rate_hz', 0):.0f} Hz", "never" if age is None else f"{age:.1f}s",
                          str(d.get("messages", 0)), str(d.get("checksum_errors", 0)), str(d.get("parse_errors", 0)),
-                         str(d.get("reconnects", 0)), device_status(d["kind"], d.get("status", {}))))
+                         str(d.get("reconnects", 0)), status_text(d["kind"], d.get("status", {}))))
         if rows != self._rows:  # rebuild the table only when something changed
             self._rows = rows
             row = t.cursor_row
