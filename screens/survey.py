@@ -56,6 +56,9 @@ class SurveyScreen(EngineScreen):
                 with Horizontal(classes="row"):
                     yield Label("point ")
                     yield Input(placeholder="name", id="point")
+                with Horizontal(classes="row"):
+                    yield Label("tapes ")
+                    yield Input(placeholder="A,B,metres; … (optional)", id="tapes")
                 yield Label("import anchors: CSV (id,e,n or id,lat,lon), tie CSV (name,x,y,lat,lon)")
                 yield Input(placeholder="anchors.csv", id="anchor_file")
                 yield Input(placeholder="ties.csv (only for a local grid)", id="tie_file")
@@ -108,13 +111,26 @@ class SurveyScreen(EngineScreen):
     def action_end(self) -> None:
         self.app.command({"cmd": "survey_stop"})
 
+    def tapes(self) -> list[list]:
+        """Taped anchor-to-anchor distances: ``A,B,metres`` separated by semicolons."""
+        out = []
+        for item in self.query_one("#tapes", Input).value.split(";"):
+            if not item.strip():
+                continue
+            try:
+                a, b, d = (x.strip() for x in item.split(","))
+                out.append([a, b, float(d)])
+            except ValueError:
+                raise SurveyError(f"a tape is A,B,metres, not {item.strip()!r}") from None
+        return out
+
     def action_solve(self) -> None:
         try:
-            pts = self.points()
+            pts, tapes = self.points(), self.tapes()
         except SurveyError as exc:
             self.notify(str(exc), severity="error")
             return
-        self.app.command({"cmd": "survey_solve", "points": {k: list(v) for k, v in pts.items()}})
+        self.app.command({"cmd": "survey_solve", "points": {k: list(v) for k, v in pts.items()}, "tapes": tapes})
 
     def action_save(self) -> None:
         self.app.command({"cmd": "survey_save"})

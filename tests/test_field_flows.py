@@ -131,6 +131,7 @@ def test_survey_flow_solves_flags_and_saves_into_the_site(config, tmp_path):
             await rig.tick(pilot)
             assert not rig.engine.survey_results
             scr.query_one("#points").text = "\n".join(f"{n},{e},{no}" for n, e, no in SURVEY)
+            scr.query_one("#tapes").value = "0A01,0A02,29.0"
             await pilot.press("ctrl+o")
             await rig.tick(pilot)
             res = {r.id: r for r in rig.engine.survey_results}
