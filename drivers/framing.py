@@ -8,6 +8,7 @@ health panel shows.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import asdict, dataclass
 from typing import Generic, TypeVar
 
@@ -54,7 +55,7 @@ class ByteBuffer:
         self.stats.dropped_bytes += n
 
 
-class Framer(Generic[F]):
+class Framer(ABC, Generic[F]):
     """Base of the binary framers: feeds the buffer in pieces no larger than a quarter of its
     limit (so one big read never pushes unframed bytes out) and collects what ``_frames`` finds."""
 
@@ -70,5 +71,7 @@ class Framer(Generic[F]):
             self._frames(out)
         return out
 
+    @abstractmethod
     def _frames(self, out: list[F]) -> None:
-        raise NotImplementedError
+        """Append every complete frame at the buffer's start to ``out``, consuming it; skip
+        (and count) bytes that start no frame; stop when only an incomplete frame is left."""
