@@ -41,13 +41,14 @@ def status_line(snap: dict | None) -> str:
     if snap is None:
         return "fieldnav · waiting for the engine…"
     rec = snap.get("recording", {})
-    parts = [f"fieldnav · {snap.get('mode', '?')} · {snap.get('site', {}).get('name', '')}"]
+    # the screen keys first: on an 80-column terminal the end of this line is cut off
+    parts = [f"fieldnav · {snap.get('mode', '?')} · keys l d s r b k v ?", snap.get("site", {}).get("name", "")]
     if rec.get("active"):
         parts.append(f"● REC {rec.get('name')} {rec.get('duration', 0):.0f} s {rec.get('size_mib', 0):.1f} MiB")
     else:
         parts.append("not recording")
     parts.append(f"free {rec.get('free_mib', 0):,} MiB")
-    return "  ·  ".join(parts) + "   [l d s r b k v]"
+    return "  ·  ".join(parts)
 
 
 class EngineScreen(Screen):
