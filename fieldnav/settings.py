@@ -96,6 +96,15 @@ def _assign(data: dict, dotted: str, text: str) -> None:
 
 
 def _parse(text: str, current, name: str):
+    if current is None:  # an optional setting that is off: a number turns it on
+        if text.lower() in ("none", "null", "off", ""):
+            return None
+        for cast in (int, float):
+            try:
+                return cast(text)
+            except ValueError:
+                pass
+        return text
     try:
         if isinstance(current, bool):
             if text.lower() not in ("true", "false", "1", "0", "yes", "no"):

@@ -38,14 +38,87 @@ def predict_ranges(e: float, n: float, anchors: np.ndarray, tag_height: float) -
 
 
 def robust_weights(residual: np.ndarray, sigma: np.ndarray | float, cfg: UwbConfig) -> np.ndarray:
-    """IRLS weights for range residuals (measured − predicted), asymmetric for NLOS."""
+    """IRLS weights for range residuals (measured − predicted), asymmetric for NLOS:
+    :func:`range_weight` on arrays."""
     u = residual / sigma
-    w = np.ones_like(u)
-    long = u > 0
-    w[long] = 1.0 / (1.0 + (u[long] / cfg.cauchy) ** 2)
-    short = (~long) & (np.abs(u) > cfg.huber)
-    w[short] = cfg.huber / np.abs(u[short])
-    return w
+    au = np.abs(u)
+    return np.where(u > 0, 1.0 / (1.0 + (u / cfg.cauchy) ** 2), np.where(au > cfg.huber, cfg.huber / np.maximum(au, 1e-12), 1.0))
+
+
+def range_weight(u: float, cfg: UwbConfig) -> float:
+    """IRLS weight of one normalised range residual u: Cauchy on the long (NLOS) side, Huber on
+    the short side."""
+    if u > 0:
+        return 1.0 / (1.0 + (u / cfg.cauchy) ** 2)
+    return cfg.huber / -u if -u > cfg.huber else 1.0
+
+
+@dataclass(frozen=True)
+class RangeUpdate:
+    """Result of :func:`robust_range_update`."""
+
+    x: np.ndarray
+    P: np.ndarray
+    used: np.ndarray  # bool per range: inside the gate
+    weights: np.ndarray  # robust weight per range (last iteration)
+    nis: float
+
+
+def robust_range_update(x: np.ndarray, P: np.ndarray, r: np.ndarray, a: np.ndarray, sigma: np.ndarray,
+                        cfg: UwbConfig, gate: np.ndarray, iterations: int = 2) -> RangeUpdate | None:
+    """Tightly coupled, NLOS-robust Kalman update with a set of ranges, for any state whose first
+    two components are the horizontal position (the ESKF's six, the FGO's two-state bridge).
+
+    Iterated (relinearised at the updated position) with IRLS weights from the innovation
+    sigma, so a long NLOS range is down-weighted rather than trusted or thrown away; ranges
+    farther than ``gate`` (m, per range) from the prediction are left out.
+
+    Ranges observe only the position, so the update runs in information form on 2×2 blocks
+    (push-through identity: Jᵀ(J P Jᵀ + R)⁻¹ = (I + A P)⁻¹ JᵀR⁻¹ with A = JᵀR⁻¹J) — no m×m
+    inverse — and, for the ≤ 4 ranges of a DWM1001 tag, in plain floats: numpy's per-call
+    overhead on arrays this small cost four times as much (this runs at 10 Hz per back-end).
+    Returns None when every range is outside its gate.
+    """
+    x0 = np.asarray(x, float)
+    e0, n0 = float(x0[0]), float(x0[1])
+    p00, p01, p11 = float(P[0, 0]), float(P[0, 1]), float(P[1, 1])
+    Pcol = P[:, :2]
+    rows = list(zip(a[:, 0].tolist(), a[:, 1].tolist(), ((cfg.tag_height - a[:, 2]) ** 2).tolist(),
+                    np.asarray(r, float).tolist(), np.asarray(sigma, float).tolist(), np.asarray(gate, float).tolist()))
+    e, n = e0, n0
+    used, weights = [False] * len(rows), [1.0] * len(rows)
+    for _ in range(max(1, iterations)):
+        a00 = a01 = a11 = b0 = b1 = q = 0.0
+        for i, (ae, an, dz2, ri, si, gi) in enumerate(rows):
+            de, dn = e - ae, n - an
+            pred = math.sqrt(de * de + dn * dn + dz2)
+            je, jn = de / max(pred, 1e-3), dn / max(pred, 1e-3)
+            res = ri - pred
+            s_inn = math.sqrt(je * je * p00 + 2.0 * je * jn * p01 + jn * jn * p11 + si * si)
+            weights[i] = w = range_weight(res / s_inn, cfg)
+            used[i] = abs(res) < gi
+            if used[i]:
+                iw = max(w, 1e-3) / (si * si)  # R⁻¹
+                nu = res - je * (e0 - e) - jn * (n0 - n)  # linearised at (e, n)
+                a00 += iw * je * je
+                a01 += iw * je * jn
+                a11 += iw * jn * jn
+                b0 += iw * je * nu
+                b1 += iw * jn * nu
+                q += iw * nu * nu
+        if not any(used):
+            return None
+        m00, m01 = 1.0 + a00 * p00 + a01 * p01, a00 * p01 + a01 * p11  # I + A·P
+        m10, m11 = a01 * p00 + a11 * p01, 1.0 + a01 * p01 + a11 * p11
+        det = m00 * m11 - m01 * m10
+        i00, i01, i10, i11 = m11 / det, -m01 / det, -m10 / det, m00 / det
+        g0, g1 = i00 * b0 + i01 * b1, i10 * b0 + i11 * b1
+        xi = x0 + Pcol @ np.array([g0, g1])
+        e, n = float(xi[0]), float(xi[1])
+    C = np.array([[i00 * a00 + i01 * a01, i00 * a01 + i01 * a11], [i10 * a00 + i11 * a01, i10 * a01 + i11 * a11]])
+    P_new = P - Pcol @ C @ Pcol.T
+    nis = q - (b0 * (p00 * g0 + p01 * g1) + b1 * (p01 * g0 + p11 * g1))
+    return RangeUpdate(xi, 0.5 * (P_new + P_new.T), np.array(used), np.array(weights), float(nis))
 
 
 def match_anchors(msg: UwbRanges, anchor_index: dict[str, int], anchors: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:

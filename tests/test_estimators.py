@@ -224,3 +224,38 @@ def test_fgo_planned_restarts_keep_it_on_track():
     assert fgo.stats["refreshes"] >= 4 and fgo.stats["rebuilds"] == 0
     est = fgo.estimate(truth[-1, 0])
     assert math.hypot(est.e - truth[-1, 1], est.n - truth[-1, 2]) < 1.0
+
+
+def test_fgo_bridge_corrects_the_output_between_step_nodes():
+    """Between two step nodes the FGO's output follows each UWB range set (the bridge); without
+    the bridge it dead-reckons along a heading that is 20° off until the next node."""
+    from fieldnav.estimators import Fgo, FgoConfig
+
+    anchors = np.array([[0, 0, 2.6], [30, 0, 2.6], [30, 20, 2.6], [0, 20, 2.6]], float)
+    ids = ["A", "B", "C", "D"]
+
+    def ranges(t, p, rng):
+        d = np.sqrt(((anchors[:, :2] - p) ** 2).sum(1) + (1.3 - 2.6) ** 2) + rng.normal(0, 0.03, 4)
+        return UwbRanges(t, tuple(UwbRange(i, float(r)) for i, r in zip(ids, d)))
+
+    mid_errors = {}
+    for bridge in (True, False):
+        rng = np.random.default_rng(4)
+        fgo = Fgo(ids, anchors, config=FgoConfig(bridge=bridge))
+        p, t, errs = np.array([5.0, 10.0]), 0.0, []
+        for _ in range(10):
+            fgo.uwb_ranges(ranges(t, p, rng))
+            t += 0.1
+        assert fgo.initialised
+        for k in range(60):  # east at 0.7 m a step; after step 30 the PDR heading turns 20° off
+            psi_pdr = math.radians(90 + (20 if k >= 30 else 0))
+            for j in range(5):
+                t += 0.1
+                p = p + (0.14, 0.0)
+                fgo.motion(Motion(t, 0.7, psi_pdr, fraction=0.2, step_index=k, step_end=j == 4))
+                fgo.uwb_ranges(ranges(t, p, rng))
+                if k >= 31 and j < 4:
+                    est = fgo.estimate(t)
+                    errs.append(math.hypot(est.e - p[0], est.n - p[1]))
+        mid_errors[bridge] = float(np.mean(errs))
+    assert mid_errors[True] < 0.15 and mid_errors[True] < 0.75 * mid_errors[False], mid_errors

@@ -107,3 +107,17 @@ def test_push_and_pull_are_identical_and_deterministic(demo_site, demo_map):
     a, b, c = arr(pulled()), arr(pulled()), arr(pushed())
     assert len(a) > 100
     assert np.array_equal(a, b, equal_nan=True) and np.array_equal(a, c, equal_nan=True)
+
+
+def test_settings_overrides_parse_types_and_refuse_unknown_names():
+    import pytest
+
+    from fieldnav.settings import PipelineSettings, SettingsError
+
+    s = PipelineSettings().with_overrides(["fgo.window_steps=20", "pdr.k=0.48", "fgo.bridge=false", "pf.n=500"])
+    assert s.fgo.window_steps == 20 and s.pdr.k == 0.48 and s.fgo.bridge is False and s.pf.n == 500
+    assert PipelineSettings().with_overrides(["fgo.window_steps=none"]).fgo.window_steps is None
+    with pytest.raises(SettingsError):
+        PipelineSettings().with_overrides(["fgo.no_such_thing=1"])
+    with pytest.raises(SettingsError):
+        PipelineSettings().with_overrides(["pdr.k=fast"])

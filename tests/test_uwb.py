@@ -1,7 +1,7 @@
 import numpy as np
 
 from fieldnav.messages import UwbRange, UwbRanges
-from fieldnav.uwb import Trilateration, UwbConfig, predict_ranges, robust_weights
+from fieldnav.uwb import Trilateration, UwbConfig, predict_ranges, range_weight, robust_range_update, robust_weights
 
 ANCHORS = np.array([[0, 0, 2.6], [30, 0, 2.6], [30, 20, 2.6], [0, 20, 2.6]], float)
 IDS = ["A1", "A2", "A3", "A4"]
@@ -45,3 +45,46 @@ def test_too_few_or_unknown_anchors_are_refused():
     tri = Trilateration(IDS, ANCHORS)
     assert tri.solve(UwbRanges(0.0, (UwbRange("A1", 5.0), UwbRange("ZZ", 4.0), UwbRange("A2", float("nan"))))) is None
     assert tri.rejected == 1
+
+
+def _dense_update(x, P, r, a, sig, cfg, gate, iterations=2):
+    """The textbook iterated EKF with explicit m×m innovation covariance and Joseph form."""
+    xi = x.copy()
+    for _ in range(iterations):
+        pred, jac = predict_ranges(xi[0], xi[1], a, cfg.tag_height)
+        H = np.zeros((len(r), len(x)))
+        H[:, :2] = jac
+        res = r - pred
+        w = robust_weights(res, np.sqrt(np.einsum("ij,jk,ik->i", H, P, H) + sig**2), cfg)
+        ok = np.abs(res) < gate
+        Hk, R = H[ok], np.diag(sig[ok] ** 2 / np.maximum(w[ok], 1e-3))
+        nu = res[ok] - Hk @ (x - xi)
+        S = Hk @ P @ Hk.T + R
+        K = np.linalg.solve(S, Hk @ P).T
+        xi = x + K @ nu
+    IKH = np.eye(len(x)) - K @ Hk
+    return xi, IKH @ P @ IKH.T + K @ R @ K.T, float(nu @ np.linalg.solve(S, nu))
+
+
+def test_range_update_matches_the_dense_iterated_ekf():
+    """The 2×2 information-form update equals the textbook one, NLOS and gated ranges included."""
+    rng = np.random.default_rng(3)
+    cfg = UwbConfig()
+    for _ in range(30):
+        L = rng.normal(0, 0.3, (6, 6))
+        P = L @ L.T + np.eye(6) * 0.01
+        x = np.r_[rng.uniform(2, 28), rng.uniform(2, 18), rng.normal(0, 1, 4)]
+        r, _ = predict_ranges(x[0] + rng.normal(0, 0.3), x[1] + rng.normal(0, 0.3), ANCHORS, 1.3)
+        r = r + np.array([0.0, rng.exponential(1.0), 0.0, 9.0])  # one NLOS, one far outside the gate
+        sig, gate = np.full(4, 0.12), np.full(4, 4.0)
+        upd = robust_range_update(x, P, r, ANCHORS, sig, cfg, gate)
+        xd, Pd, nis = _dense_update(x, P, r, ANCHORS, sig, cfg, gate)
+        assert np.allclose(upd.x, xd, atol=1e-9) and np.allclose(upd.P, Pd, atol=1e-9)
+        assert abs(upd.nis - nis) < 1e-6 * max(1.0, nis) and not upd.used[3]
+    assert robust_range_update(x, P, r + 50.0, ANCHORS, sig, cfg, gate) is None
+
+
+def test_scalar_and_array_weights_agree():
+    cfg = UwbConfig()
+    u = np.linspace(-6, 6, 97)
+    assert np.allclose([range_weight(v, cfg) for v in u], robust_weights(u, 1.0, cfg))

@@ -32,7 +32,7 @@ from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import UwbConfig, match_anchors, predict_ranges, robust_weights
+from fieldnav.uwb import UwbConfig, match_anchors, robust_range_update
 
 E, N, B, S, GE, GN = range(6)
 
@@ -238,7 +238,7 @@ class Eskf(FusedEstimator):
     def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:
         if not self.cfg.tight_uwb:
             return []
-        r, a, ids = match_anchors(msg, self.anchor_index, self.anchors)
+        r, a, _ = match_anchors(msg, self.anchor_index, self.anchors)
         if len(r) == 0:
             return []
         self._advance(msg.t)
@@ -249,38 +249,21 @@ class Eskf(FusedEstimator):
             self._last_uwb = msg.t
             return self._start(st)
         c, uc = self.cfg, self.ucfg
-        x0, P0 = self.x.copy(), self.P
-        xi = x0.copy()
-        walls = self.walls_to(float(x0[E]), float(x0[N]), a)
+        walls = self.walls_to(float(self.x[E]), float(self.x[N]), a)
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
-        r = r - c.uwb_wall_bias * walls
-        out: list[Gating] = []
-        for _ in range(max(1, c.uwb_iterations)):
-            pred, jac = predict_ranges(xi[E], xi[N], a, uc.tag_height)
-            H = np.zeros((len(r), 6))
-            H[:, :2] = jac
-            res = r - pred
-            s_inn = np.sqrt(np.einsum("ij,jk,ik->i", H, P0, H) + sig**2)
-            w = robust_weights(res, s_inn, uc)
-            ok = np.abs(res) < c.uwb_gate * (1.0 + walls)
-            if not ok.any():
-                self.stats["uwb_outliers"] += len(r)
-                return [Gating(msg.t, self.name, "uwb", Decision.REJECTED, "every range is an outlier")]
-            Hk, Rk = H[ok], np.diag(sig[ok] ** 2 / np.maximum(w[ok], 1e-3))
-            nu = r[ok] - pred[ok] - Hk @ (x0 - xi)  # iterated EKF linearised at xi
-            S_ = Hk @ P0 @ Hk.T + Rk
-            K = np.linalg.solve(S_, Hk @ P0).T
-            xi = x0 + K @ nu
-        self.x = xi
-        IKH = np.eye(6) - K @ Hk
-        self.P = IKH @ P0 @ IKH.T + K @ Rk @ K.T
+        upd = robust_range_update(self.x, self.P, r - c.uwb_wall_bias * walls, a, sig, uc,
+                                  c.uwb_gate * (1.0 + walls), c.uwb_iterations)
+        if upd is None:
+            self.stats["uwb_outliers"] += len(r)
+            return [Gating(msg.t, self.name, "uwb", Decision.REJECTED, "every range is an outlier")]
+        self.x, self.P = upd.x, upd.P
         self.stats["uwb_updates"] += 1
-        n_out = int((~ok).sum())
+        n_out = int((~upd.used).sum())
         self.stats["uwb_outliers"] += n_out
         self._last_uwb = msg.t
-        nis = float(nu @ np.linalg.solve(S_, nu))
-        reason = f"{int(ok.sum())} ranges, mean weight {float(w[ok].mean()):.2f}" + (f", {n_out} outliers" if n_out else "")
-        out.append(Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, reason, nis))
+        reason = f"{int(upd.used.sum())} ranges, mean weight {float(upd.weights[upd.used].mean()):.2f}" + (
+            f", {n_out} outliers" if n_out else "")
+        out = [Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, reason, upd.nis)]
         out.extend(self._apply_map(msg.t))
         return out
 

@@ -13,7 +13,12 @@ factors, and — unlike the paper's smoother — the same error model as the ESK
   building gets a prior at the nearest admissible point.
 
 Measurements that fall between two steps are attached to the next node, corrected by the part
-of the step still to be walked after them (the pipeline hands over partial steps).
+of the step still to be walked after them (the pipeline hands over partial steps). Between
+nodes the online output is a *bridge*: a two-state Kalman filter started from the newest
+node's marginal, moved by the partial steps and corrected by each UWB range set as it comes
+(the same robust range update as the ESKF), then dropped at the next node, which holds the
+same ranges as factors. Without it the output dead-reckons along the newest node's heading,
+which only the next steps pin down.
 
 ``Fgo`` runs ``IncrementalFixedLagSmoother`` (window in seconds); when gtsam throws — its
 fixed-lag smoother has known marginalisation bugs — it logs, rebuilds from the last estimate and
@@ -36,7 +41,7 @@ from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.orientation import wrap
-from fieldnav.uwb import UwbConfig, match_anchors
+from fieldnav.uwb import UwbConfig, match_anchors, robust_range_update
 
 log = logging.getLogger(__name__)
 
@@ -56,13 +61,17 @@ class FgoConfig:
     step_min_sd: float = 0.03  # m
     step_heading_sd: float = math.radians(3.0)  # cross-track, per step
     heading_rw: float = math.radians(3.0)  # rad per sqrt(minute): drift of the heading bias
+    pdr_huber: float | None = 1.345  # Huber threshold (sigmas) on step factors: a missed step or a heading jump breaks one link, not the window
     init_heading_sd: float = math.radians(12.0)
     init_scale_sd: float = 0.12
     scale_rw: float = 0.01  # per sqrt(minute)
     gnss: GnssModel = field(default_factory=GnssModel)
     gnss_huber: float = 1.345
     uwb: UwbConfig | None = None
-    uwb_cauchy: float = 1.0
+    uwb_cauchy: float = 2.0  # sigmas, as the ESKF's long side (UwbConfig.cauchy); 1.0 gave up on ranges 0.5 m off and let the step chain win
+    uwb_gate: float = 4.0  # m (per wall in the way, +100 %): the bridge's range gate, as in the ESKF
+    uwb_iterations: int = 2
+    bridge: bool = True  # between nodes, correct the output with each UWB range set (see above)
     group_ranges: bool = False  # one factor per anchor and step (their median) instead of one per range
     uwb_wall_factor: float = 6.0
     uwb_wall_bias: float = 0.3
@@ -104,12 +113,17 @@ class _GraphBackend(FusedEstimator):
         self.cov = np.eye(2)
         self._theta_prev = 0.0  # the last step's raw PDR heading as a Pose2 angle
         self._since = np.zeros(2)  # world-frame motion since the newest node (dead reckoning)
+        self._delta = np.zeros(2)  # the bridge's correction to it
+        self._bP = np.eye(2)  # the bridge's position covariance
+        self.theta_var = config.init_heading_sd**2 if config else math.radians(12.0) ** 2  # newest node's heading variance
         self._pending: list[tuple[str, object, np.ndarray]] = []  # measurements waiting for the next node
         self.factors = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
         self.stamps: dict[int, float] = {}
         self.stats = {"nodes": 0, "gnss_factors": 0, "uwb_factors": 0, "map_factors": 0, "gnss_rejected": 0,
                       "rebuilds": 0, "refreshes": 0}
+
+    bridge = False  # the online output's bridge between nodes (Fgo; a batch has no online output)
 
     def _stamp(self, t: float, k: int) -> float:
         """The smoother's clock: seconds, or the node index when the window counts steps."""
@@ -139,8 +153,8 @@ class _GraphBackend(FusedEstimator):
             self.factors.add(gtsam.PriorFactorPoint2(L(j), a[:2].copy(), gtsam.noiseModel.Isotropic.Sigma(2, c.anchor_sd)))
             self.stamps[L(j)] = self._stamp(st.t, 0)
         self.cov = np.eye(2) * st.sd**2
-        self._since[:] = 0.0
         self._commit(st.t)
+        self._reset_bridge()
         return [Gating(st.t, self.name, st.source, Decision.ACCEPTED, st.note)]
 
     # ------------------------------------------------------------------------ motion
@@ -155,6 +169,8 @@ class _GraphBackend(FusedEstimator):
         d = m.length * m.fraction * self.scale
         # Dead reckoning of the newest node's heading, turned by the PDR's relative heading.
         th = self.pose.theta() + wrap(theta_pdr - self._theta_prev)
+        if self.bridge:
+            self._grow_bridge(d, th)
         self._since += (d * math.cos(th), d * math.sin(th))
         if not m.step_end:
             return []
@@ -169,7 +185,10 @@ class _GraphBackend(FusedEstimator):
         dt = max(m.t - self.node_t, 1e-3)
         sig = np.array([max(c.step_length_sd * length, c.step_min_sd), max(c.step_heading_sd * length, c.step_min_sd),
                         c.heading_rw * math.sqrt(dt / 60.0) + 1e-4])
-        self.factors.add(_pdr_factor(X(k0), X(k1), S(k0), length, dth, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
+        if c.pdr_huber:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.pdr_huber), noise)
+        self.factors.add(_pdr_factor(X(k0), X(k1), S(k0), length, dth, noise))
         self.factors.add(gtsam.BetweenFactorDouble(S(k0), S(k1), 0.0, gtsam.noiseModel.Isotropic.Sigma(
             1, c.scale_rw * math.sqrt(dt / 60.0) + 1e-5)))
         sl = self.scale * length
@@ -191,7 +210,7 @@ class _GraphBackend(FusedEstimator):
         self.stats["nodes"] += 1
         self._commit(m.t)
         out += self._gate_map(m.t)
-        self._since[:] = 0.0
+        self._reset_bridge()
         return out
 
     # ------------------------------------------------------------------------ measurements
@@ -226,6 +245,8 @@ class _GraphBackend(FusedEstimator):
             st = self.starter.uwb(msg.t, r, a)
             return self._start(st) if st is not None else []
         self._pending.append(("uwb", (r, [self.anchor_index[i] for i in ids]), self._since.copy()))
+        if self.bridge:
+            self._bridge_uwb(r, a)
         return []
 
     def uwb_position(self, pos: UwbPosition) -> list[Gating]:
@@ -290,18 +311,49 @@ class _GraphBackend(FusedEstimator):
         return [Gating(t, self.name, "state", Decision.PROJECTED, f"node {self.k} gated {d:.2f} m out of a building",
                        extra={"distance": d})]
 
+    # ------------------------------------------------------------------------ bridge
+    def _reset_bridge(self) -> None:
+        """A new node: the bridge restarts from it (its ranges are now factors on the node)."""
+        self._since[:] = 0.0
+        self._delta[:] = 0.0
+        self._bP = self.cov.copy()
+
+    def _grow_bridge(self, d: float, th: float) -> None:
+        """Step noise of a partial step along heading ``th``, plus the newest node's own heading
+        uncertainty, which displaces everything walked since the node alike."""
+        c = self.cfg
+        walked = math.hypot(*self._since)
+        u = np.array([math.cos(th), math.sin(th)])
+        v = np.array([-u[1], u[0]])
+        along = (c.step_length_sd * d) ** 2
+        across = (c.step_heading_sd * d) ** 2 + self.theta_var * ((walked + d) ** 2 - walked**2)
+        self._bP = self._bP + along * np.outer(u, u) + across * np.outer(v, v)
+
+    def _bridge_uwb(self, r: np.ndarray, a: np.ndarray) -> None:
+        c, uc = self.cfg, self.ucfg
+        p = self._position()
+        walls = self.walls_to(float(p[0]), float(p[1]), a)
+        sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
+        upd = robust_range_update(p, self._bP, r - c.uwb_wall_bias * walls, a, sig, uc,
+                                  c.uwb_gate * (1.0 + walls), c.uwb_iterations)
+        if upd is not None:
+            self._delta += upd.x - p
+            self._bP = upd.P
+
     # ------------------------------------------------------------------------ output
     def _position(self) -> np.ndarray:
-        return np.array([self.pose.x(), self.pose.y()]) + self._since
+        return np.array([self.pose.x(), self.pose.y()]) + self._since + self._delta
 
     def estimate(self, t: float) -> Estimate | None:
         if not self.initialised:
             return None
         p = self._position()
-        grow = float(self._since @ self._since) * self.cfg.step_length_sd**2
-        c = self.cov
+        if self.bridge:
+            c = self._bP
+        else:
+            c = self.cov + np.eye(2) * float(self._since @ self._since) * self.cfg.step_length_sd**2
         e, n = self.admissible(float(p[0]), float(p[1]))
-        return Estimate(t, self.name, e, n, (float(c[0, 0] + grow), float(c[0, 1]), float(c[1, 1] + grow)),
+        return Estimate(t, self.name, e, n, (float(c[0, 0]), float(c[0, 1]), float(c[1, 1])),
                         float(wrap(math.pi / 2 - self.pose.theta())), "ok")
 
     @abstractmethod
@@ -315,6 +367,10 @@ class _GraphBackend(FusedEstimator):
 
 class Fgo(_GraphBackend):
     """Sliding-window smoother: gtsam IncrementalFixedLagSmoother over the last ``lag`` seconds."""
+
+    @property
+    def bridge(self) -> bool:
+        return self.cfg.bridge
 
     def __init__(self, anchor_ids=None, anchors=None, map_constraint: MapConstraint | None = None,
                  config: FgoConfig | None = None, name: str = "fgo", walls=None) -> None:
@@ -339,7 +395,8 @@ class Fgo(_GraphBackend):
             self.g = np.asarray(est.atPoint2(G(self.k)), float)
             self.scale = float(est.atDouble(S(self.k)))
             if self.k % self.cfg.covariance_every == 0:  # a marginal costs about a fifth of an update
-                cov = np.asarray(self.smoother.marginalCovariance(X(self.k)))[:2, :2]
+                full = np.asarray(self.smoother.marginalCovariance(X(self.k)))
+                cov, self.theta_var = full[:2, :2], float(full[2, 2])
                 rot = np.array([[math.cos(self.pose.theta()), -math.sin(self.pose.theta())],
                                 [math.sin(self.pose.theta()), math.cos(self.pose.theta())]])
                 self.cov = rot @ cov @ rot.T  # Pose2 covariance is in the body frame

@@ -46,6 +46,18 @@ class GnssModel:
         x = max(exposure, 0.0)
         return math.hypot(self.bias_sd, x * self.facade_sigma), self.bias_tau + x * (self.facade_tau - self.bias_tau)
 
+    def averaged_sd(self, exposure: float, span: float) -> float:
+        """Sigma (m, per axis) of the correlated error left in the mean of fixes over ``span``
+        seconds: a Gauss–Markov error with time constant τ averages down only as
+        σ²·(2τ/T)·(1 − (τ/T)(1 − e^(−T/τ))) — over 20 s at a façade (τ 20 s) it keeps 86 % of
+        its sigma, so a start there must not claim much better."""
+        x = max(exposure, 0.0)
+        out = 0.0
+        for sd, tau in ((self.bias_sd, self.bias_tau), (x * self.facade_sigma, self.facade_tau)):
+            r = max(span, 1e-3) / tau
+            out += sd * sd * min((2.0 / r) * (1.0 - (1.0 - math.exp(-r)) / r), 1.0)
+        return math.sqrt(out)
+
 
 class GnssGuard:
     """Façade exposure, indoor test and multipath-jump detection for one estimator."""
@@ -168,7 +180,7 @@ class Starter:
             return None, f"initial fixes disagree ({spread:.1f} m)"
         ct, st = math.cos(theta), math.sin(theta)
         pos = scale * np.array([ct * pdr[0] - st * pdr[1], st * pdr[0] + ct * pdr[1]]) + offset
-        sd = max(math.hypot(m.white_sigma, 1.5 * spread, expo * m.facade_sigma * 0.5), 1.0)
+        sd = max(math.hypot(m.white_sigma, 1.5 * spread, m.averaged_sd(expo, span)), 1.0)
         self._fixes = []
         return Start(t, float(pos[0]), float(pos[1]), sd, theta, scale, "gnss",
                      f"initialised from {len(arr)} GNSS fixes over {span:.0f} s"), ""
