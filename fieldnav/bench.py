@@ -7,6 +7,7 @@ scenario and estimator; update costs are per estimator call (microseconds).
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import time
@@ -127,11 +128,18 @@ def realtime_factor(site: Site, mc: MapConstraint, seconds: float = 3600.0, seed
     run = simulate("seamless", seed, site, distance=seconds * 1.3)
     msgs = [m for m in run.messages() if m.t <= seconds + 10.0]
     pipe = Pipeline(site.frame, online_estimators(site, mc), PdrConfig(k=run.k_true))
-    t0 = time.perf_counter()
-    for m in msgs:
-        pipe.push(m)
-    pipe.flush()
-    wall = time.perf_counter() - t0
+    # The hour of messages held in memory is the benchmark's, not the engine's (a live engine
+    # holds a few seconds); keep the garbage collector from rescanning it.
+    gc.collect()
+    gc.freeze()
+    try:
+        t0 = time.perf_counter()
+        for m in msgs:
+            pipe.push(m)
+        pipe.flush()
+        wall = time.perf_counter() - t0
+    finally:
+        gc.unfreeze()
     return min(run.duration, msgs[-1].t) / wall
 
 

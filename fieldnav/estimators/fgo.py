@@ -78,6 +78,7 @@ class FgoConfig:
     anchor_sd: float = 0.02  # m, surveyed anchors
     map_sd: float = 0.3  # m, the gating factor's pull onto the admissible boundary
     relinearize_threshold: float = 0.05
+    relinearize_skip: int = 5  # updates between ISAM2's relinearisation checks (1: 10 % dearer, no more accurate)
     covariance_every: int = 4  # nodes between marginal-covariance computations (for the output only)
     refresh_nodes: int = 1200  # restart the smoother from its newest node this often (~10 min)
     use_map: bool = True
@@ -289,9 +290,14 @@ class _GraphBackend(FusedEstimator):
             a = self.anchors[ids]
             walls = self.walls_to(float(here[0]), float(here[1]), a)
             for j, w, dz in zip(ids, walls, uc.tag_height - a[:, 2]):
-                for rng in ([float(np.median(ranges[j]))] if c.group_ranges else ranges[j]):
+                # A group's median of n line-of-sight ranges carries about their information
+                # (1.25 σ/√n); through a wall the NLOS excess lasts about a second, so the ranges
+                # of one step share it and their median knows no more than one of them.
+                grouped = c.group_ranges and len(ranges[j]) > 1
+                shrink = 1.25 / math.sqrt(len(ranges[j])) if grouped and w == 0 else 1.0
+                for rng in ([float(np.median(ranges[j]))] if grouped else ranges[j]):
                     rr = max(rng - c.uwb_wall_bias * w, 0.1)
-                    sigma = uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5))
+                    sigma = shrink * uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5))
                     noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
                                                            gtsam.noiseModel.Isotropic.Sigma(1, sigma))
                     self.factors.add(gtsam.RangeFactor2D(X(k), L(j), rr, noise))
@@ -381,7 +387,7 @@ class Fgo(_GraphBackend):
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         params = gtsam.ISAM2Params()
-        params.relinearizeSkip = 1
+        params.relinearizeSkip = self.cfg.relinearize_skip
         params.setRelinearizeThreshold(self.cfg.relinearize_threshold)
         lag = float(self.cfg.window_steps) if self.cfg.window_steps else self.cfg.lag
         return gtsam.IncrementalFixedLagSmoother(lag, params)

@@ -79,7 +79,7 @@ class ParticleFilter(FusedEstimator):
         self.s = np.ones(n)
         self.g = np.zeros((n, 2))
         self.g_var = self.cfg.gnss.bias_sd**2  # shared variance of the correlated GNSS error
-        self.logw = np.full(n, -math.log(n))
+        self._uniform()
         self._lost = 0
         self._pending_reseed = False
         self._cached: tuple[tuple, Estimate] | None = None
@@ -97,7 +97,7 @@ class ParticleFilter(FusedEstimator):
         self.s = st.scale + self.rng.normal(0, c.init_scale_sd, n)
         self.g = np.zeros((n, 2))
         self.g_var = c.gnss.bias_sd**2
-        self.logw = np.full(n, -math.log(n))
+        self._uniform()
         self.t = st.t
         self.initialised = True
         self._lost = 0
@@ -189,9 +189,7 @@ class ParticleFilter(FusedEstimator):
             return out
         m = self.cfg.gnss
         sigma = m.indoor_sigma if self.guard.indoors(me, mn, t) else m.white_sigma * scale
-        w = np.exp(self.logw - self.logw.max())
-        w /= w.sum()
-        pred = w @ (self.p + self.g)
+        pred = self.w @ (self.p + self.g)
         nu = np.array([e, n]) - pred
         reason = self.guard.jump(t, nu, me, mn, scale)
         if reason:
@@ -275,15 +273,23 @@ class ParticleFilter(FusedEstimator):
         self._normalise()
         return True
 
+    def _uniform(self) -> None:
+        n = self.cfg.n
+        self.logw = np.full(n, -math.log(n))
+        self.w = np.full(n, 1.0 / n)  # the normalised weights, kept beside logw (asked for at every output)
+
     def _normalise(self) -> None:
         m = self.logw.max()
         if not math.isfinite(m):
-            self.logw = np.full(self.cfg.n, -math.log(self.cfg.n))
+            self._uniform()
             return
-        self.logw -= m + math.log(np.exp(self.logw - m).sum())
+        w = np.exp(self.logw - m)
+        total = float(w.sum())
+        self.logw -= m + math.log(total)
+        self.w = w / total
 
     def _maybe_resample(self) -> None:
-        w = np.exp(self.logw)
+        w = self.w
         ess = 1.0 / float(w @ w)
         n = self.cfg.n
         if ess >= self.cfg.ess_threshold * n:
@@ -296,14 +302,12 @@ class ParticleFilter(FusedEstimator):
         self.b = self.b[idx] + self.rng.normal(0, c.roughen_bias, n)
         self.s = self.s[idx] + self.rng.normal(0, c.roughen_scale, n)
         self.g = self.g[idx]
-        self.logw = np.full(n, -math.log(n))
+        self._uniform()
         self.stats["resamples"] += 1
 
     # ------------------------------------------------------------------------ output
     def _mean(self) -> tuple[float, float]:
-        w = np.exp(self.logw - self.logw.max())
-        w /= w.sum()
-        m = w @ self.p
+        m = self.w @ self.p
         return float(m[0]), float(m[1])
 
     def estimate(self, t: float) -> Estimate | None:
@@ -317,8 +321,7 @@ class ParticleFilter(FusedEstimator):
         return est
 
     def _estimate(self, t: float) -> Estimate:
-        w = np.exp(self.logw - self.logw.max())
-        w /= w.sum()
+        w = self.w
         m = w @ self.p
         d = self.p - m
         cov = (w[:, None] * d).T @ d
