@@ -259,3 +259,24 @@ def test_fgo_bridge_corrects_the_output_between_step_nodes():
                     errs.append(math.hypot(est.e - p[0], est.n - p[1]))
         mid_errors[bridge] = float(np.mean(errs))
     assert mid_errors[True] < 0.15 and mid_errors[True] < 0.75 * mid_errors[False], mid_errors
+
+
+def test_start_at_a_facade_is_moved_out_of_the_building_the_multipath_threw_it_into(demo_site, demo_map):
+    """Walking east along the West hall's sidewalk (n = −2.5) while every fix sits 8 m inside
+    the hall: the start is where the fitted walk first leaves the building, not inside it."""
+    f = Eskf(map_constraint=demo_map)
+    rng = np.random.default_rng(2)
+    t, e, out = 0.0, -45.0, []
+    for k in range(60):
+        t += 0.5
+        e += 0.7
+        f.motion(Motion(t, 0.7, math.pi / 2))
+        for j in range(2):
+            out += f.gnss(_fix(t + 0.25 * j, e + rng.normal(0, 0.3), 5.5 + rng.normal(0, 0.3)))
+        if f.initialised:
+            break
+    assert f.initialised
+    start = [o for o in out if o.decision is Decision.ACCEPTED][0]
+    assert "moved" in start.reason
+    est = f.estimate(t)
+    assert not demo_map.is_forbidden(est.e, est.n) and -4.0 < est.n <= 0.5

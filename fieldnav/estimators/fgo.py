@@ -68,7 +68,7 @@ class FgoConfig:
     gnss: GnssModel = field(default_factory=GnssModel)
     gnss_huber: float = 1.345
     uwb: UwbConfig | None = None
-    uwb_cauchy: float = 2.0  # sigmas, as the ESKF's long side (UwbConfig.cauchy); 1.0 gave up on ranges 0.5 m off and let the step chain win
+    uwb_cauchy: float = 1.0  # sigmas (2.0 measured better indoors, worse outdoors and seamless: it trusts ranges through walls more)
     uwb_gate: float = 4.0  # m (per wall in the way, +100 %): the bridge's range gate, as in the ESKF
     uwb_iterations: int = 2
     bridge: bool = True  # between nodes, correct the output with each UWB range set (see above)

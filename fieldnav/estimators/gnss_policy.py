@@ -179,11 +179,34 @@ class Starter:
             self._fixes = self._fixes[len(self._fixes) // 2:]
             return None, f"initial fixes disagree ({spread:.1f} m)"
         ct, st = math.cos(theta), math.sin(theta)
-        pos = scale * np.array([ct * pdr[0] - st * pdr[1], st * pdr[0] + ct * pdr[1]]) + offset
+        rot = scale * np.array([[ct, st], [-st, ct]])
+        shift = self._admissible_shift(track @ rot + offset)
+        pos = pdr @ rot + offset + shift
         sd = max(math.hypot(m.white_sigma, 1.5 * spread, m.averaged_sd(expo, span)), 1.0)
         self._fixes = []
+        moved = f", moved {math.hypot(*shift):.1f} m out of buildings" if shift.any() else ""
         return Start(t, float(pos[0]), float(pos[1]), sd, theta, scale, "gnss",
-                     f"initialised from {len(arr)} GNSS fixes over {span:.0f} s"), ""
+                     f"initialised from {len(arr)} GNSS fixes over {span:.0f} s{moved}"), ""
+
+    def _admissible_shift(self, placed: np.ndarray, rounds: int = 6) -> np.ndarray:
+        """The smallest shift (found greedily) that takes the whole fitted walk out of forbidden
+        buildings. Multipath that holds its error for tens of seconds often throws the fixes —
+        and with them the fitted track — into the façade the walker walks along; the walker was
+        never inside, so the map truncates the start there. No shift without a map, or when no
+        shift clears every building (a canyon narrower than the fitted walk's scatter)."""
+        mc = self.guard.map
+        shift = np.zeros(2)
+        if mc is None:
+            return shift
+        pts = placed[:: max(1, len(placed) // 40)]
+        for _ in range(rounds):
+            q = pts + shift
+            bad = np.flatnonzero(mc.forbidden_mask(q[:, 0], q[:, 1]))
+            if len(bad) == 0:
+                return shift
+            pushes = np.array([np.subtract(mc.nearest_admissible(*q[i]), q[i]) for i in bad])
+            shift = shift + pushes[np.argmax(np.hypot(*pushes.T))]
+        return np.zeros(2)
 
     def uwb(self, t: float, r: np.ndarray, a: np.ndarray) -> Start | None:
         """Start from UWB ranges only inside the UWB building, with the sky out of view and the
