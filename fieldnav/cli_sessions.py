@@ -242,7 +242,7 @@ def add_parsers(sub) -> None:
     p = sub.add_parser("replay", help="re-run the estimators on a recorded session into a new one")
     p.add_argument("session")
     p.add_argument("--estimators", help="comma-separated subset of eskf,fgo,pf (default: as recorded)")
-    p.add_argument("--set", action="append", metavar="NAME=VALUE", help="change a setting, e.g. pf.n_particles=500")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE", help="change a setting, e.g. pf.n=500")
     p.add_argument("-o", "--output", required=True)
     p.set_defaults(func=_cmd_replay)
 

@@ -68,7 +68,7 @@ class PipelineSettings:
         return _from_dict(cls, data)
 
     def with_overrides(self, assignments: list[str]) -> "PipelineSettings":
-        """Apply ``NAME=VALUE`` overrides (``pdr.k=0.48``, ``pf.n_particles=500``)."""
+        """Apply ``NAME=VALUE`` overrides (``pdr.k=0.48``, ``pf.n=500``)."""
         data = self.to_dict()
         for item in assignments:
             name, sep, value = item.partition("=")
