@@ -55,7 +55,7 @@ S = lambda k: gtsam.symbol("s", k)  # noqa: E731 - step-length scale at node k
 class FgoConfig:
     """Factor-graph tuning; physical magnitudes as in the ESKF."""
 
-    lag: float = 10.0  # s of steps kept in the sliding window (20 s measured no better, twice the cost) ...
+    lag: float = 5.0  # s of steps in the sliding window (10 s and 20 s measured no more accurate online, 1.5x and 3x the cost) ...
     window_steps: int | None = None  # ... or, when set, this many step nodes
     step_length_sd: float = 0.06  # fraction of each step
     step_min_sd: float = 0.03  # m
