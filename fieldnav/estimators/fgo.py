@@ -116,7 +116,7 @@ class _GraphBackend(FusedEstimator):
         self._since = np.zeros(2)  # world-frame motion since the newest node (dead reckoning)
         self._delta = np.zeros(2)  # the bridge's correction to it
         self._bP = np.eye(2)  # the bridge's position covariance
-        self.theta_var = config.init_heading_sd**2 if config else math.radians(12.0) ** 2  # newest node's heading variance
+        self.theta_var = c.init_heading_sd**2  # heading variance of the newest node (for the bridge)
         self._pending: list[tuple[str, object, np.ndarray]] = []  # measurements waiting for the next node
         self.factors = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
