@@ -214,11 +214,11 @@ class Pipeline:
                 self._call(est, est.gnss, m, out)
             elif isinstance(m, UwbRanges):
                 self._call(est, est.uwb_ranges, m, out)
-            else:
-                self._call(est, est.uwb_position, m, out)
+            elif not self._call(est, est.uwb_position, m, out):
+                continue  # a back-end that fuses the ranges ignores the position solved from them
             self._emit(est, m.t, out)
 
-    def _call(self, est: Estimator, fn, arg, out: list[Output]) -> None:
+    def _call(self, est: Estimator, fn, arg, out: list[Output]) -> list[Output]:
         if self.timing:
             t0 = time.perf_counter_ns()
             res = fn(arg)
@@ -227,6 +227,7 @@ class Pipeline:
             res = fn(arg)
         if res:
             out.extend(res)
+        return res
 
     def _emit(self, est: Estimator, t: float, out: list[Output]) -> None:
         e = est.estimate(t)

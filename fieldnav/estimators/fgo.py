@@ -78,6 +78,11 @@ class FgoConfig:
     anchor_sd: float = 0.02  # m, surveyed anchors
     map_sd: float = 0.3  # m, the gating factor's pull onto the admissible boundary
     relinearize_threshold: float = 0.05
+    # gtsam's fixed-lag smoother re-eliminates (and relinearises) the whole window each time it
+    # marginalises. Stamping nodes in blocks marginalises a block at once instead of one node a
+    # step, so the window spans lag … lag + block (window units). Measured on ten walks per
+    # scenario: a quarter cheaper, RMSE unchanged (seamless 0.720 -> 0.713, outdoor 1.306 -> 1.304 m).
+    marginalise_block: float = 2.5
     relinearize_skip: int = 5  # updates between ISAM2's relinearisation checks (1: 10 % dearer, no more accurate)
     covariance_every: int = 4  # nodes between marginal-covariance computations (for the output only)
     refresh_nodes: int = 1200  # restart the smoother from its newest node this often (~10 min)
@@ -128,7 +133,9 @@ class _GraphBackend(FusedEstimator):
 
     def _stamp(self, t: float, k: int) -> float:
         """The smoother's clock: seconds, or the node index when the window counts steps."""
-        return float(k) if self.cfg.window_steps else t
+        x = float(k) if self.cfg.window_steps else t
+        b = self.cfg.marginalise_block
+        return math.floor(x / b) * b if b > 0 else x  # see FgoConfig.marginalise_block
 
     # ------------------------------------------------------------------------ start
     def _start(self, st: Start) -> list[Gating]:
