@@ -68,6 +68,10 @@ class FgoConfig:
     gnss: GnssModel = field(default_factory=GnssModel)
     gnss_huber: float = 1.345
     uwb: UwbConfig | None = None
+    # 10 Hz ranges whose NLOS errors last ~1 s are not independent: each counts this much (as in
+    # the PF). Measured on ten walks: NEES 27 -> 17 outdoors and 18 -> 13 indoors; RMSE outdoor
+    # 1.347 -> 1.305, seamless 0.779 -> 0.800, indoor unchanged.
+    uwb_temper: float = 0.3
     uwb_cauchy: float = 1.0  # sigmas (2.0 measured better indoors, worse outdoors and seamless: it trusts ranges through walls more)
     uwb_gate: float = 4.0  # m (per wall in the way, +100 %): the bridge's range gate, as in the ESKF
     uwb_iterations: int = 2
@@ -304,7 +308,7 @@ class _GraphBackend(FusedEstimator):
                 shrink = 1.25 / math.sqrt(len(ranges[j])) if grouped and w == 0 else 1.0
                 for rng in ([float(np.median(ranges[j]))] if grouped else ranges[j]):
                     rr = max(rng - c.uwb_wall_bias * w, 0.1)
-                    sigma = shrink * uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5))
+                    sigma = shrink * uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5)) / math.sqrt(c.uwb_temper)
                     noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
                                                            gtsam.noiseModel.Isotropic.Sigma(1, sigma))
                     self.factors.add(gtsam.RangeFactor2D(X(k), L(j), rr, noise))
