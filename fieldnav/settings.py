@@ -74,14 +74,26 @@ class PipelineSettings:
             name, sep, value = item.partition("=")
             if not sep or not name:
                 raise SettingsError(f"--set needs NAME=VALUE, not {item!r}")
-            _assign(data, name.strip(), value.strip())
+            _assign(data, name.strip(), value.strip(), _optional(name.strip()))
         try:
             return PipelineSettings.from_dict(data)
         except (TypeError, ValueError) as exc:
             raise SettingsError(f"--set: {exc}") from None
 
 
-def _assign(data: dict, dotted: str, text: str) -> None:
+def _optional(dotted: str) -> bool:
+    """Whether the setting at ``dotted`` may be None (``X | None``), from the dataclass hints."""
+    cls = PipelineSettings
+    tp = None
+    for part in dotted.split("."):
+        if cls is None or not dataclasses.is_dataclass(cls):
+            return False
+        tp = typing.get_type_hints(cls).get(part)
+        cls = next((a for a in (typing.get_args(tp) or (tp,)) if dataclasses.is_dataclass(a)), None)
+    return type(None) in typing.get_args(tp)
+
+
+def _assign(data: dict, dotted: str, text: str, optional: bool = False) -> None:
     parts = dotted.split(".")
     node = data
     for p in parts[:-1]:
@@ -92,6 +104,9 @@ def _assign(data: dict, dotted: str, text: str) -> None:
     if key not in node:
         raise SettingsError(f"--set: no setting {dotted!r} (in {'.'.join(parts[:-1]) or 'top level'}: "
                             f"{', '.join(sorted(node))})")
+    if optional and text.lower() in ("none", "null", "off"):
+        node[key] = None  # switch an optional setting off
+        return
     node[key] = _parse(text, node[key], dotted)
 
 

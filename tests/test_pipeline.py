@@ -117,7 +117,10 @@ def test_settings_overrides_parse_types_and_refuse_unknown_names():
     s = PipelineSettings().with_overrides(["fgo.window_steps=20", "pdr.k=0.48", "fgo.bridge=false", "pf.n=500"])
     assert s.fgo.window_steps == 20 and s.pdr.k == 0.48 and s.fgo.bridge is False and s.pf.n == 500
     assert PipelineSettings().with_overrides(["fgo.window_steps=none"]).fgo.window_steps is None
+    assert PipelineSettings().with_overrides(["fgo.pdr_huber=off"]).fgo.pdr_huber is None  # on by default
     with pytest.raises(SettingsError):
         PipelineSettings().with_overrides(["fgo.no_such_thing=1"])
     with pytest.raises(SettingsError):
         PipelineSettings().with_overrides(["pdr.k=fast"])
+    with pytest.raises(SettingsError):
+        PipelineSettings().with_overrides(["pdr.k=none"])  # not optional
