@@ -112,8 +112,6 @@ def _assign(data: dict, dotted: str, text: str, optional: bool = False) -> None:
 
 def _parse(text: str, current, name: str):
     if current is None:  # an optional setting that is off: a number turns it on
-        if text.lower() in ("none", "null", "off", ""):
-            return None
         for cast in (int, float):
             try:
                 return cast(text)
