@@ -104,7 +104,7 @@ def _assign(data: dict, dotted: str, text: str, optional: bool = False) -> None:
     if key not in node:
         raise SettingsError(f"--set: no setting {dotted!r} (in {'.'.join(parts[:-1]) or 'top level'}: "
                             f"{', '.join(sorted(node))})")
-    if optional and text.lower() in ("none", "null", "off"):
+    if optional and text.lower() in ("none", "null", "off", ""):
         node[key] = None  # switch an optional setting off
         return
     node[key] = _parse(text, node[key], dotted)
