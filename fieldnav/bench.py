@@ -45,6 +45,7 @@ from fieldnav.pipeline import Pipeline
 from fieldnav.settings import PipelineSettings
 from fieldnav.simulator import SCENARIOS, SimRun, simulate
 from fieldnav.site import DEMO_SITE, Site, load_site
+from fieldnav.uwb import WallCrossings
 
 # The paper's results (Zhang et al., ANT 2026), metres: mean, median, RMSE, STD, max.
 PAPER = {
@@ -74,7 +75,7 @@ def offline_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
 def ablation_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
     """The same back-ends without the building map (no constraint, no façade or indoor awareness)."""
     ids, anchors = [a.id for a in site.anchors], site.anchor_array()
-    walls = site.wall_segments()
+    walls = WallCrossings(site.wall_segments())
     return [Eskf(ids, anchors, mc, EskfConfig(use_map=False), name="eskf" + NOMAP, walls=walls),
             Fgo(ids, anchors, mc, FgoConfig(use_map=False), name="fgo" + NOMAP, walls=walls),
             ParticleFilter(ids, anchors, mc, PfConfig(use_map=False), name="pf" + NOMAP, walls=walls),

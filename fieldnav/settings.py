@@ -19,6 +19,7 @@ from fieldnav.mapconstraint import MapConstraint
 from fieldnav.pdr import PdrConfig
 from fieldnav.pipeline import Pipeline
 from fieldnav.site import Site
+from fieldnav.uwb import WallCrossings
 
 ONLINE = ("eskf", "fgo", "pf")
 _CLASSES = {"eskf": (Eskf, EskfConfig), "fgo": (Fgo, FgoConfig), "pf": (ParticleFilter, PfConfig)}
@@ -48,7 +49,8 @@ class PipelineSettings:
             self.primary = self.estimators[0]
 
     def build_estimators(self, site: Site, mc: MapConstraint) -> list[Estimator]:
-        ids, anchors, walls = [a.id for a in site.anchors], site.anchor_array(), site.wall_segments()
+        ids, anchors = [a.id for a in site.anchors], site.anchor_array()
+        walls = WallCrossings(site.wall_segments())  # one cache for all of them
         out = []
         for name in self.estimators:
             cls, _ = _CLASSES[name]

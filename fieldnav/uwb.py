@@ -206,3 +206,30 @@ def count_crossings(p: np.ndarray, q: np.ndarray, walls: np.ndarray) -> np.ndarr
 
     hit = (orient(p, q, s) * orient(p, q, e) < 0) & (orient(s, e, p) * orient(s, e, q) < 0)
     return hit.sum(-1)
+
+
+class WallCrossings:
+    """How many walls lie between a position and each anchor, on a 0.25 m grid, cached.
+
+    Every back-end asks this at 10 Hz and the walker covers a cell in a fifth of a second, so
+    one instance is shared by all the back-ends of a pipeline (the answers are read-only).
+    """
+
+    def __init__(self, walls: np.ndarray | None = None, max_cells: int = 50_000) -> None:
+        self.walls = np.zeros((0, 4)) if walls is None else np.asarray(walls, float).reshape(-1, 4)
+        self.max_cells = max_cells
+        self._cache: dict[tuple, np.ndarray] = {}
+
+    def count(self, e: float, n: float, anchors: np.ndarray) -> np.ndarray:
+        i, j = round(e * 4), round(n * 4)
+        key = (i, j, anchors.tobytes())
+        hit = self._cache.get(key)
+        if hit is None:
+            if len(self._cache) > self.max_cells:
+                self._cache.clear()
+            # Counted from the cell's centre, so the answer does not depend on who asked first.
+            here = np.broadcast_to(np.array([i / 4, j / 4]), (len(anchors), 2))
+            hit = count_crossings(here, anchors[:, :2], self.walls)
+            hit.flags.writeable = False
+            self._cache[key] = hit
+        return hit

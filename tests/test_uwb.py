@@ -1,7 +1,16 @@
 import numpy as np
 
 from fieldnav.messages import UwbRange, UwbRanges
-from fieldnav.uwb import Trilateration, UwbConfig, predict_ranges, range_weight, robust_range_update, robust_weights
+from fieldnav.uwb import (
+    Trilateration,
+    UwbConfig,
+    WallCrossings,
+    count_crossings,
+    predict_ranges,
+    range_weight,
+    robust_range_update,
+    robust_weights,
+)
 
 ANCHORS = np.array([[0, 0, 2.6], [30, 0, 2.6], [30, 20, 2.6], [0, 20, 2.6]], float)
 IDS = ["A1", "A2", "A3", "A4"]
@@ -88,3 +97,16 @@ def test_scalar_and_array_weights_agree():
     cfg = UwbConfig()
     u = np.linspace(-6, 6, 97)
     assert np.allclose([range_weight(v, cfg) for v in u], robust_weights(u, 1.0, cfg))
+
+
+def test_shared_wall_counts_do_not_depend_on_who_asked_first():
+    """Back-ends share one cache: a cell's count is the count from its centre, whoever asks."""
+    walls = np.array([[10.02, -5.0, 10.02, 25.0]])  # one wall at e = 10.02
+    anchors = ANCHORS[:2]  # west and east of it
+    near = [(9.95, 5.0), (10.05, 5.0)]  # the same 0.25 m cell, either side of the wall
+    first, second = WallCrossings(walls), WallCrossings(walls)
+    a = [first.count(e, n, anchors).tolist() for e, n in near]
+    b = [second.count(e, n, anchors).tolist() for e, n in reversed(near)][::-1]
+    centre = count_crossings(np.array([[10.0, 5.0]] * 2), anchors[:, :2], walls).tolist()
+    assert a == b == [centre, centre] and centre == [0, 1]
+    assert not first.count(9.95, 5.0, anchors).flags.writeable

@@ -69,7 +69,7 @@ class FusedEstimator(Estimator):
 
     def __init__(self, name: str, anchor_ids, anchors, map_constraint, walls, use_map: bool, gnss_model, uwb_cfg) -> None:
         from fieldnav.estimators.gnss_policy import GnssGuard, Starter
-        from fieldnav.uwb import UwbConfig
+        from fieldnav.uwb import UwbConfig, WallCrossings
 
         self.name = name
         self.ucfg = uwb_cfg or UwbConfig()
@@ -77,25 +77,15 @@ class FusedEstimator(Estimator):
         self.map = map_constraint if use_map else None
         self.anchor_index = {a: i for i, a in enumerate(anchor_ids or [])}
         self.anchors = np.asarray(anchors if anchors is not None else np.zeros((0, 3)), float).reshape(-1, 3)
-        self.walls = np.zeros((0, 4)) if walls is None else np.asarray(walls, float).reshape(-1, 4)
+        # Wall segments (array) or a WallCrossings shared with the pipeline's other back-ends.
+        self.walls = walls if isinstance(walls, WallCrossings) else WallCrossings(walls)
         self.guard = GnssGuard(gnss_model, self.map)
         self.starter = Starter(gnss_model, self.guard, len(self.anchors) > 0, self.ucfg)
         self.initialised = False
-        self._wall_cache: dict[tuple, np.ndarray] = {}
 
     def walls_to(self, e: float, n: float, anchors: np.ndarray) -> np.ndarray:
-        """Walls between (e, n) and each anchor, cached on a 0.25 m grid (asked at 10 Hz by
-        every back-end; the walker covers a cell in a fifth of a second)."""
-        key = (round(e * 4), round(n * 4), anchors.tobytes())
-        hit = self._wall_cache.get(key)
-        if hit is None:
-            from fieldnav.uwb import count_crossings
-
-            if len(self._wall_cache) > 50_000:
-                self._wall_cache.clear()
-            hit = count_crossings(np.broadcast_to(np.array([e, n]), (len(anchors), 2)), anchors[:, :2], self.walls)
-            self._wall_cache[key] = hit
-        return hit
+        """Walls between (e, n) and each anchor (read-only)."""
+        return self.walls.count(e, n, anchors)
 
     def map_fix(self, t: float, e: float, n: float, toward: tuple[float, float]) -> tuple[list[Gating], float, float, float, bool]:
         """The building map's verdict on a fix: (decisions, e, n, sigma scale, usable).

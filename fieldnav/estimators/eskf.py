@@ -88,6 +88,7 @@ class Eskf(FusedEstimator):
         self.x = np.zeros(6)
         self.x[S] = 1.0
         self.P = np.eye(6)
+        self._F = np.eye(6)  # motion Jacobian, reused (its constant part is the identity)
         self.t = -math.inf
         self.psi = float("nan")
         self._reject_since: float | None = None
@@ -104,25 +105,27 @@ class Eskf(FusedEstimator):
         dt = t - self.t
         if dt <= 0:
             return
-        c = self.cfg
-        q = np.zeros(6)
-        q[E] = q[N] = c.position_rw * dt
+        c, P = self.cfg, self.P
+        # Element by element: numpy's per-call overhead on a 6×6 is most of the cost here, and
+        # this runs before every step, fix and range set of every walk.
+        P[E, E] += c.position_rw * dt
+        P[N, N] += c.position_rw * dt
         if c.heading_bias:
-            q[B] = c.bias_rw**2 * dt / 60.0
+            P[B, B] += c.bias_rw**2 * dt / 60.0
         if c.step_scale:
-            q[S] = c.scale_rw**2 * dt / 60.0
+            P[S, S] += c.scale_rw**2 * dt / 60.0
         if c.gnss_bias:
             # Correlated GNSS error: slow (minutes) in the open; near a façade multipath adds a
             # larger, faster-decorrelating part, so the state's sigma and time constant follow
             # the façade exposure the map gives at the current position.
             sd, tau = c.gnss.correlated(self.guard.exposure(self.x[E], self.x[N]))
-            sd2 = sd * sd
             phi = math.exp(-dt / tau)
             self.x[GE:] *= phi
-            self.P[GE:, :] *= phi
-            self.P[:, GE:] *= phi
-            q[GE] = q[GN] = sd2 * (1 - phi * phi)
-        self.P[np.diag_indices(6)] += q
+            P[GE:, :] *= phi
+            P[:, GE:] *= phi
+            q = sd * sd * (1 - phi * phi)
+            P[GE, GE] += q
+            P[GN, GN] += q
         self.t = t
 
     def motion(self, m: Motion) -> list[Gating]:
@@ -140,15 +143,17 @@ class Eskf(FusedEstimator):
         self.x[E] += d * sp
         self.x[N] += d * cp
         self.psi = psi
-        F = np.eye(6)
+        F = self._F  # the identity but for rows E, N (columns B, S)
         F[E, B], F[N, B] = -d * cp, d * sp
         F[E, S], F[N, S] = base * sp, base * cp
         P = F @ self.P @ F.T
         # Along- and cross-track step noise, rotated into ENU.
-        sa, sc = c.step_length_sd * d, c.step_heading_sd * d
-        u = np.array([sp, cp])
-        v = np.array([cp, -sp])
-        P[:2, :2] += sa * sa * np.outer(u, u) + sc * sc * np.outer(v, v)
+        sa2, sc2 = (c.step_length_sd * d) ** 2, (c.step_heading_sd * d) ** 2
+        P[E, E] += sa2 * sp * sp + sc2 * cp * cp
+        P[N, N] += sa2 * cp * cp + sc2 * sp * sp
+        cross = (sa2 - sc2) * sp * cp
+        P[E, N] += cross
+        P[N, E] += cross
         self.P = P
         out = self._apply_map(m.t)
         if not out:
@@ -258,10 +263,11 @@ class Eskf(FusedEstimator):
             return [Gating(msg.t, self.name, "uwb", Decision.REJECTED, "every range is an outlier")]
         self.x, self.P = upd.x, upd.P
         self.stats["uwb_updates"] += 1
-        n_out = int((~upd.used).sum())
+        n_used = int(np.count_nonzero(upd.used))
+        n_out = len(r) - n_used
         self.stats["uwb_outliers"] += n_out
         self._last_uwb = msg.t
-        reason = f"{int(upd.used.sum())} ranges, mean weight {float(upd.weights[upd.used].mean()):.2f}" + (
+        reason = f"{n_used} ranges, mean weight {float(upd.weights @ upd.used) / n_used:.2f}" + (
             f", {n_out} outliers" if n_out else "")
         out = [Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, reason, upd.nis)]
         out.extend(self._apply_map(msg.t))

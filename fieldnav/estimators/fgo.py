@@ -276,20 +276,26 @@ class _GraphBackend(FusedEstimator):
         here = np.array([guess.x(), guess.y()])
         fixes, sigmas = [], []
         ranges: dict[int, list[float]] = {}
+        # Per anchor: squared height difference and the unit vector from it to the node
+        # (plain floats: a step brings ~20 ranges and numpy's overhead per tiny array dominated).
+        hx, hy = guess.x(), guess.y()
+        geo = []
+        for ae, an, az in self.anchors.tolist():
+            dd = max(math.hypot(hx - ae, hy - an), 1e-3)
+            geo.append(((uc.tag_height - az) ** 2, (hx - ae) / dd, (hy - an) / dd))
+        sx, sy = float(self._since[0]), float(self._since[1])
         for kind, data, since in self._pending:
-            offset = self._since - since  # what was still walked after the measurement
+            ox, oy = sx - float(since[0]), sy - float(since[1])  # what was still walked after the measurement
             if kind == "gnss":
                 z, sigma = data
-                fixes.append(z + offset)
+                fixes.append(z + (ox, oy))
                 sigmas.append(sigma)
                 continue
             r, idx = data
-            a = self.anchors[idx]
-            dz = uc.tag_height - a[:, 2]
-            rh = np.sqrt(np.maximum(r * r - dz * dz, 0.01))
-            u = (here - a[:, :2]) / np.maximum(np.hypot(*(here - a[:, :2]).T), 1e-3)[:, None]
-            for j, v in zip(idx, rh + u @ offset):  # the range the node would measure
-                ranges.setdefault(j, []).append(float(v))
+            for j, rj in zip(idx, r.tolist()):
+                dz2, ue, un = geo[j]
+                # the range the node would measure: horizontal range, moved along the walk
+                ranges.setdefault(j, []).append(math.sqrt(max(rj * rj - dz2, 0.01)) + ue * ox + un * oy)
         self._pending.clear()
         if fixes:
             noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.gnss_huber),
@@ -635,14 +641,15 @@ def gauss_newton(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, orderi
     return values
 
 
-def _gm_factor(k0: int, k1: int, phi: float, sigma: float) -> gtsam.CustomFactor:
-    """Gauss–Markov link g1 = φ·g0 + w between two correlated-error variables."""
+def _gm_factor(k0: int, k1: int, phi: float, sigma: float) -> gtsam.LinearContainerFactor:
+    """Gauss–Markov link g1 = φ·g0 + w between two correlated-error variables.
 
-    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
-        g0, g1 = v.atPoint2(this.keys()[0]), v.atPoint2(this.keys()[1])
-        if H is not None:
-            H[0] = -phi * np.eye(2)
-            H[1] = np.eye(2)
-        return np.asarray(g1 - phi * g0, float)
-
-    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(2, sigma), [k0, k1], error)
+    It is linear, so it goes in as a linear factor (exact for vector variables): gtsam then
+    evaluates it in C++ instead of calling back into Python at every relinearisation.
+    """
+    zero = gtsam.Values()
+    zero.insert(k0, np.zeros(2))
+    zero.insert(k1, np.zeros(2))
+    jac = gtsam.JacobianFactor(k0, (-phi / sigma) * np.eye(2), k1, np.eye(2) / sigma, np.zeros(2),
+                               gtsam.noiseModel.Unit.Create(2))
+    return gtsam.LinearContainerFactor(jac, zero)

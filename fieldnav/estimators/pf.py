@@ -143,16 +143,14 @@ class ParticleFilter(FusedEstimator):
             self.b += self.rng.normal(0, c.bias_rw * math.sqrt(self._rw_dt / 60.0), n)
             self.s += self.rng.normal(0, c.scale_rw * math.sqrt(self._rw_dt / 60.0), n)
             self._rw_dt = 0.0
-        d = m.length * m.fraction * self.s
         psi = m.psi - self.b
-        self.p[:, 0] += d * np.sin(psi)
-        self.p[:, 1] += d * np.cos(psi)
-        # The whole step's noise, across and along it.
+        sp, cp = np.sin(psi), np.cos(psi)
+        # This part of the step, plus the whole step's noise along and across it.
         whole = m.length * self.s
-        along = whole * self.rng.normal(0, c.step_length_sd, n)
+        along = whole * (m.fraction + self.rng.normal(0, c.step_length_sd, n))
         across = whole * self.rng.normal(0, c.step_heading_sd, n)
-        self.p[:, 0] += along * np.sin(psi) + across * np.cos(psi)
-        self.p[:, 1] += along * np.cos(psi) - across * np.sin(psi)
+        self.p[:, 0] += along * sp + across * cp
+        self.p[:, 1] += along * cp - across * sp
         self._dir = None
         self.psi = m.psi
         self._apply_map()
@@ -235,17 +233,22 @@ class ParticleFilter(FusedEstimator):
         walls = self.walls_to(me, mn, a)
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
         r = r - c.uwb_wall_bias * walls
-        dx = self.p[:, None, 0] - a[None, :, 0]
-        dy = self.p[:, None, 1] - a[None, :, 1]
-        dz = uc.tag_height - a[None, :, 2]
-        res = r[None, :] - np.sqrt(dx * dx + dy * dy + dz * dz)  # measured − predicted, (N, k)
+        # One row per anchor, (k, N): along the particles numpy runs two to three times faster
+        # than across a (N, k) layout's short rows.
+        dx = self.p[:, 0] - a[:, 0, None]
+        dy = self.p[:, 1] - a[:, 1, None]
+        res = r[:, None] - np.sqrt(dx * dx + dy * dy + ((uc.tag_height - a[:, 2]) ** 2)[:, None])  # measured − predicted
         # Mixture in linear space (one exp each, one log): Gaussian core, exponential NLOS tail
         # on the long side, uniform outlier floor over 30 m.
         lam = 1.0 / c.uwb_nlos_mean
-        core = np.exp(-0.5 * (res / sig) ** 2) / (sig * math.sqrt(2 * math.pi))
-        tail = lam * np.exp(-lam * np.maximum(res, 0.0)) * (res > 0)
-        mix = (1 - c.uwb_nlos - c.uwb_outlier) * core + c.uwb_nlos * tail + c.uwb_outlier / 30.0
-        total = c.uwb_temper * c.uwb_every * np.log(mix).sum(1)
+        u = res / sig[:, None]
+        mix = np.exp(-0.5 * u * u) * ((1 - c.uwb_nlos - c.uwb_outlier) / (sig * math.sqrt(2 * math.pi)))[:, None]
+        mix += np.exp(-lam * np.maximum(res, 0.0)) * (res > 0) * (c.uwb_nlos * lam)
+        mix += c.uwb_outlier / 30.0
+        lik = mix[0].copy()
+        for row in mix[1:]:
+            lik *= row  # ≥ (outlier floor)^k: no underflow for a tag's ≤ 8 anchors
+        total = c.uwb_temper * c.uwb_every * np.log(lik)
         if self._update_weights(total, float(total.max()) < self.cfg.lost_loglik_uwb):
             self.stats["uwb_updates"] += 1
             out = [Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, f"{len(r)} ranges")]
@@ -323,8 +326,9 @@ class ParticleFilter(FusedEstimator):
     def _estimate(self, t: float) -> Estimate:
         w = self.w
         m = w @ self.p
-        d = self.p - m
-        cov = (w[:, None] * d).T @ d
+        # E[ppᵀ] − mmᵀ: a third of the cost of centring first (this runs at every output); in
+        # float64 the cancellation error is ~1e-16·|p|², far below any real spread.
+        cov = (self.p.T * w) @ self.p - np.outer(m, m)
         psi = self.psi - float(w @ self.b) if math.isfinite(self.psi) else float("nan")
         status = "reseeding" if self._pending_reseed else "ok"
         e, n = self.admissible(float(m[0]), float(m[1]))
