@@ -39,7 +39,7 @@ from fieldnav.evaluation import (
     nees_values,
 )
 from fieldnav.mapconstraint import MapConstraint
-from fieldnav.messages import Estimate
+from fieldnav.messages import Estimate, UwbPosition, UwbRanges
 from fieldnav.pdr import PdrConfig
 from fieldnav.pipeline import Pipeline
 from fieldnav.settings import PipelineSettings
@@ -59,6 +59,10 @@ PAPER = {
 BASELINES = ("gnss_raw", "uwb_ls", "pdr_only")
 ONLINE = ("eskf", "fgo", "pf")  # back-ends with a covariance, scored for consistency (NEES)
 NOMAP = "~nomap"
+# The outdoor walk passes the Lab, whose anchors are heard through its walls; the paper's outdoor
+# column is GNSS+PDR, so the bench also runs it with every UWB message withheld.
+GNSS_ONLY = ("outdoor",)
+GNSS_ONLY_SUFFIX = "~gnss_only"
 
 
 def online_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
@@ -100,8 +104,9 @@ class WalkResult:
 
 def run_walk(scenario: str, seed: int, site: Site, mc: MapConstraint,
              make: Callable[[Site, MapConstraint], list[Estimator]] = online_estimators,
-             ablation: bool = True, baselines: bool = True, offline: bool = True) -> WalkResult:
-    """Simulate one walk and run every estimator over it in one pipeline."""
+             ablation: bool = True, baselines: bool = True, offline: bool = True, gnss_only: bool = False) -> WalkResult:
+    """Simulate one walk and run every estimator over it in one pipeline; ``gnss_only`` withholds
+    every UWB message (GNSS+PDR, as the paper's outdoor column)."""
     run = simulate(scenario, seed, site)
     ests = make(site, mc) + (offline_estimators(site, mc) if offline else [])
     if ablation:
@@ -110,7 +115,10 @@ def run_walk(scenario: str, seed: int, site: Site, mc: MapConstraint,
         ests += baseline_estimators(site, run)
     pipe = Pipeline(site.frame, ests, PdrConfig(k=run.k_true), timing=True)
     per: dict[str, list[Estimate]] = {e.name: [] for e in ests}
-    for out in pipe.run(run.messages()):
+    msgs = run.messages()
+    if gnss_only:
+        msgs = (m for m in msgs if not isinstance(m, (UwbRanges, UwbPosition)))
+    for out in pipe.run(msgs):
         if isinstance(out, Estimate):
             per[out.estimator].append(out)
     ref = Reference(run.truth.t, run.truth.e, run.truth.n)
@@ -195,32 +203,30 @@ def bench(seeds: int = 3, scenarios: tuple[str, ...] = SCENARIOS, site_path: Pat
     site = load_site(site_path)
     mc = MapConstraint(site)
     results: list[WalkResult] = []
-    jobs = [(s, k) for s in scenarios for k in range(seeds)]
+    jobs = [(s, k, False) for s in scenarios for k in range(seeds)]
+    jobs += [(s, k, True) for s in GNSS_ONLY if s in scenarios for k in range(seeds)]
     with _progress(progress, len(jobs) + 1) as advance:
-        for sc, seed in jobs:
-            results.append(run_walk(sc, seed, site, mc))
-            advance(f"{sc} seed {seed}")
+        for sc, seed, gnss_only in jobs:
+            if gnss_only:
+                results.append(run_walk(sc, seed, site, mc, ablation=False, baselines=False, offline=False, gnss_only=True))
+                results[-1].scenario = sc + GNSS_ONLY_SUFFIX
+            else:
+                results.append(run_walk(sc, seed, site, mc))
+            advance(f"{sc} seed {seed}" + (" (GNSS only)" if gnss_only else ""))
         rtf = realtime_factor(site, mc, rt_seconds) if rt_seconds > 0 else float("nan")
         advance("realtime factor")
     return summarise(results, seeds, rtf)
 
 
 def summarise(results: list[WalkResult], seeds: int, rtf: float) -> dict:
-    out: dict = {"seeds": seeds, "scenarios": {}, "ablation": {}, "realtime_factor": rtf}
+    out: dict = {"seeds": seeds, "scenarios": {}, "ablation": {}, "gnss_only": {}, "realtime_factor": rtf}
     for sc in dict.fromkeys(r.scenario for r in results):
         rs = [r for r in results if r.scenario == sc]
+        if sc.endswith(GNSS_ONLY_SUFFIX):
+            out["gnss_only"][sc.removesuffix(GNSS_ONLY_SUFFIX)] = _table(rs, list(rs[0].errors))
+            continue
         names = [n for n in rs[0].errors if not n.endswith(NOMAP)]
-        table = {}
-        for name in names:
-            err = np.concatenate([r.errors[name] for r in rs])
-            m = metrics(err)
-            ns = np.concatenate([np.asarray(r.update_ns.get(name, []), float) for r in rs])
-            m["update_us_median"] = float(np.median(ns) / 1e3) if len(ns) else float("nan")
-            m["update_us_p99"] = float(np.percentile(ns, 99) / 1e3) if len(ns) else float("nan")
-            if name in ONLINE:
-                m["nees"] = float(np.mean(np.concatenate([r.nees[name] for r in rs])))
-            table[name] = m
-        out["scenarios"][sc] = table
+        out["scenarios"][sc] = _table(rs, names)
         abl = {}
         for name in names:
             if name + NOMAP not in rs[0].errors:
@@ -231,6 +237,20 @@ def summarise(results: list[WalkResult], seeds: int, rtf: float) -> dict:
                          "p95_nomap": no_map["p95"], "inside_forbidden": int(sum(r.inside_forbidden[name] for r in rs))}
         out["ablation"][sc] = abl
     return out
+
+
+def _table(rs: list[WalkResult], names: list[str]) -> dict:
+    """Metrics pooled over the seeds' walks, per estimator, with update cost and NEES."""
+    table = {}
+    for name in names:
+        m = metrics(np.concatenate([r.errors[name] for r in rs]))
+        ns = np.concatenate([np.asarray(r.update_ns.get(name, []), float) for r in rs])
+        m["update_us_median"] = float(np.median(ns) / 1e3) if len(ns) else float("nan")
+        m["update_us_p99"] = float(np.percentile(ns, 99) / 1e3) if len(ns) else float("nan")
+        if name in ONLINE:
+            m["nees"] = float(np.mean(np.concatenate([r.nees[name] for r in rs])))
+        table[name] = m
+    return table
 
 
 class _progress:
@@ -265,12 +285,18 @@ def format_table(res: dict) -> str:
     for sc, table in res["scenarios"].items():
         lines += ["", f"{sc} — {res['seeds']} seeds, horizontal error (m)", head, "-" * len(head)]
         for name, m in table.items():
-            nees = f"{m['nees']:7.2f}" if "nees" in m else ""
+            nees = _nees(m["nees"]) if "nees" in m else ""
             lines.append(f"{name:<14}" + "".join(f"{m[k]:8.3f}" for k in METRICS)
                          + f"{m['update_us_median']:9.1f}{m['update_us_p99']:9.1f}{nees}")
         for name, row in PAPER.get(sc, {}).items():
             mean, med, rmse, std, mx = row
             lines.append(f"{'paper ' + name:<14}{mean:8.3f}{med:8.3f}{rmse:8.3f}{std:8.3f}{mx:8.3f}{'':>8}")
+    for sc, table in res.get("gnss_only", {}).items():
+        lines += ["", f"{sc}, GNSS+PDR only (every UWB message withheld, as the paper's {sc} column) — "
+                  f"{res['seeds']} seeds", head, "-" * len(head)]
+        for name, m in table.items():
+            lines.append(f"{name:<14}" + "".join(f"{m[k]:8.3f}" for k in METRICS)
+                         + f"{m['update_us_median']:9.1f}{m['update_us_p99']:9.1f}{_nees(m.get('nees', float('nan')))}")
     lines += ["", "map-constraint ablation", f"{'scenario':<10}{'estimator':<10}{'rmse map':>10}{'rmse no':>10}"
               f"{'p95 map':>10}{'p95 no':>10}{'inside':>8}"]
     for sc, abl in res["ablation"].items():
@@ -280,6 +306,11 @@ def format_table(res: dict) -> str:
     lines += ["", "NEES: mean of eᵀP⁻¹e over the estimates (2 = an honest 2-D covariance; larger is overconfident)",
               f"realtime factor (1-hour seamless walk, every online back-end at once): {res['realtime_factor']:.0f}×"]
     return "\n".join(lines)
+
+
+def _nees(x: float) -> str:
+    """NEES in the table's 7 columns: two decimals while they fit, then whole numbers."""
+    return f"{x:7.2f}" if abs(x) < 1000 else f"{x:7.0f}"
 
 
 def write_json(res: dict, path: Path) -> None:

@@ -20,7 +20,7 @@ import numpy as np
 import shapely
 import shapely.affinity
 from scipy import ndimage
-from shapely.geometry import LineString, Point
+from shapely.geometry import Point
 from shapely.geometry.base import BaseGeometry
 from shapely.ops import nearest_points, unary_union
 
@@ -186,21 +186,20 @@ class MapConstraint:
         norm = float(np.linalg.norm(a))
         return a / norm, b / norm + self.margin
 
-    def check_fix(self, t: float, e: float, n: float, estimator: str = "", source: str = "gnss",
-                  toward: tuple[float, float] | None = None) -> FixCheck:
+    def check_fix(self, t: float, e: float, n: float, estimator: str = "", source: str = "gnss") -> FixCheck:
         """Decide what to do with an absolute fix at (e, n).
 
-        A fix inside a forbidden building is projected out of it: toward the estimator's
-        predicted position when one is given (where the building's wall lies between the two is
-        where the walker most probably is), else to the nearest boundary. Projected fixes get
-        inflated noise; one that would move too far is rejected.
+        A fix inside a forbidden building is projected to the nearest admissible boundary, with
+        inflated noise; one that would move too far is rejected. Nearest, not toward the
+        estimator's own position: a fix moved toward the estimate confirms the estimate, and a
+        filter on the wrong side of a building then kept itself there on its own projected fixes
+        (GNSS-only walks, FGO RMSE 18.8 m this way against 4.4 m nearest, four seeds).
         """
         if not self.is_forbidden(e, n):
             return FixCheck(Gating(t, estimator, source, Decision.ACCEPTED, "outside forbidden buildings"), e, n, 1.0)
         if self.mode == "reject":
             return FixCheck(Gating(t, estimator, source, Decision.REJECTED, "fix inside a forbidden building"), e, n, 1.0)
-        exit_pt = self._exit_toward(e, n, toward) if toward is not None else None
-        pe, pn = exit_pt if exit_pt is not None else self.nearest_admissible(e, n)
+        pe, pn = self.nearest_admissible(e, n)
         dist = math.hypot(pe - e, pn - n)
         if dist > self.max_projection:
             reason = f"fix {dist:.1f} m deep inside a forbidden building"
@@ -208,24 +207,6 @@ class MapConstraint:
         scale = self.project_sigma_scale * max(1.0, dist)
         reason = f"fix projected {dist:.1f} m out of a forbidden building"
         return FixCheck(Gating(t, estimator, source, Decision.PROJECTED, reason, extra={"distance": dist}), pe, pn, scale)
-
-    def _exit_toward(self, e: float, n: float, toward: tuple[float, float]) -> tuple[float, float] | None:
-        """Where the segment from a point inside a building toward ``toward`` leaves it (+ margin)."""
-        te, tn = toward
-        if self.is_forbidden(te, tn) or (abs(te - e) < 1e-9 and abs(tn - n) < 1e-9):
-            return None
-        seg = LineString([(e, n), (te, tn)])
-        inside = seg.intersection(self.forbidden)
-        start = Point(e, n)
-        pieces = getattr(inside, "geoms", [inside])
-        piece = next((g for g in pieces if isinstance(g, LineString) and g.distance(start) < 1e-6), None)
-        if piece is None:
-            return None
-        far = max(piece.coords, key=lambda c: (c[0] - e) ** 2 + (c[1] - n) ** 2)
-        length = math.hypot(te - e, tn - n)
-        ue, un = (te - e) / length, (tn - n) / length
-        out = (far[0] + ue * self.margin, far[1] + un * self.margin)
-        return out if not self.is_forbidden(*out) else None
 
     def project_state(self, t: float, e: float, n: float, estimator: str = "") -> tuple[float, float, Gating | None]:
         """Move a state that left the feasible region back to its nearest admissible point."""

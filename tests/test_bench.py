@@ -29,7 +29,7 @@ def test_cli_bench_writes_json(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "indoor" in r.stdout and "paper eskf" in r.stdout
     doc = json.loads(out.read_text())
-    assert doc["seeds"] == 1 and set(doc) == {"seeds", "scenarios", "ablation", "realtime_factor"}
+    assert doc["seeds"] == 1 and set(doc) == {"seeds", "scenarios", "ablation", "gnss_only", "realtime_factor"}
     table = doc["scenarios"]["indoor"]
     assert {"eskf", "fgo", "pf", "batch", "gnss_raw", "uwb_ls", "pdr_only"} <= set(table)
     for name, row in table.items():
@@ -42,3 +42,24 @@ def test_cli_bench_writes_json(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--site", str(tmp_path / "none.toml")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "cannot read site file" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_gnss_only_walks_withhold_every_uwb_message(demo_site, demo_map):
+    """The paper's outdoor column is GNSS+PDR: the bench's GNSS-only run hears no UWB at all."""
+    from fieldnav.bench import format_table, run_walk, summarise
+    from fieldnav.estimators.baselines import GnssRaw, UwbLs
+
+    ids, anchors = [a.id for a in demo_site.anchors], demo_site.anchor_array()
+
+    def make(site, mc):
+        return [UwbLs(ids, anchors), GnssRaw()]
+
+    heard = run_walk("seamless", 0, demo_site, demo_map, make=make, ablation=False, baselines=False, offline=False)
+    deaf = run_walk("seamless", 0, demo_site, demo_map, make=make, ablation=False, baselines=False, offline=False,
+                    gnss_only=True)
+    assert len(heard.errors["uwb_ls"]) > 100 and len(deaf.errors["uwb_ls"]) == 0
+    assert len(deaf.errors["gnss_raw"]) == len(heard.errors["gnss_raw"])
+    deaf.scenario = "seamless~gnss_only"
+    res = summarise([heard, deaf], 1, float("nan"))
+    assert set(res["gnss_only"]) == {"seamless"} and "gnss_raw" in res["gnss_only"]["seamless"]
+    assert "GNSS+PDR only" in format_table(res)

@@ -280,3 +280,56 @@ def test_start_at_a_facade_is_moved_out_of_the_building_the_multipath_threw_it_i
     assert "moved" in start.reason
     est = f.estimate(t)
     assert not demo_map.is_forbidden(est.e, est.n) and -4.0 < est.n <= 0.5
+
+
+def test_a_doubtful_fix_cannot_drag_a_vague_state():
+    """Between the soft and the hard gate a fix's pull is bounded even when the state is vaguer
+    than the fix (dead-reckoned at a façade): the whole innovation covariance is inflated."""
+    f = Eskf()
+    t = 0.0
+    for _ in range(8):
+        f.gnss(_fix(t, 0.0, 0.0))
+        t += 0.2
+    f.P[:2, :2] = np.eye(2) * 4.0**2  # 4 m of dead-reckoning uncertainty
+    f.guard.reset_jump()
+    f.guard._last_nu = None  # no continuity history: only the χ² gate judges this fix
+    out = f.gnss(_fix(t, 17.0, 0.0))
+    assert out[-1].decision is Decision.ACCEPTED
+    assert f.cfg.gnss_gate < out[-1].nis < f.cfg.gnss_gate * f.cfg.gnss_soft  # a doubtful fix
+    est = f.estimate(t)
+    # It moves toward the fix, but not onto it (inflating only R moved it 16 of the 17 m).
+    assert 2.0 < est.e < 0.6 * 17.0
+
+
+def test_fgo_map_factor_pushes_across_the_facade_only(demo_map):
+    """The FGO's feasibility penalty is one-sided and normal to the façade: its Jacobian
+    matches finite differences, it is silent outside, and it says nothing along the façade."""
+    import gtsam
+
+    from fieldnav.estimators.fgo import _map_factor
+
+    poly = demo_map.forbidden.geoms[0] if hasattr(demo_map.forbidden, "geoms") else demo_map.forbidden
+    c = poly.representative_point()
+    f = _map_factor(demo_map, 0, c.x, c.y, np.eye(2), 0.3)
+    assert f is not None
+    v = gtsam.Values()
+    v.insert(0, gtsam.Pose2(c.x, c.y, 0.7))
+    lin = f.linearize(v)
+    A, b = lin.jacobian()
+    assert abs(A[0, 2]) < 1e-12 and np.hypot(A[0, 0], A[0, 1]) == pytest.approx(1 / 0.3)
+    err0 = f.unwhitenedError(v)[0]
+    for i, d in enumerate(np.eye(3) * 1e-6):
+        w = gtsam.Values()
+        w.insert(0, v.atPose2(0).retract(d))
+        assert (f.unwhitenedError(w)[0] - err0) / 1e-6 == pytest.approx(A[0, i] * 0.3, abs=1e-4)
+    # Along the façade (perpendicular to the push) the error does not change.
+    along = np.array([-A[0, 1], A[0, 0], 0.0]) / np.hypot(A[0, 0], A[0, 1])
+    w = gtsam.Values()
+    w.insert(0, v.atPose2(0).retract(along * 0.5))
+    assert f.unwhitenedError(w)[0] == pytest.approx(err0, abs=1e-9)
+    # A metre past the façade it is silent.
+    a, b = demo_map.constraint_for(c.x, c.y, np.eye(2))
+    out = np.array([c.x, c.y]) + a * (b - a @ np.array([c.x, c.y]) + 1.0)
+    w = gtsam.Values()
+    w.insert(0, gtsam.Pose2(out[0], out[1], 0.7))
+    assert f.unwhitenedError(w)[0] == 0.0 and not np.any(f.linearize(w).jacobian()[0])

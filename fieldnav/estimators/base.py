@@ -87,15 +87,15 @@ class FusedEstimator(Estimator):
         """Walls between (e, n) and each anchor (read-only)."""
         return self.walls.count(e, n, anchors)
 
-    def map_fix(self, t: float, e: float, n: float, toward: tuple[float, float]) -> tuple[list[Gating], float, float, float, bool]:
+    def map_fix(self, t: float, e: float, n: float) -> tuple[list[Gating], float, float, float, bool]:
         """The building map's verdict on a fix: (decisions, e, n, sigma scale, usable).
 
-        A fix inside a forbidden building is projected out toward the current estimate (or
+        A fix inside a forbidden building is projected to its nearest admissible boundary (or
         rejected when that is too far); without a map every fix passes as it is.
         """
         if self.map is None:
             return [], e, n, 1.0, True
-        chk = self.map.check_fix(t, e, n, self.name, toward=toward)
+        chk = self.map.check_fix(t, e, n, self.name)
         if not chk.usable:
             self.stats["gnss_rejected"] = self.stats.get("gnss_rejected", 0) + 1
             return [chk.gating], e, n, 1.0, False

@@ -173,7 +173,7 @@ class Eskf(FusedEstimator):
             if start is None:
                 return [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
             return self._start(start)
-        out, e, n, scale, usable = self.map_fix(t, e, n, (float(self.x[E]), float(self.x[N])))
+        out, e, n, scale, usable = self.map_fix(t, e, n)
         if not usable:
             return out
         self.stats["gnss_projected"] += len(out)
@@ -210,9 +210,15 @@ class Eskf(FusedEstimator):
                 self.stats["gnss_rejected"] += 1
                 out.append(Gating(t, self.name, "gnss", Decision.REJECTED, reason, nis))
                 return out
-        # Between the soft and the hard gate the fix counts, with its noise inflated (Huber-like).
+        # Between the soft and the hard gate the fix counts, its whole innovation covariance
+        # inflated: the gain shrinks by the same factor, so the pull is bounded (it falls off as
+        # 1/|ν|) even when the state is vaguer than the fix. Inflating only the fix's noise let
+        # one doubtful fix drag a dead-reckoned state 15 m (GNSS-only walks at façades).
         infl = max(1.0, nis / c.gnss_gate)
-        self._update(nu, H, np.eye(2) * sigma**2 * infl)
+        R = np.eye(2) * sigma**2
+        if infl > 1.0:
+            R = infl * R + (infl - 1.0) * (H @ self.P @ H.T)
+        self._update(nu, H, R)
         if infl == 1.0:
             self._reject_since = None
         self.stats["gnss_accepted"] += 1

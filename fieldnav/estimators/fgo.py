@@ -236,7 +236,7 @@ class _GraphBackend(FusedEstimator):
             return self._start(st) if st is not None else [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
         e, n, scale = fix.e, fix.n, 1.0
         here = self._here()
-        out, e, n, scale, usable = self.map_fix(t, e, n, (float(here[0]), float(here[1])))
+        out, e, n, scale, usable = self.map_fix(t, e, n)
         if not usable:
             return out
         nu = np.array([e, n]) - here - self.g
@@ -322,15 +322,18 @@ class _GraphBackend(FusedEstimator):
         return []
 
     def _gate_map(self, t: float) -> list[Gating]:
-        """A node inside a forbidden building is pulled onto the nearest admissible point."""
+        """A node inside a forbidden building gets a feasibility penalty: the half-plane of the
+        façade it most probably lies outside of (Mahalanobis-nearest under its covariance)."""
         if self.map is None or not self.map.is_forbidden(self.pose.x(), self.pose.y()):
             return []
-        pe, pn = self.map.nearest_admissible(self.pose.x(), self.pose.y())
-        self.factors.add(gtsam.PoseTranslationPrior2D(X(self.k), np.array([pe, pn]),
-                                                       gtsam.noiseModel.Isotropic.Sigma(2, self.cfg.map_sd)))
+        factor = _map_factor(self.map, X(self.k), self.pose.x(), self.pose.y(), self.cov, self.cfg.map_sd)
+        if factor is None:
+            return []
+        self.factors.add(factor)
         self.stats["map_factors"] += 1
-        d = math.hypot(pe - self.pose.x(), pn - self.pose.y())
+        x0, y0 = self.pose.x(), self.pose.y()
         self._commit(t)
+        d = math.hypot(self.pose.x() - x0, self.pose.y() - y0)
         return [Gating(t, self.name, "state", Decision.PROJECTED, f"node {self.k} gated {d:.2f} m out of a building",
                        extra={"distance": d})]
 
@@ -579,13 +582,39 @@ class BatchSmoother(_GraphBackend):
             if not result.exists(X(k)):
                 continue
             p = result.atPose2(X(k))
-            if self.map.is_forbidden(p.x(), p.y()):
-                pe, pn = self.map.nearest_admissible(p.x(), p.y())
-                self.all_factors.add(gtsam.PoseTranslationPrior2D(X(k), np.array([pe, pn]),
-                                                                   gtsam.noiseModel.Isotropic.Sigma(2, self.cfg.map_sd)))
+            factor = _map_factor(self.map, X(k), p.x(), p.y(), np.eye(2), self.cfg.map_sd)
+            if factor is not None:
+                self.all_factors.add(factor)
                 self.stats["map_factors"] += 1
                 added = True
         return added
+
+
+def _map_factor(mc: MapConstraint, key: int, x: float, y: float, cov: np.ndarray, sigma: float) -> gtsam.CustomFactor | None:
+    """Feasibility penalty for a pose inside a forbidden building: a hinge on the half-plane
+    a·p ≥ b of the façade it most probably lies outside of (``MapConstraint.constraint_for``).
+
+    One-sided and one-dimensional: it pushes the node across the façade and says nothing along
+    it, nor once the node is outside. (A 2-D prior on the nearest boundary point, as before,
+    pinned the node along the façade too, to ±σ: the covariance collapsed, every later fix
+    looked like an outlier, and GNSS-only walks ran away.)
+    """
+    con = mc.constraint_for(x, y, cov)
+    if con is None:
+        return None
+    a, b = (float(con[0][0]), float(con[0][1])), float(con[1])
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
+        pose = v.atPose2(this.keys()[0])
+        gap = b - (a[0] * pose.x() + a[1] * pose.y())
+        active = gap > 0.0
+        if H is not None:
+            c, s = math.cos(pose.theta()), math.sin(pose.theta())
+            # ∂(a·p)/∂δ(x, y) = aᵀR(θ) in gtsam's body-frame tangent
+            H[0] = np.array([[-(a[0] * c + a[1] * s), -(-a[0] * s + a[1] * c), 0.0]]) if active else np.zeros((1, 3))
+        return np.array([gap if active else 0.0])
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, sigma), [key], error)
 
 
 def _pdr_factor(k0: int, k1: int, ks: int, length: float, dth: float, noise) -> gtsam.CustomFactor:

@@ -182,7 +182,7 @@ class ParticleFilter(FusedEstimator):
             return self._seed(start)
         e, n, scale = fix.e, fix.n, 1.0
         me, mn = self._mean()
-        out, e, n, scale, usable = self.map_fix(t, e, n, (me, mn))
+        out, e, n, scale, usable = self.map_fix(t, e, n)
         if not usable:
             return out
         m = self.cfg.gnss
