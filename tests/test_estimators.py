@@ -333,3 +333,17 @@ def test_fgo_map_factor_pushes_across_the_facade_only(demo_map):
     w = gtsam.Values()
     w.insert(0, gtsam.Pose2(out[0], out[1], 0.7))
     assert f.unwhitenedError(w)[0] == 0.0 and not np.any(f.linearize(w).jacobian()[0])
+
+
+def test_eskf_map_update_is_a_gaussian_truncation():
+    """A state whose mean lies on the façade line, conditioned on the outside half-plane: the
+    mean moves by σ·√(2/π) and the variance across shrinks to (1 − 2/π)σ², along unchanged."""
+    f = Eskf()
+    f._init(0.0, 0.0, 0.0, 2.0)
+    f._truncate(np.array([1.0, 0.0]), 0.0)  # outside is e ≥ 0
+    assert f.x[0] == pytest.approx(2.0 * math.sqrt(2 / math.pi))
+    assert f.P[0, 0] == pytest.approx(4.0 * (1 - 2 / math.pi))
+    assert f.P[1, 1] == pytest.approx(4.0) and f.x[1] == 0.0
+    f._init(0.0, -6.0, 0.0, 2.0)  # 3σ inside: lands just outside, with what the tail leaves
+    f._truncate(np.array([1.0, 0.0]), 0.0)
+    assert 0.0 < f.x[0] < 0.8 and 0.0 < f.P[0, 0] < 0.5 and np.all(np.linalg.eigvalsh(f.P) > 0)
