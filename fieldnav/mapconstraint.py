@@ -26,6 +26,7 @@ from shapely.ops import nearest_points, unary_union
 
 from fieldnav.messages import Decision, Gating
 from fieldnav.site import Site
+from fieldnav.uwb import count_crossings
 
 _FREE, _FORBIDDEN, _EDGE = 0, 1, 2
 
@@ -68,6 +69,8 @@ class MapConstraint:
         shapely.prepare(self.forbidden)
         self._boundary = self.forbidden.boundary
         self._build_raster(cell)
+        self._walls = site.wall_segments()  # outlines minus doorways, and interior walls
+        self._wall_dist: np.ndarray | None = None  # built on first use (only the PF asks)
 
     # ----------------------------------------------------------------------------- raster
     def _build_raster(self, cell: float) -> None:
@@ -126,6 +129,56 @@ class MapConstraint:
         if edge.any():
             out[edge] = shapely.contains_xy(self.forbidden, e[edge], n[edge])
         return out
+
+    def crossing_mask(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """For steps p → q (N, 2): True where a step goes through a wall — a building's outline
+        (its doorways are gaps) or an interior wall. People walk through doors, not walls.
+
+        Vectorised for particle clouds: a step can only reach a wall if its two ends' distances
+        to the nearest wall add up to no more than its length (triangle inequality, on a
+        distance raster); only those steps are tested exactly, against the walls near them.
+        """
+        p = np.asarray(p, float).reshape(-1, 2)
+        q = np.asarray(q, float).reshape(-1, 2)
+        out = np.zeros(len(p), bool)
+        if len(self._walls) == 0 or len(p) == 0:
+            return out
+        dist, x0, y0, cell = self._wall_distance()
+        d = q - p
+        reach = np.hypot(d[:, 0], d[:, 1]) + 2.0 * cell  # + the raster's error at both ends
+        # Off the raster counts as its edge, which is the padding away from every wall.
+        ends = np.concatenate([p, q])
+        j = np.floor((ends[:, 0] - x0) * (1.0 / cell)).astype(np.int64)  # (np.floor_divide is 20× slower)
+        i = np.floor((ends[:, 1] - y0) * (1.0 / cell)).astype(np.int64)
+        at = dist[np.clip(i, 0, dist.shape[0] - 1), np.clip(j, 0, dist.shape[1] - 1)]
+        cand = np.flatnonzero(at[: len(p)] + at[len(p):] <= reach)
+        if len(cand) == 0:
+            return out
+        lo = np.minimum(p[cand], q[cand]).min(axis=0)
+        hi = np.maximum(p[cand], q[cand]).max(axis=0)
+        w = self._walls
+        nearby = w[(np.maximum(w[:, 0], w[:, 2]) >= lo[0]) & (np.minimum(w[:, 0], w[:, 2]) <= hi[0])
+                   & (np.maximum(w[:, 1], w[:, 3]) >= lo[1]) & (np.minimum(w[:, 1], w[:, 3]) <= hi[1])]
+        if len(nearby):
+            out[cand] = count_crossings(p[cand], q[cand], nearby) > 0
+        return out
+
+    def _wall_distance(self) -> tuple[np.ndarray, float, float, float]:
+        """Metres from each raster cell to the nearest wall (built on first use)."""
+        if self._wall_dist is None:
+            w = self._walls
+            pad = 20.0
+            x0, y0 = float(min(w[:, 0].min(), w[:, 2].min())) - pad, float(min(w[:, 1].min(), w[:, 3].min())) - pad
+            x1, y1 = float(max(w[:, 0].max(), w[:, 2].max())) + pad, float(max(w[:, 1].max(), w[:, 3].max())) + pad
+            cell = max(0.25, max(x1 - x0, y1 - y0) / 3000.0)
+            grid = np.ones((int(math.ceil((y1 - y0) / cell)), int(math.ceil((x1 - x0) / cell))), bool)
+            for ax, ay, bx, by in w:
+                m = int(math.ceil(math.hypot(bx - ax, by - ay) / (0.5 * cell))) + 1
+                tt = np.linspace(0.0, 1.0, m)
+                grid[((ay + (by - ay) * tt - y0) // cell).astype(int), ((ax + (bx - ax) * tt - x0) // cell).astype(int)] = False
+            self._wall_dist = (ndimage.distance_transform_edt(grid) * cell).astype(np.float32)
+            self._wall_origin = (x0, y0, cell)
+        return (self._wall_dist, *self._wall_origin)
 
     def facade_distance(self, e: float, n: float) -> float:
         """Metres from (e, n) to the nearest building of any kind (0 inside one), raster accuracy."""

@@ -347,3 +347,23 @@ def test_eskf_map_update_is_a_gaussian_truncation():
     f._init(0.0, -6.0, 0.0, 2.0)  # 3σ inside: lands just outside, with what the tail leaves
     f._truncate(np.array([1.0, 0.0]), 0.0)
     assert 0.0 < f.x[0] < 0.8 and 0.0 < f.P[0, 0] < 0.5 and np.all(np.linalg.eigvalsh(f.P) > 0)
+
+
+def test_pf_particles_do_not_walk_through_walls(demo_site, demo_map):
+    """Walking south out of the Lab beside its doorway: the particles that step through the
+    wall lose their weight, those that use the doorway keep it."""
+    from fieldnav.estimators import ParticleFilter
+    from fieldnav.estimators.gnss_policy import Start
+
+    pf = ParticleFilter(map_constraint=demo_map)
+    pf.cfg.ess_threshold = 0.0  # no resampling: the weights of this one step are what is looked at
+    pf._seed(Start(0.0, 14.0, 1.0, 1.5))  # inside the Lab, just north of its south wall (door at x 14-16)
+    pf.b[:] = 0.0
+    pf.s[:] = 1.0
+    start = pf.p.copy()
+    pf.motion(Motion(0.5, 1.5, math.pi, 1.0, 0, step_end=True))  # 1.5 m due south
+    through = demo_map.crossing_mask(start, pf.p)
+    free = ~through & ~demo_map.forbidden_mask(pf.p[:, 0], pf.p[:, 1])
+    assert through.any() and free.any()
+    w = np.exp(pf.logw)
+    assert w[through].max() < 0.01 * w[free].min()

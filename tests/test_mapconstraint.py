@@ -46,3 +46,21 @@ def test_state_projection_and_penalty(demo_map):
     assert demo_map.penetration(-30.0, 2.0) > 1.9
     assert demo_map.penetration(15.0, -5.0) == 0.0
     assert abs(demo_map.facade_distance(15.0, -10.0) - 10.0) < 1.0
+
+
+def test_steps_through_walls_are_found_and_doorways_let_them_pass(demo_site, demo_map):
+    """The particle filter's wall test: exact (it agrees with the segment test against every
+    wall) however the steps lie, and a step through the doorway is not through a wall."""
+    import numpy as np
+
+    from fieldnav.uwb import count_crossings
+
+    rng = np.random.default_rng(4)
+    walls = demo_site.wall_segments()
+    for centre, spread, step in (((15, 5), 6.0, 0.8), ((20, -3), 30.0, 2.0), ((900, 900), 5.0, 0.7)):
+        p = rng.normal(centre, spread, (3000, 2))
+        q = p + rng.normal(0, step, (3000, 2))
+        assert np.array_equal(demo_map.crossing_mask(p, q), count_crossings(p, q, walls) > 0)
+    door = np.array([[15.0, -0.5]]), np.array([[15.0, 0.5]])  # through the Lab's doorway (x 14-16 on y = 0)
+    beside = np.array([[12.0, -0.5]]), np.array([[12.0, 0.5]])  # through its wall
+    assert not demo_map.crossing_mask(*door)[0] and demo_map.crossing_mask(*beside)[0]

@@ -46,6 +46,7 @@ class PfConfig:
     uwb_wall_factor: float = 6.0
     uwb_wall_bias: float = 0.3
     forbidden_weight: float = 1e-3
+    walls_block: bool = True  # a particle whose step goes through a wall gets the forbidden weight too
     ess_threshold: float = 0.5
     roughen: float = 0.1  # m of jitter after resampling (keeps duplicates apart) ...
     roughen_bias: float = math.radians(0.5)  # ... and of heading bias ...
@@ -79,6 +80,7 @@ class ParticleFilter(FusedEstimator):
         self.s = np.ones(n)
         self.g = np.zeros((n, 2))
         self.g_var = self.cfg.gnss.bias_sd**2  # shared variance of the correlated GNSS error
+        self._p_step = self.p.copy()
         self._uniform()
         self._lost = 0
         self._pending_reseed = False
@@ -97,6 +99,7 @@ class ParticleFilter(FusedEstimator):
         self.s = st.scale + self.rng.normal(0, c.init_scale_sd, n)
         self.g = np.zeros((n, 2))
         self.g_var = c.gnss.bias_sd**2
+        self._p_step = self.p.copy()  # where each particle's current step began
         self._uniform()
         self.t = st.t
         self.initialised = True
@@ -153,6 +156,12 @@ class ParticleFilter(FusedEstimator):
         self.p[:, 1] += along * cp - across * sp
         self._dir = None
         self.psi = m.psi
+        if self.map is not None and self.cfg.walls_block:
+            # A step through a wall is as unlikely as one into a forbidden building.
+            through = self.map.crossing_mask(self._p_step, self.p)
+            if through.any():
+                self.logw[through] += math.log(self.cfg.forbidden_weight)
+        self._p_step = self.p.copy()
         self._apply_map()
         self._maybe_resample()
         return []
@@ -305,6 +314,7 @@ class ParticleFilter(FusedEstimator):
         self.b = self.b[idx] + self.rng.normal(0, c.roughen_bias, n)
         self.s = self.s[idx] + self.rng.normal(0, c.roughen_scale, n)
         self.g = self.g[idx]
+        self._p_step = self._p_step[idx]
         self._uniform()
         self.stats["resamples"] += 1
 
