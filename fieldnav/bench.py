@@ -284,19 +284,14 @@ def format_table(res: dict) -> str:
     head = f"{'estimator':<14}" + "".join(f"{m:>8}" for m in METRICS) + f"{'µs med':>9}{'µs p99':>9}{'NEES':>7}"
     for sc, table in res["scenarios"].items():
         lines += ["", f"{sc} — {res['seeds']} seeds, horizontal error (m)", head, "-" * len(head)]
-        for name, m in table.items():
-            nees = _nees(m["nees"]) if "nees" in m else ""
-            lines.append(f"{name:<14}" + "".join(f"{m[k]:8.3f}" for k in METRICS)
-                         + f"{m['update_us_median']:9.1f}{m['update_us_p99']:9.1f}{nees}")
+        lines += [_row(name, m) for name, m in table.items()]
         for name, row in PAPER.get(sc, {}).items():
             mean, med, rmse, std, mx = row
             lines.append(f"{'paper ' + name:<14}{mean:8.3f}{med:8.3f}{rmse:8.3f}{std:8.3f}{mx:8.3f}{'':>8}")
     for sc, table in res.get("gnss_only", {}).items():
         lines += ["", f"{sc}, GNSS+PDR only (every UWB message withheld, as the paper's {sc} column) — "
                   f"{res['seeds']} seeds", head, "-" * len(head)]
-        for name, m in table.items():
-            lines.append(f"{name:<14}" + "".join(f"{m[k]:8.3f}" for k in METRICS)
-                         + f"{m['update_us_median']:9.1f}{m['update_us_p99']:9.1f}{_nees(m.get('nees', float('nan')))}")
+        lines += [_row(name, m) for name, m in table.items()]
     lines += ["", "map-constraint ablation", f"{'scenario':<10}{'estimator':<10}{'rmse map':>10}{'rmse no':>10}"
               f"{'p95 map':>10}{'p95 no':>10}{'inside':>8}"]
     for sc, abl in res["ablation"].items():
@@ -308,9 +303,13 @@ def format_table(res: dict) -> str:
     return "\n".join(lines)
 
 
-def _nees(x: float) -> str:
-    """NEES in the table's 7 columns: two decimals while they fit, then whole numbers."""
-    return f"{x:7.2f}" if abs(x) < 1000 else f"{x:7.0f}"
+def _row(name: str, m: dict) -> str:
+    """One estimator's line of a table: metrics, update cost, and NEES when it has one."""
+    nees = m.get("nees")
+    # NEES in 7 columns: two decimals while they fit, then whole numbers.
+    shown = "" if nees is None else f"{nees:7.2f}" if abs(nees) < 1000 else f"{nees:7.0f}"
+    return (f"{name:<14}" + "".join(f"{m[k]:8.3f}" for k in METRICS)
+            + f"{m['update_us_median']:9.1f}{m['update_us_p99']:9.1f}{shown}")
 
 
 def write_json(res: dict, path: Path) -> None:
