@@ -31,6 +31,17 @@ from fieldnav.uwb import count_crossings
 _FREE, _FORBIDDEN, _EDGE = 0, 1, 2
 
 
+def _standard_samples(n: int = 512) -> np.ndarray:
+    """Fixed 2-D samples with mean exactly 0 and covariance exactly I (symmetrised, then
+    whitened), so a Gaussian that no building touches keeps its moments exactly."""
+    z = np.random.default_rng(20261214).standard_normal((n, 2))
+    z = np.vstack([z, -z])
+    return z @ np.linalg.inv(np.linalg.cholesky(z.T @ z / len(z))).T
+
+
+_STD_SAMPLES = _standard_samples()  # for MapConstraint.admissible_moments
+
+
 @dataclass(frozen=True)
 class FixCheck:
     """The outcome of checking one absolute fix against the map."""
@@ -238,6 +249,30 @@ class MapConstraint:
         b = float(nw @ qw)
         norm = float(np.linalg.norm(a))
         return a / norm, b / norm + self.margin
+
+    def admissible_moments(self, mean: np.ndarray, cov: np.ndarray, min_share: float = 0.02
+                           ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Mean and covariance of N(mean, cov) restricted to the admissible region, from a fixed
+        set of :data:`_STD_SAMPLES` (deterministic, so runs repeat exactly).
+
+        The admissible region is not convex: at a building's corner it is the union of the two
+        half-planes beyond its faces, and a truncation on either face alone throws away the mass
+        around the corner. A filter that turned a corner a few metres early kept walking into
+        the building's end wall and was pushed back along its own track (GNSS-only walk, 7 m of
+        along-track error in 7 s); the moments of what lies outside slide it round the corner.
+        None when less than ``min_share`` of the mass is admissible (too few samples to trust).
+        """
+        try:
+            chol = np.linalg.cholesky(np.asarray(cov, dtype=float) + 1e-9 * np.eye(2))
+        except np.linalg.LinAlgError:
+            return None
+        pts = np.asarray(mean, dtype=float) + _STD_SAMPLES @ chol.T
+        q = pts[~self.forbidden_mask(pts[:, 0], pts[:, 1])]
+        if len(q) < max(min_share * len(pts), 8):
+            return None
+        m = q.mean(axis=0)
+        d = q - m
+        return m, d.T @ d / len(q)
 
     def check_fix(self, t: float, e: float, n: float, estimator: str = "", source: str = "gnss") -> FixCheck:
         """Decide what to do with an absolute fix at (e, n).

@@ -367,3 +367,15 @@ def test_pf_particles_do_not_walk_through_walls(demo_site, demo_map):
     assert through.any() and free.any()
     w = np.exp(pf.logw)
     assert w[through].max() < 0.01 * w[free].min()
+
+
+def test_eskf_state_at_a_corner_keeps_the_states_consistent(demo_map):
+    """A state pushed into the SW block's corner comes out through the admissible moments, and
+    its heading bias, which was correlated with the position, moves with it."""
+    f = Eskf(map_constraint=demo_map)
+    f._init(0.0, -14.6, -10.6, 2.0)
+    f.P[0, 2] = f.P[2, 0] = 0.1  # east error correlated with heading bias
+    b0 = f.x[2]
+    f._apply_map(0.0)
+    assert not demo_map.is_forbidden(f.x[0], f.x[1])
+    assert f.x[2] > b0 and np.all(np.linalg.eigvalsh(f.P) > 0)

@@ -64,3 +64,18 @@ def test_steps_through_walls_are_found_and_doorways_let_them_pass(demo_site, dem
     door = np.array([[15.0, -0.5]]), np.array([[15.0, 0.5]])  # through the Lab's doorway (x 14-16 on y = 0)
     beside = np.array([[12.0, -0.5]]), np.array([[12.0, 0.5]])  # through its wall
     assert not demo_map.crossing_mask(*door)[0] and demo_map.crossing_mask(*beside)[0]
+
+
+def test_admissible_moments_slide_round_a_corner(demo_map):
+    """Half a metre inside the SW block's north-east corner (its faces at e = -14 and n = -10),
+    the moments of what lies outside keep the mass both east and north of the corner, where a
+    truncation on the nearest face alone keeps only one side; nowhere near a building the
+    Gaussian keeps its moments exactly."""
+    mean, cov = np.array([-14.6, -10.6]), np.diag([9.0, 4.0])
+    m, c = demo_map.admissible_moments(mean, cov)
+    assert not demo_map.is_forbidden(*m)
+    assert m[0] > mean[0] and m[1] > mean[1]  # east and north: out through both faces
+    assert np.all(np.linalg.eigvalsh(c) > 0) and c[0, 1] < 0  # the L-shape: east or north
+    m, c = demo_map.admissible_moments(np.array([20.0, -5.0]), np.diag([4.0, 1.0]))
+    assert np.allclose(m, [20.0, -5.0]) and np.allclose(c, np.diag([4.0, 1.0]))
+    assert demo_map.admissible_moments(np.array([-30.0, 15.0]), np.eye(2)) is None  # deep inside

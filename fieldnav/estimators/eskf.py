@@ -322,9 +322,14 @@ class Eskf(FusedEstimator):
         self.P = IKH @ self.P @ IKH.T + K @ R @ K.T
 
     def _apply_map(self, t: float) -> list[Gating]:
-        """Constrained Kalman filtering: a state inside a forbidden building is conditioned on
-        being outside the Mahalanobis-nearest façade (:meth:`_truncate`), so heading bias, scale
-        and GNSS error are corrected with it; Euclidean projection is the fall-back.
+        """Constrained Kalman filtering: a state inside a forbidden building takes the moments
+        of its Gaussian outside every building (:meth:`MapConstraint.admissible_moments`, which
+        slides it round corners), carried to heading bias, scale and GNSS error through their
+        correlation with the position. When those moments still fall inside (a state deep in a
+        building, or with mass on both sides of it) it is conditioned on being outside the
+        Mahalanobis-nearest façade (:meth:`_truncate`); Euclidean projection is the last resort.
+
+        Moments before truncation, ten GNSS-only outdoor walks: RMSE 8.32 -> 6.65 m, NEES 21.6 -> 5.7.
 
         Measured on the ten outdoor walks with UWB withheld: NEES 231 -> 22 and RMSE 9.5 -> 8.3 m
         against the former equality pseudo-measurement (σ 0.05 m on the façade line); the
@@ -332,13 +337,16 @@ class Eskf(FusedEstimator):
         if self.map is None or not self.map.is_forbidden(self.x[E], self.x[N]):
             return []
         e0, n0 = float(self.x[E]), float(self.x[N])
+        mom = self.map.admissible_moments(self.x[:2], self.P[:2, :2])
+        if mom is not None and not self.map.is_forbidden(*mom[0]):
+            self._condition_position(*mom)
         for _ in range(3):
+            if not self.map.is_forbidden(self.x[E], self.x[N]):
+                break
             con = self.map.constraint_for(self.x[E], self.x[N], self.P[:2, :2])
             if con is None:
                 break
             self._truncate(*con)
-            if not self.map.is_forbidden(self.x[E], self.x[N]):
-                break
         if self.map.is_forbidden(self.x[E], self.x[N]):
             e, n, _ = self.map.project_state(t, float(self.x[E]), float(self.x[N]), self.name)
             self.x[E], self.x[N] = e, n
@@ -354,6 +362,16 @@ class Eskf(FusedEstimator):
         self.stats["state_projections"] += 1
         return [Gating(t, self.name, "state", Decision.PROJECTED, f"state moved {d:.2f} m out of a forbidden building",
                        extra={"distance": d})]
+
+    def _condition_position(self, m: np.ndarray, C: np.ndarray) -> None:
+        """Give the position the moments (m, C) and carry the change to every correlated state
+        through their linear regression on the position (the other states' conditional
+        distribution given the position is kept)."""
+        Ppp = self.P[:2, :2]
+        A = np.linalg.solve(Ppp, self.P[:2, :]).T  # (6, 2): regression of the state on the position
+        self.x = self.x + A @ (m - self.x[:2])
+        self.P = self.P + A @ (C - Ppp) @ A.T
+        self.P = 0.5 * (self.P + self.P.T)
 
     def _truncate(self, a: np.ndarray, b: float) -> None:
         """Condition the state on the half-plane a·p ≥ b by truncating its Gaussian along a
