@@ -174,6 +174,19 @@ class MapConstraint:
             out[cand] = count_crossings(p[cand], q[cand], nearby) > 0
         return out
 
+    def crosses_wall(self, e0: float, n0: float, e1: float, n1: float) -> bool:
+        """Scalar :meth:`crossing_mask` for one step, with a fast exit when both ends are
+        farther from every wall than the step is long (most steps of a walk)."""
+        if len(self._walls) == 0:
+            return False
+        dist, x0, y0, cell = self._wall_distance()
+        h, w = dist.shape
+        i0, j0 = min(max(int((n0 - y0) // cell), 0), h - 1), min(max(int((e0 - x0) // cell), 0), w - 1)
+        i1, j1 = min(max(int((n1 - y0) // cell), 0), h - 1), min(max(int((e1 - x0) // cell), 0), w - 1)
+        if float(dist[i0, j0]) + float(dist[i1, j1]) > math.hypot(e1 - e0, n1 - n0) + 2.0 * cell:
+            return False
+        return bool(self.crossing_mask(np.array([e0, n0]), np.array([e1, n1]))[0])
+
     def _wall_distance(self) -> tuple[np.ndarray, float, float, float]:
         """Metres from each raster cell to the nearest wall (built on first use)."""
         if self._wall_dist is None:
@@ -250,10 +263,12 @@ class MapConstraint:
         norm = float(np.linalg.norm(a))
         return a / norm, b / norm + self.margin
 
-    def admissible_moments(self, mean: np.ndarray, cov: np.ndarray, min_share: float = 0.02
-                           ) -> tuple[np.ndarray, np.ndarray] | None:
+    def admissible_moments(self, mean: np.ndarray, cov: np.ndarray, origin: np.ndarray | None = None,
+                           min_share: float = 0.02) -> tuple[np.ndarray, np.ndarray] | None:
         """Mean and covariance of N(mean, cov) restricted to the admissible region, from a fixed
-        set of :data:`_STD_SAMPLES` (deterministic, so runs repeat exactly).
+        set of :data:`_STD_SAMPLES` (deterministic, so runs repeat exactly). With ``origin``,
+        also to what is reachable from it in a straight line without going through a wall: the
+        side of a wall the walker was on.
 
         The admissible region is not convex: at a building's corner it is the union of the two
         half-planes beyond its faces, and a truncation on either face alone throws away the mass
@@ -267,7 +282,10 @@ class MapConstraint:
         except np.linalg.LinAlgError:
             return None
         pts = np.asarray(mean, dtype=float) + _STD_SAMPLES @ chol.T
-        q = pts[~self.forbidden_mask(pts[:, 0], pts[:, 1])]
+        ok = ~self.forbidden_mask(pts[:, 0], pts[:, 1])
+        if origin is not None:
+            ok &= ~self.crossing_mask(np.broadcast_to(np.asarray(origin, float), pts.shape), pts)
+        q = pts[ok]
         if len(q) < max(min_share * len(pts), 8):
             return None
         m = q.mean(axis=0)

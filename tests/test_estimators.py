@@ -379,3 +379,34 @@ def test_eskf_state_at_a_corner_keeps_the_states_consistent(demo_map):
     f._apply_map(0.0)
     assert not demo_map.is_forbidden(f.x[0], f.x[1])
     assert f.x[2] > b0 and np.all(np.linalg.eigvalsh(f.P) > 0)
+
+
+def test_eskf_mean_does_not_go_through_a_wall(demo_map):
+    """A vague state pulled through the Lab's south wall beside its doorway comes back to the
+    side it was on; a sharp one (evidence that leaves no doubt) stays where it was put."""
+    f = Eskf(map_constraint=demo_map)
+    f._init(0.0, 10.0, -1.5, 2.0)
+    f._apply_map(0.0)
+    f.x[1] = 0.8  # inside the Lab, 4 m west of its doorway (x 14-16)
+    out = f._apply_map(0.1)
+    assert f.x[1] < 0.0 and "wall" in out[0].reason
+    f._init(0.0, 10.0, -1.5, 0.2)
+    f._apply_map(0.0)
+    f.x[1] = 3.0
+    assert f._apply_map(0.1) == [] and f.x[1] == 3.0
+
+
+def test_eskf_lost_state_reacquires_from_a_window_of_fixes(demo_map):
+    """Fixes that disagree with a confident state for longer than ``reacquire_after`` make it
+    start again from a window of them, not from the wild fix that happens to come first."""
+    f = Eskf(map_constraint=demo_map)
+    f._init(0.0, 0.0, -22.0, 0.3)  # in the plaza, wrongly: the walker stands 15 m east of it
+    rng = np.random.default_rng(3)
+    for k in range(int(60 / 0.2)):
+        t = 0.2 * (k + 1)
+        e, n = 15.0 + rng.normal(0, 0.5), -22.0 + rng.normal(0, 0.5)
+        if abs(t - (f.cfg.reacquire_after + 0.4)) < 0.01:
+            e, n = 35.0, -15.0  # a 20-m multipath fix right when the state is given up
+        f.gnss(_fix(t, e, n))
+    assert f.stats["reacquired"] == 1
+    assert math.hypot(f.x[0] - 15.0, f.x[1] + 22.0) < 1.5

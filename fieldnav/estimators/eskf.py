@@ -30,7 +30,7 @@ import numpy as np
 from scipy.special import erfcx
 
 from fieldnav.estimators.base import EnuFix, FusedEstimator
-from fieldnav.estimators.gnss_policy import GnssModel, Start
+from fieldnav.estimators.gnss_policy import GnssModel, Start, Starter
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.uwb import UwbConfig, match_anchors, robust_range_update
@@ -86,6 +86,7 @@ class Eskf(FusedEstimator):
         self.cfg = c = config or EskfConfig()
         super().__init__(name, anchor_ids, anchors, map_constraint, walls, c.use_map, c.gnss, c.uwb)
         self._blocked = 0.0  # metres of motion the map has pushed back since the state last moved freely
+        self._prev: tuple[float, float] | None = None  # the mean after the last map check (None: no wall rule)
         self.x = np.zeros(6)
         self.x[S] = 1.0
         self.P = np.eye(6)
@@ -93,6 +94,7 @@ class Eskf(FusedEstimator):
         self.t = -math.inf
         self.psi = float("nan")
         self._reject_since: float | None = None
+        self._relocator: Starter | None = None  # collects fixes to re-acquire a state lost for long
         self._last_uwb = -math.inf
         self.stats = {"gnss_accepted": 0, "gnss_rejected": 0, "gnss_projected": 0, "uwb_updates": 0,
                       "uwb_outliers": 0, "state_projections": 0, "reacquired": 0}
@@ -136,6 +138,8 @@ class Eskf(FusedEstimator):
         if not self.initialised:
             self.starter.motion(m)
             return []
+        if self._relocator is not None:
+            self._relocator.motion(m)
         c = self.cfg
         base = m.length * m.fraction
         psi = m.psi - self.x[B]
@@ -168,6 +172,11 @@ class Eskf(FusedEstimator):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
         e, n, scale = fix.e, fix.n, 1.0
         self.guard.saw(fix.raw, t)
+        if self._relocator is not None:
+            start, _ = self._relocator.gnss(t, e, n)
+            if start is not None:
+                self._advance(t)
+                return self._relocate(start)
         if not self.initialised:
             self._advance(t)
             start, why = self.starter.gnss(t, e, n)
@@ -200,17 +209,18 @@ class Eskf(FusedEstimator):
             if self._reject_since is None:
                 self._reject_since = t
             uwb_holds = t - self._last_uwb < c.uwb_recent
-            if t - self._reject_since > c.reacquire_after and not indoors and not uwb_holds:
-                # Everything has disagreed with the state for a long time: the state is what's wrong.
-                self._inflate_towards(e, n)
-                self.stats["reacquired"] += 1
-                self.guard.reset_jump()
-                nu = np.array([e, n]) - H @ self.x
-                out.append(Gating(t, self.name, "gnss", Decision.ACCEPTED, "re-acquired after long rejection", nis))
-            else:
-                self.stats["gnss_rejected"] += 1
-                out.append(Gating(t, self.name, "gnss", Decision.REJECTED, reason, nis))
-                return out
+            if t - self._reject_since > c.reacquire_after and not indoors and not uwb_holds \
+                    and self._relocator is None:
+                # Everything has disagreed with the state for a long time: the state is what's
+                # wrong. Start again as at the start, from a window of fixes fitted to the walked
+                # track, not from the one fix at hand: jumping to it landed a lost state on a
+                # 20-m multipath fix (GNSS-only walk) and lost it again.
+                self._relocator = Starter(c.gnss, self.guard, len(self.anchors) > 0, self.ucfg)
+                self._relocator.gnss(t, fix.e, fix.n)
+                reason += "; lost for long: re-acquiring from the coming fixes"
+            self.stats["gnss_rejected"] += 1
+            out.append(Gating(t, self.name, "gnss", Decision.REJECTED, reason, nis))
+            return out
         # Between the soft and the hard gate the fix counts, its whole innovation covariance
         # inflated: the gain shrinks by the same factor, so the pull is bounded (it falls off as
         # 1/|ν|) even when the state is vaguer than the fix. Inflating only the fix's noise let
@@ -221,7 +231,7 @@ class Eskf(FusedEstimator):
             R = infl * R + (infl - 1.0) * (H @ self.P @ H.T)
         self._update(nu, H, R)
         if infl == 1.0:
-            self._reject_since = None
+            self._reject_since = self._relocator = None
         self.stats["gnss_accepted"] += 1
         if not out or out[-1].decision is not Decision.ACCEPTED:
             out.append(Gating(t, self.name, "gnss", Decision.ACCEPTED, "", nis))
@@ -236,15 +246,24 @@ class Eskf(FusedEstimator):
             self.x[S] = st.scale
         return [Gating(st.t, self.name, st.source, Decision.ACCEPTED, st.note)] + self._apply_map(st.t)
 
-    def _inflate_towards(self, e: float, n: float) -> None:
-        d2 = (e - self.x[E]) ** 2 + (n - self.x[N]) ** 2
-        self.P[E, E] += d2
-        self.P[N, N] += d2
+    def _relocate(self, st: Start) -> list[Gating]:
+        """Re-acquire a lost state at a new start: the position is replaced (and forgets its
+        correlations), heading bias and step scale are kept, the GNSS error starts afresh."""
+        d = math.hypot(st.e - self.x[E], st.n - self.x[N])
+        self._relocator = self._reject_since = self._prev = None  # where it was is no guide to walls
+        self.guard.reset_jump()
+        self.stats["reacquired"] += 1
+        self.x[E], self.x[N] = st.e, st.n
+        self.P[:2, :] = 0.0
+        self.P[:, :2] = 0.0
+        self.P[E, E] = self.P[N, N] = st.sd**2
         if self.cfg.gnss_bias:
             self.x[GE:] = 0.0
             self.P[GE:, :] = 0.0
             self.P[:, GE:] = 0.0
             self.P[GE, GE] = self.P[GN, GN] = self.cfg.gnss.bias_sd**2
+        g = Gating(st.t, self.name, "gnss", Decision.ACCEPTED, f"re-acquired after long rejection, moved {d:.1f} m: {st.note}")
+        return [g] + self._apply_map(st.t)
 
     # ------------------------------------------------------------------------ UWB
     def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:
@@ -269,6 +288,7 @@ class Eskf(FusedEstimator):
             self.stats["uwb_outliers"] += len(r)
             return [Gating(msg.t, self.name, "uwb", Decision.REJECTED, "every range is an outlier")]
         self.x, self.P = upd.x, upd.P
+        self._relocator = None  # UWB holds the state
         self.stats["uwb_updates"] += 1
         n_used = int(np.count_nonzero(upd.used))
         n_out = len(r) - n_used
@@ -311,6 +331,7 @@ class Eskf(FusedEstimator):
                           c.gnss.bias_sd**2 if c.gnss_bias else 0.0, c.gnss.bias_sd**2 if c.gnss_bias else 0.0])
         self.t = t
         self.initialised = True
+        self._prev = None
 
     def _update(self, nu: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
         """Joseph-form Kalman update (keeps P symmetric positive definite)."""
@@ -329,16 +350,28 @@ class Eskf(FusedEstimator):
         building, or with mass on both sides of it) it is conditioned on being outside the
         Mahalanobis-nearest façade (:meth:`_truncate`); Euclidean projection is the last resort.
 
-        Moments before truncation, ten GNSS-only outdoor walks: RMSE 8.32 -> 6.65 m, NEES 21.6 -> 5.7.
+        Moments before truncation, ten GNSS-only outdoor walks: RMSE 8.32 -> 6.65 m, NEES 21.6 -> 5.7;
+        with the wall rule and re-acquisition from a window of fixes, 3.59 m, NEES 1.3.
 
         Measured on the ten outdoor walks with UWB withheld: NEES 231 -> 22 and RMSE 9.5 -> 8.3 m
         against the former equality pseudo-measurement (σ 0.05 m on the façade line); the
         standard scenarios moved by 2 % or less (four seeds each)."""
-        if self.map is None or not self.map.is_forbidden(self.x[E], self.x[N]):
+        if self.map is None:
             return []
         e0, n0 = float(self.x[E]), float(self.x[N])
-        mom = self.map.admissible_moments(self.x[:2], self.P[:2, :2])
-        if mom is not None and not self.map.is_forbidden(*mom[0]):
+        prev, self._prev = self._prev, None
+        # Into a forbidden building: the moments of what lies outside every building. Through a
+        # wall into admissible space (the allowed building's outline, an interior wall): of what
+        # is reachable from the last mean without a wall in the way. (Reachability is not used
+        # for buildings: from a mean just beside a corner it blocks the way round it.)
+        inside = self.map.is_forbidden(e0, n0)
+        through = not inside and prev is not None and self.map.crosses_wall(prev[0], prev[1], e0, n0)
+        if not through and not inside:
+            self._prev = (e0, n0)
+            return []
+        mom = self.map.admissible_moments(self.x[:2], self.P[:2, :2], prev if through else None)
+        if mom is not None and not self.map.is_forbidden(*mom[0]) and not (
+                through and self.map.crosses_wall(prev[0], prev[1], *mom[0])):
             self._condition_position(*mom)
         for _ in range(3):
             if not self.map.is_forbidden(self.x[E], self.x[N]):
@@ -350,7 +383,10 @@ class Eskf(FusedEstimator):
         if self.map.is_forbidden(self.x[E], self.x[N]):
             e, n, _ = self.map.project_state(t, float(self.x[E]), float(self.x[N]), self.name)
             self.x[E], self.x[N] = e, n
+        self._prev = (float(self.x[E]), float(self.x[N]))
         d = math.hypot(self.x[E] - e0, self.x[N] - n0)
+        if d < 1e-9:
+            return []  # through a wall, and the evidence that it went through leaves no doubt
         # A walker does not keep walking into a wall: when the map keeps pushing the state back,
         # the state (not the map) is wrong, so its position uncertainty grows by what was blocked.
         self.P[E, E] += d * d
@@ -360,7 +396,8 @@ class Eskf(FusedEstimator):
             self.guard.reset_jump()
             self._blocked = 0.0
         self.stats["state_projections"] += 1
-        return [Gating(t, self.name, "state", Decision.PROJECTED, f"state moved {d:.2f} m out of a forbidden building",
+        why = "back from a wall it went through" if through else "out of a forbidden building"
+        return [Gating(t, self.name, "state", Decision.PROJECTED, f"state moved {d:.2f} m {why}",
                        extra={"distance": d})]
 
     def _condition_position(self, m: np.ndarray, C: np.ndarray) -> None:
