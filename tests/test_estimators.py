@@ -405,7 +405,7 @@ def test_eskf_lost_state_reacquires_from_a_window_of_fixes(demo_map):
     for k in range(int(60 / 0.2)):
         t = 0.2 * (k + 1)
         e, n = 15.0 + rng.normal(0, 0.5), -22.0 + rng.normal(0, 0.5)
-        if abs(t - (f.cfg.reacquire_after + 0.4)) < 0.01:
+        if abs(t - (f.cfg.gnss.reacquire_after + 0.4)) < 0.01:
             e, n = 35.0, -15.0  # a 20-m multipath fix right when the state is given up
         f.gnss(_fix(t, e, n))
     assert f.stats["reacquired"] == 1

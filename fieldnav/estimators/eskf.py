@@ -30,7 +30,7 @@ import numpy as np
 from scipy.special import erfcx
 
 from fieldnav.estimators.base import EnuFix, FusedEstimator
-from fieldnav.estimators.gnss_policy import GnssModel, Start, Starter
+from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.uwb import UwbConfig, match_anchors, robust_range_update
@@ -58,13 +58,11 @@ class EskfConfig:
     gnss: GnssModel = field(default_factory=GnssModel)
     gnss_gate: float = 9.2  # χ²(2) 99 %: beyond it a fix's noise is inflated ...
     gnss_soft: float = 4.0  # ... and beyond gnss_gate × gnss_soft it is rejected
-    reacquire_after: float = 25.0  # s of continuous GNSS rejection before re-acquiring
     trap_distance: float = 3.0  # m of blocked walking after which the jump detector lets go
     # UWB
     uwb: UwbConfig | None = None
     uwb_gate: float = 4.0  # m: farther than this from the prediction a range is an outlier
     uwb_iterations: int = 2
-    uwb_recent: float = 2.0  # s: UWB this recent holds the state; GNSS does not re-acquire it
     uwb_wall_factor: float = 6.0  # range sigma grows by this per wall the map puts in the way
     uwb_wall_bias: float = 0.3  # m a range is expected to be long per wall in its way (NLOS)
     # Map
@@ -87,14 +85,13 @@ class Eskf(FusedEstimator):
         super().__init__(name, anchor_ids, anchors, map_constraint, walls, c.use_map, c.gnss, c.uwb)
         self._blocked = 0.0  # metres of motion the map has pushed back since the state last moved freely
         self._prev: tuple[float, float] | None = None  # the mean after the last map check (None: no wall rule)
+        self.relocator = Relocator(c.gnss, self.guard, len(self.anchors) > 0, self.ucfg)
         self.x = np.zeros(6)
         self.x[S] = 1.0
         self.P = np.eye(6)
         self._F = np.eye(6)  # motion Jacobian, reused (its constant part is the identity)
         self.t = -math.inf
         self.psi = float("nan")
-        self._reject_since: float | None = None
-        self._relocator: Starter | None = None  # collects fixes to re-acquire a state lost for long
         self._last_uwb = -math.inf
         self.stats = {"gnss_accepted": 0, "gnss_rejected": 0, "gnss_projected": 0, "uwb_updates": 0,
                       "uwb_outliers": 0, "state_projections": 0, "reacquired": 0}
@@ -138,8 +135,7 @@ class Eskf(FusedEstimator):
         if not self.initialised:
             self.starter.motion(m)
             return []
-        if self._relocator is not None:
-            self._relocator.motion(m)
+        self.relocator.motion(m)
         c = self.cfg
         base = m.length * m.fraction
         psi = m.psi - self.x[B]
@@ -172,11 +168,10 @@ class Eskf(FusedEstimator):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
         e, n, scale = fix.e, fix.n, 1.0
         self.guard.saw(fix.raw, t)
-        if self._relocator is not None:
-            start, _ = self._relocator.gnss(t, e, n)
-            if start is not None:
-                self._advance(t)
-                return self._relocate(start)
+        start = self.relocator.offer(t, e, n)
+        if start is not None:
+            self._advance(t)
+            return self._relocate(start)
         if not self.initialised:
             self._advance(t)
             start, why = self.starter.gnss(t, e, n)
@@ -193,7 +188,7 @@ class Eskf(FusedEstimator):
         # indoors, whatever the state believes.
         indoors = self.guard.indoors(self.x[E], self.x[N], t)
         sigma = c.gnss.white_sigma * scale if not indoors else c.gnss.indoor_sigma
-        if self.map is None and t - self._last_uwb < c.uwb_recent:
+        if self.map is None and t - self._last_uwb < c.gnss.uwb_recent:
             sigma = max(sigma, c.gnss.indoor_sigma)  # no map: UWB in range is the best indoor hint
         H = np.zeros((2, 6))
         H[0, E] = H[1, N] = 1.0
@@ -206,18 +201,7 @@ class Eskf(FusedEstimator):
         if not reason and nis > c.gnss_gate * c.gnss_soft:
             reason = f"χ² gate (NIS {nis:.1f})"
         if reason:
-            if self._reject_since is None:
-                self._reject_since = t
-            uwb_holds = t - self._last_uwb < c.uwb_recent
-            if t - self._reject_since > c.reacquire_after and not indoors and not uwb_holds \
-                    and self._relocator is None:
-                # Everything has disagreed with the state for a long time: the state is what's
-                # wrong. Start again as at the start, from a window of fixes fitted to the walked
-                # track, not from the one fix at hand: jumping to it landed a lost state on a
-                # 20-m multipath fix (GNSS-only walk) and lost it again.
-                self._relocator = Starter(c.gnss, self.guard, len(self.anchors) > 0, self.ucfg)
-                self._relocator.gnss(t, fix.e, fix.n)
-                reason += "; lost for long: re-acquiring from the coming fixes"
+            reason += self.relocator.rejected(t, fix.e, fix.n, indoors, self._last_uwb)
             self.stats["gnss_rejected"] += 1
             out.append(Gating(t, self.name, "gnss", Decision.REJECTED, reason, nis))
             return out
@@ -231,7 +215,7 @@ class Eskf(FusedEstimator):
             R = infl * R + (infl - 1.0) * (H @ self.P @ H.T)
         self._update(nu, H, R)
         if infl == 1.0:
-            self._reject_since = self._relocator = None
+            self.relocator.agreed()
         self.stats["gnss_accepted"] += 1
         if not out or out[-1].decision is not Decision.ACCEPTED:
             out.append(Gating(t, self.name, "gnss", Decision.ACCEPTED, "", nis))
@@ -250,7 +234,7 @@ class Eskf(FusedEstimator):
         """Re-acquire a lost state at a new start: the position is replaced (and forgets its
         correlations), heading bias and step scale are kept, the GNSS error starts afresh."""
         d = math.hypot(st.e - self.x[E], st.n - self.x[N])
-        self._relocator = self._reject_since = self._prev = None  # where it was is no guide to walls
+        self._prev = None  # where it was is no guide to which side of a wall it is
         self.guard.reset_jump()
         self.stats["reacquired"] += 1
         self.x[E], self.x[N] = st.e, st.n
@@ -288,7 +272,7 @@ class Eskf(FusedEstimator):
             self.stats["uwb_outliers"] += len(r)
             return [Gating(msg.t, self.name, "uwb", Decision.REJECTED, "every range is an outlier")]
         self.x, self.P = upd.x, upd.P
-        self._relocator = None  # UWB holds the state
+        self.relocator.agreed()  # UWB holds the state
         self.stats["uwb_updates"] += 1
         n_used = int(np.count_nonzero(upd.used))
         n_out = len(r) - n_used

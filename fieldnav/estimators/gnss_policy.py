@@ -6,6 +6,7 @@
   walker is indoors, and the multipath-jump detector.
 * :class:`Starter` — where a back-end starts: from GNSS fixes aligned with the walked PDR track
   (long enough to average multipath), or from UWB ranges that agree, inside the UWB building.
+* :class:`Relocator` — when a back-end's state is lost, where it starts again (a new Starter).
 """
 
 from __future__ import annotations
@@ -40,6 +41,9 @@ class GnssModel:
     init_window_facade: float = 20.0  # ... and at a façade, where multipath holds for tens of seconds
     init_spread: float = 6.0  # m: median residual of the fixes once the PDR track is fitted
     uwb_init_residual: float = 0.5  # m RMS: UWB ranges must agree this well to start from them
+    # Re-acquisition (Relocator)
+    reacquire_after: float = 25.0  # s of continuous GNSS rejection before the state is given up ...
+    uwb_recent: float = 2.0  # ... unless UWB this recent holds it
 
     def correlated(self, exposure: float) -> tuple[float, float]:
         """Steady-state sigma (m) and time constant (s) of the correlated error at an exposure."""
@@ -220,6 +224,48 @@ class Starter:
         if float(np.sqrt(np.mean((r - pred) ** 2))) > self.model.uwb_init_residual:
             return None
         return Start(t, sol[0], sol[1], max(sol[2], 0.3), source="uwb", note="initialised from UWB trilateration")
+
+
+class Relocator:
+    """Re-acquisition of a state that every fix has disagreed with for ``reacquire_after``
+    seconds (outdoors, no UWB holding it): the state is what is wrong, so a fresh
+    :class:`Starter` collects the coming fixes against the walked track and offers a new start,
+    as at the beginning of a walk. Jumping to the one fix at hand instead landed a lost ESKF on
+    a 20-m multipath fix and lost it again (GNSS-only walk)."""
+
+    def __init__(self, model: GnssModel, guard: GnssGuard, has_anchors: bool, uwb: UwbConfig | None = None) -> None:
+        self.model, self.guard, self.has_anchors, self.ucfg = model, guard, has_anchors, uwb
+        self.since: float | None = None  # start of the current run of rejected fixes
+        self.starter: Starter | None = None  # collecting fixes for a new start
+
+    def rejected(self, t: float, e: float, n: float, indoors: bool, last_uwb: float) -> str:
+        """A fix (raw e, n) was refused. Returns a note for the gating record when the state is
+        given up now."""
+        if self.since is None:
+            self.since = t
+        if self.starter is not None or indoors or t - last_uwb < self.model.uwb_recent \
+                or t - self.since <= self.model.reacquire_after:
+            return ""
+        self.starter = Starter(self.model, self.guard, self.has_anchors, self.ucfg)
+        self.starter.gnss(t, e, n)
+        return "; lost for long: re-acquiring from the coming fixes"
+
+    def agreed(self) -> None:
+        """A fix (or UWB) agreed with the state: it is not lost."""
+        self.since = self.starter = None
+
+    def motion(self, m: Motion) -> None:
+        if self.starter is not None:
+            self.starter.motion(m)
+
+    def offer(self, t: float, e: float, n: float) -> Start | None:
+        """Every raw fix while collecting; the new start once the window is long and consistent."""
+        if self.starter is None:
+            return None
+        st, _ = self.starter.gnss(t, e, n)
+        if st is not None:
+            self.agreed()
+        return st
 
 
 def fit_track(track: np.ndarray, fixes: np.ndarray, scale_m: float, max_angle_sd: float = math.radians(4.0),
