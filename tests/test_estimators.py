@@ -410,3 +410,20 @@ def test_eskf_lost_state_reacquires_from_a_window_of_fixes(demo_map):
         f.gnss(_fix(t, e, n))
     assert f.stats["reacquired"] == 1
     assert math.hypot(f.x[0] - 15.0, f.x[1] + 22.0) < 1.5
+
+
+def test_fgo_walking_into_a_wall_lets_the_held_back_fixes_in(demo_map):
+    """Steps that keep taking the nodes into the West hall (the map pushing them back each
+    time) end a multipath "jump" that was holding the fixes back: the state is what is wrong."""
+    from fieldnav.estimators import Fgo
+    from fieldnav.estimators.gnss_policy import Start
+
+    f = Fgo(map_constraint=demo_map)
+    f._start(Start(0.0, -30.0, -1.0, 0.5))
+    f.guard._jump_base = (0.0, np.zeros(2))
+    pushed = []
+    for k in range(12):  # north, into the hall's south façade at n = 0
+        pushed += [g for g in f.motion(Motion(0.5 * (k + 1), 0.7, 0.0, step_index=k)) if g.source == "state"]
+        if f.guard._jump_base is None:
+            break
+    assert f.guard._jump_base is None and sum(g.extra["distance"] for g in pushed) > f.cfg.trap_distance

@@ -82,6 +82,7 @@ class FgoConfig:
     anchor_sd: float = 0.02  # m, surveyed anchors
     map_sd: float = 0.3  # m, the gating factor's pull onto the admissible boundary
     relinearize_threshold: float = 0.05
+    trap_distance: float = 3.0  # m the map may push nodes back before the state counts as trapped
     # gtsam's fixed-lag smoother re-eliminates (and relinearises) the whole window each time it
     # marginalises. Stamping nodes in blocks marginalises a block at once instead of one node a
     # step, so the window spans lag … lag + block (window units). Measured on ten walks per
@@ -127,6 +128,7 @@ class _GraphBackend(FusedEstimator):
         self._bP = np.eye(2)  # the bridge's position covariance
         self.theta_var = c.init_heading_sd**2  # heading variance of the newest node (for the bridge)
         self._pending: list[tuple[str, object, np.ndarray]] = []  # measurements waiting for the next node
+        self._blocked = 0.0  # metres the map has pushed nodes back since one was last free
         self.factors = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
         self.stamps: dict[int, float] = {}
@@ -325,6 +327,7 @@ class _GraphBackend(FusedEstimator):
         """A node inside a forbidden building gets a feasibility penalty: the half-plane of the
         façade it most probably lies outside of (Mahalanobis-nearest under its covariance)."""
         if self.map is None or not self.map.is_forbidden(self.pose.x(), self.pose.y()):
+            self._blocked = 0.0
             return []
         factor = _map_factor(self.map, X(self.k), self.pose.x(), self.pose.y(), self.cov, self.cfg.map_sd)
         if factor is None:
@@ -334,6 +337,14 @@ class _GraphBackend(FusedEstimator):
         x0, y0 = self.pose.x(), self.pose.y()
         self._commit(t)
         d = math.hypot(self.pose.x() - x0, self.pose.y() - y0)
+        # A walker does not keep walking into a wall: when the map keeps pushing the nodes back,
+        # the state (not the map) is wrong, and the fixes the jump detector holds back are heard.
+        # (Also restarting the smoother with the pushed distance added to the node's sigma was
+        # measured worse: GNSS-only outdoor 3.88 -> 4.13 m.)
+        self._blocked += d
+        if self._blocked > self.cfg.trap_distance:
+            self._blocked = 0.0
+            self.guard.reset_jump()
         return [Gating(t, self.name, "state", Decision.PROJECTED, f"node {self.k} gated {d:.2f} m out of a building",
                        extra={"distance": d})]
 
