@@ -65,6 +65,10 @@ class EskfConfig:
     uwb_iterations: int = 2
     uwb_wall_factor: float = 6.0  # range sigma grows by this per wall the map puts in the way
     uwb_wall_bias: float = 0.3  # m a range is expected to be long per wall in its way (NLOS)
+    # 10 Hz ranges whose NLOS errors last ~1 s are not independent: each counts this much, as in
+    # the FGO and the PF. Measured on ten walks: NEES 6.1 -> 4.0 indoors, 16.9 -> 9.2 outdoors,
+    # 14.9 -> 9.0 seamless; RMSE outdoor 1.480 -> 1.323 m, indoor 0.187 -> 0.202, seamless 0.823 -> 0.824.
+    uwb_temper: float = 0.3
     # Map
     use_map: bool = True  # the building map: constraint, façade exposure, indoor detection
 
@@ -265,7 +269,7 @@ class Eskf(FusedEstimator):
             return self._start(st)
         c, uc = self.cfg, self.ucfg
         walls = self.walls_to(float(self.x[E]), float(self.x[N]), a)
-        sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
+        sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls) / math.sqrt(c.uwb_temper)
         upd = robust_range_update(self.x, self.P, r - c.uwb_wall_bias * walls, a, sig, uc,
                                   c.uwb_gate * (1.0 + walls), c.uwb_iterations)
         if upd is None:

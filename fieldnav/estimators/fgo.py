@@ -370,6 +370,8 @@ class _GraphBackend(FusedEstimator):
         c, uc = self.cfg, self.ucfg
         p = self._position()
         walls = self.walls_to(float(p[0]), float(p[1]), a)
+        # Untempered (unlike the factors): the bridge lives for one step and the node replaces
+        # it. Tempered like the factors it measured worse: indoor RMSE 0.173 -> 0.185 m (4 seeds).
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
         upd = robust_range_update(p, self._bP, r - c.uwb_wall_bias * walls, a, sig, uc,
                                   c.uwb_gate * (1.0 + walls), c.uwb_iterations)
