@@ -100,6 +100,7 @@ class WalkResult:
     inside_forbidden: dict[str, int]
     update_ns: dict[str, list[int]]
     trajectories: dict[str, np.ndarray] = field(default_factory=dict)
+    through_walls: dict[str, int] = field(default_factory=dict)  # estimate-to-estimate moves through a wall
 
 
 def run_walk(scenario: str, seed: int, site: Site, mc: MapConstraint,
@@ -122,14 +123,15 @@ def run_walk(scenario: str, seed: int, site: Site, mc: MapConstraint,
         if isinstance(out, Estimate):
             per[out.estimator].append(out)
     ref = Reference(run.truth.t, run.truth.e, run.truth.n)
-    errors, nees, inside, trajs = {}, {}, {}, {}
+    errors, nees, inside, trajs, walls = {}, {}, {}, {}, {}
     for name, lst in per.items():
         traj = estimates_array(lst)
         trajs[name] = traj
         errors[name] = horizontal_errors(traj, ref)
         nees[name] = nees_values(lst, ref)
         inside[name] = int(mc.forbidden_mask(traj[:, 1], traj[:, 2]).sum()) if len(traj) else 0
-    return WalkResult(scenario, seed, errors, nees, inside, pipe.update_ns, trajs)
+        walls[name] = int(mc.crossing_mask(traj[:-1, 1:3], traj[1:, 1:3]).sum()) if len(traj) > 1 else 0
+    return WalkResult(scenario, seed, errors, nees, inside, pipe.update_ns, trajs, walls)
 
 
 def realtime_factor(site: Site, mc: MapConstraint, seconds: float = 3600.0, seed: int = 1000) -> float:
@@ -223,7 +225,10 @@ def summarise(results: list[WalkResult], seeds: int, rtf: float) -> dict:
     for sc in dict.fromkeys(r.scenario for r in results):
         rs = [r for r in results if r.scenario == sc]
         if sc.endswith(GNSS_ONLY_SUFFIX):
-            out["gnss_only"][sc.removesuffix(GNSS_ONLY_SUFFIX)] = _table(rs, list(rs[0].errors))
+            table = _table(rs, list(rs[0].errors))
+            for name, row in table.items():
+                row["through_walls"] = int(sum(r.through_walls.get(name, 0) for r in rs))
+            out["gnss_only"][sc.removesuffix(GNSS_ONLY_SUFFIX)] = table
             continue
         names = [n for n in rs[0].errors if not n.endswith(NOMAP)]
         out["scenarios"][sc] = _table(rs, names)
@@ -234,7 +239,8 @@ def summarise(results: list[WalkResult], seeds: int, rtf: float) -> dict:
             with_map = metrics(np.concatenate([r.errors[name] for r in rs]))
             no_map = metrics(np.concatenate([r.errors[name + NOMAP] for r in rs]))
             abl[name] = {"rmse_map": with_map["rmse"], "rmse_nomap": no_map["rmse"], "p95_map": with_map["p95"],
-                         "p95_nomap": no_map["p95"], "inside_forbidden": int(sum(r.inside_forbidden[name] for r in rs))}
+                         "p95_nomap": no_map["p95"], "inside_forbidden": int(sum(r.inside_forbidden[name] for r in rs)),
+                         "through_walls": int(sum(r.through_walls.get(name, 0) for r in rs))}
         out["ablation"][sc] = abl
     return out
 
@@ -292,13 +298,16 @@ def format_table(res: dict) -> str:
         lines += ["", f"{sc}, GNSS+PDR only (every UWB message withheld, as the paper's {sc} column) — "
                   f"{res['seeds']} seeds", head, "-" * len(head)]
         lines += [_row(name, m) for name, m in table.items()]
+        lines.append("moves through a wall: " + ", ".join(f"{n} {m['through_walls']}" for n, m in table.items()))
     lines += ["", "map-constraint ablation", f"{'scenario':<10}{'estimator':<10}{'rmse map':>10}{'rmse no':>10}"
-              f"{'p95 map':>10}{'p95 no':>10}{'inside':>8}"]
+              f"{'p95 map':>10}{'p95 no':>10}{'inside':>8}{'walls':>7}"]
     for sc, abl in res["ablation"].items():
         for name, a in abl.items():
             lines.append(f"{sc:<10}{name:<10}{a['rmse_map']:10.3f}{a['rmse_nomap']:10.3f}{a['p95_map']:10.3f}"
-                         f"{a['p95_nomap']:10.3f}{a['inside_forbidden']:8d}")
-    lines += ["", "NEES: mean of eᵀP⁻¹e over the estimates (2 = an honest 2-D covariance; larger is overconfident)",
+                         f"{a['p95_nomap']:10.3f}{a['inside_forbidden']:8d}{a.get('through_walls', 0):7d}")
+    lines += ["inside: estimates inside a forbidden building; walls: moves from one estimate to the next",
+              "through a wall (a building outline off its doorways, an interior wall)",
+              "", "NEES: mean of eᵀP⁻¹e over the estimates (2 = an honest 2-D covariance; larger is overconfident)",
               f"realtime factor (1-hour seamless walk, every online back-end at once): {res['realtime_factor']:.0f}×"]
     return "\n".join(lines)
 

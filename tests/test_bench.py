@@ -5,7 +5,7 @@ import sys
 from fieldnav.evaluation import Reference, ecdf, horizontal_errors, metrics
 
 KEYS = {"mean", "median", "rmse", "std", "max", "p95", "update_us_median", "update_us_p99"}
-ABL = {"rmse_map", "rmse_nomap", "p95_map", "p95_nomap", "inside_forbidden"}
+ABL = {"rmse_map", "rmse_nomap", "p95_map", "p95_nomap", "inside_forbidden", "through_walls"}
 
 
 def test_metrics_and_interpolation():
@@ -58,6 +58,10 @@ def test_gnss_only_walks_withhold_every_uwb_message(demo_site, demo_map):
     deaf = run_walk("seamless", 0, demo_site, demo_map, make=make, ablation=False, baselines=False, offline=False,
                     gnss_only=True)
     assert len(heard.errors["uwb_ls"]) > 100 and len(deaf.errors["uwb_ls"]) == 0
+    # Raw fixes jump about (multipath, indoors): some of their moves go through walls, and the
+    # bench counts them with the same test the PF uses.
+    raw = heard.trajectories["gnss_raw"][:, 1:3]
+    assert heard.through_walls["gnss_raw"] == int(demo_map.crossing_mask(raw[:-1], raw[1:]).sum()) > 0
     assert len(deaf.errors["gnss_raw"]) == len(heard.errors["gnss_raw"])
     deaf.scenario = "seamless~gnss_only"
     res = summarise([heard, deaf], 1, float("nan"))
