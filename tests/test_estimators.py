@@ -427,3 +427,43 @@ def test_fgo_walking_into_a_wall_lets_the_held_back_fixes_in(demo_map):
         if f.guard._jump_base is None:
             break
     assert f.guard._jump_base is None and sum(g.extra["distance"] for g in pushed) > f.cfg.trap_distance
+
+
+def test_fgo_conditioning_factor_gives_the_node_the_moments():
+    """With a node's marginal N(mu, P) as a prior, the conditioning factor leaves it at N(m, C):
+    the map's truncation, as a factor the smoother can keep."""
+    import gtsam
+
+    from fieldnav.estimators.fgo import _conditioning_factor
+
+    mu, P = np.array([1.0, 2.0]), np.array([[4.0, 1.0], [1.0, 3.0]])
+    m, C = np.array([2.5, 1.2]), np.array([[1.5, 0.2], [0.2, 1.0]])
+    g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    theta = 0.6  # the factor works in the world frame whatever the heading
+    cov3 = np.zeros((3, 3))
+    rot = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    cov3[:2, :2], cov3[2, 2] = rot.T @ P @ rot, 0.01  # Pose2 covariance is in the body frame
+    g.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(mu[0], mu[1], theta), gtsam.noiseModel.Gaussian.Covariance(cov3)))
+    g.add(_conditioning_factor(0, mu, P, m, C))
+    v.insert(0, gtsam.Pose2(mu[0], mu[1], theta))
+    res = gtsam.GaussNewtonOptimizer(g, v).optimize()
+    p = res.atPose2(0)
+    assert np.allclose([p.x(), p.y()], m, atol=2e-3)  # Pose2 couples heading and translation a little
+    marg = gtsam.Marginals(g, res).marginalCovariance(0)[:2, :2]
+    r = np.array([[math.cos(p.theta()), -math.sin(p.theta())], [math.sin(p.theta()), math.cos(p.theta())]])
+    assert np.allclose(r @ marg @ r.T, C, atol=2e-3)
+
+
+def test_fgo_lost_state_reacquires_from_a_window_of_fixes(demo_map):
+    """As the ESKF: fixes that keep disagreeing with a confident FGO for longer than
+    ``reacquire_after`` restart it from a window of them."""
+    from fieldnav.estimators import Fgo
+    from fieldnav.estimators.gnss_policy import Start
+
+    f = Fgo(map_constraint=demo_map)
+    f._start(Start(0.0, 0.0, -22.0, 0.3))  # in the plaza; the walker stands 15 m east of it
+    rng = np.random.default_rng(3)
+    for k in range(int(60 / 0.2)):
+        f.gnss(_fix(0.2 * (k + 1), 15.0 + rng.normal(0, 0.5), -22.0 + rng.normal(0, 0.5)))
+    est = f.estimate(60.0)
+    assert f.stats.get("reacquired") == 1 and math.hypot(est.e - 15.0, est.n + 22.0) < 1.5

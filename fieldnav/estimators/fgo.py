@@ -9,8 +9,9 @@ factors, and — unlike the paper's smoother — the same error model as the ESK
 * UWB ranges tightly coupled as ``RangeFactor2D`` to anchors held as ``Point2`` variables with
   tight priors (their timestamps are refreshed so the smoother never marginalises them),
   Cauchy-robust, with the map's walls inflating the noise of NLOS ranges;
-* the building constraint as a gating factor: a node the optimiser put inside a forbidden
-  building gets a prior at the nearest admissible point.
+* the building constraint as in the ESKF: a node the optimiser put inside a forbidden building
+  or through a wall gets the factor that conditions it on the admissible region (a hinge on
+  the nearest façade when that fails); a lost state is re-acquired from a window of fixes.
 
 Measurements that fall between two steps are attached to the next node, corrected by the part
 of the step still to be walked after them (the pipeline hands over partial steps). Between
@@ -37,7 +38,7 @@ import gtsam
 import numpy as np
 
 from fieldnav.estimators.base import EnuFix, FusedEstimator
-from fieldnav.estimators.gnss_policy import GnssModel, Start
+from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.orientation import wrap
@@ -81,6 +82,13 @@ class FgoConfig:
     uwb_wall_bias: float = 0.3
     anchor_sd: float = 0.02  # m, surveyed anchors
     map_sd: float = 0.3  # m, the gating factor's pull onto the admissible boundary
+    # The map as the ESKF uses it (moments of the admissible region, walls, room when trapped)
+    # and re-acquisition of a lost state. Without them (the one-sided hinge alone), 20 GNSS-only
+    # outdoor walks gave 13.9 m RMSE (NEES 488; three ran away), with them 6.4 m (NEES 9.2);
+    # the standard scenarios moved by less than 0.5 %.
+    map_moments: bool = True
+    relocate: bool = True
+    gnss_agree: float = 9.21  # χ²(2) 99 %: a fix this consistent with the position keeps it from counting as lost
     relinearize_threshold: float = 0.05
     trap_distance: float = 3.0  # m the map may push nodes back before the state counts as trapped
     # gtsam's fixed-lag smoother re-eliminates (and relinearises) the whole window each time it
@@ -128,7 +136,10 @@ class _GraphBackend(FusedEstimator):
         self._bP = np.eye(2)  # the bridge's position covariance
         self.theta_var = c.init_heading_sd**2  # heading variance of the newest node (for the bridge)
         self._pending: list[tuple[str, object, np.ndarray]] = []  # measurements waiting for the next node
+        self._last_uwb = -math.inf
+        self.relocator: Relocator | None = None  # Fgo: re-acquires a state lost for long
         self._blocked = 0.0  # metres the map has pushed nodes back since one was last free
+        self._prev_node: tuple[float, float] | None = None  # the node before, after its map check
         self.factors = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
         self.stamps: dict[int, float] = {}
@@ -180,6 +191,8 @@ class _GraphBackend(FusedEstimator):
             self.starter.motion(m)
             self._theta_prev = theta_pdr
             return []
+        if self.relocator is not None:
+            self.relocator.motion(m)
         d = m.length * m.fraction * self.scale
         # Dead reckoning of the newest node's heading, turned by the PDR's relative heading.
         th = self.pose.theta() + wrap(theta_pdr - self._theta_prev)
@@ -236,6 +249,10 @@ class _GraphBackend(FusedEstimator):
         if not self.initialised:
             st, why = self.starter.gnss(t, fix.e, fix.n)
             return self._start(st) if st is not None else [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
+        if self.relocator is not None:
+            st = self.relocator.offer(t, fix.e, fix.n)
+            if st is not None:
+                return self._relocate(st)
         e, n, scale = fix.e, fix.n, 1.0
         here = self._here()
         out, e, n, scale, usable = self.map_fix(t, e, n)
@@ -243,11 +260,23 @@ class _GraphBackend(FusedEstimator):
             return out
         nu = np.array([e, n]) - here - self.g
         reason = self.guard.jump(t, nu, here[0], here[1], scale)
+        m = self.cfg.gnss
+        indoors = self.guard.indoors(here[0], here[1], t)
+        sigma = m.indoor_sigma if indoors else m.white_sigma * scale
+        if self.relocator is not None:
+            # Whether the fix fits the position, its correlated error at the prior's sigma (not
+            # at the estimated one: the smoother's error variable absorbs a lost position).
+            gsd, _ = m.correlated(max(self.guard.exposure(here[0], here[1]), 0.0))
+            nu0 = np.array([e, n]) - here
+            nis = float(nu0 @ np.linalg.solve(self._bP + np.eye(2) * (sigma**2 + gsd**2), nu0))
+            if reason or nis > self.cfg.gnss_agree:
+                note = self.relocator.rejected(t, fix.e, fix.n, indoors, self._last_uwb)
+                reason = reason + note if reason else ""
+            else:
+                self.relocator.agreed()
         if reason:
             self.stats["gnss_rejected"] += 1
             return out + [Gating(t, self.name, "gnss", Decision.REJECTED, reason)]
-        m = self.cfg.gnss
-        sigma = m.indoor_sigma if self.guard.indoors(here[0], here[1], t) else m.white_sigma * scale
         self._pending.append(("gnss", (np.array([e, n]), sigma), self._since.copy()))
         return out + [Gating(t, self.name, "gnss", Decision.ACCEPTED, "queued for the next step node")]
 
@@ -258,6 +287,7 @@ class _GraphBackend(FusedEstimator):
         if not self.initialised:
             st = self.starter.uwb(msg.t, r, a)
             return self._start(st) if st is not None else []
+        self._last_uwb = msg.t
         self._pending.append(("uwb", (r, [self.anchor_index[i] for i in ids]), self._since.copy()))
         if self.bridge:
             self._bridge_uwb(r, a)
@@ -324,29 +354,8 @@ class _GraphBackend(FusedEstimator):
         return []
 
     def _gate_map(self, t: float) -> list[Gating]:
-        """A node inside a forbidden building gets a feasibility penalty: the half-plane of the
-        façade it most probably lies outside of (Mahalanobis-nearest under its covariance)."""
-        if self.map is None or not self.map.is_forbidden(self.pose.x(), self.pose.y()):
-            self._blocked = 0.0
-            return []
-        factor = _map_factor(self.map, X(self.k), self.pose.x(), self.pose.y(), self.cov, self.cfg.map_sd)
-        if factor is None:
-            return []
-        self.factors.add(factor)
-        self.stats["map_factors"] += 1
-        x0, y0 = self.pose.x(), self.pose.y()
-        self._commit(t)
-        d = math.hypot(self.pose.x() - x0, self.pose.y() - y0)
-        # A walker does not keep walking into a wall: when the map keeps pushing the nodes back,
-        # the state (not the map) is wrong, and the fixes the jump detector holds back are heard.
-        # (Also restarting the smoother with the pushed distance added to the node's sigma was
-        # measured worse: GNSS-only outdoor 3.88 -> 4.13 m.)
-        self._blocked += d
-        if self._blocked > self.cfg.trap_distance:
-            self._blocked = 0.0
-            self.guard.reset_jump()
-        return [Gating(t, self.name, "state", Decision.PROJECTED, f"node {self.k} gated {d:.2f} m out of a building",
-                       extra={"distance": d})]
+        """Map gating of the newest node (Fgo); a batch gates its solution, in finish()."""
+        return []
 
     # ------------------------------------------------------------------------ bridge
     def _reset_bridge(self) -> None:
@@ -417,6 +426,8 @@ class Fgo(_GraphBackend):
         self._last_restart = 0
         super().__init__(anchor_ids, anchors, map_constraint, config, name, walls)
         self.smoother = self._new_smoother()
+        if self.cfg.relocate:
+            self.relocator = Relocator(self.cfg.gnss, self.guard, len(self.anchors) > 0, self.ucfg)
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         params = gtsam.ISAM2Params()
@@ -447,6 +458,101 @@ class Fgo(_GraphBackend):
         self.factors = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
         self.stamps = {}
+
+    def _gate_map(self, t: float) -> list[Gating]:
+        """The map's say on the newest node, as in the ESKF: a node inside a forbidden building,
+        or one that went through a wall from the node before (into the allowed building beside
+        its doorway, through an interior wall), gets the Gaussian factor that conditions its
+        marginal on the admissible region (outside every building; reachable from the node
+        before without a wall in the way): :func:`_conditioning_factor` on
+        ``MapConstraint.admissible_moments``. A node deep inside, or with nothing of its
+        Gaussian left, falls back to the one-sided hinge on its Mahalanobis-nearest façade; one
+        through a wall with nothing reachable stays (the evidence leaves no doubt).
+        """
+        prev, self._prev_node = self._prev_node, (self.pose.x(), self.pose.y())
+        if self.map is None:
+            return []
+        x0, y0 = self.pose.x(), self.pose.y()
+        inside = self.map.is_forbidden(x0, y0)
+        through = (not inside and self.cfg.map_moments and prev is not None
+                   and self.map.crosses_wall(prev[0], prev[1], x0, y0))
+        if not inside and not through:
+            self._blocked = 0.0
+            return []
+        factor = self._moments_factor(prev if through else None) if self.cfg.map_moments else None
+        if factor is None and inside:
+            factor = _map_factor(self.map, X(self.k), x0, y0, self.cov, self.cfg.map_sd)
+        if factor is None:
+            return []
+        self.factors.add(factor)
+        self.stats["map_factors"] += 1
+        self._commit(t)
+        self._prev_node = (self.pose.x(), self.pose.y())
+        d = math.hypot(self.pose.x() - x0, self.pose.y() - y0)
+        # A walker does not keep walking into a wall: when the map keeps pushing the nodes back,
+        # the state (not the map) is wrong: the fixes the jump detector holds back are heard,
+        # and the position gets the room it was pushed (the moments then find the way round).
+        self._blocked += d
+        if self._blocked > self.cfg.trap_distance:
+            if self.cfg.map_moments:
+                self._loosen(t, self._blocked)
+            self._blocked = 0.0
+            self.guard.reset_jump()
+        why = "back from a wall it went through" if through else "out of a building"
+        return [Gating(t, self.name, "state", Decision.PROJECTED, f"node {self.k} gated {d:.2f} m {why}",
+                       extra={"distance": d})]
+
+    def _moments_factor(self, origin: tuple[float, float] | None) -> gtsam.CustomFactor | None:
+        """The conditioning factor for the newest node (its marginal fresh from the smoother,
+        rotated out of the body frame), or None when the moments give no admissible mean."""
+        try:
+            full = np.asarray(self.smoother.marginalCovariance(X(self.k)))
+        except (RuntimeError, ValueError, IndexError):
+            return None
+        th = self.pose.theta()
+        rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+        P = rot @ full[:2, :2] @ rot.T
+        mu = np.array([self.pose.x(), self.pose.y()])
+        mom = self.map.admissible_moments(mu, P, origin)
+        if mom is None or self.map.is_forbidden(*mom[0]) or (
+                origin is not None and self.map.crosses_wall(origin[0], origin[1], *mom[0])):
+            return None
+        return _conditioning_factor(X(self.k), mu, P, *mom)
+
+    def _relocate(self, st: Start) -> list[Gating]:
+        """Re-acquire a lost state (see ``Relocator``): a fresh smoother whose newest node sits
+        where the new start puts the walker now, less what was walked since the node; heading
+        and step scale kept, the GNSS error started afresh."""
+        p = self._position()
+        d = math.hypot(st.e - p[0], st.n - p[1])
+        walked = self._since + self._delta
+        self.pose = gtsam.Pose2(st.e - walked[0], st.n - walked[1], self.pose.theta())
+        self.g = np.zeros(2)
+        self._pending.clear()
+        self._prev_node = None
+        self.guard.reset_jump()
+        self.stats["reacquired"] = self.stats.get("reacquired", 0) + 1
+        gsd = self.cfg.gnss.bias_sd
+        self._restart(st.t, np.diag([st.sd**2, st.sd**2, max(self.theta_var, math.radians(5.0) ** 2)]),
+                      np.eye(2) * gsd * gsd, 0.03**2)
+        self.cov = np.eye(2) * st.sd**2
+        self._delta[:] = 0.0
+        self._bP = self.cov.copy()
+        return [Gating(st.t, self.name, "gnss", Decision.ACCEPTED, f"re-acquired after long rejection, moved {d:.1f} m: {st.note}")]
+
+    def _loosen(self, t: float, d: float) -> None:
+        """Restart from the newest node with ``d`` metres more position sigma (a trapped window
+        of gated nodes claimed decimetres where the walker could not be)."""
+        try:
+            pose_cov = np.asarray(self.smoother.marginalCovariance(X(self.k)))
+            g_cov = np.asarray(self.smoother.marginalCovariance(G(self.k)))
+            s_var = float(np.asarray(self.smoother.marginalCovariance(S(self.k))).ravel()[0])
+        except (RuntimeError, ValueError, IndexError) as exc:
+            self._rebuild(t, exc)
+            return
+        self._restart(t, pose_cov + np.diag([d * d, d * d, 0.0]), g_cov, s_var)
+        self.cov = self.cov + np.eye(2) * d * d
+        self._bP = self.cov.copy()
 
     def _rebuild(self, t: float, exc: Exception) -> None:
         """gtsam gave up: start a fresh smoother at the last good estimate; the walk goes on."""
@@ -541,9 +647,6 @@ class BatchSmoother(_GraphBackend):
             self.all_values.update(key, gtsam.Pose2(est.e, est.n, self.all_values.atPose2(key).theta()))
         return out
 
-    def _gate_map(self, t: float) -> list[Gating]:
-        return []  # done on the solution, in finish()
-
     def _commit(self, t: float) -> None:
         self.all_factors.push_back(self.factors)
         self.all_values.insert(self.values)
@@ -628,6 +731,29 @@ def _map_factor(mc: MapConstraint, key: int, x: float, y: float, cov: np.ndarray
         return np.array([gap if active else 0.0])
 
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, sigma), [key], error)
+
+
+def _conditioning_factor(key: int, mu: np.ndarray, P: np.ndarray, m: np.ndarray, C: np.ndarray) -> gtsam.CustomFactor | None:
+    """The Gaussian factor that turns a node's marginal N(mu, P) into N(m, C): information
+    Λ = C⁻¹ − P⁻¹ (its positive part) about the point z with Λ(z − mu) = C⁻¹(m − mu)."""
+    Pi, Ci = np.linalg.inv(P), np.linalg.inv(C)
+    w, V = np.linalg.eigh(0.5 * ((Ci - Pi) + (Ci - Pi).T))
+    keep = w > 1e-6 * max(float(np.max(np.abs(w))), 1e-12)
+    if not keep.any():
+        return None
+    w, V = w[keep], V[:, keep]
+    z = mu + V @ ((V.T @ (Ci @ (m - mu))) / w)
+    W = np.sqrt(w)[:, None] * V.T  # (k, 2): the whitened residual is W (p − z)
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
+        pose = v.atPose2(this.keys()[0])
+        r = W @ (np.array([pose.x(), pose.y()]) - z)
+        if H is not None:
+            c, s = math.cos(pose.theta()), math.sin(pose.theta())
+            H[0] = np.hstack([W @ np.array([[c, -s], [s, c]]), np.zeros((len(w), 1))])
+        return r
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(w)), [key], error)
 
 
 def _pdr_factor(k0: int, k1: int, ks: int, length: float, dth: float, noise) -> gtsam.CustomFactor:
