@@ -339,9 +339,10 @@ class Eskf(FusedEstimator):
         Mahalanobis-nearest façade (:meth:`_truncate`); Euclidean projection is the last resort.
 
         Moments before truncation, ten GNSS-only outdoor walks: RMSE 8.32 -> 6.65 m, NEES 21.6 -> 5.7;
-        with the wall rule and re-acquisition from a window of fixes, 3.59 m, NEES 1.3; growing
-        the covariance only once the state is trapped (not by every push, which a conditioned
-        state does not need), 2.86 m, NEES 1.0.
+        with the wall rule and re-acquisition from a window of fixes, 3.59 m, NEES 1.3. On ten
+        walks not looked at while developing (seeds 10–19): 10.4 -> 5.5 m, NEES 35.6 -> 2.6.
+        (Growing the covariance only once trapped, not at every push, gave 2.86 m on seeds 0–9
+        but 10.3 m and NEES 2142 on seeds 10–19: not kept.)
 
         Measured on the ten outdoor walks with UWB withheld: NEES 231 -> 22 and RMSE 9.5 -> 8.3 m
         against the former equality pseudo-measurement (σ 0.05 m on the façade line); the
@@ -379,10 +380,10 @@ class Eskf(FusedEstimator):
             return []  # through a wall, and the evidence that it went through leaves no doubt
         # A walker does not keep walking into a wall: when the map keeps pushing the state back,
         # the state (not the map) is wrong, so its position uncertainty grows by what was blocked.
+        self.P[E, E] += d * d
+        self.P[N, N] += d * d
         self._blocked += d
         if self._blocked > self.cfg.trap_distance:
-            self.P[E, E] += self._blocked**2
-            self.P[N, N] += self._blocked**2
             self.guard.reset_jump()
             self._blocked = 0.0
         self.stats["state_projections"] += 1
