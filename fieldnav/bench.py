@@ -200,13 +200,15 @@ def _rss_mib() -> float:
 
 
 def bench(seeds: int = 3, scenarios: tuple[str, ...] = SCENARIOS, site_path: Path = DEMO_SITE,
-          progress: bool = True, rt_seconds: float = 3600.0) -> dict:
-    """Run the benchmark; returns the JSON-ready result."""
+          progress: bool = True, rt_seconds: float = 3600.0, first_seed: int = 0) -> dict:
+    """Run the benchmark on seeds first_seed … first_seed + seeds − 1; returns the JSON-ready
+    result. Another range of seeds is a held-out check: walks nobody tuned anything on."""
     site = load_site(site_path)
     mc = MapConstraint(site)
     results: list[WalkResult] = []
-    jobs = [(s, k, False) for s in scenarios for k in range(seeds)]
-    jobs += [(s, k, True) for s in GNSS_ONLY if s in scenarios for k in range(seeds)]
+    ks = range(first_seed, first_seed + seeds)
+    jobs = [(s, k, False) for s in scenarios for k in ks]
+    jobs += [(s, k, True) for s in GNSS_ONLY if s in scenarios for k in ks]
     with _progress(progress, len(jobs) + 1) as advance:
         for sc, seed, gnss_only in jobs:
             if gnss_only:
@@ -217,11 +219,12 @@ def bench(seeds: int = 3, scenarios: tuple[str, ...] = SCENARIOS, site_path: Pat
             advance(f"{sc} seed {seed}" + (" (GNSS only)" if gnss_only else ""))
         rtf = realtime_factor(site, mc, rt_seconds) if rt_seconds > 0 else float("nan")
         advance("realtime factor")
-    return summarise(results, seeds, rtf)
+    return summarise(results, seeds, rtf, first_seed)
 
 
-def summarise(results: list[WalkResult], seeds: int, rtf: float) -> dict:
-    out: dict = {"seeds": seeds, "scenarios": {}, "ablation": {}, "gnss_only": {}, "realtime_factor": rtf}
+def summarise(results: list[WalkResult], seeds: int, rtf: float, first_seed: int = 0) -> dict:
+    out: dict = {"seeds": seeds, "first_seed": first_seed, "scenarios": {}, "ablation": {}, "gnss_only": {},
+                 "realtime_factor": rtf}
     for sc in dict.fromkeys(r.scenario for r in results):
         rs = [r for r in results if r.scenario == sc]
         if sc.endswith(GNSS_ONLY_SUFFIX):
@@ -289,14 +292,14 @@ def format_table(res: dict) -> str:
     lines = []
     head = f"{'estimator':<14}" + "".join(f"{m:>8}" for m in METRICS) + f"{'µs med':>9}{'µs p99':>9}{'NEES':>7}"
     for sc, table in res["scenarios"].items():
-        lines += ["", f"{sc} — {res['seeds']} seeds, horizontal error (m)", head, "-" * len(head)]
+        lines += ["", f"{sc} — {_seed_range(res)}, horizontal error (m)", head, "-" * len(head)]
         lines += [_row(name, m) for name, m in table.items()]
         for name, row in PAPER.get(sc, {}).items():
             mean, med, rmse, std, mx = row
             lines.append(f"{'paper ' + name:<14}{mean:8.3f}{med:8.3f}{rmse:8.3f}{std:8.3f}{mx:8.3f}{'':>8}")
     for sc, table in res.get("gnss_only", {}).items():
         lines += ["", f"{sc}, GNSS+PDR only (every UWB message withheld, as the paper's {sc} column) — "
-                  f"{res['seeds']} seeds", head, "-" * len(head)]
+                  f"{_seed_range(res)}", head, "-" * len(head)]
         lines += [_row(name, m) for name, m in table.items()]
         lines.append("moves through a wall: " + ", ".join(f"{n} {m['through_walls']}" for n, m in table.items()))
     lines += ["", "map-constraint ablation", f"{'scenario':<10}{'estimator':<10}{'rmse map':>10}{'rmse no':>10}"
@@ -310,6 +313,11 @@ def format_table(res: dict) -> str:
               "", "NEES: mean of eᵀP⁻¹e over the estimates (2 = an honest 2-D covariance; larger is overconfident)",
               f"realtime factor (1-hour seamless walk, every online back-end at once): {res['realtime_factor']:.0f}×"]
     return "\n".join(lines)
+
+
+def _seed_range(res: dict) -> str:
+    first, n = res.get("first_seed", 0), res["seeds"]
+    return f"{n} seeds ({first}–{first + n - 1})" if n > 1 else f"1 seed ({first})"
 
 
 def _row(name: str, m: dict) -> str:

@@ -25,6 +25,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         print("fieldnav bench: --seeds must be at least 1", file=sys.stderr)
         return 2
+    if args.first_seed < 0:
+        print("fieldnav bench: --first-seed must not be negative", file=sys.stderr)
+        return 2
     if args.app:
         from fieldnav.appbench import bench_app, format_app
 
@@ -67,7 +70,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             write_json(res, Path(args.json))
         return 0
     res = bench(seeds=args.seeds, scenarios=scenarios, site_path=Path(args.site), progress=not args.quiet,
-                rt_seconds=args.realtime_seconds)
+                rt_seconds=args.realtime_seconds, first_seed=args.first_seed)
     print(format_table(res))
     if args.json:
         write_json(res, Path(args.json))
@@ -264,6 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command")
     b = sub.add_parser("bench", help="benchmark every estimator on the simulator (the paper's table)")
     b.add_argument("--seeds", type=int, default=3, help="walks per scenario (seeds 0..N-1; default 3)")
+    b.add_argument("--first-seed", type=int, default=0, metavar="S",
+                   help="start at seed S (S..S+N-1): a held-out check on walks nothing was tuned on")
     b.add_argument("--json", metavar="PATH", help="also write the results as JSON")
     b.add_argument("--scenarios", metavar="LIST", help="comma-separated subset of indoor,outdoor,seamless")
     b.add_argument("--site", default=str(DEMO_SITE), help="site file (default: the demo site)")

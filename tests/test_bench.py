@@ -29,7 +29,8 @@ def test_cli_bench_writes_json(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "indoor" in r.stdout and "paper eskf" in r.stdout
     doc = json.loads(out.read_text())
-    assert doc["seeds"] == 1 and set(doc) == {"seeds", "scenarios", "ablation", "gnss_only", "realtime_factor"}
+    assert doc["seeds"] == 1 and set(doc) == {"seeds", "first_seed", "scenarios", "ablation", "gnss_only",
+                                              "realtime_factor"}
     table = doc["scenarios"]["indoor"]
     assert {"eskf", "fgo", "pf", "batch", "gnss_raw", "uwb_ls", "pdr_only"} <= set(table)
     for name, row in table.items():
@@ -37,6 +38,12 @@ def test_cli_bench_writes_json(tmp_path):
         assert row["rmse"] > 0
     for name in ("eskf", "fgo", "pf", "batch"):
         assert set(doc["ablation"]["indoor"][name]) == ABL
+    held = tmp_path / "h.json"
+    r = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--seeds", "1", "--first-seed", "7", "--scenarios",
+                        "indoor", "--realtime-seconds", "0", "-q", "--json", str(held)], capture_output=True, text=True)
+    assert r.returncode == 0 and "1 seed (7)" in r.stdout
+    other = json.loads(held.read_text())
+    assert other["first_seed"] == 7 and other["scenarios"]["indoor"]["eskf"]["rmse"] != table["eskf"]["rmse"]
     bad = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--scenarios", "mars"], capture_output=True, text=True)
     assert bad.returncode == 2 and "unknown scenario" in bad.stderr and "Traceback" not in bad.stderr
     bad = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--site", str(tmp_path / "none.toml")],
