@@ -467,3 +467,17 @@ def test_fgo_lost_state_reacquires_from_a_window_of_fixes(demo_map):
         f.gnss(_fix(0.2 * (k + 1), 15.0 + rng.normal(0, 0.5), -22.0 + rng.normal(0, 0.5)))
     est = f.estimate(60.0)
     assert f.stats.get("reacquired") == 1 and math.hypot(est.e - 15.0, est.n + 22.0) < 1.5
+
+
+def test_eskf_fix_projected_across_a_building_barely_pulls(demo_map):
+    """A vague state in the street south of the West hall (façade n = 0, north side n = 25): a
+    fix 6 m inside the hall's north side is projected onto the far façade, across the building
+    from the state, and pulls it by a fraction of what a fix on its own side does."""
+    far, near = Eskf(map_constraint=demo_map), Eskf(map_constraint=demo_map)
+    for f in (far, near):
+        f._init(0.0, -24.0, -5.0, 9.0)
+        f._apply_map(0.0)
+    far.gnss(_fix(0.2, -24.0, 19.0))  # projected to n ≈ 25.3: 30 m north, across the hall
+    near.gnss(_fix(0.2, -24.0, 1.0))  # projected to n ≈ -0.3: the state's own side
+    assert abs(far.x[1] + 5.0) < 3.0 and not demo_map.is_forbidden(far.x[0], far.x[1])
+    assert near.x[1] > -3.5  # pulled most of the way to its sidewalk

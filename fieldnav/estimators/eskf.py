@@ -58,6 +58,7 @@ class EskfConfig:
     gnss: GnssModel = field(default_factory=GnssModel)
     gnss_gate: float = 9.2  # χ²(2) 99 %: beyond it a fix's noise is inflated ...
     gnss_soft: float = 4.0  # ... and beyond gnss_gate × gnss_soft it is rejected
+    project_doubt: bool = True  # see gnss(): a fix projected across a wall from the state pulls by 1/depth
     trap_distance: float = 3.0  # m of blocked walking after which the jump detector lets go
     # UWB
     uwb: UwbConfig | None = None
@@ -212,8 +213,15 @@ class Eskf(FusedEstimator):
         # Between the soft and the hard gate the fix counts, its whole innovation covariance
         # inflated: the gain shrinks by the same factor, so the pull is bounded (it falls off as
         # 1/|ν|) even when the state is vaguer than the fix. Inflating only the fix's noise let
-        # one doubtful fix drag a dead-reckoned state 15 m (GNSS-only walks at façades).
-        infl = max(1.0, nis / c.gnss_gate)
+        # one doubtful fix drag a dead-reckoned state 15 m (GNSS-only walks at façades). A fix
+        # the map projected out of a building onto the far side of a wall from the state is
+        # doubtful by its depth there (metres): from deep inside, its nearest façade may be the
+        # far one. Not inflated so, a vague start followed two such fixes 30 m across the West
+        # hall (seamless walk, seed 11).
+        depth = 1.0
+        if out and self.map is not None and c.project_doubt and self.map.crosses_wall(self.x[E], self.x[N], e, n):
+            depth = scale / self.map.project_sigma_scale
+        infl = max(1.0, nis / c.gnss_gate, depth)
         R = np.eye(2) * sigma**2
         if infl > 1.0:
             R = infl * R + (infl - 1.0) * (H @ self.P @ H.T)
