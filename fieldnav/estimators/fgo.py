@@ -495,7 +495,7 @@ class Fgo(_GraphBackend):
         self._blocked += d
         if self._blocked > self.cfg.trap_distance:
             if self.cfg.map_moments:
-                self._loosen(t, self._blocked)
+                self._refresh(t, room=self._blocked)
             self._blocked = 0.0
             self.guard.reset_jump()
         why = "back from a wall it went through" if through else "out of a building"
@@ -540,20 +540,6 @@ class Fgo(_GraphBackend):
         self._bP = self.cov.copy()
         return [Gating(st.t, self.name, "gnss", Decision.ACCEPTED, f"re-acquired after long rejection, moved {d:.1f} m: {st.note}")]
 
-    def _loosen(self, t: float, d: float) -> None:
-        """Restart from the newest node with ``d`` metres more position sigma (a trapped window
-        of gated nodes claimed decimetres where the walker could not be)."""
-        try:
-            pose_cov = np.asarray(self.smoother.marginalCovariance(X(self.k)))
-            g_cov = np.asarray(self.smoother.marginalCovariance(G(self.k)))
-            s_var = float(np.asarray(self.smoother.marginalCovariance(S(self.k))).ravel()[0])
-        except (RuntimeError, ValueError, IndexError) as exc:
-            self._rebuild(t, exc)
-            return
-        self._restart(t, pose_cov + np.diag([d * d, d * d, 0.0]), g_cov, s_var)
-        self.cov = self.cov + np.eye(2) * d * d
-        self._bP = self.cov.copy()
-
     def _rebuild(self, t: float, exc: Exception) -> None:
         """gtsam gave up: start a fresh smoother at the last good estimate; the walk goes on."""
         log.warning("%s: smoother failed (%s); rebuilding from the last estimate", self.name, str(exc).splitlines()[0][:120])
@@ -562,8 +548,10 @@ class Fgo(_GraphBackend):
         gsd, _ = self.cfg.gnss.correlated(0.0)
         self._restart(t, np.diag([sd * sd, sd * sd, math.radians(5.0) ** 2]), np.eye(2) * gsd * gsd, 0.03**2)
 
-    def _refresh(self, t: float) -> None:
-        """Planned restart every ``refresh_nodes`` steps.
+    def _refresh(self, t: float, room: float = 0.0) -> None:
+        """Restart from the newest node's marginals: planned every ``refresh_nodes`` steps, or
+        with ``room`` metres more position sigma when a trapped window of gated nodes claimed
+        decimetres where the walker could not be.
 
         gtsam's fixed-lag smoother slows down over hours (measured here: 3 ms per update in the
         first hour, 8 ms in the fourth) because its ISAM2 keeps bookkeeping for every factor it
@@ -577,7 +565,13 @@ class Fgo(_GraphBackend):
         except (RuntimeError, ValueError, IndexError) as exc:
             self._rebuild(t, exc)
             return
-        self.stats["refreshes"] += 1
+        if room > 0.0:
+            self.stats["loosened"] = self.stats.get("loosened", 0) + 1
+            pose_cov = pose_cov + np.diag([room * room, room * room, 0.0])  # isotropic: body frame or not
+            self.cov = self.cov + np.eye(2) * room * room
+            self._bP = self.cov.copy()
+        else:
+            self.stats["refreshes"] += 1
         self._restart(t, pose_cov, g_cov, s_var)
 
     def _restart(self, t: float, pose_cov: np.ndarray, g_cov: np.ndarray, s_var: float) -> None:
