@@ -357,6 +357,10 @@ class _GraphBackend(FusedEstimator):
         """Map gating of the newest node (Fgo); a batch gates its solution, in finish()."""
         return []
 
+    def _relocate(self, st: Start) -> list[Gating]:
+        """Start a lost state again (Fgo, which has a ``relocator``; a batch follows its guide)."""
+        return []
+
     # ------------------------------------------------------------------------ bridge
     def _reset_bridge(self) -> None:
         """A new node: the bridge restarts from it (its ranges are now factors on the node)."""
