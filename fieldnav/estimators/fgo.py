@@ -449,11 +449,7 @@ class Fgo(_GraphBackend):
             self.g = np.asarray(est.atPoint2(G(self.k)), float)
             self.scale = float(est.atDouble(S(self.k)))
             if self.k % self.cfg.covariance_every == 0:  # a marginal costs about a fifth of an update
-                full = np.asarray(self.smoother.marginalCovariance(X(self.k)))
-                cov, self.theta_var = full[:2, :2], float(full[2, 2])
-                rot = np.array([[math.cos(self.pose.theta()), -math.sin(self.pose.theta())],
-                                [math.sin(self.pose.theta()), math.cos(self.pose.theta())]])
-                self.cov = rot @ cov @ rot.T  # Pose2 covariance is in the body frame
+                self.cov, self.theta_var = self._marginal()
             if self.k - self._last_restart >= self.cfg.refresh_nodes:
                 self._refresh(t)
         except (RuntimeError, ValueError, IndexError) as exc:
@@ -506,16 +502,21 @@ class Fgo(_GraphBackend):
         return [Gating(t, self.name, "state", Decision.PROJECTED, f"node {self.k} gated {d:.2f} m {why}",
                        extra={"distance": d})]
 
+    def _marginal(self) -> tuple[np.ndarray, float]:
+        """The newest node's position covariance in ENU and its heading variance (gtsam gives
+        a Pose2 covariance in the body frame)."""
+        full = np.asarray(self.smoother.marginalCovariance(X(self.k)))
+        c, s = math.cos(self.pose.theta()), math.sin(self.pose.theta())
+        rot = np.array([[c, -s], [s, c]])
+        return rot @ full[:2, :2] @ rot.T, float(full[2, 2])
+
     def _moments_factor(self, origin: tuple[float, float] | None) -> gtsam.CustomFactor | None:
         """The conditioning factor for the newest node (its marginal fresh from the smoother,
         rotated out of the body frame), or None when the moments give no admissible mean."""
         try:
-            full = np.asarray(self.smoother.marginalCovariance(X(self.k)))
+            P, _ = self._marginal()
         except (RuntimeError, ValueError, IndexError):
             return None
-        th = self.pose.theta()
-        rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
-        P = rot @ full[:2, :2] @ rot.T
         mu = np.array([self.pose.x(), self.pose.y()])
         mom = self.map.admissible_moments(mu, P, origin)
         if mom is None or self.map.is_forbidden(*mom[0]) or (
