@@ -481,3 +481,29 @@ def test_eskf_fix_projected_across_a_building_barely_pulls(demo_map):
     near.gnss(_fix(0.2, -24.0, 1.0))  # projected to n ≈ -0.3: the state's own side
     assert abs(far.x[1] + 5.0) < 3.0 and not demo_map.is_forbidden(far.x[0], far.x[1])
     assert near.x[1] > -3.5  # pulled most of the way to its sidewalk
+
+
+def test_a_gnss_start_takes_in_the_ranges_heard_just_before_it():
+    """Outside, with the sky in view, UWB does not start a back-end; GNSS does, from fixes
+    4 m off. The range set heard just before the start is fused into the very first estimate
+    (every back-end), instead of the first estimate being the fixes' 4 m error."""
+    from fieldnav.estimators import Fgo, ParticleFilter
+
+    anchors = np.array([[0, 0, 2.6], [30, 0, 2.6], [30, 20, 2.6], [0, 20, 2.6]], float)
+    ids = ["A", "B", "C", "D"]
+    truth = np.array([12.0, 8.0])
+    d = np.sqrt(((anchors[:, :2] - truth) ** 2).sum(1) + (1.3 - 2.6) ** 2)
+    ranges = UwbRanges(0.0, tuple(UwbRange(i, float(r)) for i, r in zip(ids, d)))
+    for f in (Eskf(ids, anchors), Fgo(ids, anchors), ParticleFilter(ids, anchors)):
+        rng = np.random.default_rng(2)
+        first = None
+        for k in range(12):
+            t = 0.2 * k
+            z = truth + (4.0, 0.0) + rng.normal(0, 0.2, 2)
+            f.gnss(EnuFix(t, *z, GnssFix(t, 0.0, 0.0, 0.0, num_sv=14)))  # open sky: not indoors
+            if f.initialised:
+                first = f.estimate(t)
+                break
+            f.uwb_ranges(UwbRanges(t + 0.1, ranges.ranges))
+        assert first is not None, f.name
+        assert math.hypot(first.e - truth[0], first.n - truth[1]) < 1.0, f.name

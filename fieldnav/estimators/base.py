@@ -24,6 +24,9 @@ from fieldnav.messages import (
 )
 
 
+HOLD_UWB = 0.3  # s: how old a range set may be to join a GNSS start (tags range at ≥ 4 Hz)
+
+
 @dataclass(frozen=True)
 class EnuFix:
     """A GNSS fix in the local frame, with the original record for its metadata."""
@@ -82,6 +85,21 @@ class FusedEstimator(Estimator):
         self.guard = GnssGuard(gnss_model, self.map)
         self.starter = Starter(gnss_model, self.guard, len(self.anchors) > 0, self.ucfg)
         self.initialised = False
+        self._held_uwb: UwbRanges | None = None  # the last range set heard before the start
+
+    def hold_uwb(self, msg: UwbRanges) -> None:
+        """Keep a range set that could not start the estimator (outdoors, ranges through walls)."""
+        self._held_uwb = msg
+
+    def catch_up(self, t: float) -> list[Gating]:
+        """Right after a GNSS start, the range set heard just before it (within ``HOLD_UWB``
+        seconds). A start fitted to 20 s of canyon fixes is metres off along the street; the
+        ranges the tag is already hearing pull it in, and the first estimate reported should
+        have them (seamless walks: first estimates 4-9 m off, 0.1 s later under 2 m)."""
+        msg, self._held_uwb = self._held_uwb, None
+        if msg is None or not self.initialised or not 0.0 <= t - msg.t <= HOLD_UWB:
+            return []
+        return self.uwb_ranges(msg)
 
     def walls_to(self, e: float, n: float, anchors: np.ndarray) -> np.ndarray:
         """Walls between (e, n) and each anchor (read-only)."""

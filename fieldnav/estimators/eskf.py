@@ -182,7 +182,7 @@ class Eskf(FusedEstimator):
             start, why = self.starter.gnss(t, e, n)
             if start is None:
                 return [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
-            return self._start(start)
+            return self._start(start) + self.catch_up(t)
         out, e, n, scale, usable = self.map_fix(t, e, n)
         if not usable:
             return out
@@ -272,6 +272,7 @@ class Eskf(FusedEstimator):
         if not self.initialised:
             st = self.starter.uwb(msg.t, r, a)
             if st is None:
+                self.hold_uwb(msg)
                 return []
             self._last_uwb = msg.t
             return self._start(st)

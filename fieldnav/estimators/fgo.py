@@ -220,6 +220,11 @@ class _GraphBackend(FusedEstimator):
             1, c.scale_rw * math.sqrt(dt / 60.0) + 1e-5)))
         sl = self.scale * length
         guess = self.pose.compose(gtsam.Pose2(sl * math.cos(dth), sl * math.sin(dth), dth))
+        if self.bridge:
+            # Linearise where the bridge is (it has the ranges heard since the last node): the
+            # robust range factors judge their residuals at the guess.
+            p = self._position()
+            guess = gtsam.Pose2(float(p[0]), float(p[1]), guess.theta())
         self.values.insert(X(k1), guess)
         self.values.insert(S(k1), self.scale)
         self.stamps[S(k1)] = self._stamp(m.t, k1)
@@ -248,7 +253,9 @@ class _GraphBackend(FusedEstimator):
         self.guard.saw(fix.raw, t)
         if not self.initialised:
             st, why = self.starter.gnss(t, fix.e, fix.n)
-            return self._start(st) if st is not None else [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
+            if st is None:
+                return [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
+            return self._start(st) + self.catch_up(t)
         if self.relocator is not None:
             st = self.relocator.offer(t, fix.e, fix.n)
             if st is not None:
@@ -286,7 +293,10 @@ class _GraphBackend(FusedEstimator):
             return []
         if not self.initialised:
             st = self.starter.uwb(msg.t, r, a)
-            return self._start(st) if st is not None else []
+            if st is None:
+                self.hold_uwb(msg)
+                return []
+            return self._start(st)
         self._last_uwb = msg.t
         self._pending.append(("uwb", (r, [self.anchor_index[i] for i in ids]), self._since.copy()))
         if self.bridge:

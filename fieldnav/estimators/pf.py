@@ -188,7 +188,7 @@ class ParticleFilter(FusedEstimator):
             if self._pending_reseed:
                 self.stats["reseeds"] += 1
                 self._pending_reseed = False
-            return self._seed(start)
+            return self._seed(start) + self.catch_up(t)
         e, n, scale = fix.e, fix.n, 1.0
         me, mn = self._mean()
         out, e, n, scale, usable = self.map_fix(t, e, n)
@@ -229,6 +229,7 @@ class ParticleFilter(FusedEstimator):
         if not self.initialised or self._pending_reseed:
             st = self.starter.uwb(msg.t, r, a)
             if st is None:
+                self.hold_uwb(msg)
                 return []
             if self._pending_reseed:
                 self.stats["reseeds"] += 1
@@ -236,8 +237,8 @@ class ParticleFilter(FusedEstimator):
             return self._seed(st)
         c, uc = self.cfg, self.ucfg
         self._uwb_seen += 1
-        if self._uwb_seen % c.uwb_every:
-            return []  # see uwb_every
+        if (self._uwb_seen - 1) % c.uwb_every:
+            return []  # see uwb_every (the first set after a start counts)
         me, mn = self._mean()
         walls = self.walls_to(me, mn, a)
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
