@@ -507,3 +507,19 @@ def test_a_gnss_start_takes_in_the_ranges_heard_just_before_it():
             f.uwb_ranges(UwbRanges(t + 0.1, ranges.ranges))
         assert first is not None, f.name
         assert math.hypot(first.e - truth[0], first.n - truth[1]) < 1.0, f.name
+
+
+def test_fgo_output_between_nodes_stops_short_of_a_wall(demo_map):
+    """Between step nodes the FGO's output is dead-reckoned from the newest node; walking
+    north at the Lab's south wall (n = 0, off its doorway) it stops at the wall instead of
+    going into the Lab through it."""
+    from fieldnav.estimators import Fgo
+    from fieldnav.estimators.gnss_policy import Start
+
+    f = Fgo(map_constraint=demo_map)
+    f._start(Start(0.0, 22.0, -0.4, 0.3))
+    for j in range(4):  # part of a step, north
+        f.motion(Motion(0.1 * (j + 1), 0.7, 0.0, fraction=0.25, step_index=0, step_end=False))
+        est = f.estimate(0.1 * (j + 1))
+        assert est.n < 0.0 and not demo_map.crosses_wall(22.0, -0.4, est.e, est.n)
+    assert est.n > -0.1  # it did walk up to the wall

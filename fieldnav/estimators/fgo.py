@@ -409,7 +409,7 @@ class _GraphBackend(FusedEstimator):
     def estimate(self, t: float) -> Estimate | None:
         if not self.initialised:
             return None
-        p = self._position()
+        p = self._short_of_walls(self._position())
         if self.bridge:
             c = self._bP
         else:
@@ -417,6 +417,26 @@ class _GraphBackend(FusedEstimator):
         e, n = self.admissible(float(p[0]), float(p[1]))
         return Estimate(t, self.name, e, n, (float(c[0, 0]), float(c[0, 1]), float(c[1, 1])),
                         float(wrap(math.pi / 2 - self.pose.theta())), "ok")
+
+    def _short_of_walls(self, p: np.ndarray) -> np.ndarray:
+        """Between nodes the output is dead-reckoned (and bridged) from the newest node; it may
+        no more go through a wall than a node may, so it stops short of the first wall in the
+        way. Hugging the Lab's façade, the output had slipped through it and back on every
+        step (GNSS-only walks: 19 moves through a wall on seeds 0-9)."""
+        if self.map is None:
+            return p
+        node = np.array([self.pose.x(), self.pose.y()])
+        if not self.map.crosses_wall(node[0], node[1], float(p[0]), float(p[1])):
+            return p
+        lo, hi = 0.0, 1.0  # bisect for the last point of the way that is short of the wall
+        for _ in range(8):
+            mid = 0.5 * (lo + hi)
+            q = node + mid * (p - node)
+            if self.map.crosses_wall(node[0], node[1], float(q[0]), float(q[1])):
+                hi = mid
+            else:
+                lo = mid
+        return node + lo * (p - node)
 
     @abstractmethod
     def _commit(self, t: float) -> None:
