@@ -523,3 +523,31 @@ def test_fgo_output_between_nodes_stops_short_of_a_wall(demo_map):
         est = f.estimate(0.1 * (j + 1))
         assert est.n < 0.0 and not demo_map.crosses_wall(22.0, -0.4, est.e, est.n)
     assert est.n > -0.1  # it did walk up to the wall
+
+
+def test_fgo_restart_keeps_the_joint_distribution_of_position_error_and_scale():
+    """With GNSS alone only position + GNSS error is observed: their marginals correlate at
+    about -0.95. A planned restart carries the joint covariance over, not just the marginals."""
+    import gtsam
+
+    from fieldnav.estimators import Fgo
+    from fieldnav.estimators.fgo import G, S, X
+    from fieldnav.estimators.gnss_policy import Start
+
+    f = Fgo()
+    f._start(Start(0.0, 0.0, 0.0, 2.0))
+    rng = np.random.default_rng(0)
+    for k in range(20):
+        t = 0.5 * (k + 1)
+        f.gnss(_fix(t - 0.2, 0.7 * k + rng.normal(0, 1), rng.normal(0, 1)))
+        f.motion(Motion(t, 0.7, math.pi / 2, step_index=k))
+
+    def joint():
+        keys = gtsam.KeyVector([X(f.k), G(f.k), S(f.k)])
+        return np.asarray(f.smoother.getISAM2().jointMarginalCovariance(keys).fullMatrix())
+
+    before = joint()
+    assert before[0, 3] / math.sqrt(before[0, 0] * before[3, 3]) < -0.8
+    f._refresh(10.0)
+    assert f.stats["refreshes"] == 1
+    assert np.allclose(joint(), before, atol=1e-6)

@@ -568,8 +568,8 @@ class Fgo(_GraphBackend):
         self.guard.reset_jump()
         self.stats["reacquired"] = self.stats.get("reacquired", 0) + 1
         gsd = self.cfg.gnss.bias_sd
-        self._restart(st.t, np.diag([st.sd**2, st.sd**2, max(self.theta_var, math.radians(5.0) ** 2)]),
-                      np.eye(2) * gsd * gsd, 0.03**2)
+        self._restart(st.t, np.diag([st.sd**2, st.sd**2, max(self.theta_var, math.radians(5.0) ** 2),
+                                     gsd * gsd, gsd * gsd, 0.03**2]))
         self.cov = np.eye(2) * st.sd**2
         self._delta[:] = 0.0
         self._bP = self.cov.copy()
@@ -581,7 +581,7 @@ class Fgo(_GraphBackend):
         self.stats["rebuilds"] += 1
         sd = math.sqrt(max(float(np.trace(self.cov)) / 2, 0.25))
         gsd, _ = self.cfg.gnss.correlated(0.0)
-        self._restart(t, np.diag([sd * sd, sd * sd, math.radians(5.0) ** 2]), np.eye(2) * gsd * gsd, 0.03**2)
+        self._restart(t, np.diag([sd * sd, sd * sd, math.radians(5.0) ** 2, gsd * gsd, gsd * gsd, 0.03**2]))
 
     def _refresh(self, t: float, room: float = 0.0) -> None:
         """Restart from the newest node's marginals: planned every ``refresh_nodes`` steps, or
@@ -594,33 +594,34 @@ class Fgo(_GraphBackend):
         refills within ``lag`` seconds.
         """
         try:
-            pose_cov = np.asarray(self.smoother.marginalCovariance(X(self.k)))
-            g_cov = np.asarray(self.smoother.marginalCovariance(G(self.k)))
-            s_var = float(np.asarray(self.smoother.marginalCovariance(S(self.k))).ravel()[0])
+            # Jointly: with GNSS alone only position + error is observed, and the two marginals
+            # are correlated at about -0.95; restarting from them apart claimed the position
+            # known to a metre when only the sum was.
+            cov = np.asarray(self.smoother.getISAM2().jointMarginalCovariance(
+                gtsam.KeyVector([X(self.k), G(self.k), S(self.k)])).fullMatrix())
         except (RuntimeError, ValueError, IndexError) as exc:
             self._rebuild(t, exc)
             return
         if room > 0.0:
             self.stats["loosened"] = self.stats.get("loosened", 0) + 1
-            pose_cov = pose_cov + np.diag([room * room, room * room, 0.0])  # isotropic: body frame or not
+            cov = cov + np.diag([room * room, room * room, 0, 0, 0, 0])  # isotropic: body frame or not
             self.cov = self.cov + np.eye(2) * room * room
             self._bP = self.cov.copy()
         else:
             self.stats["refreshes"] += 1
-        self._restart(t, pose_cov, g_cov, s_var)
+        self._restart(t, cov)
 
-    def _restart(self, t: float, pose_cov: np.ndarray, g_cov: np.ndarray, s_var: float) -> None:
-        """A new smoother whose only knowledge is the newest node with these covariances."""
+    def _restart(self, t: float, cov: np.ndarray) -> None:
+        """A new smoother whose only knowledge is the newest node: pose, GNSS error and step
+        scale with this joint covariance (6 × 6, in that order; the pose in its tangent space)."""
         c = self.cfg
         self.smoother = self._new_smoother()
         self._last_restart = self.k
         values, factors = gtsam.Values(), gtsam.NonlinearFactorGraph()
         values.insert(X(self.k), self.pose)
-        factors.add(gtsam.PriorFactorPose2(X(self.k), self.pose, gtsam.noiseModel.Gaussian.Covariance(pose_cov)))
         values.insert(G(self.k), self.g.copy())
-        factors.add(gtsam.PriorFactorPoint2(G(self.k), self.g.copy(), gtsam.noiseModel.Gaussian.Covariance(g_cov)))
         values.insert(S(self.k), self.scale)
-        factors.add(gtsam.PriorFactorDouble(S(self.k), self.scale, gtsam.noiseModel.Isotropic.Sigma(1, math.sqrt(s_var))))
+        factors.add(_joint_prior(values, [X(self.k), G(self.k), S(self.k)], [3, 2, 1], cov))
         now = self._stamp(t, self.k)
         stamps = {X(self.k): now, G(self.k): now, S(self.k): now}
         for j, a in enumerate(self.anchors):
@@ -836,6 +837,20 @@ def gauss_newton(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, orderi
         if converged:
             break
     return values
+
+
+def _joint_prior(values: gtsam.Values, keys: list[int], dims: list[int], cov: np.ndarray) -> gtsam.LinearContainerFactor:
+    """A Gaussian prior on several variables at once, cross-covariances kept: the whitened
+    Jacobian R (RᵀR = cov⁻¹) split by variable, linearised at ``values`` (a manifold variable's
+    deviation is taken in its tangent space there, as its marginal covariance is)."""
+    info = np.linalg.inv(0.5 * (cov + cov.T))
+    r = np.linalg.cholesky(0.5 * (info + info.T)).T
+    cols = np.cumsum([0] + list(dims))
+    blocks = [r[:, a:b] for a, b in zip(cols[:-1], cols[1:])]
+    n = int(cols[-1])
+    jac = gtsam.JacobianFactor(keys[0], blocks[0], keys[1], blocks[1], keys[2], blocks[2], np.zeros(n),
+                               gtsam.noiseModel.Unit.Create(n))
+    return gtsam.LinearContainerFactor(jac, values)  # keeps a copy of just its keys' values
 
 
 def _gm_factor(k0: int, k1: int, phi: float, sigma: float) -> gtsam.LinearContainerFactor:
