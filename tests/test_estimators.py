@@ -2,6 +2,7 @@ import math
 
 import numpy as np
 import pytest
+import shapely
 
 from fieldnav.estimators import EnuFix, Eskf, EskfConfig
 from fieldnav.messages import Decision, GnssFix, Motion, UwbRange, UwbRanges
@@ -551,3 +552,24 @@ def test_fgo_restart_keeps_the_joint_distribution_of_position_error_and_scale():
     f._refresh(10.0)
     assert f.stats["refreshes"] == 1
     assert np.allclose(joint(), before, atol=1e-6)
+
+
+def test_pf_cloud_beside_a_wall_is_not_led_through_it_by_multipath(demo_site, demo_map):
+    """Walking east past the Lab's south-west corner, part of the cloud in the alley west of
+    it: those particles walk into the Lab's west wall, and fixes thrown 3 m into the Lab
+    (multipath) favour them. They went through a wall, so they keep no weight."""
+    from fieldnav.estimators import ParticleFilter
+    from fieldnav.estimators.gnss_policy import Start
+
+    pf = ParticleFilter(map_constraint=demo_map)
+    pf._seed(Start(0.0, -3.0, 0.5, 0.5))  # nothing inside the Lab (x 0-30, y 0-20) yet
+    pf.s[:] = 1.0
+    t = 0.0
+    for k in range(12):
+        t += 0.5
+        pf.motion(Motion(t - 0.25, 0.7, math.pi / 2, 0.5, k, step_end=False))
+        pf.gnss(_fix(t - 0.25, -3.0 + 0.7 * k, 3.0))
+        pf.motion(Motion(t, 0.7, math.pi / 2, 0.5, k, step_end=True))
+        pf.gnss(_fix(t, -2.65 + 0.7 * k, 3.0))
+    share_in = float(pf.w[shapely.contains_xy(demo_site.allowed.polygon, pf.p[:, 0], pf.p[:, 1])].sum())
+    assert share_in < 1e-4, share_in  # with the forbidden building's 1e-3 it was 0.8 %

@@ -46,6 +46,7 @@ class PfConfig:
     uwb_wall_factor: float = 6.0
     uwb_wall_bias: float = 0.3
     forbidden_weight: float = 1e-3
+    wall_weight: float = 1e-9  # a step through a wall: people do not walk through walls (see motion)
     walls_block: bool = True  # a particle whose step goes through a wall gets the forbidden weight too
     ess_threshold: float = 0.5
     roughen: float = 0.1  # m of jitter after resampling (keeps duplicates apart) ...
@@ -157,10 +158,14 @@ class ParticleFilter(FusedEstimator):
         self._dir = None
         self.psi = m.psi
         if self.map is not None and self.cfg.walls_block:
-            # A step through a wall is as unlikely as one into a forbidden building.
+            # A step through a wall is all but impossible. With the forbidden building's 1e-3, the
+            # few particles that slipped through the Lab's wall beside a walker outside were
+            # worth more after two multipath fixes thrown into the Lab, and the cloud followed
+            # them in (seamless walk, seed 13: 8 m off, 45 moves through a wall). A building is
+            # softer: a whole cloud inside one must survive until the fixes lead it out.
             through = self.map.crossing_mask(self._p_step, self.p)
             if through.any():
-                self.logw[through] += math.log(self.cfg.forbidden_weight)
+                self.logw[through] += math.log(self.cfg.wall_weight)
         self._p_step = self.p.copy()
         self._apply_map()
         self._maybe_resample()
