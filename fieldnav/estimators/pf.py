@@ -47,7 +47,7 @@ class PfConfig:
     uwb_wall_bias: float = 0.3
     forbidden_weight: float = 1e-3
     wall_weight: float = 1e-9  # a step through a wall: people do not walk through walls (see motion)
-    walls_block: bool = True  # a particle whose step goes through a wall gets the forbidden weight too
+    walls_block: bool = True  # a particle whose step goes through a wall gets wall_weight
     ess_threshold: float = 0.5
     roughen: float = 0.1  # m of jitter after resampling (keeps duplicates apart) ...
     roughen_bias: float = math.radians(0.5)  # ... and of heading bias ...
