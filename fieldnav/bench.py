@@ -63,6 +63,10 @@ NOMAP = "~nomap"
 # column is GNSS+PDR, so the bench also runs it with every UWB message withheld.
 GNSS_ONLY = ("outdoor",)
 GNSS_ONLY_SUFFIX = "~gnss_only"
+# s after a back-end's first estimate: what follows is "settled". A start is fitted to up to 20 s
+# of fixes; in a street canyon every one of them shares the same multipath, so a walk's largest
+# errors are often its first estimates. The bench reports both (JSON key "settled").
+SETTLE = 40.0
 
 
 def online_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
@@ -101,6 +105,7 @@ class WalkResult:
     update_ns: dict[str, list[int]]
     trajectories: dict[str, np.ndarray] = field(default_factory=dict)
     through_walls: dict[str, int] = field(default_factory=dict)  # estimate-to-estimate moves through a wall
+    settled: dict[str, np.ndarray] = field(default_factory=dict)  # errors from SETTLE s after the first estimate
 
 
 def run_walk(scenario: str, seed: int, site: Site, mc: MapConstraint,
@@ -123,15 +128,16 @@ def run_walk(scenario: str, seed: int, site: Site, mc: MapConstraint,
         if isinstance(out, Estimate):
             per[out.estimator].append(out)
     ref = Reference(run.truth.t, run.truth.e, run.truth.n)
-    errors, nees, inside, trajs, walls = {}, {}, {}, {}, {}
+    errors, nees, inside, trajs, walls, settled = {}, {}, {}, {}, {}, {}
     for name, lst in per.items():
         traj = estimates_array(lst)
         trajs[name] = traj
         errors[name] = horizontal_errors(traj, ref)
+        settled[name] = horizontal_errors(traj[traj[:, 0] >= traj[0, 0] + SETTLE], ref) if len(traj) else np.zeros(0)
         nees[name] = nees_values(lst, ref)
         inside[name] = int(mc.forbidden_mask(traj[:, 1], traj[:, 2]).sum()) if len(traj) else 0
         walls[name] = int(mc.crossing_mask(traj[:-1, 1:3], traj[1:, 1:3]).sum()) if len(traj) > 1 else 0
-    return WalkResult(scenario, seed, errors, nees, inside, pipe.update_ns, trajs, walls)
+    return WalkResult(scenario, seed, errors, nees, inside, pipe.update_ns, trajs, walls, settled)
 
 
 def realtime_factor(site: Site, mc: MapConstraint, seconds: float = 3600.0, seed: int = 1000) -> float:
@@ -224,7 +230,7 @@ def bench(seeds: int = 3, scenarios: tuple[str, ...] = SCENARIOS, site_path: Pat
 
 def summarise(results: list[WalkResult], seeds: int, rtf: float, first_seed: int = 0) -> dict:
     out: dict = {"seeds": seeds, "first_seed": first_seed, "scenarios": {}, "ablation": {}, "gnss_only": {},
-                 "realtime_factor": rtf}
+                 "settled": {}, "realtime_factor": rtf}
     for sc in dict.fromkeys(r.scenario for r in results):
         rs = [r for r in results if r.scenario == sc]
         if sc.endswith(GNSS_ONLY_SUFFIX):
@@ -235,6 +241,11 @@ def summarise(results: list[WalkResult], seeds: int, rtf: float, first_seed: int
             continue
         names = [n for n in rs[0].errors if not n.endswith(NOMAP)]
         out["scenarios"][sc] = _table(rs, names)
+        out["settled"][sc] = {}
+        for name in names:
+            if name in ONLINE or name == "batch":
+                m = metrics(np.concatenate([r.settled[name] for r in rs]))
+                out["settled"][sc][name] = {"rmse": m["rmse"], "max": m["max"]}
         abl = {}
         for name in names:
             if name + NOMAP not in rs[0].errors:
@@ -297,6 +308,10 @@ def format_table(res: dict) -> str:
         for name, row in PAPER.get(sc, {}).items():
             mean, med, rmse, std, mx = row
             lines.append(f"{'paper ' + name:<14}{mean:8.3f}{med:8.3f}{rmse:8.3f}{std:8.3f}{mx:8.3f}{'':>8}")
+        settled = res.get("settled", {}).get(sc, {})
+        if settled:
+            lines.append(f"from {SETTLE:.0f} s after the first estimate, rmse / max: "
+                         + ", ".join(f"{n} {m['rmse']:.3f} / {m['max']:.2f}" for n, m in settled.items()))
     for sc, table in res.get("gnss_only", {}).items():
         lines += ["", f"{sc}, GNSS+PDR only (every UWB message withheld, as the paper's {sc} column) — "
                   f"{_seed_range(res)}", head, "-" * len(head)]

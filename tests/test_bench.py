@@ -30,8 +30,12 @@ def test_cli_bench_writes_json(tmp_path):
     assert "indoor" in r.stdout and "paper eskf" in r.stdout
     doc = json.loads(out.read_text())
     assert doc["seeds"] == 1 and set(doc) == {"seeds", "first_seed", "scenarios", "ablation", "gnss_only",
-                                              "realtime_factor"}
+                                              "settled", "realtime_factor"}
     table = doc["scenarios"]["indoor"]
+    settled = doc["settled"]["indoor"]
+    assert set(settled) == {"eskf", "fgo", "pf", "batch"} and "from 40 s after the first estimate" in r.stdout
+    for name, row in settled.items():  # a subset of the walk: no larger a max
+        assert set(row) == {"rmse", "max"} and 0 < row["max"] <= table[name]["max"]
     assert {"eskf", "fgo", "pf", "batch", "gnss_raw", "uwb_ls", "pdr_only"} <= set(table)
     for name, row in table.items():
         assert set(row) == KEYS | ({"nees"} if name in ("eskf", "fgo", "pf") else set()), name
