@@ -621,7 +621,7 @@ class Fgo(_GraphBackend):
         values.insert(X(self.k), self.pose)
         values.insert(G(self.k), self.g.copy())
         values.insert(S(self.k), self.scale)
-        factors.add(_joint_prior(values, [X(self.k), G(self.k), S(self.k)], [3, 2, 1], cov))
+        factors.add(_node_prior(values, X(self.k), G(self.k), S(self.k), cov))
         now = self._stamp(t, self.k)
         stamps = {X(self.k): now, G(self.k): now, S(self.k): now}
         for j, a in enumerate(self.anchors):
@@ -839,17 +839,13 @@ def gauss_newton(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, orderi
     return values
 
 
-def _joint_prior(values: gtsam.Values, keys: list[int], dims: list[int], cov: np.ndarray) -> gtsam.LinearContainerFactor:
-    """A Gaussian prior on several variables at once, cross-covariances kept: the whitened
-    Jacobian R (RᵀR = cov⁻¹) split by variable, linearised at ``values`` (a manifold variable's
-    deviation is taken in its tangent space there, as its marginal covariance is)."""
+def _node_prior(values: gtsam.Values, pose: int, g: int, s: int, cov: np.ndarray) -> gtsam.LinearContainerFactor:
+    """A Gaussian prior on a node's pose (3, tangent space), GNSS error (2) and step scale (1) at
+    once, cross-covariances kept: the whitened Jacobian R (RᵀR = cov⁻¹) split by variable,
+    linearised at ``values``, where a marginal covariance is expressed too."""
     info = np.linalg.inv(0.5 * (cov + cov.T))
     r = np.linalg.cholesky(0.5 * (info + info.T)).T
-    cols = np.cumsum([0] + list(dims))
-    blocks = [r[:, a:b] for a, b in zip(cols[:-1], cols[1:])]
-    n = int(cols[-1])
-    jac = gtsam.JacobianFactor(keys[0], blocks[0], keys[1], blocks[1], keys[2], blocks[2], np.zeros(n),
-                               gtsam.noiseModel.Unit.Create(n))
+    jac = gtsam.JacobianFactor(pose, r[:, :3], g, r[:, 3:5], s, r[:, 5:], np.zeros(6), gtsam.noiseModel.Unit.Create(6))
     return gtsam.LinearContainerFactor(jac, values)  # keeps a copy of just its keys' values
 
 
