@@ -484,6 +484,20 @@ def test_eskf_fix_projected_across_a_building_barely_pulls(demo_map):
     assert near.x[1] > -3.5  # pulled most of the way to its sidewalk
 
 
+def test_eskf_push_after_a_fix_does_not_send_a_vague_state_across_the_building(demo_map):
+    """A vague state (σ 5 m) in the street south of the West hall; multipath fixes from the
+    street beyond the hall's north side. Each pulls the state into the hall and the map pushes it
+    back; the push must not make it so vague that the next fix's moments land beyond the hall
+    (it did after one or two fixes when a push grew the sigma by all it moved: 11 m)."""
+    f = Eskf(map_constraint=demo_map)
+    f._init(0.0, -24.0, -2.0, 5.0)
+    f._apply_map(0.0)
+    for k in range(10):
+        f.gnss(_fix(0.2 * (k + 1), -24.0, 26.0))
+        assert f.x[1] < 0.0, k
+    assert math.sqrt(f.P[1, 1]) < 5.0
+
+
 def test_a_gnss_start_takes_in_the_ranges_heard_just_before_it():
     """Outside, with the sky in view, UWB does not start a back-end; GNSS does, from fixes
     4 m off. The range set heard just before the start is fused into the very first estimate

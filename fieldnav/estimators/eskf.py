@@ -59,7 +59,7 @@ class EskfConfig:
     gnss_gate: float = 9.2  # χ²(2) 99 %: beyond it a fix's noise is inflated ...
     gnss_soft: float = 4.0  # ... and beyond gnss_gate × gnss_soft it is rejected
     project_doubt: bool = True  # see gnss(): a fix projected across a wall from the state pulls by 1/depth
-    trap_distance: float = 3.0  # m of blocked walking after which the jump detector lets go
+    trap_distance: float = 3.0  # m of blocked walking after which the jump detector lets go (and most one update's push may grow the position sigma by)
     # UWB
     uwb: UwbConfig | None = None
     uwb_gate: float = 4.0  # m: farther than this from the prediction a range is an outlier
@@ -161,7 +161,7 @@ class Eskf(FusedEstimator):
         P[E, N] += cross
         P[N, E] += cross
         self.P = P
-        out = self._apply_map(m.t)
+        out = self._apply_map(m.t, walked=True)
         if not out:
             self._blocked = 0.0
         return out
@@ -339,7 +339,7 @@ class Eskf(FusedEstimator):
         IKH = np.eye(6) - K @ H
         self.P = IKH @ self.P @ IKH.T + K @ R @ K.T
 
-    def _apply_map(self, t: float) -> list[Gating]:
+    def _apply_map(self, t: float, walked: bool = False) -> list[Gating]:
         """Constrained Kalman filtering: a state inside a forbidden building takes the moments
         of its Gaussian outside every building (:meth:`MapConstraint.admissible_moments`, which
         slides it round corners), carried to heading bias, scale and GNSS error through their
@@ -389,8 +389,15 @@ class Eskf(FusedEstimator):
             return []  # through a wall, and the evidence that it went through leaves no doubt
         # A walker does not keep walking into a wall: when the map keeps pushing the state back,
         # the state (not the map) is wrong, so its position uncertainty grows by what was blocked.
-        self.P[E, E] += d * d
-        self.P[N, N] += d * d
+        # After a fix or a range set the push is the truncation of that update's own Gaussian,
+        # and one push adds at most the trap distance: grown by all 12 m that one fix had pulled
+        # a vague start into the West hall, the next fix's moments put the state on the hall's
+        # far side, 37 m off (seamless walk, seed 11). Measured: seamless seeds 0-19 RMSE 1.570
+        # -> 0.751 m, max 38.9 -> 6.1 m; GNSS-only seeds 0-19 4.82 -> 4.84 m, seeds 20-39
+        # 6.82 -> 7.90 m (three walks already lost recover more slowly).
+        g = d if walked else min(d, self.cfg.trap_distance)
+        self.P[E, E] += g * g
+        self.P[N, N] += g * g
         self._blocked += d
         if self._blocked > self.cfg.trap_distance:
             self.guard.reset_jump()
