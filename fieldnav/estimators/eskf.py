@@ -394,7 +394,8 @@ class Eskf(FusedEstimator):
         # a vague start into the West hall, the next fix's moments put the state on the hall's
         # far side, 37 m off (seamless walk, seed 11). Measured: seamless seeds 0-19 RMSE 1.570
         # -> 0.751 m, max 38.9 -> 6.1 m; GNSS-only seeds 0-19 4.82 -> 4.84 m, seeds 20-39
-        # 6.82 -> 7.90 m (three walks already lost recover more slowly).
+        # 6.82 -> 7.90 m (three walks already lost recover more slowly). Fresh seeds 40-59:
+        # seamless unchanged (0.811 m), GNSS-only 9.05 -> 9.50 m (lost walks either way).
         g = d if walked else min(d, self.cfg.trap_distance)
         self.P[E, E] += g * g
         self.P[N, N] += g * g
