@@ -42,7 +42,7 @@ class LiveScreen(EngineScreen):
                 yield Static(id="estimators", markup=False)
                 yield Static(id="walk", markup=False)
                 yield Static("NIS (primary)", classes="label")
-                yield Sparkline([0.0], id="nis")
+                yield Sparkline([], id="nis")
                 yield Static(id="gating", markup=False)
         yield KeyHints(markup=False)
 
@@ -80,7 +80,9 @@ class LiveScreen(EngineScreen):
         self._put("#estimators", self._estimator_text(est))
         self._put("#walk", f"steps {snap['steps']}   distance {snap['distance']:.1f} m")
         nis = snap["nis"].get(est["primary"]) or []
-        self.query_one("#nis", Sparkline).data = [0.0, *(min(v, 30.0) for v in nis)]  # 0 anchors the scale
+        # 0 anchors the scale; with no NIS yet, no data (Textual draws a lone value as full bars,
+        # which read as "NIS at its worst" while the back-end was still initialising).
+        self.query_one("#nis", Sparkline).data = [0.0, *(min(v, 30.0) for v in nis)] if nis else []
         self._put("#gating", self._gating_text(snap["gating"]))
 
     def _put(self, selector: str, text: str) -> None:

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from textual.widgets import Sparkline
 
 from fieldnav.engine import CannedSource, Engine
 from fieldnav.engine_server import LocalClient
@@ -103,7 +104,10 @@ def rig(tmp_path, monkeypatch):
 def test_live_screen_shows_estimators_map_and_gating(rig):
     async def go():
         async with rig.app.run_test(size=(80, 24)) as pilot:
+            await rig.tick(pilot, 0.1)
+            assert list(rig.app.screen.query_one("#nis", Sparkline).data) == []  # nothing to show yet, not full bars
             await rig.tick(pilot, 25)
+            assert len(rig.app.screen.query_one("#nis", Sparkline).data) > 1
             text = rig.text()
             assert "ESKF" in text and "FGO" in text and "PF" in text and "primary" in text
             assert "steps" in text and "gating" in text
