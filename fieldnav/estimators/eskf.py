@@ -59,7 +59,7 @@ class EskfConfig:
     gnss_gate: float = 9.2  # χ²(2) 99 %: beyond it a fix's noise is inflated ...
     gnss_soft: float = 4.0  # ... and beyond gnss_gate × gnss_soft it is rejected
     project_doubt: bool = True  # see gnss(): a fix projected across a wall from the state pulls by 1/depth
-    trap_distance: float = 3.0  # m of blocked walking after which the jump detector lets go (and most one update's push may grow the position sigma by)
+    trap_distance: float = 3.0  # m of blocked walking after which the jump detector lets go; also the most one push after a fix or range set grows the position sigma by
     # UWB
     uwb: UwbConfig | None = None
     uwb_gate: float = 4.0  # m: farther than this from the prediction a range is an outlier
@@ -346,6 +346,7 @@ class Eskf(FusedEstimator):
         correlation with the position. When those moments still fall inside (a state deep in a
         building, or with mass on both sides of it) it is conditioned on being outside the
         Mahalanobis-nearest façade (:meth:`_truncate`); Euclidean projection is the last resort.
+        ``walked``: the state got there by a step (not by a fix or range set); see the growth below.
 
         Moments before truncation, ten GNSS-only outdoor walks: RMSE 8.32 -> 6.65 m, NEES 21.6 -> 5.7;
         with the wall rule and re-acquisition from a window of fixes, 3.59 m, NEES 1.3. On ten
