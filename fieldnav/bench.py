@@ -308,6 +308,9 @@ def format_table(res: dict) -> str:
         for name, row in PAPER.get(sc, {}).items():
             mean, med, rmse, std, mx = row
             lines.append(f"{'paper ' + name:<14}{mean:8.3f}{med:8.3f}{rmse:8.3f}{std:8.3f}{mx:8.3f}{'':>8}")
+        gap = _batch_gap(table)
+        if gap:
+            lines.append(gap)
         settled = res.get("settled", {}).get(sc, {})
         if settled:
             lines.append(f"from {SETTLE:.0f} s after the first estimate, rmse / max: "
@@ -328,6 +331,16 @@ def format_table(res: dict) -> str:
               "", "NEES: mean of eᵀP⁻¹e over the estimates (2 = an honest 2-D covariance; larger is overconfident)",
               f"realtime factor (1-hour seamless walk, every online back-end at once): {res['realtime_factor']:.0f}×"]
     return "\n".join(lines)
+
+
+def _batch_gap(table: dict) -> str:
+    """The best online back-end's RMSE against the batch's, which sees the whole walk."""
+    online = {n: table[n]["rmse"] for n in ONLINE if n in table}
+    batch = table.get("batch", {}).get("rmse")
+    if not online or not batch:
+        return ""
+    best = min(online, key=online.get)
+    return f"best online ({best}) / batch RMSE: {online[best] / batch:.2f}×"
 
 
 def _seed_range(res: dict) -> str:

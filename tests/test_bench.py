@@ -42,6 +42,8 @@ def test_cli_bench_writes_json(tmp_path):
         assert row["rmse"] > 0
     for name in ("eskf", "fgo", "pf", "batch"):
         assert set(doc["ablation"]["indoor"][name]) == ABL
+    best = min(("eskf", "fgo", "pf"), key=lambda n: table[n]["rmse"])  # the online-vs-batch ratio
+    assert f"best online ({best}) / batch RMSE: {table[best]['rmse'] / table['batch']['rmse']:.2f}×" in r.stdout
     held = tmp_path / "h.json"
     r = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--seeds", "1", "--first-seed", "7", "--scenarios",
                         "indoor", "--realtime-seconds", "0", "-q", "--json", str(held)], capture_output=True, text=True)
