@@ -24,6 +24,19 @@ class UwbConfig:
     cauchy: float = 2.0  # long-side (NLOS) scale (in sigmas)
     max_residual: float = 5.0  # m: a range this far from the prediction is an outlier
     min_anchors: int = 3
+    # s an NLOS excess lasts: the reflected path changes only as the walker moves a metre or so.
+    # Ranges through a wall closer together than this share one error (see nlos_temper).
+    nlos_tau: float = 1.0
+
+
+def nlos_temper(dt: float, cfg: UwbConfig, clear: float) -> float:
+    """How much one range through a wall counts, ``dt`` s after the tag's previous range set.
+
+    Its NLOS excess lasts about ``nlos_tau``, so a tag ranging at 10 Hz hears the same error ten
+    times: together they are one measurement, each a tenth of one. Never more than a clear
+    range counts (``clear``, the back-end's temper for line-of-sight ranges).
+    """
+    return min(max(dt, 1e-3) / cfg.nlos_tau, clear)
 
 
 def predict_ranges(e: float, n: float, anchors: np.ndarray, tag_height: float) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from fieldnav.messages import UwbRange, UwbRanges
 from fieldnav.uwb import (
@@ -110,3 +111,31 @@ def test_shared_wall_counts_do_not_depend_on_who_asked_first():
     centre = count_crossings(np.array([[10.0, 5.0]] * 2), anchors[:, :2], walls).tolist()
     assert a == b == [centre, centre] and centre == [0, 1]
     assert not first.count(9.95, 5.0, anchors).flags.writeable
+
+
+def test_ranges_through_a_wall_count_by_the_time_they_span_not_their_number():
+    """An NLOS excess lasts about a second: ten range sets through a wall in it are one
+    measurement. Clear ranges still count per set (their noise is white)."""
+    from fieldnav.estimators import EnuFix, Eskf
+    from fieldnav.messages import GnssFix
+    from fieldnav.uwb import UwbConfig, nlos_temper
+
+    anchors = np.array([[16.0, 0.0, 2.5], [16.0, 12.0, 2.5], [22.0, 6.0, 2.5]])
+    truth = np.array([6.0, 5.0])
+    d = np.sqrt(((anchors[:, :2] - truth) ** 2).sum(1) + (1.3 - anchors[:, 2]) ** 2)
+
+    def info_after(rate: float, wall_at: float) -> float:
+        f = Eskf(["A", "B", "C"], anchors, walls=np.array([[wall_at, -50.0, wall_at, 50.0]]))
+        for k in range(8):
+            f.gnss(EnuFix(k * 0.2, *truth, GnssFix(k * 0.2, 0.0, 0.0, 0.0)))
+        walls = int(wall_at < 16.0)
+        for k in range(int(2.0 * rate)):
+            t = 2.0 + k / rate
+            f.uwb_ranges(UwbRanges(t, tuple(UwbRange(i, float(r) + 0.3 * walls) for i, r in zip("ABC", d))))
+        return float(np.linalg.det(np.linalg.inv(f.P[:2, :2])))
+
+    assert nlos_temper(0.1, UwbConfig(), 0.3) == pytest.approx(0.1) and nlos_temper(5.0, UwbConfig(), 0.3) == 0.3
+    walled = info_after(10.0, 10.0) / info_after(5.0, 10.0)  # 2.9 when each set counted alike
+    clear = info_after(10.0, 40.0) / info_after(5.0, 40.0)
+    assert 0.8 < walled < 1.25  # two seconds through a wall: the same, at 10 or 5 Hz
+    assert clear > 1.6  # in the open, twice the sets: more information

@@ -33,7 +33,7 @@ from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import UwbConfig, match_anchors, robust_range_update
+from fieldnav.uwb import UwbConfig, match_anchors, nlos_temper, robust_range_update
 
 E, N, B, S, GE, GN = range(6)
 
@@ -66,9 +66,10 @@ class EskfConfig:
     uwb_iterations: int = 2
     uwb_wall_factor: float = 6.0  # range sigma grows by this per wall the map puts in the way
     uwb_wall_bias: float = 0.3  # m a range is expected to be long per wall in its way (NLOS)
-    # 10 Hz ranges whose NLOS errors last ~1 s are not independent: each counts this much, as in
-    # the FGO and the PF. Measured on ten walks: NEES 6.1 -> 4.0 indoors, 16.9 -> 9.2 outdoors,
-    # 14.9 -> 9.0 seamless; RMSE outdoor 1.480 -> 1.323 m, indoor 0.187 -> 0.202, seamless 0.823 -> 0.824.
+    # 10 Hz ranges are not independent: each counts this much, as in the FGO and the PF. Measured
+    # on ten walks: NEES 6.1 -> 4.0 indoors, 16.9 -> 9.2 outdoors, 14.9 -> 9.0 seamless; RMSE
+    # outdoor 1.480 -> 1.323 m, indoor 0.187 -> 0.202, seamless 0.823 -> 0.824. A range through
+    # a wall counts less still: its NLOS error lasts a second (uwb.nlos_temper).
     uwb_temper: float = 0.3
     # Map
     use_map: bool = True  # the building map: constraint, façade exposure, indoor detection
@@ -97,7 +98,8 @@ class Eskf(FusedEstimator):
         self._F = np.eye(6)  # motion Jacobian, reused (its constant part is the identity)
         self.t = -math.inf
         self.psi = float("nan")
-        self._last_uwb = -math.inf
+        self._last_uwb = -math.inf  # the last range set or UWB position that corrected the state
+        self._last_ranges = -math.inf  # the last range set heard
         self.stats = {"gnss_accepted": 0, "gnss_rejected": 0, "gnss_projected": 0, "uwb_updates": 0,
                       "uwb_outliers": 0, "state_projections": 0, "reacquired": 0}
 
@@ -277,8 +279,10 @@ class Eskf(FusedEstimator):
             self._last_uwb = msg.t
             return self._start(st)
         c, uc = self.cfg, self.ucfg
+        dt, self._last_ranges = msg.t - self._last_ranges, msg.t
         walls = self.walls_to(float(self.x[E]), float(self.x[N]), a)
-        sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls) / math.sqrt(c.uwb_temper)
+        temper = np.where(walls > 0, nlos_temper(dt, uc, c.uwb_temper), c.uwb_temper)
+        sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls) / np.sqrt(temper)
         upd = robust_range_update(self.x, self.P, r - c.uwb_wall_bias * walls, a, sig, uc,
                                   c.uwb_gate * (1.0 + walls), c.uwb_iterations)
         if upd is None:

@@ -42,7 +42,7 @@ from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.orientation import wrap
-from fieldnav.uwb import UwbConfig, match_anchors, robust_range_update
+from fieldnav.uwb import UwbConfig, match_anchors, nlos_temper, robust_range_update
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +71,7 @@ class FgoConfig:
     uwb: UwbConfig | None = None
     # 10 Hz ranges whose NLOS errors last ~1 s are not independent: each counts this much (as in
     # the PF). Measured on ten walks: NEES 27 -> 17 outdoors and 18 -> 13 indoors; RMSE outdoor
-    # 1.347 -> 1.305, seamless 0.779 -> 0.800, indoor unchanged.
+    # 1.347 -> 1.305, seamless 0.779 -> 0.800, indoor unchanged. Through a wall: uwb.nlos_temper.
     uwb_temper: float = 0.3
     uwb_cauchy: float = 1.0  # sigmas (2.0 measured better indoors, worse outdoors and seamless: it trusts ranges through walls more)
     uwb_gate: float = 4.0  # m (per wall in the way, +100 %): the bridge's range gate, as in the ESKF
@@ -297,8 +297,8 @@ class _GraphBackend(FusedEstimator):
                 self.hold_uwb(msg)
                 return []
             return self._start(st)
-        self._last_uwb = msg.t
-        self._pending.append(("uwb", (r, [self.anchor_index[i] for i in ids]), self._since.copy()))
+        self._last_uwb, dt = msg.t, msg.t - self._last_uwb
+        self._pending.append(("uwb", (r, [self.anchor_index[i] for i in ids], dt), self._since.copy()))
         if self.bridge:
             self._bridge_uwb(r, a)
         return []
@@ -318,6 +318,7 @@ class _GraphBackend(FusedEstimator):
         here = np.array([guess.x(), guess.y()])
         fixes, sigmas = [], []
         ranges: dict[int, list[float]] = {}
+        gaps: dict[int, list[float]] = {}  # per range: s since the tag's previous range set
         # Per anchor: squared height difference and the unit vector from it to the node
         # (plain floats: a step brings ~20 ranges and numpy's overhead per tiny array dominated).
         hx, hy = guess.x(), guess.y()
@@ -333,11 +334,12 @@ class _GraphBackend(FusedEstimator):
                 fixes.append(z + (ox, oy))
                 sigmas.append(sigma)
                 continue
-            r, idx = data
+            r, idx, dt = data
             for j, rj in zip(idx, r.tolist()):
                 dz2, ue, un = geo[j]
                 # the range the node would measure: horizontal range, moved along the walk
                 ranges.setdefault(j, []).append(math.sqrt(max(rj * rj - dz2, 0.01)) + ue * ox + un * oy)
+                gaps.setdefault(j, []).append(dt)
         self._pending.clear()
         if fixes:
             noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.gnss_huber),
@@ -354,9 +356,10 @@ class _GraphBackend(FusedEstimator):
                 # of one step share it and their median knows no more than one of them.
                 grouped = c.group_ranges and len(ranges[j]) > 1
                 shrink = 1.25 / math.sqrt(len(ranges[j])) if grouped and w == 0 else 1.0
-                for rng in ([float(np.median(ranges[j]))] if grouped else ranges[j]):
+                for rng, dt in ([(float(np.median(ranges[j])), 1.0)] if grouped else zip(ranges[j], gaps[j])):
                     rr = max(rng - c.uwb_wall_bias * w, 0.1)
-                    sigma = shrink * uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5)) / math.sqrt(c.uwb_temper)
+                    temper = nlos_temper(dt, uc, c.uwb_temper) if w else c.uwb_temper
+                    sigma = shrink * uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5)) / math.sqrt(temper)
                     noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
                                                            gtsam.noiseModel.Isotropic.Sigma(1, sigma))
                     self.factors.add(gtsam.RangeFactor2D(X(k), L(j), rr, noise))

@@ -22,7 +22,7 @@ from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import UwbConfig, match_anchors
+from fieldnav.uwb import UwbConfig, match_anchors, nlos_temper
 
 
 @dataclass
@@ -88,6 +88,7 @@ class ParticleFilter(FusedEstimator):
         self._cached: tuple[tuple, Estimate] | None = None
         self._rw_dt = 0.0
         self._uwb_seen = 0
+        self._last_weighed = -math.inf  # the last range set the weights took
         self._dir: tuple[int, np.ndarray, np.ndarray] | None = None  # heading of the step under way
         self.stats = {"resamples": 0, "reseeds": 0, "gnss_rejected": 0, "gnss_accepted": 0, "uwb_updates": 0,
                       "lost_measurements": 0}
@@ -244,6 +245,7 @@ class ParticleFilter(FusedEstimator):
         self._uwb_seen += 1
         if (self._uwb_seen - 1) % c.uwb_every:
             return []  # see uwb_every (the first set after a start counts)
+        dt, self._last_weighed = msg.t - self._last_weighed, msg.t
         me, mn = self._mean()
         walls = self.walls_to(me, mn, a)
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
@@ -260,10 +262,13 @@ class ParticleFilter(FusedEstimator):
         mix = np.exp(-0.5 * u * u) * ((1 - c.uwb_nlos - c.uwb_outlier) / (sig * math.sqrt(2 * math.pi)))[:, None]
         mix += np.exp(-lam * np.maximum(res, 0.0)) * (res > 0) * (c.uwb_nlos * lam)
         mix += c.uwb_outlier / 30.0
-        lik = mix[0].copy()
-        for row in mix[1:]:
-            lik *= row  # ≥ (outlier floor)^k: no underflow for a tag's ≤ 8 anchors
-        total = c.uwb_temper * c.uwb_every * np.log(lik)
+        # Clear ranges count uwb_temper each (uwb_every sets in one), ranges through a wall less
+        # (their NLOS error lasts a second: uwb.nlos_temper); one log per kind.
+        total = np.zeros(len(self.p))
+        for kind, temper in ((walls == 0, c.uwb_temper * c.uwb_every), (walls > 0, nlos_temper(dt, uc, c.uwb_temper * c.uwb_every))):
+            if kind.any():
+                lik = np.prod(mix[kind], axis=0)  # ≥ (outlier floor)^k: no underflow for a tag's ≤ 8 anchors
+                total += temper * np.log(lik)
         if self._update_weights(total, float(total.max()) < self.cfg.lost_loglik_uwb):
             self.stats["uwb_updates"] += 1
             out = [Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, f"{len(r)} ranges")]
