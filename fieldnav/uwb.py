@@ -29,6 +29,17 @@ class UwbConfig:
     nlos_tau: float = 1.0
 
 
+def behind_wearer(e: float, n: float, psi: float, anchors: np.ndarray) -> np.ndarray:
+    """Anchors behind a chest-worn tag: more than 90° off the walking direction ``psi``
+    (clockwise from north). The torso is in their way, and what it does to a range lasts as long
+    as the wearer faces away, so like NLOS those ranges count by time (:func:`nlos_temper`).
+    Without a heading yet (``psi`` NaN) none is."""
+    if not math.isfinite(psi):
+        return np.zeros(len(anchors), bool)
+    az = np.arctan2(anchors[:, 0] - e, anchors[:, 1] - n)
+    return np.abs((az - psi + math.pi) % (2.0 * math.pi) - math.pi) > math.pi / 2
+
+
 def nlos_temper(dt: float, cfg: UwbConfig, clear: float) -> float:
     """How much one range through a wall counts, ``dt`` s after the tag's previous range set.
 

@@ -139,3 +139,13 @@ def test_ranges_through_a_wall_count_by_the_time_they_span_not_their_number():
     clear = info_after(10.0, 40.0) / info_after(5.0, 40.0)
     assert 0.8 < walled < 1.25  # two seconds through a wall: the same, at 10 or 5 Hz
     assert clear > 1.6  # in the open, twice the sets: more information
+
+
+def test_anchors_behind_the_wearer_are_the_ones_the_torso_shadows():
+    from fieldnav.uwb import behind_wearer
+
+    anchors = np.array([[-5.0, 0.0, 2.5], [5.0, 4.0, 2.5], [0.0, -5.0, 2.5], [-3.0, 5.0, 2.5]])
+    east = behind_wearer(0.0, 0.0, np.pi / 2, anchors)  # walking east (heading clockwise from north)
+    assert east.tolist() == [True, False, False, True]  # west and north-west are behind; south is abeam
+    assert behind_wearer(0.0, 0.0, 0.0, anchors).tolist() == [False, False, True, False]  # walking north
+    assert not behind_wearer(0.0, 0.0, float("nan"), anchors).any()  # no step yet: no heading

@@ -33,7 +33,7 @@ from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import UwbConfig, match_anchors, nlos_temper, robust_range_update
+from fieldnav.uwb import UwbConfig, behind_wearer, match_anchors, nlos_temper, robust_range_update
 
 E, N, B, S, GE, GN = range(6)
 
@@ -69,7 +69,7 @@ class EskfConfig:
     # 10 Hz ranges are not independent: each counts this much, as in the FGO and the PF. Measured
     # on ten walks: NEES 6.1 -> 4.0 indoors, 16.9 -> 9.2 outdoors, 14.9 -> 9.0 seamless; RMSE
     # outdoor 1.480 -> 1.323 m, indoor 0.187 -> 0.202, seamless 0.823 -> 0.824. A range through
-    # a wall counts less still: its NLOS error lasts a second (uwb.nlos_temper).
+    # a wall or the wearer's torso counts less still: its error lasts (uwb.nlos_temper).
     uwb_temper: float = 0.3
     # Map
     use_map: bool = True  # the building map: constraint, façade exposure, indoor detection
@@ -281,7 +281,8 @@ class Eskf(FusedEstimator):
         c, uc = self.cfg, self.ucfg
         dt, self._last_ranges = msg.t - self._last_ranges, msg.t
         walls = self.walls_to(float(self.x[E]), float(self.x[N]), a)
-        temper = np.where(walls > 0, nlos_temper(dt, uc, c.uwb_temper), c.uwb_temper)
+        lasting = (walls > 0) | behind_wearer(float(self.x[E]), float(self.x[N]), self.psi, a)
+        temper = np.where(lasting, nlos_temper(dt, uc, c.uwb_temper), c.uwb_temper)
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls) / np.sqrt(temper)
         upd = robust_range_update(self.x, self.P, r - c.uwb_wall_bias * walls, a, sig, uc,
                                   c.uwb_gate * (1.0 + walls), c.uwb_iterations)

@@ -22,7 +22,7 @@ from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import UwbConfig, match_anchors, nlos_temper
+from fieldnav.uwb import UwbConfig, behind_wearer, match_anchors, nlos_temper
 
 
 @dataclass
@@ -262,10 +262,12 @@ class ParticleFilter(FusedEstimator):
         mix = np.exp(-0.5 * u * u) * ((1 - c.uwb_nlos - c.uwb_outlier) / (sig * math.sqrt(2 * math.pi)))[:, None]
         mix += np.exp(-lam * np.maximum(res, 0.0)) * (res > 0) * (c.uwb_nlos * lam)
         mix += c.uwb_outlier / 30.0
-        # Clear ranges count uwb_temper each (uwb_every sets in one), ranges through a wall less
-        # (their NLOS error lasts a second: uwb.nlos_temper); one log per kind.
+        # Clear ranges count uwb_temper each (uwb_every sets in one), ranges through a wall or the
+        # wearer's torso less (their error lasts: uwb.nlos_temper); one log per kind.
         total = np.zeros(len(self.p))
-        for kind, temper in ((walls == 0, c.uwb_temper * c.uwb_every), (walls > 0, nlos_temper(dt, uc, c.uwb_temper * c.uwb_every))):
+        facing = self.psi - float(self.w @ self.b) if math.isfinite(self.psi) else float("nan")
+        lasting = (walls > 0) | behind_wearer(me, mn, facing, a)
+        for kind, temper in ((~lasting, c.uwb_temper * c.uwb_every), (lasting, nlos_temper(dt, uc, c.uwb_temper * c.uwb_every))):
             if kind.any():
                 lik = np.prod(mix[kind], axis=0)  # ≥ (outlier floor)^k: no underflow for a tag's ≤ 8 anchors
                 total += temper * np.log(lik)
