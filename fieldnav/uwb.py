@@ -29,15 +29,17 @@ class UwbConfig:
     nlos_tau: float = 1.0
 
 
-def behind_wearer(e: float, n: float, psi: float, anchors: np.ndarray) -> np.ndarray:
+def behind_wearer(e: float, n: float, psi: float, anchors: np.ndarray) -> list[bool]:
     """Anchors behind a chest-worn tag: more than 90° off the walking direction ``psi``
     (clockwise from north). The torso is in their way, and what it does to a range lasts as long
     as the wearer faces away, so like NLOS those ranges count by time (:func:`nlos_temper`).
     Without a heading yet (``psi`` NaN) none is."""
     if not math.isfinite(psi):
-        return np.zeros(len(anchors), bool)
-    az = np.arctan2(anchors[:, 0] - e, anchors[:, 1] - n)
-    return np.abs((az - psi + math.pi) % (2.0 * math.pi) - math.pi) > math.pi / 2
+        return [False] * len(anchors)
+    # Behind: the anchor's direction has a negative component along the heading. Plain floats
+    # for a tag's ≤ 8 anchors (numpy's per-call overhead was 3x the cost; this runs at 10 Hz).
+    s, c = math.sin(psi), math.cos(psi)
+    return [(ae - e) * s + (an - n) * c < 0.0 for ae, an in anchors[:, :2].tolist()]
 
 
 def nlos_temper(dt: float, cfg: UwbConfig, clear: float) -> float:

@@ -280,10 +280,11 @@ class Eskf(FusedEstimator):
             return self._start(st)
         c, uc = self.cfg, self.ucfg
         dt, self._last_ranges = msg.t - self._last_ranges, msg.t
-        walls = self.walls_to(float(self.x[E]), float(self.x[N]), a)
-        lasting = (walls > 0) | behind_wearer(float(self.x[E]), float(self.x[N]), self.psi, a)
-        temper = np.where(lasting, nlos_temper(dt, uc, c.uwb_temper), c.uwb_temper)
-        sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls) / np.sqrt(temper)
+        e, n = float(self.x[E]), float(self.x[N])
+        walls = self.walls_to(e, n, a)
+        clear, lasting = math.sqrt(c.uwb_temper), math.sqrt(nlos_temper(dt, uc, c.uwb_temper))
+        sig = [uc.sigma * (1.0 + c.uwb_wall_factor * w) / (lasting if w or back else clear)
+               for w, back in zip(walls.tolist(), behind_wearer(e, n, self.psi, a))]
         upd = robust_range_update(self.x, self.P, r - c.uwb_wall_bias * walls, a, sig, uc,
                                   c.uwb_gate * (1.0 + walls), c.uwb_iterations)
         if upd is None:

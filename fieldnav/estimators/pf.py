@@ -264,13 +264,16 @@ class ParticleFilter(FusedEstimator):
         mix += c.uwb_outlier / 30.0
         # Clear ranges count uwb_temper each (uwb_every sets in one), ranges through a wall or the
         # wearer's torso less (their error lasts: uwb.nlos_temper); one log per kind.
-        total = np.zeros(len(self.p))
         facing = self.psi - float(self.w @ self.b) if math.isfinite(self.psi) else float("nan")
-        lasting = (walls > 0) | behind_wearer(me, mn, facing, a)
-        for kind, temper in ((~lasting, c.uwb_temper * c.uwb_every), (lasting, nlos_temper(dt, uc, c.uwb_temper * c.uwb_every))):
-            if kind.any():
-                lik = np.prod(mix[kind], axis=0)  # ≥ (outlier floor)^k: no underflow for a tag's ≤ 8 anchors
-                total += temper * np.log(lik)
+        lasting = [w > 0 or back for w, back in zip(walls.tolist(), behind_wearer(me, mn, facing, a))]
+        temper = {False: c.uwb_temper * c.uwb_every, True: nlos_temper(dt, uc, c.uwb_temper * c.uwb_every)}
+        lik: dict[bool, np.ndarray] = {}
+        for row, kind in zip(mix, lasting):
+            if kind in lik:
+                lik[kind] *= row  # ≥ (outlier floor)^k: no underflow for a tag's ≤ 8 anchors
+            else:
+                lik[kind] = row.copy()
+        total = sum(temper[kind] * np.log(v) for kind, v in lik.items())
         if self._update_weights(total, float(total.max()) < self.cfg.lost_loglik_uwb):
             self.stats["uwb_updates"] += 1
             out = [Gating(msg.t, self.name, "uwb", Decision.ACCEPTED, f"{len(r)} ranges")]
