@@ -25,7 +25,7 @@ class UwbConfig:
     max_residual: float = 5.0  # m: a range this far from the prediction is an outlier
     min_anchors: int = 3
     # s an NLOS excess lasts: the reflected path changes only as the walker moves a metre or so.
-    # Ranges through a wall closer together than this share one error (see nlos_temper).
+    # Ranges through a wall (or the wearer) closer together than this share one error.
     nlos_tau: float = 1.0
 
 
@@ -42,8 +42,14 @@ def behind_wearer(e: float, n: float, psi: float, anchors: np.ndarray) -> list[b
     return [(ae - e) * s + (an - n) * c < 0.0 for ae, an in anchors[:, :2].tolist()]
 
 
+def lasting(e: float, n: float, psi: float, anchors: np.ndarray, walls: np.ndarray) -> list[bool]:
+    """Which ranges have an error that lasts, and so count by time (:func:`nlos_temper`): those
+    through a wall (``walls``, per anchor) and those to an anchor behind the wearer."""
+    return [w > 0 or back for w, back in zip(walls.tolist(), behind_wearer(e, n, psi, anchors))]
+
+
 def nlos_temper(dt: float, cfg: UwbConfig, clear: float) -> float:
-    """How much one range through a wall counts, ``dt`` s after the tag's previous range set.
+    """How much one range whose error lasts counts, ``dt`` s after the tag's previous range set.
 
     Its NLOS excess lasts about ``nlos_tau``, so a tag ranging at 10 Hz hears the same error ten
     times: together they are one measurement, each a tenth of one. Never more than a clear

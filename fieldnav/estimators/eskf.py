@@ -33,7 +33,7 @@ from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import UwbConfig, behind_wearer, match_anchors, nlos_temper, robust_range_update
+from fieldnav.uwb import UwbConfig, lasting, match_anchors, nlos_temper, robust_range_update
 
 E, N, B, S, GE, GN = range(6)
 
@@ -282,9 +282,9 @@ class Eskf(FusedEstimator):
         dt, self._last_ranges = msg.t - self._last_ranges, msg.t
         e, n = float(self.x[E]), float(self.x[N])
         walls = self.walls_to(e, n, a)
-        clear, lasting = math.sqrt(c.uwb_temper), math.sqrt(nlos_temper(dt, uc, c.uwb_temper))
-        sig = [uc.sigma * (1.0 + c.uwb_wall_factor * w) / (lasting if w or back else clear)
-               for w, back in zip(walls.tolist(), behind_wearer(e, n, self.psi, a))]
+        clear, lasts = math.sqrt(c.uwb_temper), math.sqrt(nlos_temper(dt, uc, c.uwb_temper))
+        sig = [uc.sigma * (1.0 + c.uwb_wall_factor * w) / (lasts if long else clear)
+               for w, long in zip(walls.tolist(), lasting(e, n, self.psi, a, walls))]
         upd = robust_range_update(self.x, self.P, r - c.uwb_wall_bias * walls, a, sig, uc,
                                   c.uwb_gate * (1.0 + walls), c.uwb_iterations)
         if upd is None:

@@ -42,7 +42,7 @@ from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.orientation import wrap
-from fieldnav.uwb import UwbConfig, behind_wearer, match_anchors, nlos_temper, robust_range_update
+from fieldnav.uwb import UwbConfig, lasting, match_anchors, nlos_temper, robust_range_update
 
 log = logging.getLogger(__name__)
 
@@ -350,8 +350,8 @@ class _GraphBackend(FusedEstimator):
             ids = sorted(ranges)
             a = self.anchors[ids]
             walls = self.walls_to(float(here[0]), float(here[1]), a)
-            behind = behind_wearer(float(here[0]), float(here[1]), float(wrap(math.pi / 2 - guess.theta())), a)
-            for j, w, back, dz in zip(ids, walls, behind, uc.tag_height - a[:, 2]):
+            lasts = lasting(float(here[0]), float(here[1]), float(wrap(math.pi / 2 - guess.theta())), a, walls)
+            for j, w, long, dz in zip(ids, walls, lasts, uc.tag_height - a[:, 2]):
                 # A group's median of n line-of-sight ranges carries about their information
                 # (1.25 σ/√n); through a wall the NLOS excess lasts about a second, so the ranges
                 # of one step share it and their median knows no more than one of them.
@@ -359,7 +359,7 @@ class _GraphBackend(FusedEstimator):
                 shrink = 1.25 / math.sqrt(len(ranges[j])) if grouped and w == 0 else 1.0
                 for rng, dt in ([(float(np.median(ranges[j])), 1.0)] if grouped else zip(ranges[j], gaps[j])):
                     rr = max(rng - c.uwb_wall_bias * w, 0.1)
-                    temper = nlos_temper(dt, uc, c.uwb_temper) if w or back else c.uwb_temper
+                    temper = nlos_temper(dt, uc, c.uwb_temper) if long else c.uwb_temper
                     sigma = shrink * uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5)) / math.sqrt(temper)
                     noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
                                                            gtsam.noiseModel.Isotropic.Sigma(1, sigma))

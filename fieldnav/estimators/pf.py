@@ -22,7 +22,7 @@ from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import UwbConfig, behind_wearer, match_anchors, nlos_temper
+from fieldnav.uwb import UwbConfig, lasting, match_anchors, nlos_temper
 
 
 @dataclass
@@ -265,10 +265,9 @@ class ParticleFilter(FusedEstimator):
         # Clear ranges count uwb_temper each (uwb_every sets in one), ranges through a wall or the
         # wearer's torso less (their error lasts: uwb.nlos_temper); one log per kind.
         facing = self.psi - float(self.w @ self.b) if math.isfinite(self.psi) else float("nan")
-        lasting = [w > 0 or back for w, back in zip(walls.tolist(), behind_wearer(me, mn, facing, a))]
         temper = {False: c.uwb_temper * c.uwb_every, True: nlos_temper(dt, uc, c.uwb_temper * c.uwb_every)}
         lik: dict[bool, np.ndarray] = {}
-        for row, kind in zip(mix, lasting):
+        for row, kind in zip(mix, lasting(me, mn, facing, a, walls)):
             if kind in lik:
                 lik[kind] *= row  # ≥ (outlier floor)^k: no underflow for a tag's ≤ 8 anchors
             else:
