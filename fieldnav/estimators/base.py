@@ -23,7 +23,6 @@ from fieldnav.messages import (
     UwbRanges,
 )
 
-
 HOLD_UWB = 0.3  # s: how old a range set may be to join a GNSS start (tags range at ≥ 4 Hz)
 
 

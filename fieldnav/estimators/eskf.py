@@ -33,7 +33,13 @@ from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import UwbConfig, lasting, match_anchors, nlos_temper, robust_range_update
+from fieldnav.uwb import (
+    UwbConfig,
+    lasting,
+    match_anchors,
+    nlos_temper,
+    robust_range_update,
+)
 
 E, N, B, S, GE, GN = range(6)
 

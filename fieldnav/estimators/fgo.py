@@ -42,7 +42,13 @@ from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.orientation import wrap
-from fieldnav.uwb import UwbConfig, lasting, match_anchors, nlos_temper, robust_range_update
+from fieldnav.uwb import (
+    UwbConfig,
+    lasting,
+    match_anchors,
+    nlos_temper,
+    robust_range_update,
+)
 
 log = logging.getLogger(__name__)
 
