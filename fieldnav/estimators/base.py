@@ -8,6 +8,7 @@ current position and covariance (``None`` until initialised).
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -85,6 +86,14 @@ class FusedEstimator(Estimator):
         self.starter = Starter(gnss_model, self.guard, len(self.anchors) > 0, self.ucfg)
         self.initialised = False
         self._held_uwb: UwbRanges | None = None  # the last range set heard before the start
+        self._ranges_at = -math.inf  # the last range set this back-end used
+
+    def range_gap(self, t: float) -> float:
+        """Seconds since the range set this back-end used before the one at ``t`` (inf for the
+        first): how much a range whose error lasts may count (``uwb.nlos_temper``). Call it once
+        per range set used."""
+        gap, self._ranges_at = t - self._ranges_at, t
+        return gap
 
     def hold_uwb(self, msg: UwbRanges) -> None:
         """Keep a range set that could not start the estimator (outdoors, ranges through walls)."""

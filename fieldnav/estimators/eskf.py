@@ -105,7 +105,6 @@ class Eskf(FusedEstimator):
         self.t = -math.inf
         self.psi = float("nan")
         self._last_uwb = -math.inf  # the last range set or UWB position that corrected the state
-        self._last_ranges = -math.inf  # the last range set heard
         self.stats = {"gnss_accepted": 0, "gnss_rejected": 0, "gnss_projected": 0, "uwb_updates": 0,
                       "uwb_outliers": 0, "state_projections": 0, "reacquired": 0}
 
@@ -285,7 +284,7 @@ class Eskf(FusedEstimator):
             self._last_uwb = msg.t
             return self._start(st)
         c, uc = self.cfg, self.ucfg
-        dt, self._last_ranges = msg.t - self._last_ranges, msg.t
+        dt = self.range_gap(msg.t)
         e, n = float(self.x[E]), float(self.x[N])
         walls = self.walls_to(e, n, a)
         clear, lasts = math.sqrt(c.uwb_temper), math.sqrt(nlos_temper(dt, uc, c.uwb_temper))

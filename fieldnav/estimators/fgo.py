@@ -303,7 +303,7 @@ class _GraphBackend(FusedEstimator):
                 self.hold_uwb(msg)
                 return []
             return self._start(st)
-        self._last_uwb, dt = msg.t, msg.t - self._last_uwb
+        self._last_uwb, dt = msg.t, self.range_gap(msg.t)
         self._pending.append(("uwb", (r, [self.anchor_index[i] for i in ids], dt), self._since.copy()))
         if self.bridge:
             self._bridge_uwb(r, a)

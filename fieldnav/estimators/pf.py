@@ -88,7 +88,6 @@ class ParticleFilter(FusedEstimator):
         self._cached: tuple[tuple, Estimate] | None = None
         self._rw_dt = 0.0
         self._uwb_seen = 0
-        self._last_weighed = -math.inf  # the last range set the weights took
         self._dir: tuple[int, np.ndarray, np.ndarray] | None = None  # heading of the step under way
         self.stats = {"resamples": 0, "reseeds": 0, "gnss_rejected": 0, "gnss_accepted": 0, "uwb_updates": 0,
                       "lost_measurements": 0}
@@ -245,7 +244,7 @@ class ParticleFilter(FusedEstimator):
         self._uwb_seen += 1
         if (self._uwb_seen - 1) % c.uwb_every:
             return []  # see uwb_every (the first set after a start counts)
-        dt, self._last_weighed = msg.t - self._last_weighed, msg.t
+        dt = self.range_gap(msg.t)
         me, mn = self._mean()
         walls = self.walls_to(me, mn, a)
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
