@@ -397,6 +397,48 @@ def test_eskf_mean_does_not_go_through_a_wall(demo_map):
     assert f._apply_map(0.1) == [] and f.x[1] == 3.0
 
 
+def test_a_state_inside_the_lab_may_leave_it_through_a_wall_while_the_sky_is_in_view(demo_map):
+    """The wall rule holds a state that has drifted into the Lab inside, unless the receiver
+    sees the sky: then the walker is outside and the state may follow the fixes out."""
+    f = Eskf(map_constraint=demo_map)
+    f._init(0.0, 10.0, 0.8, 2.0)  # inside the Lab, 4 m west of its doorway
+    f._apply_map(0.0)
+    f.x[1] = -1.5  # a fix pulled it out through the south wall
+    out = f._apply_map(0.1)
+    assert f.x[1] > 0.0 and "wall" in out[0].reason  # held in: no sky
+    f.guard.saw(GnssFix(0.2, 0.0, 0.0, 0.0, num_sv=14), 0.2)
+    f.x[1] = -1.5
+    assert f._apply_map(0.3) == [] and f.x[1] == -1.5
+    # ... but walking *into* the Lab through a wall is held back, sky or not
+    assert f.walled((10.0, -1.5), 10.0, 0.8, 0.3)
+
+
+def test_fgo_step_factor_rows_add_up_to_the_whole_step():
+    """Outdoors a step is two factors, the translation robust and the heading Gaussian;
+    indoors one robust factor. Split, their errors and Jacobians are the whole factor's."""
+    import gtsam
+
+    from fieldnav.estimators import Fgo
+    from fieldnav.estimators.fgo import S, X, _pdr_factor
+
+    f = Fgo()
+    sig = np.array([0.04, 0.04, 0.005])
+    outdoor, indoor = f._step_noises(sig, False), f._step_noises(sig, True)
+    assert [r for _, r in outdoor] == [slice(0, 2), slice(2, 3)] and [r for _, r in indoor] == [slice(0, 3)]
+    assert isinstance(outdoor[0][0], gtsam.noiseModel.Robust) and not isinstance(outdoor[1][0], gtsam.noiseModel.Robust)
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Pose2(1.0, 2.0, 0.3))
+    v.insert(X(1), gtsam.Pose2(1.5, 2.4, 0.45))
+    v.insert(S(0), 1.05)
+    unit = gtsam.noiseModel.Unit.Create
+    whole = _pdr_factor(X(0), X(1), S(0), 0.7, 0.1, unit(3))
+    parts = [_pdr_factor(X(0), X(1), S(0), 0.7, 0.1, unit(r.stop - r.start), r) for _, r in outdoor]
+    assert np.allclose(np.concatenate([p.unwhitenedError(v) for p in parts]), whole.unwhitenedError(v))
+    a = whole.linearize(v).jacobian()[0]
+    b = np.vstack([p.linearize(v).jacobian()[0] for p in parts])
+    assert np.allclose(a, b)
+
+
 def test_eskf_lost_state_reacquires_from_a_window_of_fixes(demo_map):
     """Fixes that disagree with a confident state for longer than ``reacquire_after`` make it
     start again from a window of them, not from the wild fix that happens to come first."""

@@ -113,6 +113,17 @@ class FusedEstimator(Estimator):
         """Walls between (e, n) and each anchor (read-only)."""
         return self.walls.count(e, n, anchors)
 
+    def walled(self, prev: tuple[float, float] | None, e: float, n: float, t: float) -> bool:
+        """Whether the map's wall rule holds a move of the state from ``prev`` to (e, n): it went
+        through a wall — unless it leaves the allowed building while the receiver sees the sky.
+        Then the walker is outside and the state was wrong to be in: holding it in let a state
+        that had drifted 0.7 m into the Lab beside a walker on the sidewalk be pushed back in at
+        every step for 20 s, 17 m off (outdoor walk, seed 1, UWB withheld)."""
+        if prev is None or self.map is None or not self.map.crosses_wall(prev[0], prev[1], e, n):
+            return False
+        leaving = self.guard.exposure(prev[0], prev[1]) < 0 <= self.guard.exposure(e, n)
+        return not (leaving and not self.guard.indoors(prev[0], prev[1], t))
+
     def map_fix(self, t: float, e: float, n: float) -> tuple[list[Gating], float, float, float, bool]:
         """The building map's verdict on a fix: (decisions, e, n, sigma scale, usable).
 

@@ -377,7 +377,7 @@ class Eskf(FusedEstimator):
         # is reachable from the last mean without a wall in the way. (Reachability is not used
         # for buildings: from a mean just beside a corner it blocks the way round it.)
         inside = self.map.is_forbidden(e0, n0)
-        through = not inside and prev is not None and self.map.crosses_wall(prev[0], prev[1], e0, n0)
+        through = not inside and self.walled(prev, e0, n0, t)
         if not through and not inside:
             self._prev = (e0, n0)
             return []

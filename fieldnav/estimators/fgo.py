@@ -69,6 +69,7 @@ class FgoConfig:
     step_heading_sd: float = math.radians(3.0)  # cross-track, per step
     heading_rw: float = math.radians(3.0)  # rad per sqrt(minute): drift of the heading bias
     pdr_huber: float | None = 1.345  # Huber threshold (sigmas) on step factors: a missed step or a heading jump breaks one link, not the window
+    robust_heading_outdoors: bool = False  # the heading link robust outdoors too (see _step_noises)
     init_heading_sd: float = math.radians(12.0)
     init_scale_sd: float = 0.12
     scale_rw: float = 0.01  # per sqrt(minute)
@@ -218,10 +219,8 @@ class _GraphBackend(FusedEstimator):
         dt = max(m.t - self.node_t, 1e-3)
         sig = np.array([max(c.step_length_sd * length, c.step_min_sd), max(c.step_heading_sd * length, c.step_min_sd),
                         c.heading_rw * math.sqrt(dt / 60.0) + 1e-4])
-        noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
-        if c.pdr_huber:
-            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.pdr_huber), noise)
-        self.factors.add(_pdr_factor(X(k0), X(k1), S(k0), length, dth, noise))
+        for noise, rows in self._step_noises(sig, self.guard.indoors(self.pose.x(), self.pose.y(), m.t)):
+            self.factors.add(_pdr_factor(X(k0), X(k1), S(k0), length, dth, noise, rows))
         self.factors.add(gtsam.BetweenFactorDouble(S(k0), S(k1), 0.0, gtsam.noiseModel.Isotropic.Sigma(
             1, c.scale_rw * math.sqrt(dt / 60.0) + 1e-5)))
         sl = self.scale * length
@@ -250,6 +249,22 @@ class _GraphBackend(FusedEstimator):
         out += self._gate_map(m.t)
         self._reset_bridge()
         return out
+
+    def _step_noises(self, sig: np.ndarray, indoors: bool) -> list[tuple[object, slice]]:
+        """Noise models for a step factor's rows (along, across, heading): Huber-robust, so a
+        missed step breaks one link and not the window. Indoors the heading link is robust too
+        (the AHRS heading jumps by 5–15° near steel and back tens of seconds later); outdoors it
+        is Gaussian and a factor of its own: a robust heading link let GNSS multipath bend the
+        track at one step. Measured on seeds 0–9 (10–19): outdoor RMSE 1.204 -> 1.155 m (1.239 ->
+        1.207), seamless 0.8125 -> 0.8116 m (0.667 -> 0.659), indoor unchanged (0.158 m)."""
+        c = self.cfg
+        if not c.pdr_huber:
+            return [(gtsam.noiseModel.Diagonal.Sigmas(sig), slice(0, 3))]
+        huber = gtsam.noiseModel.mEstimator.Huber.Create(c.pdr_huber)
+        if indoors or c.robust_heading_outdoors:
+            return [(gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(sig)), slice(0, 3))]
+        return [(gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(sig[:2])), slice(0, 2)),
+                (gtsam.noiseModel.Isotropic.Sigma(1, float(sig[2])), slice(2, 3))]
 
     # ------------------------------------------------------------------------ measurements
     def gnss(self, fix: EnuFix) -> list[Gating]:
@@ -514,8 +529,7 @@ class Fgo(_GraphBackend):
             return []
         x0, y0 = self.pose.x(), self.pose.y()
         inside = self.map.is_forbidden(x0, y0)
-        through = (not inside and self.cfg.map_moments and prev is not None
-                   and self.map.crosses_wall(prev[0], prev[1], x0, y0))
+        through = not inside and self.cfg.map_moments and self.walled(prev, x0, y0, t)
         if not inside and not through:
             self._blocked = 0.0
             return []
@@ -796,8 +810,10 @@ def _conditioning_factor(key: int, mu: np.ndarray, P: np.ndarray, m: np.ndarray,
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(w)), [key], error)
 
 
-def _pdr_factor(k0: int, k1: int, ks: int, length: float, dth: float, noise) -> gtsam.CustomFactor:
-    """A step: x1 relative to x0 is (s·L·cos Δθ, s·L·sin Δθ, Δθ), with the scale s a variable.
+def _pdr_factor(k0: int, k1: int, ks: int, length: float, dth: float, noise,
+                rows: slice = slice(0, 3)) -> gtsam.CustomFactor:
+    """A step: x1 relative to x0 is (s·L·cos Δθ, s·L·sin Δθ, Δθ), with the scale s a variable;
+    ``rows`` picks which of the three this factor holds (see ``_step_noises``).
 
     Analytic Jacobians in gtsam's Pose2 tangent convention (body-frame translation, then
     rotation): d = R(θ0)ᵀ(p1 − p0), ∂d/∂δp0 = −I, ∂d/∂δθ0 = (d_y, −d_x), ∂d/∂δp1 = R(θ1 − θ0).
@@ -814,10 +830,10 @@ def _pdr_factor(k0: int, k1: int, ks: int, length: float, dth: float, noise) -> 
         err = np.array([dx - sc * length * cdt, dy - sc * length * sdt, wrap(rel - dth)])
         if H is not None:
             cr, sr = math.cos(rel), math.sin(rel)
-            H[0] = np.array([[-1.0, 0.0, dy], [0.0, -1.0, -dx], [0.0, 0.0, -1.0]])
-            H[1] = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
-            H[2] = np.array([[-length * cdt], [-length * sdt], [0.0]])
-        return err
+            H[0] = np.array([[-1.0, 0.0, dy], [0.0, -1.0, -dx], [0.0, 0.0, -1.0]])[rows]
+            H[1] = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])[rows]
+            H[2] = np.array([[-length * cdt], [-length * sdt], [0.0]])[rows]
+        return err[rows]
 
     return gtsam.CustomFactor(noise, [k0, k1, ks], error)
 
