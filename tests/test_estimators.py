@@ -413,30 +413,38 @@ def test_a_state_inside_the_lab_may_leave_it_through_a_wall_while_the_sky_is_in_
     assert f.walled((10.0, -1.5), 10.0, 0.8, 0.3)
 
 
-def test_fgo_step_factor_rows_add_up_to_the_whole_step():
-    """Outdoors a step is two factors, the translation robust and the heading Gaussian;
-    indoors one robust factor. Split, their errors and Jacobians are the whole factor's."""
+def test_fgo_step_heading_is_gaussian_outdoors_and_robust_indoors():
+    """Outdoors a step is the robust translation rows plus a Gaussian heading factor; indoors
+    one robust factor of all three rows. Split, the rows' errors and Jacobians are the whole
+    step's, and a heading residual far past the Huber threshold keeps its full weight outdoors."""
     import gtsam
 
     from fieldnav.estimators import Fgo
     from fieldnav.estimators.fgo import S, X, _pdr_factor
 
-    f = Fgo()
-    sig = np.array([0.04, 0.04, 0.005])
-    outdoor, indoor = f._step_noises(sig, False), f._step_noises(sig, True)
-    assert [r for _, r in outdoor] == [slice(0, 2), slice(2, 3)] and [r for _, r in indoor] == [slice(0, 3)]
-    assert isinstance(outdoor[0][0], gtsam.noiseModel.Robust) and not isinstance(outdoor[1][0], gtsam.noiseModel.Robust)
     v = gtsam.Values()
     v.insert(X(0), gtsam.Pose2(1.0, 2.0, 0.3))
-    v.insert(X(1), gtsam.Pose2(1.5, 2.4, 0.45))
+    v.insert(X(1), gtsam.Pose2(1.5, 2.4, 0.45))  # 0.05 rad off the step's 0.1: 10 sigmas
     v.insert(S(0), 1.05)
+    sig = np.array([0.04, 0.04, 0.005])
+
+    def factors(indoors):
+        f = Fgo()
+        f._add_step(0, 1, 0.7, 0.1, sig, indoors)
+        return [f.factors.at(i) for i in range(f.factors.size())]
+
+    outdoor, indoor = factors(False), factors(True)
+    assert len(outdoor) == 2 and len(indoor) == 1
+    assert isinstance(outdoor[1], gtsam.BetweenFactorPose2)
+    heading_loss = 0.5 * (0.05 / 0.005) ** 2
+    assert outdoor[1].error(v) == pytest.approx(heading_loss, rel=1e-3)  # Gaussian: full weight
+    assert indoor[0].error(v) < 0.5 * heading_loss  # Huber: down-weighted
+
     unit = gtsam.noiseModel.Unit.Create
     whole = _pdr_factor(X(0), X(1), S(0), 0.7, 0.1, unit(3))
-    parts = [_pdr_factor(X(0), X(1), S(0), 0.7, 0.1, unit(r.stop - r.start), r) for _, r in outdoor]
-    assert np.allclose(np.concatenate([p.unwhitenedError(v) for p in parts]), whole.unwhitenedError(v))
-    a = whole.linearize(v).jacobian()[0]
-    b = np.vstack([p.linearize(v).jacobian()[0] for p in parts])
-    assert np.allclose(a, b)
+    parts = _pdr_factor(X(0), X(1), S(0), 0.7, 0.1, unit(2), slice(0, 2))
+    assert np.allclose(parts.unwhitenedError(v), whole.unwhitenedError(v)[:2])
+    assert np.allclose(parts.linearize(v).jacobian()[0], whole.linearize(v).jacobian()[0][:2])
 
 
 def test_eskf_lost_state_reacquires_from_a_window_of_fixes(demo_map):

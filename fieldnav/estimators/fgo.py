@@ -69,7 +69,7 @@ class FgoConfig:
     step_heading_sd: float = math.radians(3.0)  # cross-track, per step
     heading_rw: float = math.radians(3.0)  # rad per sqrt(minute): drift of the heading bias
     pdr_huber: float | None = 1.345  # Huber threshold (sigmas) on step factors: a missed step or a heading jump breaks one link, not the window
-    robust_heading_outdoors: bool = False  # the heading link robust outdoors too (see _step_noises)
+    robust_heading_outdoors: bool = False  # the heading link robust outdoors too (see _add_step)
     init_heading_sd: float = math.radians(12.0)
     init_scale_sd: float = 0.12
     scale_rw: float = 0.01  # per sqrt(minute)
@@ -219,8 +219,7 @@ class _GraphBackend(FusedEstimator):
         dt = max(m.t - self.node_t, 1e-3)
         sig = np.array([max(c.step_length_sd * length, c.step_min_sd), max(c.step_heading_sd * length, c.step_min_sd),
                         c.heading_rw * math.sqrt(dt / 60.0) + 1e-4])
-        for noise, rows in self._step_noises(sig, self.guard.indoors(self.pose.x(), self.pose.y(), m.t)):
-            self.factors.add(_pdr_factor(X(k0), X(k1), S(k0), length, dth, noise, rows))
+        self._add_step(k0, k1, length, dth, sig, self.guard.indoors(self.pose.x(), self.pose.y(), m.t))
         self.factors.add(gtsam.BetweenFactorDouble(S(k0), S(k1), 0.0, gtsam.noiseModel.Isotropic.Sigma(
             1, c.scale_rw * math.sqrt(dt / 60.0) + 1e-5)))
         sl = self.scale * length
@@ -250,21 +249,25 @@ class _GraphBackend(FusedEstimator):
         self._reset_bridge()
         return out
 
-    def _step_noises(self, sig: np.ndarray, indoors: bool) -> list[tuple[object, slice]]:
-        """Noise models for a step factor's rows (along, across, heading): Huber-robust, so a
-        missed step breaks one link and not the window. Indoors the heading link is robust too
-        (the AHRS heading jumps by 5–15° near steel and back tens of seconds later); outdoors it
-        is Gaussian and a factor of its own: a robust heading link let GNSS multipath bend the
-        track at one step. Measured on seeds 0–9 (10–19): outdoor RMSE 1.204 -> 1.155 m (1.239 ->
-        1.207), seamless 0.8125 -> 0.8116 m (0.667 -> 0.659), indoor unchanged (0.158 m)."""
+    def _add_step(self, k0: int, k1: int, length: float, dth: float, sig: np.ndarray, indoors: bool) -> None:
+        """A step's factors (rows along, across, heading), Huber-robust so that a missed step
+        breaks one link and not the window. Indoors the heading row is robust too (the AHRS
+        heading jumps by 5–15° near steel and back tens of seconds later); outdoors it is a
+        Gaussian factor of its own: a robust heading link let GNSS multipath bend the track at
+        one step. Measured on seeds 0–9 (10–19): outdoor RMSE 1.204 -> 1.155 m (1.239 -> 1.207),
+        seamless 0.8125 -> 0.8116 m (0.667 -> 0.659), indoor unchanged (0.158 m)."""
         c = self.cfg
-        if not c.pdr_huber:
-            return [(gtsam.noiseModel.Diagonal.Sigmas(sig), slice(0, 3))]
-        huber = gtsam.noiseModel.mEstimator.Huber.Create(c.pdr_huber)
-        if indoors or c.robust_heading_outdoors:
-            return [(gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(sig)), slice(0, 3))]
-        return [(gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(sig[:2])), slice(0, 2)),
-                (gtsam.noiseModel.Isotropic.Sigma(1, float(sig[2])), slice(2, 3))]
+        whole = not c.pdr_huber or indoors or c.robust_heading_outdoors
+        rows = slice(0, 3) if whole else slice(0, 2)
+        noise = gtsam.noiseModel.Diagonal.Sigmas(sig[rows])
+        if c.pdr_huber:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.pdr_huber), noise)
+        self.factors.add(_pdr_factor(X(k0), X(k1), S(k0), length, dth, noise, rows))
+        if not whole:
+            # The heading row alone, in C++ (no Python callback): a between factor whose
+            # translation is left free (a kilometre of sigma).
+            self.factors.add(gtsam.BetweenFactorPose2(X(k0), X(k1), gtsam.Pose2(0.0, 0.0, dth),
+                                                      gtsam.noiseModel.Diagonal.Sigmas(np.array([1e3, 1e3, sig[2]]))))
 
     # ------------------------------------------------------------------------ measurements
     def gnss(self, fix: EnuFix) -> list[Gating]:
@@ -813,7 +816,7 @@ def _conditioning_factor(key: int, mu: np.ndarray, P: np.ndarray, m: np.ndarray,
 def _pdr_factor(k0: int, k1: int, ks: int, length: float, dth: float, noise,
                 rows: slice = slice(0, 3)) -> gtsam.CustomFactor:
     """A step: x1 relative to x0 is (s·L·cos Δθ, s·L·sin Δθ, Δθ), with the scale s a variable;
-    ``rows`` picks which of the three this factor holds (see ``_step_noises``).
+    ``rows`` picks which of the three this factor holds (see ``_GraphBackend._add_step``).
 
     Analytic Jacobians in gtsam's Pose2 tangent convention (body-frame translation, then
     rotation): d = R(θ0)ᵀ(p1 − p0), ∂d/∂δp0 = −I, ∂d/∂δθ0 = (d_y, −d_x), ∂d/∂δp1 = R(θ1 − θ0).
