@@ -27,8 +27,22 @@ from fieldnav.sessions import open_session
 
 
 def _cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """CPU seconds of a process and of its live descendants: the engine's back-end workers
+    (fieldnav.parallel) are its work too."""
+    stats = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                f = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue  # it ended meanwhile
+            stats[int(d.name)] = (int(f[1]), int(f[11]) + int(f[12]))  # parent, utime + stime
+    todo, total = [pid], 0
+    while todo:
+        p = todo.pop()
+        total += stats.get(p, (0, 0))[1]
+        todo += [c for c, (parent, _) in stats.items() if parent == p]
+    return total / os.sysconf("SC_CLK_TCK")
 
 
 def _stamp_delays(path: Path, since: float) -> np.ndarray:

@@ -40,6 +40,7 @@ from fieldnav.evaluation import (
 )
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Estimate, UwbPosition, UwbRanges
+from fieldnav.parallel import plan
 from fieldnav.pdr import PdrConfig
 from fieldnav.pipeline import Pipeline
 from fieldnav.settings import PipelineSettings
@@ -140,16 +141,22 @@ def run_walk(scenario: str, seed: int, site: Site, mc: MapConstraint,
     return WalkResult(scenario, seed, errors, nees, inside, pipe.update_ns, trajs, walls, settled)
 
 
-def realtime_factor(site: Site, mc: MapConstraint, seconds: float = 3600.0, seed: int = 1000) -> float:
-    """Simulated seconds per wall-clock second for a long seamless walk through every back-end."""
+def realtime_factor(site: Site, mc: MapConstraint, seconds: float = 3600.0, seed: int = 1000,
+                    parallel: bool = True) -> float:
+    """Simulated seconds per wall-clock second for a long seamless walk through every online
+    back-end at once: as the engine runs them (``parallel``: the costliest each in a worker
+    process while cores allow, :mod:`fieldnav.parallel`), or all in this one process. Timed
+    once the workers are up (their interpreters start once per engine, not per walk)."""
     run = simulate("seamless", seed, site, distance=seconds * 1.3)
     msgs = [m for m in run.messages() if m.t <= seconds + 10.0]
-    pipe = Pipeline(site.frame, online_estimators(site, mc), PdrConfig(k=run.k_true))
+    pipe = PipelineSettings(pdr=PdrConfig(k=run.k_true)).build(site, mc, parallel=parallel)
     # The hour of messages held in memory is the benchmark's, not the engine's (a live engine
     # holds a few seconds); keep the garbage collector from rescanning it.
     gc.collect()
     gc.freeze()
     try:
+        if hasattr(pipe, "wait_ready"):
+            pipe.wait_ready()
         t0 = time.perf_counter()
         for m in msgs:
             pipe.push(m)
@@ -157,6 +164,7 @@ def realtime_factor(site: Site, mc: MapConstraint, seconds: float = 3600.0, seed
         wall = time.perf_counter() - t0
     finally:
         gc.unfreeze()
+        pipe.close()
     return min(run.duration, msgs[-1].t) / wall
 
 
@@ -223,14 +231,18 @@ def bench(seeds: int = 3, scenarios: tuple[str, ...] = SCENARIOS, site_path: Pat
             else:
                 results.append(run_walk(sc, seed, site, mc))
             advance(f"{sc} seed {seed}" + (" (GNSS only)" if gnss_only else ""))
-        rtf = realtime_factor(site, mc, rt_seconds) if rt_seconds > 0 else float("nan")
+        rtf = {"realtime_factor": realtime_factor(site, mc, rt_seconds) if rt_seconds > 0 else float("nan"),
+               "realtime_factor_one_process": realtime_factor(site, mc, rt_seconds, parallel=False)
+               if rt_seconds > 0 else float("nan")}
         advance("realtime factor")
     return summarise(results, seeds, rtf, first_seed)
 
 
-def summarise(results: list[WalkResult], seeds: int, rtf: float, first_seed: int = 0) -> dict:
+def summarise(results: list[WalkResult], seeds: int, rtf: dict, first_seed: int = 0) -> dict:
+    """The JSON-ready result; ``rtf``: the realtime factors, as the engine runs the back-ends
+    and in one process (:func:`realtime_factor`)."""
     out: dict = {"seeds": seeds, "first_seed": first_seed, "scenarios": {}, "ablation": {}, "gnss_only": {},
-                 "settled": {}, "realtime_factor": rtf}
+                 "settled": {}, **rtf}
     for sc in dict.fromkeys(r.scenario for r in results):
         rs = [r for r in results if r.scenario == sc]
         if sc.endswith(GNSS_ONLY_SUFFIX):
@@ -329,8 +341,18 @@ def format_table(res: dict) -> str:
     lines += ["inside: estimates inside a forbidden building; walls: moves from one estimate to the next",
               "through a wall (a building outline off its doorways, an interior wall)",
               "", "NEES: mean of eᵀP⁻¹e over the estimates (2 = an honest 2-D covariance; larger is overconfident)",
-              f"realtime factor (1-hour seamless walk, every online back-end at once): {res['realtime_factor']:.0f}×"]
+              f"realtime factor (1-hour seamless walk, every online back-end at once): {res['realtime_factor']:.0f}× "
+              f"as the engine runs them ({_workers()}), {res['realtime_factor_one_process']:.0f}× in one process"]
     return "\n".join(lines)
+
+
+def _workers() -> str:
+    """How the engine spreads the back-ends on this machine (fieldnav.parallel.plan)."""
+    groups = plan(list(ONLINE))
+    apart = [g[0] for g in groups[1:]]
+    if not apart:
+        return "in one process: a single core"
+    return f"{' and '.join(apart)} {'each ' if len(apart) > 1 else ''}in a worker process of {'their' if len(apart) > 1 else 'its'} own"
 
 
 def _batch_gap(table: dict) -> str:

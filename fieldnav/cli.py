@@ -211,7 +211,8 @@ def _cmd_engine(args: argparse.Namespace) -> int:
     from drivers.manager import DriverManager
 
     manager = DriverManager(emulate=args.demo, scenario=args.scenario)
-    engine = Engine(site, devices=manager, sessions_dir=Path(args.sessions), mode="demo" if args.demo else "devices")
+    engine = Engine(site, devices=manager, sessions_dir=Path(args.sessions), mode="demo" if args.demo else "devices",
+                    parallel=True)
     from fieldnav.calibration import CalibrationError, load_profiles
 
     try:

@@ -114,8 +114,10 @@ class Engine:
 
     def __init__(self, site: Site, settings: PipelineSettings | None = None, sources: list[Source] | None = None,
                  devices: DeviceManager | None = None, sessions_dir: Path = Path("sessions"),
-                 clock: Callable[[], float] = time.monotonic, mode: str = "devices") -> None:
+                 clock: Callable[[], float] = time.monotonic, mode: str = "devices", parallel: bool = False) -> None:
         self.site = site
+        self.parallel = parallel  # the costliest back-ends in worker processes (fieldnav.parallel)
+        self.pipe = None
         self.settings = settings or PipelineSettings()
         self.devices = devices
         self.sources: list[Source] = list(sources or (devices.sources() if devices else []))
@@ -143,7 +145,7 @@ class Engine:
 
     # -- state ------------------------------------------------------------------------------
     def _rebuild(self) -> None:
-        self.pipe = self.settings.build(self.site)
+        self.pipe = self.settings.build(self.site, parallel=self.parallel, replacing=self.pipe)
         self.tri = Trilateration([a.id for a in self.site.anchors], self.site.anchor_array())
         self.latest: dict[str, dict] = {}
         self.tracks: dict[str, Track] = {name: Track() for name in (*self.settings.estimators, "gnss", "uwb", "truth")}
@@ -177,6 +179,7 @@ class Engine:
             batch = [self.backlog.popleft() for _ in range(min(slice_n, len(self.backlog)))]
         for msg in batch:
             self._input(msg)
+        self._outputs(self.pipe.poll())  # the workers' outputs that came back meanwhile
         self._watch_devices()
         return len(batch)
 
@@ -210,7 +213,11 @@ class Engine:
                 self.tracks["uwb"].add(msg.t, fix.e, fix.n, 0.0)
         elif isinstance(msg, UwbPosition):
             self.tracks["uwb"].add(msg.t, msg.e, msg.n, 0.0)
-        for out in self.pipe.push(msg):
+        self._outputs(self.pipe.push(msg))
+
+    def _outputs(self, outs: list) -> None:
+        rec = self.recorder
+        for out in outs:
             if rec is not None:
                 rec.write(out)
             self._output(out)
@@ -571,5 +578,6 @@ class Engine:
         if self.recorder is not None:
             self._stop_recording("engine shut down")
         self.running = False
+        self.pipe.close()
         if self.devices is not None:
             self.devices.close()

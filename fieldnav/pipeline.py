@@ -144,6 +144,14 @@ class Pipeline:
             yield from self.push(m)
         yield from self.flush()
 
+    def poll(self) -> list[Output]:
+        """Outputs that became final without new input: none here (a
+        :class:`~fieldnav.parallel.ParallelPipeline`'s workers have some)."""
+        return []
+
+    def close(self) -> None:
+        """Nothing to release (a ParallelPipeline stops its workers)."""
+
     # ------------------------------------------------------------------------ internals
     def _refuse(self, out: list[Output], msg: object, why: str) -> list[Output]:
         kind = type(msg).__name__

@@ -57,7 +57,22 @@ class PipelineSettings:
             out.append(cls(ids, anchors, mc, getattr(self, name), name=name, walls=walls))
         return out
 
-    def build(self, site: Site, mc: MapConstraint | None = None, timing: bool = False) -> Pipeline:
+    def build(self, site: Site, mc: MapConstraint | None = None, timing: bool = False, parallel: bool = False,
+              replacing=None):
+        """The pipeline of these settings; ``parallel``: the costliest back-ends each in a worker
+        process of its own, as many as the cores allow (:mod:`fieldnav.parallel`; same outputs).
+        ``replacing``: the pipeline this one replaces, closed here (its workers are reused)."""
+        if parallel:
+            from fieldnav.parallel import ParallelPipeline, plan
+
+            groups = plan(self.estimators)
+            if len(groups) > 1:
+                pipe = ParallelPipeline(self, site, groups, timing=timing, reuse=replacing)
+                if replacing is not None:
+                    replacing.close()
+                return pipe
+        if replacing is not None:
+            replacing.close()
         mc = mc or MapConstraint(site)
         return Pipeline(site.frame, self.build_estimators(site, mc), self.pdr, lag=self.lag,
                         standing_gap=self.standing_gap, timing=timing)

@@ -30,7 +30,7 @@ def test_cli_bench_writes_json(tmp_path):
     assert "indoor" in r.stdout and "paper eskf" in r.stdout
     doc = json.loads(out.read_text())
     assert doc["seeds"] == 1 and set(doc) == {"seeds", "first_seed", "scenarios", "ablation", "gnss_only",
-                                              "settled", "realtime_factor"}
+                                              "settled", "realtime_factor", "realtime_factor_one_process"}
     table = doc["scenarios"]["indoor"]
     settled = doc["settled"]["indoor"]
     assert set(settled) == {"eskf", "fgo", "pf", "batch"} and "from 40 s after the first estimate" in r.stdout
@@ -77,6 +77,6 @@ def test_gnss_only_walks_withhold_every_uwb_message(demo_site, demo_map):
     assert heard.through_walls["gnss_raw"] == int(demo_map.crossing_mask(raw[:-1], raw[1:]).sum()) > 0
     assert len(deaf.errors["gnss_raw"]) == len(heard.errors["gnss_raw"])
     deaf.scenario = "seamless~gnss_only"
-    res = summarise([heard, deaf], 1, float("nan"))
+    res = summarise([heard, deaf], 1, {"realtime_factor": float("nan"), "realtime_factor_one_process": float("nan")})
     assert set(res["gnss_only"]) == {"seamless"} and "gnss_raw" in res["gnss_only"]["seamless"]
     assert "GNSS+PDR only" in format_table(res)
