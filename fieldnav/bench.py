@@ -233,7 +233,7 @@ def bench(seeds: int = 3, scenarios: tuple[str, ...] = SCENARIOS, site_path: Pat
             advance(f"{sc} seed {seed}" + (" (GNSS only)" if gnss_only else ""))
         rtf = {"realtime_factor": realtime_factor(site, mc, rt_seconds) if rt_seconds > 0 else float("nan"),
                "realtime_factor_one_process": realtime_factor(site, mc, rt_seconds, parallel=False)
-               if rt_seconds > 0 else float("nan")}
+               if rt_seconds > 0 else float("nan"), "realtime_seconds": rt_seconds}
         advance("realtime factor")
     return summarise(results, seeds, rtf, first_seed)
 
@@ -341,7 +341,8 @@ def format_table(res: dict) -> str:
     lines += ["inside: estimates inside a forbidden building; walls: moves from one estimate to the next",
               "through a wall (a building outline off its doorways, an interior wall)",
               "", "NEES: mean of eᵀP⁻¹e over the estimates (2 = an honest 2-D covariance; larger is overconfident)",
-              f"realtime factor (1-hour seamless walk, every online back-end at once): {res['realtime_factor']:.0f}× "
+              f"realtime factor ({res.get('realtime_seconds', 3600.0) / 60:.0f}-min seamless walk, every online back-end at once): "
+              f"{res['realtime_factor']:.0f}× "
               f"as the engine runs them ({_workers()}), {res['realtime_factor_one_process']:.0f}× in one process"]
     return "\n".join(lines)
 

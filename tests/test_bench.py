@@ -30,7 +30,8 @@ def test_cli_bench_writes_json(tmp_path):
     assert "indoor" in r.stdout and "paper eskf" in r.stdout
     doc = json.loads(out.read_text())
     assert doc["seeds"] == 1 and set(doc) == {"seeds", "first_seed", "scenarios", "ablation", "gnss_only",
-                                              "settled", "realtime_factor", "realtime_factor_one_process"}
+                                              "settled", "realtime_factor", "realtime_factor_one_process",
+                                              "realtime_seconds"}
     table = doc["scenarios"]["indoor"]
     settled = doc["settled"]["indoor"]
     assert set(settled) == {"eskf", "fgo", "pf", "batch"} and "from 40 s after the first estimate" in r.stdout
