@@ -30,7 +30,7 @@ from fieldnav.pipeline import Output, Pipeline
 log = logging.getLogger(__name__)
 
 COSTLIEST_FIRST = ("fgo", "pf", "eskf")  # measured alone on a 15-min walk: 4.7, 3.1 and 1.8 s
-BATCH = 256  # messages per send (about 2 s of a walk): pickling per message cost 5x more
+BATCH = 256  # messages per send (about 2 s of a walk); the engine also sends what waits at every pump
 MAX_RESTARTS = 5  # per worker: a back-end that keeps dying on this walk's data is stopped for good
 FLUSH_TIMEOUT = 600.0  # s to wait for a worker to finish its back-ends at the end of a run
 
