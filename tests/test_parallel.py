@@ -71,12 +71,13 @@ def test_a_worker_that_dies_is_restarted_and_its_back_end_starts_again(demo_site
     assert eskf[-1] > 165.0 and len(eskf) > 300  # the back-end in this process never noticed
 
 
-def test_engine_records_with_workers_and_the_replay_reproduces_it(tmp_path):
+def test_engine_records_with_workers_and_the_replay_reproduces_it(tmp_path, monkeypatch):
     from fieldnav.engine import CannedSource, Engine
     from fieldnav.engine_server import LocalClient
     from fieldnav.runner import replay, simulated_inputs
     from fieldnav.sessions import open_session
 
+    monkeypatch.setattr("fieldnav.parallel.os.cpu_count", lambda: 2)  # the FGO apart, on any machine
     run, msgs = simulated_inputs("indoor", 0, 60.0)
     clock = type("Clock", (), {"t": 0.0, "__call__": lambda self: self.t})()
     eng = Engine(run.site, sources=[CannedSource("sim", list(msgs), clock)], clock=clock, mode="canned",
@@ -99,7 +100,7 @@ def test_engine_records_with_workers_and_the_replay_reproduces_it(tmp_path):
     assert set(snap["estimators"]["state"]) == {"eskf", "fgo", "pf"}
     assert c.request({"cmd": "stop_recording"})["ok"]
     workers = [w.proc for w in eng.pipe.workers]
-    assert workers
+    assert [w.names for w in eng.pipe.workers] == [["fgo"]]
     eng.close()
     assert not any(p.is_alive() for p in workers)
     out = tmp_path / "replay.mcap"
