@@ -262,6 +262,45 @@ def test_fgo_bridge_corrects_the_output_between_step_nodes():
     assert mid_errors[True] < 0.15 and mid_errors[True] < 0.75 * mid_errors[False], mid_errors
 
 
+def test_fgo_reports_the_node_covariance_grown_by_the_walk_not_the_bridges():
+    """Between nodes a range set moves the FGO's output (the bridge) but not the covariance it
+    reports: the node's marginal, grown by what was walked since (the bridge's ranges mostly
+    repeat what the node's range factors said; counted again, its NEES was twice as high)."""
+    from fieldnav.estimators import Fgo
+
+    anchors = np.array([[0, 0, 2.6], [30, 0, 2.6], [30, 20, 2.6], [0, 20, 2.6]], float)
+    ids = ["A", "B", "C", "D"]
+    rng = np.random.default_rng(5)
+
+    def ranges(t, p):
+        d = np.sqrt(((anchors[:, :2] - p) ** 2).sum(1) + (1.3 - 2.6) ** 2) + rng.normal(0, 0.03, 4)
+        return UwbRanges(t, tuple(UwbRange(i, float(r)) for i, r in zip(ids, d)))
+
+    fgo = Fgo(ids, anchors)
+    p, t = np.array([5.0, 10.0]), 0.0
+    for _ in range(10):
+        fgo.uwb_ranges(ranges(t, p))
+        t += 0.1
+    for k in range(8):
+        for j in range(5):
+            t += 0.1
+            p = p + (0.14, 0.0)
+            fgo.motion(Motion(t, 0.7, math.pi / 2, fraction=0.2, step_index=k, step_end=j == 4))
+            fgo.uwb_ranges(ranges(t, p))
+    t += 0.1
+    fgo.motion(Motion(t, 0.7, math.pi / 2, fraction=0.2, step_index=8, step_end=False))
+    before = fgo.estimate(t)
+    fgo.uwb_ranges(ranges(t + 0.01, p + (1.0, 0.0)))  # a range set 1 m ahead of the output
+    after = fgo.estimate(t + 0.01)
+    assert after.e > before.e + 0.05  # the bridge moved the output ...
+    assert after.cov == before.cov  # ... not the covariance it reports
+    assert np.trace(fgo._bP) < np.trace(fgo._rP)  # (which the bridge's own would have shrunk)
+    t += 0.1
+    fgo.motion(Motion(t, 0.7, math.pi / 2, fraction=0.2, step_index=8, step_end=False))
+    grown = fgo.estimate(t)
+    assert grown.cov[0] + grown.cov[2] > after.cov[0] + after.cov[2]  # walking grows it
+
+
 def test_start_at_a_facade_is_moved_out_of_the_building_the_multipath_threw_it_into(demo_site, demo_map):
     """Walking east along the West hall's sidewalk (n = −2.5) while every fix sits 8 m inside
     the hall: the start is where the fitted walk first leaves the building, not inside it."""

@@ -140,7 +140,8 @@ class _GraphBackend(FusedEstimator):
         self._theta_prev = 0.0  # the last step's raw PDR heading as a Pose2 angle
         self._since = np.zeros(2)  # world-frame motion since the newest node (dead reckoning)
         self._delta = np.zeros(2)  # the bridge's correction to it
-        self._bP = np.eye(2)  # the bridge's position covariance
+        self._bP = np.eye(2)  # the bridge's position covariance (its ranges' gain) ...
+        self._rP = np.eye(2)  # ... and the one reported: the node's, grown by the walk (estimate())
         self.theta_var = c.init_heading_sd**2  # heading variance of the newest node (for the bridge)
         self._pending: list[tuple[str, object, np.ndarray]] = []  # measurements waiting for the next node
         self._last_uwb = -math.inf
@@ -404,7 +405,11 @@ class _GraphBackend(FusedEstimator):
         """A new node: the bridge restarts from it (its ranges are now factors on the node)."""
         self._since[:] = 0.0
         self._delta[:] = 0.0
+        self._bridge_from_node()
+
+    def _bridge_from_node(self) -> None:
         self._bP = self.cov.copy()
+        self._rP = self.cov.copy()
 
     def _grow_bridge(self, d: float, th: float) -> None:
         """Step noise of a partial step along heading ``th``, plus the newest node's own heading
@@ -415,7 +420,9 @@ class _GraphBackend(FusedEstimator):
         v = np.array([-u[1], u[0]])
         along = (c.step_length_sd * d) ** 2
         across = (c.step_heading_sd * d) ** 2 + self.theta_var * ((walked + d) ** 2 - walked**2)
-        self._bP = self._bP + along * np.outer(u, u) + across * np.outer(v, v)
+        grown = along * np.outer(u, u) + across * np.outer(v, v)
+        self._bP = self._bP + grown
+        self._rP = self._rP + grown
 
     def _bridge_uwb(self, r: np.ndarray, a: np.ndarray) -> None:
         c, uc = self.cfg, self.ucfg
@@ -439,7 +446,12 @@ class _GraphBackend(FusedEstimator):
             return None
         p = self._short_of_walls(self._position())
         if self.bridge:
-            c = self._bP
+            # The newest node's marginal grown by the walk since, not the bridge's own: the
+            # ranges the bridge takes whole carry errors that last about a second (uwb.nlos_tau),
+            # longer than a step, so they mostly repeat what the node's range factors said.
+            # Reporting the bridge's covariance, the FGO's NEES was 8.57 indoors and 13.25 in
+            # the seamless walk (seeds 0-4); reported from the node, 4.00 and 6.97 (2 is honest).
+            c = self._rP
         else:
             c = self.cov + np.eye(2) * float(self._since @ self._since) * self.cfg.step_length_sd**2
         e, n = self.admissible(float(p[0]), float(p[1]))
@@ -599,7 +611,7 @@ class Fgo(_GraphBackend):
                                      gsd * gsd, gsd * gsd, 0.03**2]))
         self.cov = np.eye(2) * st.sd**2
         self._delta[:] = 0.0
-        self._bP = self.cov.copy()
+        self._bridge_from_node()
         return [Gating(st.t, self.name, "gnss", Decision.ACCEPTED, f"re-acquired after long rejection, moved {d:.1f} m: {st.note}")]
 
     def _rebuild(self, t: float, exc: Exception) -> None:
@@ -633,7 +645,7 @@ class Fgo(_GraphBackend):
             self.stats["loosened"] = self.stats.get("loosened", 0) + 1
             cov = cov + np.diag([room * room, room * room, 0, 0, 0, 0])  # isotropic: body frame or not
             self.cov = self.cov + np.eye(2) * room * room
-            self._bP = self.cov.copy()
+            self._bridge_from_node()
         else:
             self.stats["refreshes"] += 1
         self._restart(t, cov)
