@@ -3,7 +3,8 @@
 Like gpsd and cgps (DESIGN.md §2), the app is only a client: closing it, or losing the SSH link,
 never stops a recording. The engine's state lives here; :mod:`fieldnav.engine_server` puts it on
 a Unix socket. Everything runs on one thread (the server's event loop calls :meth:`Engine.pump`
-and :meth:`Engine.command`), so the pipeline and the recorder are never touched concurrently,
+and :meth:`Engine.command`), so the pipeline and the recorder are never touched concurrently
+(the costliest back-ends may run in worker processes of their own: :mod:`fieldnav.parallel`),
 while the device reader threads stamp host time on their own — a slow client cannot distort a
 sample's time.
 

@@ -194,11 +194,11 @@ class ParallelPipeline:
     in this process, each other in a worker. Same calls and outputs as a Pipeline; the workers'
     outputs come with a later call (:meth:`poll` collects them without new input)."""
 
-    def __init__(self, settings, site, groups: list[list[str]], timing: bool = False,
+    def __init__(self, settings, site, groups: list[list[str]], mc=None, timing: bool = False,
                  reuse: "ParallelPipeline | None" = None) -> None:
         self._spec = (settings.to_dict(), site, timing)
         if groups[0]:
-            self.local = type(settings).from_dict({**self._spec[0], "estimators": groups[0]}).build(site, timing=timing)
+            self.local = type(settings).from_dict({**self._spec[0], "estimators": groups[0]}).build(site, mc, timing=timing)
         else:  # every back-end apart: this process still detects the steps
             self.local = Pipeline(site.frame, [], settings.pdr, lag=settings.lag, standing_gap=settings.standing_gap)
         # The workers of ``reuse`` (the pipeline this one replaces) that run the same back-ends

@@ -62,20 +62,20 @@ class PipelineSettings:
         """The pipeline of these settings; ``parallel``: the costliest back-ends each in a worker
         process of its own, as many as the cores allow (:mod:`fieldnav.parallel`; same outputs).
         ``replacing``: the pipeline this one replaces, closed here (its workers are reused)."""
+        pipe = None
         if parallel:
             from fieldnav.parallel import ParallelPipeline, plan
 
             groups = plan(self.estimators)
             if len(groups) > 1:
-                pipe = ParallelPipeline(self, site, groups, timing=timing, reuse=replacing)
-                if replacing is not None:
-                    replacing.close()
-                return pipe
+                pipe = ParallelPipeline(self, site, groups, mc, timing=timing, reuse=replacing)
+        if pipe is None:
+            mc = mc or MapConstraint(site)
+            pipe = Pipeline(site.frame, self.build_estimators(site, mc), self.pdr, lag=self.lag,
+                            standing_gap=self.standing_gap, timing=timing)
         if replacing is not None:
             replacing.close()
-        mc = mc or MapConstraint(site)
-        return Pipeline(site.frame, self.build_estimators(site, mc), self.pdr, lag=self.lag,
-                        standing_gap=self.standing_gap, timing=timing)
+        return pipe
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -408,6 +408,7 @@ class _GraphBackend(FusedEstimator):
         self._bridge_from_node()
 
     def _bridge_from_node(self) -> None:
+        """Both bridge covariances start again from the newest node's marginal."""
         self._bP = self.cov.copy()
         self._rP = self.cov.copy()
 
