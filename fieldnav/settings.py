@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 
 from fieldnav.estimators.base import Estimator
 from fieldnav.estimators.eskf import Eskf, EskfConfig
-from fieldnav.estimators.fgo import Fgo, FgoConfig
+from fieldnav.estimators.fgo import Fgo
+from fieldnav.estimators.graph import FgoConfig
 from fieldnav.estimators.pf import ParticleFilter, PfConfig
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.pdr import PdrConfig

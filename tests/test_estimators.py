@@ -346,11 +346,11 @@ def test_fgo_map_factor_pushes_across_the_facade_only(demo_map):
     matches finite differences, it is silent outside, and it says nothing along the façade."""
     import gtsam
 
-    from fieldnav.estimators.fgo import _map_factor
+    from fieldnav.estimators.graph import map_factor
 
     poly = demo_map.forbidden.geoms[0] if hasattr(demo_map.forbidden, "geoms") else demo_map.forbidden
     c = poly.representative_point()
-    f = _map_factor(demo_map, 0, c.x, c.y, np.eye(2), 0.3)
+    f = map_factor(demo_map, 0, c.x, c.y, np.eye(2), 0.3)
     assert f is not None
     v = gtsam.Values()
     v.insert(0, gtsam.Pose2(c.x, c.y, 0.7))
@@ -459,7 +459,7 @@ def test_fgo_step_heading_is_gaussian_outdoors_and_robust_indoors():
     import gtsam
 
     from fieldnav.estimators import Fgo
-    from fieldnav.estimators.fgo import S, X, _pdr_factor
+    from fieldnav.estimators.graph import S, X, pdr_factor
 
     v = gtsam.Values()
     v.insert(X(0), gtsam.Pose2(1.0, 2.0, 0.3))
@@ -480,8 +480,8 @@ def test_fgo_step_heading_is_gaussian_outdoors_and_robust_indoors():
     assert indoor[0].error(v) < 0.5 * heading_loss  # Huber: down-weighted
 
     unit = gtsam.noiseModel.Unit.Create
-    whole = _pdr_factor(X(0), X(1), S(0), 0.7, 0.1, unit(3))
-    parts = _pdr_factor(X(0), X(1), S(0), 0.7, 0.1, unit(2), slice(0, 2))
+    whole = pdr_factor(X(0), X(1), S(0), 0.7, 0.1, unit(3))
+    parts = pdr_factor(X(0), X(1), S(0), 0.7, 0.1, unit(2), slice(0, 2))
     assert np.allclose(parts.unwhitenedError(v), whole.unwhitenedError(v)[:2])
     assert np.allclose(parts.linearize(v).jacobian()[0], whole.linearize(v).jacobian()[0][:2])
 
@@ -524,7 +524,7 @@ def test_fgo_conditioning_factor_gives_the_node_the_moments():
     the map's truncation, as a factor the smoother can keep."""
     import gtsam
 
-    from fieldnav.estimators.fgo import _conditioning_factor
+    from fieldnav.estimators.graph import conditioning_factor
 
     mu, P = np.array([1.0, 2.0]), np.array([[4.0, 1.0], [1.0, 3.0]])
     m, C = np.array([2.5, 1.2]), np.array([[1.5, 0.2], [0.2, 1.0]])
@@ -534,7 +534,7 @@ def test_fgo_conditioning_factor_gives_the_node_the_moments():
     rot = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
     cov3[:2, :2], cov3[2, 2] = rot.T @ P @ rot, 0.01  # Pose2 covariance is in the body frame
     g.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(mu[0], mu[1], theta), gtsam.noiseModel.Gaussian.Covariance(cov3)))
-    g.add(_conditioning_factor(0, mu, P, m, C))
+    g.add(conditioning_factor(0, mu, P, m, C))
     v.insert(0, gtsam.Pose2(mu[0], mu[1], theta))
     res = gtsam.GaussNewtonOptimizer(g, v).optimize()
     p = res.atPose2(0)
@@ -635,8 +635,8 @@ def test_fgo_restart_keeps_the_joint_distribution_of_position_error_and_scale():
     import gtsam
 
     from fieldnav.estimators import Fgo
-    from fieldnav.estimators.fgo import G, S, X
     from fieldnav.estimators.gnss_policy import Start
+    from fieldnav.estimators.graph import G, S, X
 
     f = Fgo()
     f._start(Start(0.0, 0.0, 0.0, 2.0))

@@ -2,8 +2,10 @@
 
 from fieldnav.estimators.base import EnuFix, Estimator
 from fieldnav.estimators.baselines import GnssRaw, PdrOnly, UwbLs
+from fieldnav.estimators.batch import BatchSmoother
 from fieldnav.estimators.eskf import Eskf, EskfConfig
-from fieldnav.estimators.fgo import BatchSmoother, Fgo, FgoConfig
+from fieldnav.estimators.fgo import Fgo
+from fieldnav.estimators.graph import FgoConfig
 from fieldnav.estimators.pf import ParticleFilter, PfConfig
 
 __all__ = ["BatchSmoother", "Fgo", "FgoConfig", "EnuFix", "Estimator", "Eskf", "EskfConfig", "GnssRaw", "ParticleFilter", "PdrOnly", "PfConfig", "UwbLs"]

@@ -1,0 +1,612 @@
+"""What the factor-graph back-ends share: the graph a walk becomes, on gtsam.
+
+One node ``x_k`` (``Pose2``: position and walking direction) per confirmed step, PDR between
+factors, and — unlike the paper's smoother — the same error model as the ESKF:
+
+* GNSS fixes as custom factors ``p_k + g_k = z`` with a correlated-error variable ``g_k`` per
+  node chained by Gauss–Markov factors (a fix's error lasts minutes, multipath tens of
+  seconds), robust (Huber) noise, the shared map check and multipath-jump detector;
+* UWB ranges tightly coupled as ``RangeFactor2D`` to anchors held as ``Point2`` variables with
+  tight priors (their timestamps are refreshed so the smoother never marginalises them),
+  Cauchy-robust, with the map's walls inflating the noise of NLOS ranges;
+* the building constraint as in the ESKF: a node the optimiser put inside a forbidden building
+  or through a wall gets the factor that conditions it on the admissible region (a hinge on
+  the nearest façade when that fails); a lost state is re-acquired from a window of fixes.
+
+Measurements that fall between two steps are attached to the next node, corrected by the part
+of the step still to be walked after them (the pipeline hands over partial steps). Between
+nodes the online output is a *bridge*: a two-state Kalman filter started from the newest
+node's marginal, moved by the partial steps and corrected by each UWB range set as it comes
+(the same robust range update as the ESKF), then dropped at the next node, which holds the
+same ranges as factors. Without it the output dead-reckons along the newest node's heading,
+which only the next steps pin down.
+
+The sliding window that solves it online is :mod:`fieldnav.estimators.fgo`; the offline batch
+reference that solves it once, :mod:`fieldnav.estimators.batch`.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import abstractmethod
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from fieldnav.estimators.base import EnuFix, FusedEstimator
+from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
+from fieldnav.mapconstraint import MapConstraint
+from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
+from fieldnav.orientation import wrap
+from fieldnav.uwb import (
+    UwbConfig,
+    lasting,
+    match_anchors,
+    nlos_temper,
+    robust_range_update,
+)
+
+X = lambda k: gtsam.symbol("x", k)  # noqa: E731 - step nodes
+G = lambda k: gtsam.symbol("g", k)  # noqa: E731 - correlated GNSS error at node k
+L = lambda j: gtsam.symbol("l", j)  # noqa: E731 - anchors
+S = lambda k: gtsam.symbol("s", k)  # noqa: E731 - step-length scale at node k
+
+
+@dataclass
+class FgoConfig:
+    """Factor-graph tuning; physical magnitudes as in the ESKF."""
+
+    lag: float = 5.0  # s of steps in the sliding window (10 s and 20 s measured no more accurate online, 1.5x and 3x the cost) ...
+    window_steps: int | None = None  # ... or, when set, this many step nodes
+    step_length_sd: float = 0.06  # fraction of each step
+    step_min_sd: float = 0.03  # m
+    step_heading_sd: float = math.radians(3.0)  # cross-track, per step
+    heading_rw: float = math.radians(3.0)  # rad per sqrt(minute): drift of the heading bias
+    pdr_huber: float | None = 1.345  # Huber threshold (sigmas) on step factors: a missed step or a heading jump breaks one link, not the window
+    robust_heading_outdoors: bool = False  # the heading link robust outdoors too (see _add_step)
+    init_heading_sd: float = math.radians(12.0)
+    init_scale_sd: float = 0.12
+    scale_rw: float = 0.01  # per sqrt(minute)
+    gnss: GnssModel = field(default_factory=GnssModel)
+    gnss_huber: float = 1.345
+    uwb: UwbConfig | None = None
+    # 10 Hz ranges whose NLOS errors last ~1 s are not independent: each counts this much (as in
+    # the PF). Measured on ten walks: NEES 27 -> 17 outdoors and 18 -> 13 indoors; RMSE outdoor
+    # 1.347 -> 1.305, seamless 0.779 -> 0.800, indoor unchanged. Through a wall or the torso: uwb.nlos_temper.
+    uwb_temper: float = 0.3
+    uwb_cauchy: float = 1.0  # sigmas (2.0 measured better indoors, worse outdoors and seamless: it trusts ranges through walls more)
+    uwb_gate: float = 4.0  # m (per wall in the way, +100 %): the bridge's range gate, as in the ESKF
+    uwb_iterations: int = 2
+    bridge: bool = True  # between nodes, correct the output with each UWB range set (see above)
+    group_ranges: bool = False  # one factor per anchor and step (their median) instead of one per range
+    uwb_wall_factor: float = 6.0
+    uwb_wall_bias: float = 0.3
+    anchor_sd: float = 0.02  # m, surveyed anchors
+    map_sd: float = 0.3  # m, the gating factor's pull onto the admissible boundary
+    # The map as the ESKF uses it (moments of the admissible region, walls, room when trapped)
+    # and re-acquisition of a lost state. Without them (the one-sided hinge alone), 20 GNSS-only
+    # outdoor walks gave 13.9 m RMSE (NEES 488; three ran away), with them 6.4 m (NEES 9.2);
+    # the standard scenarios moved by less than 0.5 %.
+    map_moments: bool = True
+    relocate: bool = True
+    gnss_agree: float = 9.21  # χ²(2) 99 %: a fix this consistent with the position keeps it from counting as lost
+    relinearize_threshold: float = 0.05
+    trap_distance: float = 3.0  # m the map may push nodes back before the state counts as trapped
+    # gtsam's fixed-lag smoother re-eliminates (and relinearises) the whole window each time it
+    # marginalises. Stamping nodes in blocks marginalises a block at once instead of one node a
+    # step, so the window spans lag … lag + block (window units). Measured on ten walks per
+    # scenario: a quarter cheaper, RMSE unchanged (seamless 0.720 -> 0.713, outdoor 1.306 -> 1.304 m).
+    marginalise_block: float = 2.5
+    relinearize_skip: int = 5  # updates between ISAM2's relinearisation checks (1: 10 % dearer, no more accurate)
+    covariance_every: int = 4  # nodes between marginal-covariance computations (for the output only)
+    refresh_nodes: int = 1200  # restart the smoother from its newest node this often (~10 min)
+    use_map: bool = True
+
+
+def gnss_error(z: np.ndarray):
+    """Custom factor error p + g − z on (Pose2, Point2), with its Jacobians."""
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
+        pose = v.atPose2(this.keys()[0])
+        g = v.atPoint2(this.keys()[1])
+        err = np.array([pose.x() + g[0] - z[0], pose.y() + g[1] - z[1]])
+        if H is not None:
+            c, s = math.cos(pose.theta()), math.sin(pose.theta())
+            H[0] = np.array([[c, -s, 0.0], [s, c, 0.0]])
+            H[1] = np.eye(2)
+        return err
+
+    return error
+
+
+class GraphBackend(FusedEstimator):
+    """What the sliding window and the batch share: turning steps and fixes into factors."""
+
+    def __init__(self, anchor_ids, anchors, map_constraint, config, name, walls) -> None:
+        self.cfg = c = config or FgoConfig()
+        super().__init__(name, anchor_ids, anchors, map_constraint, walls, c.use_map, c.gnss, c.uwb)
+        self.k = 0  # index of the newest node
+        self.node_t = 0.0
+        self.pose = gtsam.Pose2()  # estimate of the newest node
+        self.g = np.zeros(2)  # estimate of the newest node's correlated GNSS error
+        self.scale = 1.0  # estimate of the step-length scale
+        self.cov = np.eye(2)
+        self._theta_prev = 0.0  # the last step's raw PDR heading as a Pose2 angle
+        self._since = np.zeros(2)  # world-frame motion since the newest node (dead reckoning)
+        self._delta = np.zeros(2)  # the bridge's correction to it
+        self._bP = np.eye(2)  # the bridge's position covariance (its ranges' gain) ...
+        self._rP = np.eye(2)  # ... and the one reported: the node's, grown by the walk (estimate())
+        self.theta_var = c.init_heading_sd**2  # heading variance of the newest node (for the bridge)
+        self._pending: list[tuple[str, object, np.ndarray]] = []  # measurements waiting for the next node
+        self._last_uwb = -math.inf
+        self.relocator: Relocator | None = None  # Fgo: re-acquires a state lost for long
+        self._blocked = 0.0  # metres the map has pushed nodes back since one was last free
+        self._prev_node: tuple[float, float] | None = None  # the node before, after its map check
+        self.factors = gtsam.NonlinearFactorGraph()
+        self.values = gtsam.Values()
+        self.stamps: dict[int, float] = {}
+        self.stats = {"nodes": 0, "gnss_factors": 0, "uwb_factors": 0, "map_factors": 0, "gnss_rejected": 0,
+                      "rebuilds": 0, "refreshes": 0}
+
+    bridge = False  # the online output's bridge between nodes (Fgo; a batch has no online output)
+
+    def _stamp(self, t: float, k: int) -> float:
+        """The smoother's clock: seconds, or the node index when the window counts steps."""
+        x = float(k) if self.cfg.window_steps else t
+        b = self.cfg.marginalise_block
+        return math.floor(x / b) * b if b > 0 else x  # see FgoConfig.marginalise_block
+
+    # ------------------------------------------------------------------------ start
+    def _start(self, st: Start) -> list[Gating]:
+        c = self.cfg
+        self.initialised = True
+        self.k = 0
+        self.node_t = st.t
+        theta = self._theta_prev + st.bias  # Pose2 angle = π/2 − (ψ − b); see motion()
+        self.pose = gtsam.Pose2(st.e, st.n, theta)
+        self.values.insert(X(0), self.pose)
+        self.factors.add(gtsam.PriorFactorPose2(X(0), self.pose, gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([st.sd, st.sd, c.init_heading_sd]))))
+        sd, _ = c.gnss.correlated(max(self.guard.exposure(st.e, st.n), 0.0))
+        self.values.insert(S(0), float(st.scale))
+        self.factors.add(gtsam.PriorFactorDouble(S(0), float(st.scale), gtsam.noiseModel.Isotropic.Sigma(1, c.init_scale_sd)))
+        self.scale = float(st.scale)
+        self.stamps[S(0)] = self._stamp(st.t, 0)
+        self.values.insert(G(0), np.zeros(2))
+        self.factors.add(gtsam.PriorFactorPoint2(G(0), np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, sd)))
+        self.stamps[X(0)] = self.stamps[G(0)] = self._stamp(st.t, 0)
+        for j, a in enumerate(self.anchors):
+            self.values.insert(L(j), a[:2].copy())
+            self.factors.add(gtsam.PriorFactorPoint2(L(j), a[:2].copy(), gtsam.noiseModel.Isotropic.Sigma(2, c.anchor_sd)))
+            self.stamps[L(j)] = self._stamp(st.t, 0)
+        self.cov = np.eye(2) * st.sd**2
+        self._commit(st.t)
+        self._reset_bridge()
+        return [Gating(st.t, self.name, st.source, Decision.ACCEPTED, st.note)]
+
+    # ------------------------------------------------------------------------ motion
+    def motion(self, m: Motion) -> list[Gating]:
+        if not (math.isfinite(m.psi) and math.isfinite(m.length)) or m.length < 0:
+            return [Gating(m.t, self.name, "pdr", Decision.REJECTED, "non-finite step")]
+        theta_pdr = math.pi / 2 - m.psi  # the PDR heading as a Pose2 angle (CCW from east)
+        if not self.initialised:
+            self.starter.motion(m)
+            self._theta_prev = theta_pdr
+            return []
+        if self.relocator is not None:
+            self.relocator.motion(m)
+        d = m.length * m.fraction * self.scale
+        # Dead reckoning of the newest node's heading, turned by the PDR's relative heading.
+        th = self.pose.theta() + wrap(theta_pdr - self._theta_prev)
+        if self.bridge:
+            self._grow_bridge(d, th)
+        self._since += (d * math.cos(th), d * math.sin(th))
+        if not m.step_end:
+            return []
+        return self._add_node(m, theta_pdr)
+
+    def _add_node(self, m: Motion, theta_pdr: float) -> list[Gating]:
+        c = self.cfg
+        k0, k1 = self.k, self.k + 1
+        dth = wrap(theta_pdr - self._theta_prev)
+        self._theta_prev = theta_pdr
+        length = m.length
+        dt = max(m.t - self.node_t, 1e-3)
+        sig = np.array([max(c.step_length_sd * length, c.step_min_sd), max(c.step_heading_sd * length, c.step_min_sd),
+                        c.heading_rw * math.sqrt(dt / 60.0) + 1e-4])
+        self._add_step(k0, k1, length, dth, sig, self.guard.indoors(self.pose.x(), self.pose.y(), m.t))
+        self.factors.add(gtsam.BetweenFactorDouble(S(k0), S(k1), 0.0, gtsam.noiseModel.Isotropic.Sigma(
+            1, c.scale_rw * math.sqrt(dt / 60.0) + 1e-5)))
+        sl = self.scale * length
+        guess = self.pose.compose(gtsam.Pose2(sl * math.cos(dth), sl * math.sin(dth), dth))
+        if self.bridge:
+            # Linearise where the bridge is (it has the ranges heard since the last node): the
+            # robust range factors judge their residuals at the guess.
+            p = self._position()
+            guess = gtsam.Pose2(float(p[0]), float(p[1]), guess.theta())
+        self.values.insert(X(k1), guess)
+        self.values.insert(S(k1), self.scale)
+        self.stamps[S(k1)] = self._stamp(m.t, k1)
+        # Correlated GNSS error: Gauss–Markov from node to node, its sigma and time constant set
+        # by the façade exposure where the walker is.
+        sd, tau = c.gnss.correlated(self.guard.exposure(guess.x(), guess.y()))
+        phi = math.exp(-dt / tau)
+        self.values.insert(G(k1), phi * self.g)
+        self.factors.add(gm_factor(G(k0), G(k1), phi, sd * math.sqrt(1 - phi * phi) + 1e-3))
+        self.stamps[X(k1)] = self.stamps[G(k1)] = self._stamp(m.t, k1)
+        for j in range(len(self.anchors)):
+            self.stamps[L(j)] = self._stamp(m.t, k1)  # anchors are never marginalised
+        out = self._attach(k1, guess)
+        self.k, self.node_t = k1, m.t
+        self.stats["nodes"] += 1
+        self._commit(m.t)
+        out += self._gate_map(m.t)
+        self._reset_bridge()
+        return out
+
+    def _add_step(self, k0: int, k1: int, length: float, dth: float, sig: np.ndarray, indoors: bool) -> None:
+        """A step's factors (rows along, across, heading), Huber-robust so that a missed step
+        breaks one link and not the window. Indoors the heading row is robust too (the AHRS
+        heading jumps by 5–15° near steel and back tens of seconds later); outdoors it is a
+        Gaussian factor of its own: a robust heading link let GNSS multipath bend the track at
+        one step. Measured on seeds 0–9 (10–19): outdoor RMSE 1.204 -> 1.155 m (1.239 -> 1.207),
+        seamless 0.8125 -> 0.8116 m (0.667 -> 0.659), indoor unchanged (0.158 m)."""
+        c = self.cfg
+        whole = not c.pdr_huber or indoors or c.robust_heading_outdoors
+        rows = slice(0, 3) if whole else slice(0, 2)
+        noise = gtsam.noiseModel.Diagonal.Sigmas(sig[rows])
+        if c.pdr_huber:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.pdr_huber), noise)
+        self.factors.add(pdr_factor(X(k0), X(k1), S(k0), length, dth, noise, rows))
+        if not whole:
+            # The heading row alone, in C++ (no Python callback): a between factor whose
+            # translation is left free (a kilometre of sigma).
+            self.factors.add(gtsam.BetweenFactorPose2(X(k0), X(k1), gtsam.Pose2(0.0, 0.0, dth),
+                                                      gtsam.noiseModel.Diagonal.Sigmas(np.array([1e3, 1e3, sig[2]]))))
+
+    # ------------------------------------------------------------------------ measurements
+    def gnss(self, fix: EnuFix) -> list[Gating]:
+        t = fix.t
+        if not (math.isfinite(fix.e) and math.isfinite(fix.n)):
+            return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
+        self.guard.saw(fix.raw, t)
+        if not self.initialised:
+            st, why = self.starter.gnss(t, fix.e, fix.n)
+            if st is None:
+                return [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
+            return self._start(st) + self.catch_up(t)
+        if self.relocator is not None:
+            st = self.relocator.offer(t, fix.e, fix.n)
+            if st is not None:
+                return self._relocate(st)
+        e, n, scale = fix.e, fix.n, 1.0
+        here = self._here()
+        out, e, n, scale, usable = self.map_fix(t, e, n)
+        if not usable:
+            return out
+        nu = np.array([e, n]) - here - self.g
+        reason = self.guard.jump(t, nu, here[0], here[1], scale)
+        m = self.cfg.gnss
+        indoors = self.guard.indoors(here[0], here[1], t)
+        sigma = m.indoor_sigma if indoors else m.white_sigma * scale
+        if self.relocator is not None:
+            # Whether the fix fits the position, its correlated error at the prior's sigma (not
+            # at the estimated one: the smoother's error variable absorbs a lost position).
+            gsd, _ = m.correlated(max(self.guard.exposure(here[0], here[1]), 0.0))
+            nu0 = np.array([e, n]) - here
+            nis = float(nu0 @ np.linalg.solve(self._bP + np.eye(2) * (sigma**2 + gsd**2), nu0))
+            if reason or nis > self.cfg.gnss_agree:
+                note = self.relocator.rejected(t, fix.e, fix.n, indoors, self._last_uwb)
+                reason = reason + note if reason else ""
+            else:
+                self.relocator.agreed()
+        if reason:
+            self.stats["gnss_rejected"] += 1
+            return out + [Gating(t, self.name, "gnss", Decision.REJECTED, reason)]
+        self._pending.append(("gnss", (np.array([e, n]), sigma), self._since.copy()))
+        return out + [Gating(t, self.name, "gnss", Decision.ACCEPTED, "queued for the next step node")]
+
+    def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:
+        r, a, ids = match_anchors(msg, self.anchor_index, self.anchors)
+        if len(r) == 0:
+            return []
+        if not self.initialised:
+            st = self.starter.uwb(msg.t, r, a)
+            if st is None:
+                self.hold_uwb(msg)
+                return []
+            return self._start(st)
+        self._last_uwb, dt = msg.t, self.range_gap(msg.t)
+        self._pending.append(("uwb", (r, [self.anchor_index[i] for i in ids], dt), self._since.copy()))
+        if self.bridge:
+            self._bridge_uwb(r, a)
+        return []
+
+    def uwb_position(self, pos: UwbPosition) -> list[Gating]:
+        return []  # ranges are fused directly
+
+    def _attach(self, k: int, guess: gtsam.Pose2) -> list[Gating]:
+        """Turn the measurements queued since the last node into factors on node k.
+
+        Each is first moved to the node (by what was still walked after it); then the fixes
+        of one step become one factor (their median) and so do the ranges to each anchor: the
+        information is nearly the same (their errors are correlated over a step anyway), and
+        the graph stays small enough for the Pi.
+        """
+        c, uc = self.cfg, self.ucfg
+        here = np.array([guess.x(), guess.y()])
+        fixes, sigmas = [], []
+        ranges: dict[int, list[float]] = {}
+        gaps: dict[int, list[float]] = {}  # per range: s since the tag's previous range set
+        # Per anchor: squared height difference and the unit vector from it to the node
+        # (plain floats: a step brings ~20 ranges and numpy's overhead per tiny array dominated).
+        hx, hy = guess.x(), guess.y()
+        geo = []
+        for ae, an, az in self.anchors.tolist():
+            dd = max(math.hypot(hx - ae, hy - an), 1e-3)
+            geo.append(((uc.tag_height - az) ** 2, (hx - ae) / dd, (hy - an) / dd))
+        sx, sy = float(self._since[0]), float(self._since[1])
+        for kind, data, since in self._pending:
+            ox, oy = sx - float(since[0]), sy - float(since[1])  # what was still walked after the measurement
+            if kind == "gnss":
+                z, sigma = data
+                fixes.append(z + (ox, oy))
+                sigmas.append(sigma)
+                continue
+            r, idx, dt = data
+            for j, rj in zip(idx, r.tolist()):
+                dz2, ue, un = geo[j]
+                # the range the node would measure: horizontal range, moved along the walk
+                ranges.setdefault(j, []).append(math.sqrt(max(rj * rj - dz2, 0.01)) + ue * ox + un * oy)
+                gaps.setdefault(j, []).append(dt)
+        self._pending.clear()
+        if fixes:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.gnss_huber),
+                                                   gtsam.noiseModel.Isotropic.Sigma(2, float(np.median(sigmas))))
+            self.factors.add(gtsam.CustomFactor(noise, [X(k), G(k)], gnss_error(np.median(fixes, axis=0))))
+            self.stats["gnss_factors"] += 1
+        if ranges:
+            ids = sorted(ranges)
+            a = self.anchors[ids]
+            walls = self.walls_to(float(here[0]), float(here[1]), a)
+            lasts = lasting(float(here[0]), float(here[1]), float(wrap(math.pi / 2 - guess.theta())), a, walls)
+            for j, w, long, dz in zip(ids, walls, lasts, uc.tag_height - a[:, 2]):
+                # A group's median of n line-of-sight ranges carries about their information
+                # (1.25 σ/√n); through a wall the NLOS excess lasts about a second, so the ranges
+                # of one step share it and their median knows no more than one of them.
+                grouped = c.group_ranges and len(ranges[j]) > 1
+                shrink = 1.25 / math.sqrt(len(ranges[j])) if grouped and w == 0 else 1.0
+                for rng, dt in ([(float(np.median(ranges[j])), 1.0)] if grouped else zip(ranges[j], gaps[j])):
+                    rr = max(rng - c.uwb_wall_bias * w, 0.1)
+                    temper = nlos_temper(dt, uc, c.uwb_temper) if long else c.uwb_temper
+                    sigma = shrink * uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5)) / math.sqrt(temper)
+                    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
+                                                           gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+                    self.factors.add(gtsam.RangeFactor2D(X(k), L(j), rr, noise))
+                    self.stats["uwb_factors"] += 1
+        return []
+
+    def _gate_map(self, t: float) -> list[Gating]:
+        """Map gating of the newest node (Fgo); a batch gates its solution, in finish()."""
+        return []
+
+    def _relocate(self, st: Start) -> list[Gating]:
+        """Start a lost state again (Fgo, which has a ``relocator``; a batch follows its guide)."""
+        return []
+
+    # ------------------------------------------------------------------------ bridge
+    def _reset_bridge(self) -> None:
+        """A new node: the bridge restarts from it (its ranges are now factors on the node)."""
+        self._since[:] = 0.0
+        self._delta[:] = 0.0
+        self._bridge_from_node()
+
+    def _bridge_from_node(self) -> None:
+        """Both bridge covariances start again from the newest node's marginal."""
+        self._bP = self.cov.copy()
+        self._rP = self.cov.copy()
+
+    def _grow_bridge(self, d: float, th: float) -> None:
+        """Step noise of a partial step along heading ``th``, plus the newest node's own heading
+        uncertainty, which displaces everything walked since the node alike."""
+        c = self.cfg
+        walked = math.hypot(*self._since)
+        u = np.array([math.cos(th), math.sin(th)])
+        v = np.array([-u[1], u[0]])
+        along = (c.step_length_sd * d) ** 2
+        across = (c.step_heading_sd * d) ** 2 + self.theta_var * ((walked + d) ** 2 - walked**2)
+        grown = along * np.outer(u, u) + across * np.outer(v, v)
+        self._bP = self._bP + grown
+        self._rP = self._rP + grown
+
+    def _bridge_uwb(self, r: np.ndarray, a: np.ndarray) -> None:
+        c, uc = self.cfg, self.ucfg
+        p = self._position()
+        walls = self.walls_to(float(p[0]), float(p[1]), a)
+        # Untempered (unlike the factors): the bridge lives for one step and the node replaces
+        # it. Tempered like the factors it measured worse: indoor RMSE 0.173 -> 0.185 m (4 seeds).
+        sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
+        upd = robust_range_update(p, self._bP, r - c.uwb_wall_bias * walls, a, sig, uc,
+                                  c.uwb_gate * (1.0 + walls), c.uwb_iterations)
+        if upd is not None:
+            self._delta += upd.x - p
+            self._bP = upd.P
+
+    # ------------------------------------------------------------------------ output
+    def _position(self) -> np.ndarray:
+        return np.array([self.pose.x(), self.pose.y()]) + self._since + self._delta
+
+    def estimate(self, t: float) -> Estimate | None:
+        if not self.initialised:
+            return None
+        p = self._short_of_walls(self._position())
+        if self.bridge:
+            # The newest node's marginal grown by the walk since, not the bridge's own: the
+            # ranges the bridge takes whole carry errors that last about a second (uwb.nlos_tau),
+            # longer than a step, so they mostly repeat what the node's range factors said.
+            # Reporting the bridge's covariance, the FGO's NEES was 8.57 indoors and 13.25 in
+            # the seamless walk (seeds 0-4); reported from the node, 4.00 and 6.97 (2 is honest).
+            c = self._rP
+        else:
+            c = self.cov + np.eye(2) * float(self._since @ self._since) * self.cfg.step_length_sd**2
+        e, n = self.admissible(float(p[0]), float(p[1]))
+        return Estimate(t, self.name, e, n, (float(c[0, 0]), float(c[0, 1]), float(c[1, 1])),
+                        float(wrap(math.pi / 2 - self.pose.theta())), "ok")
+
+    def _short_of_walls(self, p: np.ndarray) -> np.ndarray:
+        """Between nodes the output is dead-reckoned (and bridged) from the newest node; it may
+        no more go through a wall than a node may, so it stops short of the first wall in the
+        way. Hugging the Lab's façade, the output had slipped through it and back on every
+        step (GNSS-only walks: 19 moves through a wall on seeds 0-9)."""
+        if self.map is None:
+            return p
+        node = np.array([self.pose.x(), self.pose.y()])
+        if not self.map.crosses_wall(node[0], node[1], float(p[0]), float(p[1])):
+            return p
+        lo, hi = 0.0, 1.0  # bisect for the last point of the way that is short of the wall
+        for _ in range(8):
+            mid = 0.5 * (lo + hi)
+            q = node + mid * (p - node)
+            if self.map.crosses_wall(node[0], node[1], float(q[0]), float(q[1])):
+                hi = mid
+            else:
+                lo = mid
+        return node + lo * (p - node)
+
+    @abstractmethod
+    def _commit(self, t: float) -> None:
+        """Hand the new factors and values to the solver (each back-end solves its own way)."""
+
+    def _here(self) -> np.ndarray:
+        """Current position, for gating measurements."""
+        return self._position()
+
+
+def map_factor(mc: MapConstraint, key: int, x: float, y: float, cov: np.ndarray, sigma: float) -> gtsam.CustomFactor | None:
+    """Feasibility penalty for a pose inside a forbidden building: a hinge on the half-plane
+    a·p ≥ b of the façade it most probably lies outside of (``MapConstraint.constraint_for``).
+
+    One-sided and one-dimensional: it pushes the node across the façade and says nothing along
+    it, nor once the node is outside. (A 2-D prior on the nearest boundary point, as before,
+    pinned the node along the façade too, to ±σ: the covariance collapsed, every later fix
+    looked like an outlier, and GNSS-only walks ran away.)
+    """
+    con = mc.constraint_for(x, y, cov)
+    if con is None:
+        return None
+    a, b = (float(con[0][0]), float(con[0][1])), float(con[1])
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
+        pose = v.atPose2(this.keys()[0])
+        gap = b - (a[0] * pose.x() + a[1] * pose.y())
+        active = gap > 0.0
+        if H is not None:
+            c, s = math.cos(pose.theta()), math.sin(pose.theta())
+            # ∂(a·p)/∂δ(x, y) = aᵀR(θ) in gtsam's body-frame tangent
+            H[0] = np.array([[-(a[0] * c + a[1] * s), -(-a[0] * s + a[1] * c), 0.0]]) if active else np.zeros((1, 3))
+        return np.array([gap if active else 0.0])
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, sigma), [key], error)
+
+
+def conditioning_factor(key: int, mu: np.ndarray, P: np.ndarray, m: np.ndarray, C: np.ndarray) -> gtsam.CustomFactor | None:
+    """The Gaussian factor that turns a node's marginal N(mu, P) into N(m, C): information
+    Λ = C⁻¹ − P⁻¹ (its positive part) about the point z with Λ(z − mu) = C⁻¹(m − mu)."""
+    Pi, Ci = np.linalg.inv(P), np.linalg.inv(C)
+    w, V = np.linalg.eigh(0.5 * ((Ci - Pi) + (Ci - Pi).T))
+    keep = w > 1e-6 * max(float(np.max(np.abs(w))), 1e-12)
+    if not keep.any():
+        return None
+    w, V = w[keep], V[:, keep]
+    z = mu + V @ ((V.T @ (Ci @ (m - mu))) / w)
+    W = np.sqrt(w)[:, None] * V.T  # (k, 2): the whitened residual is W (p − z)
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
+        pose = v.atPose2(this.keys()[0])
+        r = W @ (np.array([pose.x(), pose.y()]) - z)
+        if H is not None:
+            c, s = math.cos(pose.theta()), math.sin(pose.theta())
+            H[0] = np.hstack([W @ np.array([[c, -s], [s, c]]), np.zeros((len(w), 1))])
+        return r
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(w)), [key], error)
+
+
+def pdr_factor(k0: int, k1: int, ks: int, length: float, dth: float, noise,
+                rows: slice = slice(0, 3)) -> gtsam.CustomFactor:
+    """A step: x1 relative to x0 is (s·L·cos Δθ, s·L·sin Δθ, Δθ), with the scale s a variable;
+    ``rows`` picks which of the three this factor holds (see ``GraphBackend._add_step``).
+
+    Analytic Jacobians in gtsam's Pose2 tangent convention (body-frame translation, then
+    rotation): d = R(θ0)ᵀ(p1 − p0), ∂d/∂δp0 = −I, ∂d/∂δθ0 = (d_y, −d_x), ∂d/∂δp1 = R(θ1 − θ0).
+    """
+    cdt, sdt = math.cos(dth), math.sin(dth)
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
+        p0, p1 = v.atPose2(this.keys()[0]), v.atPose2(this.keys()[1])
+        sc = v.atDouble(this.keys()[2])
+        c0, s0 = math.cos(p0.theta()), math.sin(p0.theta())
+        vx, vy = p1.x() - p0.x(), p1.y() - p0.y()
+        dx, dy = c0 * vx + s0 * vy, -s0 * vx + c0 * vy
+        rel = wrap(p1.theta() - p0.theta())
+        err = np.array([dx - sc * length * cdt, dy - sc * length * sdt, wrap(rel - dth)])
+        if H is not None:
+            cr, sr = math.cos(rel), math.sin(rel)
+            H[0] = np.array([[-1.0, 0.0, dy], [0.0, -1.0, -dx], [0.0, 0.0, -1.0]])[rows]
+            H[1] = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])[rows]
+            H[2] = np.array([[-length * cdt], [-length * sdt], [0.0]])[rows]
+        return err[rows]
+
+    return gtsam.CustomFactor(noise, [k0, k1, ks], error)
+
+
+def gauss_newton(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: gtsam.Ordering,
+                 iterations: int = 30, tol: float = 1e-5) -> gtsam.Values:
+    """Gauss–Newton with step halving, driven from Python.
+
+    gtsam's own optimisers linearise on worker threads, and with Python custom factors every
+    thread then waits for the interpreter lock: measured here, 1.7 s an iteration instead of
+    50 ms for the same linearise-and-solve done from Python.
+    """
+    err = graph.error(values)
+    for _ in range(iterations):
+        delta = graph.linearize(values).optimize(ordering)
+        step = 1.0
+        while step > 1e-3:
+            trial = values.retract(delta.scale(step)) if step != 1.0 else values.retract(delta)
+            new_err = graph.error(trial)
+            if new_err <= err:
+                break
+            step *= 0.5
+        else:
+            return values
+        converged = (err - new_err) <= tol * max(err, 1e-9)
+        values, err = trial, new_err
+        if converged:
+            break
+    return values
+
+
+def node_prior(values: gtsam.Values, pose: int, g: int, s: int, cov: np.ndarray) -> gtsam.LinearContainerFactor:
+    """A Gaussian prior on a node's pose (3, tangent space), GNSS error (2) and step scale (1) at
+    once, cross-covariances kept: the whitened Jacobian R (RᵀR = cov⁻¹) split by variable,
+    linearised at ``values``, where a marginal covariance is expressed too."""
+    info = np.linalg.inv(0.5 * (cov + cov.T))
+    r = np.linalg.cholesky(0.5 * (info + info.T)).T
+    jac = gtsam.JacobianFactor(pose, r[:, :3], g, r[:, 3:5], s, r[:, 5:], np.zeros(6), gtsam.noiseModel.Unit.Create(6))
+    return gtsam.LinearContainerFactor(jac, values)  # keeps a copy of just its keys' values
+
+
+def gm_factor(k0: int, k1: int, phi: float, sigma: float) -> gtsam.LinearContainerFactor:
+    """Gauss–Markov link g1 = φ·g0 + w between two correlated-error variables.
+
+    It is linear, so it goes in as a linear factor (exact for vector variables): gtsam then
+    evaluates it in C++ instead of calling back into Python at every relinearisation.
+    """
+    zero = gtsam.Values()
+    zero.insert(k0, np.zeros(2))
+    zero.insert(k1, np.zeros(2))
+    jac = gtsam.JacobianFactor(k0, (-phi / sigma) * np.eye(2), k1, np.eye(2) / sigma, np.zeros(2),
+                               gtsam.noiseModel.Unit.Create(2))
+    return gtsam.LinearContainerFactor(jac, zero)
