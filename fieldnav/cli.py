@@ -258,13 +258,18 @@ def _cmd_app(args: argparse.Namespace) -> int:
     return 0
 
 
+# A command's own --site (or --demo) leaves the one given before the command alone: with a
+# default of its own, argparse let `fieldnav --site campus.toml record` record on the demo site.
+SITE_HELP = "site file (default: the one given before the command, else the demo site)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     from fieldnav.site import DEMO_SITE
 
     p = argparse.ArgumentParser(prog="fieldnav", description="Seamless outdoor–indoor pedestrian positioning kit.")
     p.add_argument("--version", action="version", version=f"fieldnav {__version__}")
     p.add_argument("--demo", action="store_true", help="run on emulated devices (no hardware needed)")
-    p.add_argument("--site", default=str(DEMO_SITE), help="site file for a newly started engine")
+    p.add_argument("--site", default=str(DEMO_SITE), help="site file (default: the demo site); the app's is the site of an engine it starts")
     sub = p.add_subparsers(dest="command")
     b = sub.add_parser("bench", help="benchmark every estimator on the simulator (the paper's table)")
     b.add_argument("--seeds", type=int, default=3, help="walks per scenario (seeds 0..N-1; default 3)")
@@ -272,7 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start at seed S (S..S+N-1): a held-out check on walks nothing was tuned on")
     b.add_argument("--json", metavar="PATH", help="also write the results as JSON")
     b.add_argument("--scenarios", metavar="LIST", help="comma-separated subset of indoor,outdoor,seamless")
-    b.add_argument("--site", default=str(DEMO_SITE), help="site file (default: the demo site)")
+    b.add_argument("--site", default=argparse.SUPPRESS, help=SITE_HELP)
     b.add_argument("--realtime-seconds", type=float, default=3600.0,
                    help="length of the walk that measures the realtime factor (0 skips it)")
     b.add_argument("--soak-hours", type=float, default=0.0, metavar="H",
@@ -304,9 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--foreground", action="store_true", help="run in this process (systemd); `fieldnav` starts one detached")
     n.add_argument("--stop", action="store_true", help="stop the running engine (a recording is closed cleanly)")
     n.add_argument("--status", action="store_true", help="is an engine running, and is it recording?")
-    n.add_argument("--demo", action="store_true", help="on emulated devices")
+    n.add_argument("--demo", action="store_true", default=argparse.SUPPRESS, help="on emulated devices")
     n.add_argument("--scenario", default="seamless", choices=("indoor", "outdoor", "seamless"), help="the demo's walk")
-    n.add_argument("--site", default=str(DEMO_SITE))
+    n.add_argument("--site", default=argparse.SUPPRESS, help=SITE_HELP)
     n.add_argument("--sessions", default="sessions", help="where recordings go")
     n.set_defaults(func=_cmd_engine)
 
@@ -318,6 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from fieldnav.engine_server import EngineStartError
     from fieldnav.footprints import MapFileError
     from fieldnav.site import SiteError
 
@@ -329,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return args.func(args)
-    except (SiteError, MapFileError, *cli_sessions.errors(), *cli_field.errors()) as exc:
+    except (SiteError, MapFileError, EngineStartError, *cli_sessions.errors(), *cli_field.errors()) as exc:
         print(f"fieldnav: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

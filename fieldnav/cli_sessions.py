@@ -218,7 +218,7 @@ def _cmd_import(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub) -> None:
-    from fieldnav.site import DEMO_SITE
+    from fieldnav.cli import SITE_HELP
 
     r = sub.add_parser("record", help="record a labelled session (headless: devices, emulated or simulated)")
     r.add_argument("--headless", action="store_true", help="without the app (SSH shell, systemd)")
@@ -232,7 +232,7 @@ def add_parsers(sub) -> None:
     r.add_argument("--scenario", choices=("indoor", "outdoor", "seamless", "other"))
     r.add_argument("--operator", default="")
     r.add_argument("--notes", default="")
-    r.add_argument("--site", default=str(DEMO_SITE))
+    r.add_argument("--site", default=argparse.SUPPRESS, help=SITE_HELP)
     r.add_argument("--raw", action="store_true", help="also keep the devices' raw bytes (/raw/<device>)")
     r.add_argument("--estimators", default="eskf,fgo,pf")
     r.add_argument("--set", action="append", metavar="NAME=VALUE", help="a pipeline setting, e.g. pdr.k=0.47")
@@ -270,7 +270,7 @@ def add_parsers(sub) -> None:
     i.add_argument("--imu", metavar="TOPIC", help="default: the first sensor_msgs/msg/Imu topic")
     i.add_argument("--mag", metavar="TOPIC", help="default: the first sensor_msgs/msg/MagneticField topic")
     i.add_argument("--gnss", metavar="TOPIC", help="default: the first sensor_msgs/msg/NavSatFix topic")
-    i.add_argument("--site", default=str(DEMO_SITE))
+    i.add_argument("--site", default=argparse.SUPPRESS, help=SITE_HELP)
     i.add_argument("--name")
     i.add_argument("--scenario", default="other", choices=("indoor", "outdoor", "seamless", "other"))
     i.add_argument("--operator", default="")

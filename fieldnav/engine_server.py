@@ -287,17 +287,41 @@ def _extend(tracks: dict[str, np.ndarray], new: dict[str, list]) -> None:
         tracks[name] = (np.concatenate([old, arr]) if old is not None and len(old) else arr)[-TRACK_KEEP:]
 
 
+class EngineStartError(RuntimeError):
+    """The engine could not be started; the message says why (the last line it logged)."""
+
+
 def spawn_engine(args: list[str], wait: float = 30.0) -> Path:
     """Start ``fieldnav engine --foreground ARGS`` detached (its own session, so closing the
-    terminal or the SSH link does not stop it) and wait until its socket answers."""
+    terminal or the SSH link does not stop it) and wait until its socket answers. An engine
+    that exits first (a broken site file) ends the wait at once, with its own one-line reason."""
     path = socket_path()
-    log = open(runtime_dir() / "engine.log", "ab")  # noqa: SIM115 - handed to the child
-    subprocess.Popen([sys.executable, "-m", "fieldnav", "engine", "--foreground", *args], stdin=subprocess.DEVNULL,
-                     stdout=log, stderr=log, start_new_session=True, cwd=os.getcwd())
-    log.close()
+    log_path = runtime_dir() / "engine.log"
+    start = log_path.stat().st_size if log_path.exists() else 0
+    with open(log_path, "ab") as log:
+        child = subprocess.Popen([sys.executable, "-m", "fieldnav", "engine", "--foreground", *args],
+                                 stdin=subprocess.DEVNULL, stdout=log, stderr=log, start_new_session=True,
+                                 cwd=os.getcwd())
     end = time.monotonic() + wait
     while time.monotonic() < end:
         if engine_alive(path):
             return path
+        if child.poll() is not None:
+            break
         time.sleep(0.1)
-    raise RuntimeError(f"the engine did not start (see {runtime_dir() / 'engine.log'})")
+    raise EngineStartError(f"the engine did not start: {_last_word(log_path, start)} (log: {log_path})")
+
+
+def _last_word(log_path: Path, start: int) -> str:
+    """The last line the engine logged since ``start`` (byte offset), without its prefix."""
+    try:
+        with open(log_path, "rb") as f:
+            f.seek(start)
+            text = f.read().decode("utf-8", errors="replace")
+    except OSError:
+        text = ""
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    if not lines:
+        return "it said nothing"
+    last = lines[-1]
+    return last.removeprefix("fieldnav: ")

@@ -201,3 +201,40 @@ def test_recording_survives_its_client(tmp_path):
     finally:
         if eng.poll() is None:
             eng.kill()
+
+
+def test_a_broken_site_stops_the_engine_start_with_its_reason(tmp_path):
+    """`fieldnav record --headless` (and the app) start an engine; one that cannot load its site
+    exits at once, and the command says why in one line instead of waiting and a traceback."""
+    bad = tmp_path / "broken.toml"
+    bad.write_text("name = [unclosed\n")
+    env = {**os.environ, "FIELDNAV_RUNTIME_DIR": str(tmp_path / "rt")}
+    t0 = time.monotonic()
+    try:
+        res = subprocess.run([sys.executable, "-m", "fieldnav", "--site", str(bad), "record", "--headless", "--duration",
+                              "1"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+    finally:
+        sock = tmp_path / "rt" / "engine.sock"
+        if engine_alive(sock):  # the bug this guards against: an engine on the demo site instead
+            EngineClient(sock).request({"cmd": "shutdown"})
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    assert "the engine did not start" in res.stderr and "broken.toml" in res.stderr and "TOML" in res.stderr
+    assert time.monotonic() - t0 < 20  # not the whole 30-s wait
+    assert not (tmp_path / "sessions").exists() or not list((tmp_path / "sessions").iterdir())
+
+
+def test_options_before_the_command_reach_it():
+    """`fieldnav --site S record` records on S: a command's own --site / --demo default must not
+    overwrite what was given before the command (argparse's sub-parser defaults do)."""
+    from fieldnav.cli import build_parser
+    from fieldnav.site import DEMO_SITE
+
+    p = build_parser()
+    assert p.parse_args(["--site", "campus.toml", "record", "--headless"]).site == "campus.toml"
+    assert p.parse_args(["record", "--site", "lab.toml"]).site == "lab.toml"
+    assert p.parse_args(["record"]).site == str(DEMO_SITE)
+    assert p.parse_args(["--site", "campus.toml", "engine", "--foreground"]).site == "campus.toml"
+    assert p.parse_args(["--site", "campus.toml", "bench"]).site == "campus.toml"
+    assert p.parse_args(["--site", "campus.toml", "import", "bag.mcap"]).site == "campus.toml"
+    assert p.parse_args(["--demo", "engine", "--foreground"]).demo
+    assert p.parse_args(["engine", "--demo"]).demo and not p.parse_args(["engine"]).demo
