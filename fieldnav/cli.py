@@ -338,6 +338,10 @@ def main(argv: list[str] | None = None) -> int:
     except (SiteError, MapFileError, EngineStartError, *cli_sessions.errors(), *cli_field.errors()) as exc:
         print(f"fieldnav: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a folder that cannot be made, a full disk, a file not allowed
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"fieldnav: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("fieldnav: interrupted", file=sys.stderr)
         return 130

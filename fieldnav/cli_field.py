@@ -9,9 +9,9 @@ from pathlib import Path
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from fieldnav.calibration import add_walk, calibrate_session, combine
-    from fieldnav.sessions import open_session
+    from fieldnav.cli_sessions import open_recorded
 
-    walks = [calibrate_session(open_session(p), args.distance, args.unit) for p in args.sessions]
+    walks = [calibrate_session(open_recorded(p), args.distance, args.unit) for p in args.sessions]
     for p, w in zip(args.sessions, walks):
         print(f"{Path(p).name}: {len(w.amplitudes)} steps over {w.distance:g} m → K = {w.k:.4f} ({w.unit})")
     res = combine(walks)
@@ -26,7 +26,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def _cmd_survey(args: argparse.Namespace) -> int:
-    from fieldnav.sessions import open_session
+    from fieldnav.cli_sessions import open_recorded
     from fieldnav.survey import (
         read_points,
         save_anchors,
@@ -34,7 +34,7 @@ def _cmd_survey(args: argparse.Namespace) -> int:
         solve_from_samples,
     )
 
-    s = open_session(args.session)
+    s = open_recorded(args.session)
     site = s.site()
     points = read_points(args.points)
     samples = session_ranges(s, args.dwell)

@@ -117,11 +117,22 @@ def _record_with_engine(args: argparse.Namespace) -> int:
     return 0 if reply["ok"] else 1
 
 
-def _cmd_replay(args: argparse.Namespace) -> int:
-    from fieldnav.runner import replay
+def open_recorded(path):
+    """The session at ``path``, telling the operator when its recorder never closed it (power
+    lost, killed): what is there is read, and ``sessions recover`` makes the file whole."""
     from fieldnav.sessions import open_session
 
-    s = open_session(args.session)
+    s = open_session(path)
+    if not s.complete:
+        print(f"fieldnav: {s.path.name} is incomplete (its recorder did not close it); reading what is there. "
+              f"`fieldnav sessions recover {path}` repairs the file", file=sys.stderr)
+    return s
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from fieldnav.runner import replay
+
+    s = open_recorded(args.session)
     est = args.estimators.split(",") if args.estimators else None
     res = replay(s, Path(args.output), est, args.set or [])
     print(f"{args.output}: replayed {res.inputs} inputs, {res.outputs} outputs over {res.seconds:.1f} s")
@@ -162,9 +173,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     from fieldnav.evaluation import ascii_cdf, plot_cdf_png
     from fieldnav.review import evaluate, format_eval
-    from fieldnav.sessions import open_session
 
-    s = open_session(args.session)
+    s = open_recorded(args.session)
     res = evaluate(s, args.reference)
     errors = res.pop("_errors")
     print(format_eval(res))
@@ -184,9 +194,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from fieldnav.review import export
-    from fieldnav.sessions import open_session
 
-    s = open_session(args.session)
+    s = open_recorded(args.session)
     for p in export(s, args.format, Path(args.output_dir or s.path.parent)):
         print(p)
     return 0

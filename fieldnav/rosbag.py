@@ -11,13 +11,12 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from fieldnav.messages import GnssFix, ImuSample
-from fieldnav.sessions import Session, SessionError
+from fieldnav.sessions import READ_ERRORS, Session, SessionError
 
 IMU_TYPE, MAG_TYPE, FIX_TYPE = "sensor_msgs/msg/Imu", "sensor_msgs/msg/MagneticField", "sensor_msgs/msg/NavSatFix"
 
@@ -68,7 +67,7 @@ def bag_topics(path: Path) -> dict[str, str]:
     try:
         with open(path, "rb") as f:
             summary = make_reader(f).get_summary()
-    except (McapError, OSError, ValueError) as exc:
+    except READ_ERRORS as exc:
         raise SessionError(f"{path.name}: not a readable MCAP file ({exc})") from None
     if summary is None:
         raise SessionError(f"{path.name}: no summary (an unfinished bag?)")

@@ -9,6 +9,7 @@ where the data stops and writes them into a new, complete file.
 from __future__ import annotations
 
 import json
+import struct
 import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -24,6 +25,10 @@ from fieldnav.codec import decode
 from fieldnav.recorder import PROFILE, SENSOR_TOPICS
 from fieldnav.settings import PipelineSettings
 from fieldnav.site import Site, load_site
+
+# What reading a damaged or cut-off MCAP file raises (the mcap library's own errors, and
+# struct.error where a record's length field is cut off mid-way).
+READ_ERRORS = (McapError, EOFError, ValueError, OSError, AssertionError, struct.error)
 
 INPUT_TOPICS = (*SENSOR_TOPICS.values(), "/truth")
 
@@ -66,7 +71,7 @@ class Session:
             try:
                 for _schema, channel, msg in reader.iter_messages(topics=topics, log_time_order=False):
                     yield channel.topic, json.loads(msg.data), msg.log_time
-            except (McapError, EOFError, ValueError, OSError) as exc:
+            except READ_ERRORS as exc:
                 if self.complete:
                     raise SessionError(f"{self.path.name}: damaged ({exc}); try `fieldnav sessions recover`") from None
 
@@ -88,6 +93,8 @@ def open_session(path: str | Path) -> Session:
     path = Path(path)
     if not path.is_file():
         raise SessionError(f"{path}: no such session file")
+    if path.stat().st_size == 0:
+        raise SessionError(f"{path.name}: an empty file")
     labels: dict[str, str] = {}
     meta: dict[str, str] = {}
     settings: dict | None = None
@@ -107,8 +114,8 @@ def open_session(path: str | Path) -> Session:
                     attachments[rec.name] = rec.data
                 elif isinstance(rec, (Chunk, Message)):
                     break  # metadata and attachments come first in fieldnav files
-    except (McapError, EOFError, ValueError, OSError, KeyError) as exc:
-        raise SessionError(f"{path.name}: not a readable MCAP session ({exc})") from None
+    except (*READ_ERRORS, KeyError) as exc:
+        raise SessionError(f"{path.name}: not a readable MCAP session ({str(exc) or type(exc).__name__})") from None
     if not labels:
         raise SessionError(f"{path.name}: no fieldnav labels (not a fieldnav session; `fieldnav import` converts ROS 2 bags)")
     return Session(path, labels, meta, PipelineSettings.from_dict(settings or {}), attachments, complete)
@@ -120,7 +127,7 @@ def _has_footer(path: Path) -> bool:
             make_reader(f).get_summary()
             f.seek(-8, 2)
             return f.read(8) == bytes((137, 77, 67, 65, 80, 48, 13, 10))
-    except (McapError, EOFError, ValueError, OSError, AssertionError):
+    except READ_ERRORS:
         return False
 
 
@@ -230,7 +237,7 @@ def recover(path: str | Path) -> Recovered:
                             message(sub)
                 elif isinstance(rec, Message):
                     message(rec)
-        except (McapError, EOFError, ValueError, OSError, AssertionError):
+        except READ_ERRORS:
             pass  # the data ends here: everything before it is kept
         w.finish()
     backup = path.with_suffix(".mcap.damaged")

@@ -203,6 +203,39 @@ def test_bad_labels_and_files_get_one_line_errors(tmp_path):
     assert res.returncode == 2 and "Traceback" not in res.stderr and "bad.mcap" in res.stderr
 
 
+def test_a_cut_off_copy_is_read_up_to_the_cut(session, tmp_path):
+    """A session cut off anywhere (a copy interrupted, a card pulled): reading it yields what is
+    there or one SessionError, never a library error — cut inside a record's length field the
+    mcap reader raised struct.error, and replay, export and eval died with a traceback."""
+    path, _, _ = session
+    data = path.read_bytes()
+    read = []
+    for frac in (0.02, 0.1, 0.25, 0.5, 0.75, 0.9, 0.999):
+        cut = tmp_path / f"cut{frac}.mcap"
+        cut.write_bytes(data[: int(len(data) * frac)])
+        for n in range(0, 9):  # and every byte offset within a record header near there
+            cut.write_bytes(data[: int(len(data) * frac) + n])
+            try:
+                s = open_session(cut)
+            except SessionError:
+                continue
+            assert not s.complete
+            read.append(len(list(s.inputs())))
+    assert read and max(read) > 1000
+    cut.write_bytes(data[: len(data) // 2 + 3])
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "replay", str(cut), "-o", str(tmp_path / "o.mcap")],
+                         capture_output=True, text=True)
+    assert res.returncode == 0 and "Traceback" not in res.stderr and "incomplete" in res.stderr, res.stderr
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    with pytest.raises(SessionError, match="empty"):
+        open_session(empty)
+    # A folder that cannot be made is one line too (here: below a file).
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "export", str(path), "--format", "tum", "-o",
+                          str(empty / "out")], capture_output=True, text=True)
+    assert res.returncode == 1 and "Traceback" not in res.stderr and "empty.mcap/out" in res.stderr, res.stderr
+
+
 def test_nan_survives_the_round_trip():
     from fieldnav.codec import decode, encode
     from fieldnav.messages import GnssFix
