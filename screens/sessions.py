@@ -49,7 +49,7 @@ class SessionsScreen(EngineScreen):
         self.infos = list_sessions(self.folder) if self.folder.is_dir() else []
         for i in self.infos:
             t.add_row(i.path.name[:28], i.name[:16], i.scenario, i.operator[:10], f"{i.duration:.0f}s",
-                      f"{i.size / 2**20:.1f}", "ok" if i.health == "ok" else "DAMAGED" if "DAMAGED" in i.health else "?")
+                      f"{i.size / 2**20:.1f}", _health(i.health))
         if not self.infos:
             self.query_one("#result", Static).update(f"no sessions in {self.folder}/ yet — record one (r)")
 
@@ -90,3 +90,10 @@ class SessionsScreen(EngineScreen):
             return
         self.notify(f"recovered {r.messages} messages ({r.seconds:.0f} s); original kept as {r.backup.name}")
         self.action_reload()
+
+
+def _health(health: str) -> str:
+    """The health column, short: ok, DAMAGED (recover it) or what is wrong with an unreadable file."""
+    if health == "ok" or "DAMAGED" in health:
+        return health.split(":")[0]
+    return "empty" if "empty file" in health else "not a session" if "no fieldnav labels" in health else "unreadable"

@@ -149,9 +149,12 @@ def test_record_label_marker_stop_then_browse_and_evaluate(rig):
             s = open_session(path)
             assert s.labels["name"] == "lab-loop"
             assert [d["message"] for _, d, _ in s.messages(topics=["/events"])] == ["marker"]
+            (path.parent / "empty.mcap").write_bytes(b"")
+            (path.parent / "junk.mcap").write_bytes(b"junk")
             await pilot.press("escape", "b")
             await rig.tick(pilot)
             assert rig.app.screen.name == "sessions" and "lab-loop" in rig.text()
+            assert "empty" in rig.text() and "unreadable" in rig.text()  # what is wrong, not "?"
             await pilot.press("enter")
             await pilot.pause()
             text = rig.text()
