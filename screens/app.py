@@ -95,6 +95,7 @@ class FieldnavApp(App):
         self.client = client
         self.sessions_dir = sessions_dir
         self.last_events: list[dict] = []
+        self._engine_gone = False  # told once, not at every poll
 
     async def on_mount(self) -> None:
         self.install_screen(LiveScreen(), "live")
@@ -124,8 +125,10 @@ class FieldnavApp(App):
                 self.notify(ev["text"], severity="warning", timeout=6)
             elif ev["kind"] in ("device_back", "recording_started", "recording_stopped"):
                 self.notify(ev["text"], timeout=4)
-        if not self.client.connected:
-            self.notify("the engine is gone (fieldnav engine stopped?)", severity="error", timeout=10)
+        if not self.client.connected and not self._engine_gone:
+            self._engine_gone = True
+            self.notify("the engine is gone (stopped or killed). A recording it had is kept up to about its last "
+                        "second (fieldnav sessions recover closes the file). Quit and run fieldnav again.", severity="error", timeout=30)
 
     # -- actions ------------------------------------------------------------------------------
     def action_show(self, name: str) -> None:

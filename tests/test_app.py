@@ -162,6 +162,23 @@ def test_record_label_marker_stop_then_browse_and_evaluate(rig):
     run_app(go())
 
 
+def test_a_lost_engine_is_told_once(rig, monkeypatch):
+    """The engine killed under the app: one toast that says what happened and what to do, not
+    one more at every refresh (they stacked up over the screen)."""
+    told = []
+    monkeypatch.setattr(rig.app, "notify", lambda msg, **kw: told.append(msg))
+
+    async def go():
+        async with rig.app.run_test(size=(80, 24)) as pilot:
+            await rig.tick(pilot, 2)
+            rig.app.client.connected = False
+            for _ in range(5):
+                await rig.tick(pilot, 1)
+    run_app(go())
+    gone = [m for m in told if "engine is gone" in m]
+    assert len(gone) == 1 and "recover" in gone[0]
+
+
 def test_quitting_while_recording_asks(rig):
     async def go():
         async with rig.app.run_test(size=(80, 24)) as pilot:
