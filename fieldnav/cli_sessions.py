@@ -77,11 +77,24 @@ def _record_simulated(args: argparse.Namespace) -> int:
 def _record_with_engine(args: argparse.Namespace) -> int:
     """Devices (or --emulate): a thin client of the engine, started if none runs. Ctrl-C, SIGTERM
     or --duration stop the recording; lines typed meanwhile become event markers."""
+    from fieldnav.engine import RECORDED_EVENTS
     from fieldnav.engine_server import EngineClient, engine_alive, spawn_engine
 
-    if not engine_alive():
+    spawned = not engine_alive()
+    if spawned:
         spawn_engine((["--demo"] if args.emulate else []) + ["--site", args.site, "--sessions", str(SESSIONS_DIR)])
-    client = EngineClient(subscribe=False)
+    client = EngineClient()  # subscribed: the devices' events are printed as they come
+    snap = _first_snapshot(client)
+    if snap is not None and not snap.get("devices"):
+        # The engine takes the devices that answer when it starts: recording now would keep an
+        # empty file, however long the walk.
+        again = "run this again" if spawned else "`fieldnav engine --stop`, then run this again"
+        print(f"fieldnav record: no devices answered when the engine started; plug them in, {again} "
+              "(`fieldnav devices` lists what answers), or add --emulate", file=sys.stderr)
+        if spawned:
+            client.request({"cmd": "shutdown"})
+        client.close()
+        return 2
     if args.estimators != "eskf,fgo,pf":
         reply = client.request({"cmd": "select_estimators", "estimators": args.estimators.split(",")})
         if not reply["ok"]:
@@ -108,6 +121,9 @@ def _record_with_engine(args: argparse.Namespace) -> int:
                     print("  " + client.request({"cmd": "marker", "text": line})["message"], flush=True)
         else:
             stop.wait(0.5)
+        for ev in client.events():
+            if ev.get("kind") in RECORDED_EVENTS:
+                print(f"  {ev['text']}", flush=True)
         if not client.connected:
             print("fieldnav record: the engine went away", file=sys.stderr)
             return 1
@@ -127,6 +143,17 @@ def open_recorded(path):
         print(f"fieldnav: {s.path.name} is incomplete (its recorder did not close it); reading what is there. "
               f"`fieldnav sessions recover {path}` repairs the file", file=sys.stderr)
     return s
+
+
+def _first_snapshot(client, wait: float = 2.0) -> dict | None:
+    """The engine's first snapshot to a new subscriber (it sends one about ten times a second)."""
+    end = time.monotonic() + wait
+    while time.monotonic() < end and client.connected:
+        snap, _ = client.snapshot()
+        if snap is not None:
+            return snap
+        time.sleep(0.05)
+    return None
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:

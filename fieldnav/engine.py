@@ -110,6 +110,11 @@ class Track:
         return self.base + len(self.points), [[round(e, 3), round(n, 3)] for _, e, n in self.points[start:]]
 
 
+# Engine events a recording keeps (on /events, beside the operator's markers), with their
+# foxglove.Log level (2 info, 3 warning, 4 error).
+RECORDED_EVENTS = {"device_lost": 3, "device_back": 2, "fix_lost": 3, "error": 4}
+
+
 class Engine:
     """Devices in, estimates out, optionally into a recording; commands from clients."""
 
@@ -161,7 +166,16 @@ class Engine:
 
     def _event(self, kind: str, text: str, **extra) -> None:
         self.event_seq += 1
-        self.events.append({"seq": self.event_seq, "t": self.clock(), "kind": kind, "text": text, **extra})
+        t = self.clock()
+        self.events.append({"seq": self.event_seq, "t": t, "kind": kind, "text": text, **extra})
+        if kind in RECORDED_EVENTS and self.recorder is not None:
+            # In the file too: reviewing a walk, "the IMU was gone from 12 s to 20 s" explains
+            # a drift that the inputs alone only show as a gap.
+            self.recorder.event(t, text, kind, RECORDED_EVENTS[kind])
+
+    def report_error(self, what: str) -> None:
+        """A pump that raised (the server logs the traceback): the operator hears of it."""
+        self._event("error", f"engine error: {what}")
 
     # -- the loop -----------------------------------------------------------------------------
     def pump(self, slice_n: int = 400) -> int:

@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+import traceback
 from collections import deque
 from pathlib import Path
 
@@ -105,9 +106,22 @@ class Server:
                 self.path.unlink()
 
     async def _pump(self) -> None:
+        """Pump the engine until it stops. A bug that raises in one pump must not stop the
+        inputs for good (the task died unseen, and the engine served snapshots of nothing):
+        it is logged with its traceback once, told to the clients as an event, and the next
+        pump goes on."""
+        failing = ""
         while self.engine.running:
             t0 = time.process_time()
-            self.engine.pump()
+            try:
+                self.engine.pump()
+                failing = ""
+            except Exception as exc:  # noqa: BLE001 - see the docstring
+                what = f"{type(exc).__name__}: {exc}"
+                if what != failing:
+                    traceback.print_exc(file=sys.stderr)
+                    self.engine.report_error(what)
+                failing = what
             self.cpu_pump_s += time.process_time() - t0
             await asyncio.sleep(PUMP_S)
         self._stop.set()
@@ -139,6 +153,10 @@ class Server:
                 if req.get("cmd") == "shutdown":
                     self._stop.set()
         except (ConnectionError, asyncio.IncompleteReadError, ValueError):
+            pass
+        except asyncio.CancelledError:
+            # The engine is shutting down with this client attached. Ended as cancelled, the
+            # handler made asyncio print a traceback into the engine's log at every stop.
             pass
         finally:
             if feeder is not None:

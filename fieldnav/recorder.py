@@ -185,6 +185,12 @@ class Recorder:
         if self.active:
             self._guard(lambda: self._log(t, text, "marker"))
 
+    def event(self, t: float, text: str, kind: str, level: int = 2) -> None:
+        """Something that happened to the devices or the engine at host time ``t`` (``kind``:
+        device_lost, …; ``level`` as foxglove.Log's: 2 info, 3 warning, 4 error)."""
+        if self.active:
+            self._guard(lambda: self._log(t, text, kind, level))
+
     def flush(self) -> None:
         """Close the open chunk and make everything so far durable (normally once a second)."""
         if self.active:
@@ -338,8 +344,8 @@ class Recorder:
             "altitude": h, "position_covariance": cov, "position_covariance_type": 3 if finite else 0,
             "color": {"r": r, "g": g, "b": b, "a": 1.0}})
 
-    def _log(self, t: float, text: str, name: str) -> None:
-        self._msg("/events", "foxglove.Log", t, {"timestamp": stamp(self.epoch_offset + t), "level": 2,
+    def _log(self, t: float, text: str, name: str, level: int = 2) -> None:
+        self._msg("/events", "foxglove.Log", t, {"timestamp": stamp(self.epoch_offset + t), "level": level,
                                                  "message": text, "name": name, "file": "", "line": 0})
 
 

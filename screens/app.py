@@ -123,6 +123,8 @@ class FieldnavApp(App):
             self.last_events = (self.last_events + [ev])[-50:]
             if ev["kind"] in ("device_lost", "fix_lost"):
                 self.notify(ev["text"], severity="warning", timeout=6)
+            elif ev["kind"] == "error":
+                self.notify(ev["text"] + " (details in the engine's log)", severity="error", timeout=15)
             elif ev["kind"] in ("device_back", "recording_started", "recording_stopped"):
                 self.notify(ev["text"], timeout=4)
         if not self.client.connected and not self._engine_gone:

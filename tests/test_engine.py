@@ -238,3 +238,78 @@ def test_options_before_the_command_reach_it():
     assert p.parse_args(["--site", "campus.toml", "import", "bag.mcap"]).site == "campus.toml"
     assert p.parse_args(["--demo", "engine", "--foreground"]).demo
     assert p.parse_args(["engine", "--demo"]).demo and not p.parse_args(["engine"]).demo
+
+
+class _Unplugged(CannedSource):
+    """A canned device whose cable is pulled for a while (its health says lost)."""
+
+    def __init__(self, *a, gone=(3.0, 6.0)) -> None:
+        super().__init__(*a)
+        self.gone = gone
+
+    def health(self) -> dict:
+        h = super().health()
+        h["state"] = "lost" if self.gone[0] <= self._clock() < self.gone[1] else "ok"
+        return h
+
+
+def test_a_pulled_cable_is_in_the_recording(tmp_path):
+    """Reviewing a walk, the file says when a device was gone and when it came back."""
+    run, msgs = simulated_inputs("indoor", 0, 30.0)
+    clock = Clock()
+    eng = Engine(run.site, sources=[_Unplugged("xsens", list(msgs), clock, gone=(4.0, 7.0))], clock=clock,
+                 mode="canned", sessions_dir=tmp_path / "sessions")
+    advance(eng, clock, 1)
+    r = eng.command({"cmd": "start_recording", "labels": {"name": "pull"}})
+    advance(eng, clock, 9)
+    eng.command({"cmd": "stop_recording"})
+    logs = [(d["name"], d["level"], d["message"]) for _, d, _ in open_session(r["path"]).messages(topics=["/events"])]
+    assert logs == [("device_lost", 3, "xsens lost"), ("device_back", 2, "xsens back")]
+
+
+def test_a_pump_that_raises_does_not_stop_the_engine(canned, tmp_path, monkeypatch, capsys):
+    """One bad pump (a bug) is logged once and told to the clients; the next pumps go on. The
+    pump task used to die unseen: the engine kept serving snapshots, with no inputs, for good."""
+    eng, clock = canned
+    real, calls = eng.pump, []
+
+    def pump(*a, **kw):
+        calls.append(clock.t)
+        clock.t += 0.1
+        if len(calls) in (3, 4):
+            raise AttributeError("'Recorder' object has no attribute 'event'")
+        if len(calls) >= 40:
+            eng.running = False
+        return real(*a, **kw)
+
+    monkeypatch.setattr(eng, "pump", pump)
+    (tmp_path / "rt").mkdir(mode=0o700)
+    server = Server(eng, tmp_path / "rt" / "engine.sock")
+    import threading
+
+    th = threading.Thread(target=server.run, daemon=True)  # returns when the engine stops running
+    th.start()
+    th.join(20)
+    if th.is_alive():
+        server.stop()
+    assert not th.is_alive() and len(calls) >= 40 and eng.inputs > 0
+    errors = [e for e in eng.events if e["kind"] == "error"]
+    assert len(errors) == 1 and "no attribute 'event'" in errors[0]["text"]
+    assert capsys.readouterr().err.count("Traceback") == 1
+
+
+def test_recording_without_devices_is_refused(tmp_path):
+    """`record --headless` with nothing plugged in: one line that says so and what to do, no
+    empty file (the engine takes the devices that answer when it starts)."""
+    env = {**os.environ, "FIELDNAV_RUNTIME_DIR": str(tmp_path / "rt")}
+    try:
+        res = subprocess.run([sys.executable, "-m", "fieldnav", "record", "--headless", "--duration", "2"],
+                             cwd=tmp_path, env=env, capture_output=True, text=True, timeout=90)
+    finally:
+        sock = tmp_path / "rt" / "engine.sock"
+        if engine_alive(sock):
+            EngineClient(sock).request({"cmd": "shutdown"})
+    assert res.returncode == 2 and "no devices answered" in res.stderr and "Traceback" not in res.stderr, res.stderr
+    assert not (tmp_path / "sessions").exists() or not list((tmp_path / "sessions").glob("*.mcap"))
+    time.sleep(0.5)
+    assert not engine_alive(tmp_path / "rt" / "engine.sock")  # the engine it started is gone again
