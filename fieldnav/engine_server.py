@@ -148,7 +148,11 @@ class Server:
                     feeder = asyncio.create_task(self._feed(writer))
                     await self._send(writer, {"id": req.get("id"), "reply": {"ok": True, "message": "subscribed"}})
                     continue
-                reply = self.engine.command(req)
+                try:
+                    reply = self.engine.command(req)
+                except Exception as exc:  # noqa: BLE001 - a bug in one command must not drop the client
+                    traceback.print_exc(file=sys.stderr)
+                    reply = {"ok": False, "message": f"engine error: {type(exc).__name__}: {exc}"}
                 await self._send(writer, {"id": req.get("id"), "reply": reply})
                 if req.get("cmd") == "shutdown":
                     self._stop.set()

@@ -121,6 +121,12 @@ def test_server_socket_is_private_and_serves_clients(canned, tmp_path, monkeypat
     assert stat.S_IMODE(path.parent.stat().st_mode) == 0o700
     client = EngineClient(path)
     assert client.request({"cmd": "status"})["ok"]
+    # A command that raises what Engine.command does not expect (a bug) answers, and the
+    # client stays connected: the exception used to end the connection's handler.
+    monkeypatch.setattr(eng, "_cmd_marker", lambda cmd: 1 / 0)
+    bad = client.request({"cmd": "marker", "text": "x"})
+    assert not bad["ok"] and "ZeroDivisionError" in bad["message"]
+    assert client.request({"cmd": "status"})["ok"] and client.connected
     deadline = time.monotonic() + 5
     while client.snapshot()[0] is None:
         assert time.monotonic() < deadline
