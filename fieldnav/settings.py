@@ -95,6 +95,8 @@ class PipelineSettings:
             _assign(data, name.strip(), value.strip(), _optional(name.strip()))
         try:
             return PipelineSettings.from_dict(data)
+        except SettingsError:
+            raise  # says what is wrong already (an unknown estimator, from --estimators too)
         except (TypeError, ValueError) as exc:
             raise SettingsError(f"--set: {exc}") from None
 
@@ -152,7 +154,8 @@ def _parse(text: str, current, name: str):
             return [float(t) for t in items]
         return text
     except ValueError:
-        raise SettingsError(f"--set: {name} wants a {type(current).__name__}, not {text!r}") from None
+        kind = {"int": "an integer", "float": "a number", "bool": "true or false"}.get(type(current).__name__, "a list of numbers")
+        raise SettingsError(f"--set: {name} wants {kind}, not {text!r}") from None
 
 
 def _from_dict(cls, data):

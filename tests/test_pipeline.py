@@ -120,7 +120,12 @@ def test_settings_overrides_parse_types_and_refuse_unknown_names():
     assert PipelineSettings().with_overrides(["fgo.pdr_huber=off"]).fgo.pdr_huber is None  # on by default
     with pytest.raises(SettingsError):
         PipelineSettings().with_overrides(["fgo.no_such_thing=1"])
-    with pytest.raises(SettingsError):
+    with pytest.raises(SettingsError, match="pdr.k wants a number, not 'fast'"):
         PipelineSettings().with_overrides(["pdr.k=fast"])
+    with pytest.raises(SettingsError, match="pf.n wants an integer"):
+        PipelineSettings().with_overrides(["pf.n=many"])
+    # An unknown estimator is named as such (replay --estimators says it too), not as a --set.
+    with pytest.raises(SettingsError, match="^unknown estimator 'xyz'"):
+        PipelineSettings().with_overrides(["estimators=eskf,xyz"])
     with pytest.raises(SettingsError):
         PipelineSettings().with_overrides(["pdr.k=none"])  # not optional
