@@ -155,8 +155,7 @@ def realtime_factor(site: Site, mc: MapConstraint, seconds: float = 3600.0, seed
     gc.collect()
     gc.freeze()
     try:
-        if hasattr(pipe, "wait_ready"):
-            pipe.wait_ready()
+        pipe.wait_ready()
         t0 = time.perf_counter()
         for m in msgs:
             pipe.push(m)

@@ -152,6 +152,10 @@ class Pipeline:
     def close(self) -> None:
         """Nothing to release (a ParallelPipeline stops its workers)."""
 
+    def wait_ready(self, timeout: float = 60.0) -> bool:
+        """Ready at once (a ParallelPipeline waits for its workers to build their back-ends)."""
+        return True
+
     # ------------------------------------------------------------------------ internals
     def _refuse(self, out: list[Output], msg: object, why: str) -> list[Output]:
         kind = type(msg).__name__
