@@ -183,17 +183,21 @@ def test_recording_survives_its_client(tmp_path):
         line = eng.stdout.readline()
         assert "engine (demo)" in line, line
         path = tmp_path / "rt" / "engine.sock"
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 60
         while not engine_alive(path):
             assert time.monotonic() < deadline
             time.sleep(0.05)
         first = EngineClient(path)
+        deadline = time.monotonic() + 60  # the demo's devices may take a while on a loaded machine
+        while (first.snapshot()[0] or {}).get("steps", 0) < 3:  # inputs are flowing: the pre-roll has data
+            assert time.monotonic() < deadline, "no steps from the demo engine in 60 s"
+            time.sleep(0.1)
         r = first.request({"cmd": "start_recording", "labels": {"name": "survivor"}})
         assert r["ok"], r
         first.sock.close()  # the app dies mid-walk
         time.sleep(1.5)
         second = EngineClient(path)
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 60
         while (second.snapshot()[0] or {}).get("recording", {}).get("duration", 0) < 1.0:
             assert time.monotonic() < deadline
             time.sleep(0.05)

@@ -93,27 +93,43 @@ def test_replay_reproduces_the_estimates_bit_for_bit(session, tmp_path):
     assert c.estimates()["eskf"][-1].e != a["eskf"][-1].e
 
 
+def _durable_seconds(path, scratch) -> float:
+    """Seconds of messages a reader can already get from a file still being written."""
+    shutil.copyfile(path, scratch)
+    try:
+        times = [t for _, _, t in open_session(scratch).messages()]
+    except SessionError:  # nothing written yet
+        return 0.0
+    return (times[-1] - times[0]) / 1e9 if len(times) > 1 else 0.0
+
+
 def test_killed_recording_is_recovered(tmp_path):
+    """kill -9 mid-walk: everything the recorder had flushed survives `recover`. The test waits for
+    data on disk instead of a wall-clock sleep, so a loaded machine only makes it slower."""
     out = tmp_path / "killed.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "fieldnav", "record", "--headless", "--simulate", "indoor",
-                             "--duration", "60", "--name", "kill", "-o", str(out)],
+                             "--duration", "600", "--name", "kill", "-o", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    line = proc.stdout.readline()
-    assert line.startswith("recording"), line + proc.stderr.read()
-    started = time.monotonic()
-    time.sleep(5.0)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    elapsed = time.monotonic() - started
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("recording"), line + proc.stderr.read()
+        deadline, seen = time.monotonic() + 120, 0.0
+        while seen < 3.0:
+            assert time.monotonic() < deadline, f"only {seen:.1f} s on disk after 120 s"
+            time.sleep(0.5)
+            seen = _durable_seconds(out, tmp_path / "peek.bin")
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
     assert out.stat().st_size > 0
     assert list_sessions(tmp_path)[0].health.startswith("DAMAGED")
     with pytest.raises(SessionError):
         recover(tmp_path / "nothing.mcap")
     r = recover(out)
-    assert r.seconds >= elapsed - 1.5, (r.seconds, elapsed)  # ~1 s flush cadence + process start-up slack
+    assert r.seconds >= seen, (r.seconds, seen)
     assert r.backup.exists()
     s = open_session(out)
-    assert s.complete and len(list(s.inputs())) > 400
+    assert s.complete and len(list(s.inputs())) > 200
     assert list_sessions(tmp_path)[0].health == "ok"
 
 
