@@ -297,9 +297,8 @@ class MapConstraint:
 
         A fix inside a forbidden building is projected to the nearest admissible boundary, with
         inflated noise; one that would move too far is rejected. Nearest, not toward the
-        estimator's own position: a fix moved toward the estimate confirms the estimate, and a
-        filter on the wrong side of a building then kept itself there on its own projected fixes
-        (GNSS-only walks, FGO RMSE 18.8 m this way against 4.4 m nearest, four seeds).
+        estimator's own position: a fix moved toward the estimate confirms the estimate, so a
+        filter on the wrong side of a building would keep itself there on its own projected fixes.
         """
         if not self.is_forbidden(e, n):
             return FixCheck(Gating(t, estimator, source, Decision.ACCEPTED, "outside forbidden buildings"), e, n, 1.0)

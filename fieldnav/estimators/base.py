@@ -103,7 +103,7 @@ class FusedEstimator(Estimator):
         """Right after a GNSS start, the range set heard just before it (within ``HOLD_UWB``
         seconds). A start fitted to 20 s of canyon fixes is metres off along the street; the
         ranges the tag is already hearing pull it in, and the first estimate reported should
-        have them (seamless walks: first estimates 4-9 m off, 0.1 s later under 2 m)."""
+        have them."""
         msg, self._held_uwb = self._held_uwb, None
         if msg is None or not self.initialised or not 0.0 <= t - msg.t <= HOLD_UWB:
             return []
@@ -116,9 +116,9 @@ class FusedEstimator(Estimator):
     def walled(self, prev: tuple[float, float] | None, e: float, n: float, t: float) -> bool:
         """Whether the map's wall rule holds a move of the state from ``prev`` to (e, n): it went
         through a wall — unless it leaves the allowed building while the receiver sees the sky.
-        Then the walker is outside and the state was wrong to be in: holding it in let a state
-        that had drifted 0.7 m into the Lab beside a walker on the sidewalk be pushed back in at
-        every step for 20 s, 17 m off (outdoor walk, seed 1, UWB withheld)."""
+        Then the walker is outside and the state was wrong to be in: holding it in would push a
+        state that drifted into the building beside a walker on the sidewalk back in at every
+        step, further from the walker each time."""
         if prev is None or self.map is None or not self.map.crosses_wall(prev[0], prev[1], e, n):
             return False
         leaving = self.guard.exposure(prev[0], prev[1]) < 0 <= self.guard.exposure(e, n)

@@ -46,7 +46,8 @@ E, N, B, S, GE, GN = range(6)
 
 @dataclass
 class EskfConfig:
-    """ESKF tuning. Defaults are physical magnitudes (DESIGN.md §5), not fitted to the simulator."""
+    """ESKF tuning. Where each default comes from (a datasheet, a physical argument, or tuning
+    on the old simulator) is listed in docs/RESULTS.md, "Estimator constants"."""
 
     heading_bias: bool = True
     step_scale: bool = True
@@ -72,10 +73,9 @@ class EskfConfig:
     uwb_iterations: int = 2
     uwb_wall_factor: float = 6.0  # range sigma grows by this per wall the map puts in the way
     uwb_wall_bias: float = 0.3  # m a range is expected to be long per wall in its way (NLOS)
-    # 10 Hz ranges are not independent: each counts this much, as in the FGO and the PF. Measured
-    # on ten walks: NEES 6.1 -> 4.0 indoors, 16.9 -> 9.2 outdoors, 14.9 -> 9.0 seamless; RMSE
-    # outdoor 1.480 -> 1.323 m, indoor 0.187 -> 0.202, seamless 0.823 -> 0.824. A range through
-    # a wall or the wearer's torso counts less still: its error lasts (uwb.nlos_temper).
+    # 10 Hz ranges are not independent: their errors (NLOS above all) last longer than the 0.1 s
+    # between sets, so each counts this much, as in the FGO and the PF. A range through a wall or
+    # the wearer's torso counts less still: its error lasts (uwb.nlos_temper).
     uwb_temper: float = 0.3
     # Map
     use_map: bool = True  # the building map: constraint, façade exposure, indoor detection
@@ -219,12 +219,11 @@ class Eskf(FusedEstimator):
             return out
         # Between the soft and the hard gate the fix counts, its whole innovation covariance
         # inflated: the gain shrinks by the same factor, so the pull is bounded (it falls off as
-        # 1/|ν|) even when the state is vaguer than the fix. Inflating only the fix's noise let
-        # one doubtful fix drag a dead-reckoned state 15 m (GNSS-only walks at façades). A fix
-        # the map projected out of a building onto the far side of a wall from the state is
-        # doubtful by its depth there (metres): from deep inside, its nearest façade may be the
-        # far one. Not inflated so, a vague start followed two such fixes 30 m across the West
-        # hall (seamless walk, seed 11).
+        # 1/|ν|) even when the state is vaguer than the fix; inflating only the fix's noise
+        # leaves a vague state's gain near one, so a single doubtful fix would move it all the
+        # way. A fix the map projected out of a building onto the far side of a wall from the
+        # state is doubtful by its depth there (metres): from deep inside, its nearest façade
+        # may be the far one, and the walker is as likely to be on the near side.
         depth = 1.0
         if out and self.map is not None and c.project_doubt and self.map.crosses_wall(self.x[E], self.x[N], e, n):
             depth = scale / self.map.project_sigma_scale
@@ -359,15 +358,11 @@ class Eskf(FusedEstimator):
         Mahalanobis-nearest façade (:meth:`_truncate`); Euclidean projection is the last resort.
         ``walked``: the state got there by a step (not by a fix or range set); see the growth below.
 
-        Moments before truncation, ten GNSS-only outdoor walks: RMSE 8.32 -> 6.65 m, NEES 21.6 -> 5.7;
-        with the wall rule and re-acquisition from a window of fixes, 3.59 m, NEES 1.3. On ten
-        walks not looked at while developing (seeds 10–19): 10.4 -> 5.5 m, NEES 35.6 -> 2.6.
-        (Growing the covariance only once trapped, not at every push, gave 2.86 m on seeds 0–9
-        but 10.3 m and NEES 2142 on seeds 10–19: not kept.)
-
-        Measured on the ten outdoor walks with UWB withheld: NEES 231 -> 22 and RMSE 9.5 -> 8.3 m
-        against the former equality pseudo-measurement (σ 0.05 m on the façade line); the
-        standard scenarios moved by 2 % or less (four seeds each)."""
+        Moments, not an equality "on the façade": the map says only that the walker is outside,
+        not where along the façade or how far from it; a pseudo-measurement pinned to the façade
+        line claims far more, collapses the covariance and makes every later fix look like an
+        outlier. The position sigma grows at every push, not only once the state is trapped:
+        each push is evidence that the state, not the map, is wrong."""
         if self.map is None:
             return []
         e0, n0 = float(self.x[E]), float(self.x[N])
@@ -401,13 +396,10 @@ class Eskf(FusedEstimator):
             return []  # through a wall, and the evidence that it went through leaves no doubt
         # A walker does not keep walking into a wall: when the map keeps pushing the state back,
         # the state (not the map) is wrong, so its position uncertainty grows by what was blocked.
-        # After a fix or a range set the push is the truncation of that update's own Gaussian,
-        # and one push adds at most the trap distance: grown by all 12 m that one fix had pulled
-        # a vague start into the West hall, the next fix's moments put the state on the hall's
-        # far side, 37 m off (seamless walk, seed 11). Measured: seamless seeds 0-19 RMSE 1.570
-        # -> 0.751 m, max 38.9 -> 6.1 m; GNSS-only seeds 0-19 4.82 -> 4.84 m, seeds 20-39
-        # 6.82 -> 7.90 m (three walks already lost recover more slowly). Fresh seeds 40-59:
-        # seamless unchanged (0.811 m), GNSS-only 9.05 -> 9.50 m (lost walks either way).
+        # After a fix or a range set the push is the truncation of that update's own Gaussian:
+        # its length says how far the update pulled, not how wrong the state was, so one such
+        # push adds at most the trap distance. Grown by all of it, a state that one fix pulled
+        # deep into a building gets the sigma to land on the building's far side at the next.
         g = d if walked else min(d, self.cfg.trap_distance)
         self.P[E, E] += g * g
         self.P[N, N] += g * g

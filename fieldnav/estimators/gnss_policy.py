@@ -1,7 +1,8 @@
 """What every back-end knows about GNSS and UWB starts, in one place.
 
-* :class:`GnssModel` — the physical error model the back-ends assume (DESIGN.md §5 magnitudes:
-  a slow correlated error in the open, faster and larger multipath at façades, wild indoors).
+* :class:`GnssModel` — the error model the back-ends assume (a slow correlated error in the
+  open, faster and larger multipath at façades, wild indoors; each constant's origin is listed
+  in docs/RESULTS.md, "Estimator constants").
 * :class:`GnssGuard` — per-estimator bookkeeping: façade exposure from the map, whether the
   walker is indoors, and the multipath-jump detector.
 * :class:`Starter` — where a back-end starts: from GNSS fixes aligned with the walked PDR track
@@ -230,8 +231,8 @@ class Relocator:
     """Re-acquisition of a state that every fix has disagreed with for ``reacquire_after``
     seconds (outdoors, no UWB holding it): the state is what is wrong, so a fresh
     :class:`Starter` collects the coming fixes against the walked track and offers a new start,
-    as at the beginning of a walk. Jumping to the one fix at hand instead landed a lost ESKF on
-    a 20-m multipath fix and lost it again (GNSS-only walk)."""
+    as at the beginning of a walk. The one fix at hand may carry tens of metres of multipath:
+    a state moved onto it would be lost again."""
 
     def __init__(self, model: GnssModel, guard: GnssGuard, has_anchors: bool, uwb: UwbConfig | None = None) -> None:
         self.model, self.guard, self.has_anchors, self.ucfg = model, guard, has_anchors, uwb

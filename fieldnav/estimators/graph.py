@@ -55,9 +55,9 @@ S = lambda k: gtsam.symbol("s", k)  # noqa: E731 - step-length scale at node k
 
 @dataclass
 class FgoConfig:
-    """Factor-graph tuning; physical magnitudes as in the ESKF."""
+    """Factor-graph tuning; each default's origin is listed in docs/RESULTS.md, "Estimator constants"."""
 
-    lag: float = 5.0  # s of steps in the sliding window (10 s and 20 s measured no more accurate online, 1.5x and 3x the cost) ...
+    lag: float = 5.0  # s of steps in the sliding window (older nodes live on in its marginal prior; the cost grows with it) ...
     window_steps: int | None = None  # ... or, when set, this many step nodes
     step_length_sd: float = 0.06  # fraction of each step
     step_min_sd: float = 0.03  # m
@@ -72,10 +72,9 @@ class FgoConfig:
     gnss_huber: float = 1.345
     uwb: UwbConfig | None = None
     # 10 Hz ranges whose NLOS errors last ~1 s are not independent: each counts this much (as in
-    # the PF). Measured on ten walks: NEES 27 -> 17 outdoors and 18 -> 13 indoors; RMSE outdoor
-    # 1.347 -> 1.305, seamless 0.779 -> 0.800, indoor unchanged. Through a wall or the torso: uwb.nlos_temper.
+    # the ESKF and the PF). Through a wall or the torso: uwb.nlos_temper.
     uwb_temper: float = 0.3
-    uwb_cauchy: float = 1.0  # sigmas (2.0 measured better indoors, worse outdoors and seamless: it trusts ranges through walls more)
+    uwb_cauchy: float = 1.0  # sigmas: a range a few sigmas long (NLOS the map's walls do not explain) gets little say
     uwb_gate: float = 4.0  # m (per wall in the way, +100 %): the bridge's range gate, as in the ESKF
     uwb_iterations: int = 2
     bridge: bool = True  # between nodes, correct the output with each UWB range set (see above)
@@ -85,9 +84,8 @@ class FgoConfig:
     anchor_sd: float = 0.02  # m, surveyed anchors
     map_sd: float = 0.3  # m, the gating factor's pull onto the admissible boundary
     # The map as the ESKF uses it (moments of the admissible region, walls, room when trapped)
-    # and re-acquisition of a lost state. Without them (the one-sided hinge alone), 20 GNSS-only
-    # outdoor walks gave 13.9 m RMSE (NEES 488; three ran away), with them 6.4 m (NEES 9.2);
-    # the standard scenarios moved by less than 0.5 %.
+    # and re-acquisition of a lost state. The one-sided hinge alone says nothing along a façade
+    # and cannot free a window that settled on the wrong side of a building.
     map_moments: bool = True
     relocate: bool = True
     gnss_agree: float = 9.21  # χ²(2) 99 %: a fix this consistent with the position keeps it from counting as lost
@@ -95,10 +93,9 @@ class FgoConfig:
     trap_distance: float = 3.0  # m the map may push nodes back before the state counts as trapped
     # gtsam's fixed-lag smoother re-eliminates (and relinearises) the whole window each time it
     # marginalises. Stamping nodes in blocks marginalises a block at once instead of one node a
-    # step, so the window spans lag … lag + block (window units). Measured on ten walks per
-    # scenario: a quarter cheaper, RMSE unchanged (seamless 0.720 -> 0.713, outdoor 1.306 -> 1.304 m).
+    # step (cheaper), so the window spans lag … lag + block (window units).
     marginalise_block: float = 2.5
-    relinearize_skip: int = 5  # updates between ISAM2's relinearisation checks (1: 10 % dearer, no more accurate)
+    relinearize_skip: int = 5  # updates between ISAM2's relinearisation checks (a step moves the linearisation point little)
     covariance_every: int = 4  # nodes between marginal-covariance computations (for the output only)
     refresh_nodes: int = 1200  # restart the smoother from its newest node this often (~10 min)
     use_map: bool = True
@@ -248,10 +245,9 @@ class GraphBackend(FusedEstimator):
     def _add_step(self, k0: int, k1: int, length: float, dth: float, sig: np.ndarray, indoors: bool) -> None:
         """A step's factors (rows along, across, heading), Huber-robust so that a missed step
         breaks one link and not the window. Indoors the heading row is robust too (the AHRS
-        heading jumps by 5–15° near steel and back tens of seconds later); outdoors it is a
-        Gaussian factor of its own: a robust heading link let GNSS multipath bend the track at
-        one step. Measured on seeds 0–9 (10–19): outdoor RMSE 1.204 -> 1.155 m (1.239 -> 1.207),
-        seamless 0.8125 -> 0.8116 m (0.667 -> 0.659), indoor unchanged (0.158 m)."""
+        heading jumps by 5–15° near steel and back tens of seconds later); outdoors, away from
+        that steel, it is a Gaussian factor of its own: with a robust heading link, multipath
+        pulling on a node could bend the track at one step instead of along the window."""
         c = self.cfg
         whole = not c.pdr_huber or indoors or c.robust_heading_outdoors
         rows = slice(0, 3) if whole else slice(0, 2)
@@ -424,8 +420,8 @@ class GraphBackend(FusedEstimator):
         c, uc = self.cfg, self.ucfg
         p = self._position()
         walls = self.walls_to(float(p[0]), float(p[1]), a)
-        # Untempered (unlike the factors): the bridge lives for one step and the node replaces
-        # it. Tempered like the factors it measured worse: indoor RMSE 0.173 -> 0.185 m (4 seeds).
+        # Untempered (unlike the factors): the bridge lives for one step, and the node that
+        # replaces it holds the same ranges as tempered factors.
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
         upd = robust_range_update(p, self._bP, r - c.uwb_wall_bias * walls, a, sig, uc,
                                   c.uwb_gate * (1.0 + walls), c.uwb_iterations)
@@ -444,9 +440,8 @@ class GraphBackend(FusedEstimator):
         if self.bridge:
             # The newest node's marginal grown by the walk since, not the bridge's own: the
             # ranges the bridge takes whole carry errors that last about a second (uwb.nlos_tau),
-            # longer than a step, so they mostly repeat what the node's range factors said.
-            # Reporting the bridge's covariance, the FGO's NEES was 8.57 indoors and 13.25 in
-            # the seamless walk (seeds 0-4); reported from the node, 4.00 and 6.97 (2 is honest).
+            # longer than a step, so they mostly repeat what the node's range factors said: the
+            # covariance they shrink would count that information twice.
             c = self._rP
         else:
             c = self.cov + np.eye(2) * float(self._since @ self._since) * self.cfg.step_length_sd**2
@@ -457,8 +452,7 @@ class GraphBackend(FusedEstimator):
     def _short_of_walls(self, p: np.ndarray) -> np.ndarray:
         """Between nodes the output is dead-reckoned (and bridged) from the newest node; it may
         no more go through a wall than a node may, so it stops short of the first wall in the
-        way. Hugging the Lab's façade, the output had slipped through it and back on every
-        step (GNSS-only walks: 19 moves through a wall on seeds 0-9)."""
+        way: a walker hugging a façade would otherwise seem to pass through it and back."""
         if self.map is None:
             return p
         node = np.array([self.pose.x(), self.pose.y()])

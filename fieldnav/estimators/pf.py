@@ -27,7 +27,7 @@ from fieldnav.uwb import UwbConfig, lasting, match_anchors, nlos_temper
 
 @dataclass
 class PfConfig:
-    """PF tuning; physical magnitudes as in :class:`~fieldnav.estimators.eskf.EskfConfig`."""
+    """PF tuning; each default's origin is listed in docs/RESULTS.md, "Estimator constants"."""
 
     n: int = 2000
     seed: int = 0
@@ -158,11 +158,11 @@ class ParticleFilter(FusedEstimator):
         self._dir = None
         self.psi = m.psi
         if self.map is not None and self.cfg.walls_block:
-            # A step through a wall is all but impossible. With the forbidden building's 1e-3, the
-            # few particles that slipped through the Lab's wall beside a walker outside were
-            # worth more after two multipath fixes thrown into the Lab, and the cloud followed
-            # them in (seamless walk, seed 13: 8 m off, 45 moves through a wall). A building is
-            # softer: a whole cloud inside one must survive until the fixes lead it out.
+            # A step through a wall is all but impossible: people use doors. With only a
+            # building's weight, the few particles that slip through a wall beside a walker
+            # outside can outweigh the rest once multipath throws a couple of fixes inside, and
+            # the cloud follows them in. A building is softer: a whole cloud inside one must
+            # survive until the fixes lead it out.
             through = self.map.crossing_mask(self._p_step, self.p)
             if through.any():
                 self.logw[through] += math.log(self.cfg.wall_weight)
