@@ -24,6 +24,15 @@ class UwbConfig:
     cauchy: float = 2.0  # long-side (NLOS) scale (in sigmas)
     max_residual: float = 5.0  # m: a range this far from the prediction is an outlier
     min_anchors: int = 3
+    # Single-epoch trilateration (solve_position): soft-L1 on the short side, Cauchy on the long
+    # (NLOS) side, which redescends so a range metres too long stops pulling the fix at all.
+    # Measured on synthetic and real-noise (DWM1001 LOS) epochs: scales of 0.2-0.4 m all beat a
+    # plain soft-L1 by 30-45 % with NLOS; a long side of 0.3 m was 1 % worse than it on the LOS
+    # ranges alone (it down-weights their own +0.2 m bias at 20-30 m), 0.4 m 2 % better.
+    fix_scale: float = 0.3  # m, soft-L1 scale of ranges shorter than the fix predicts
+    fix_nlos_scale: float = 0.4  # m, Cauchy scale of ranges longer than the fix predicts
+    fix_agree: float = 0.5  # m: a range this close to the fix confirms it; a fix needs three
+    max_hdop: float = 8.0  # a fix with a worse horizontal dilution of precision is refused
     # s an NLOS excess lasts: the reflected path changes only as the walker moves a metre or so.
     # Ranges through a wall (or the wearer) closer together than this share one error.
     nlos_tau: float = 1.0
@@ -191,20 +200,200 @@ class Trilateration:
         return UwbPosition(msg.t, e, n, self.cfg.tag_height, quality=q, sigma=sigma, source="trilateration")
 
 
+@dataclass(frozen=True)
+class RangeFix:
+    """Result of :func:`trilaterate`: the robust single-epoch fix and what it rests on."""
+
+    e: float
+    n: float
+    cov: np.ndarray  # 2×2, m²: residual spread (floored at cfg.sigma) through the weighted geometry
+    residuals: np.ndarray  # measured − predicted per range, m
+    weights: np.ndarray  # robust weight per range at the fix
+    agree: int  # ranges within cfg.fix_agree of the fix
+    hdop: float  # unweighted horizontal dilution of precision of the ranges used
+    cost: float  # robust cost at the fix
+
+
+def _linear_start(rows: list[tuple[float, float, float, float]]) -> tuple[float, float] | None:
+    """Closed-form position from ≥3 ranges: squared horizontal ranges (r² − Δz²) differenced
+    against their mean are linear in the position. No start guess, so nothing to be trapped by;
+    None for collinear anchors."""
+    m = len(rows)
+    if m < 3:
+        return None
+    me = sum(row[0] for row in rows) / m
+    mn = sum(row[1] for row in rows) / m
+    q = [(ae - me, an - mn, r * r - dz2 - (ae - me) ** 2 - (an - mn) ** 2) for ae, an, dz2, r in rows]
+    qm = sum(c for _, _, c in q) / m
+    s00 = s01 = s11 = b0 = b1 = 0.0
+    for u, v, c in q:
+        y = 0.5 * (qm - c)  # (a − ā)·(p − ā) = −(c − c̄)/2
+        s00 += u * u
+        s01 += u * v
+        s11 += v * v
+        b0 += u * y
+        b1 += v * y
+    det = s00 * s11 - s01 * s01
+    if not det > 1e-9 * (s00 + s11) ** 2:
+        return None
+    return me + (s11 * b0 - s01 * b1) / det, mn + (s00 * b1 - s01 * b0) / det
+
+
+def _normal_equations(rows: list[tuple[float, float, float, float]], e: float, n: float, f: float, c: float
+                      ) -> tuple[float, float, float, float, float, float]:
+    """Robust cost at (e, n) and the IRLS normal equations there: (cost, a00, a01, a11, b0, b1).
+    Short side soft-L1 ρ = f²(√(1+(r/f)²) − 1), long side Cauchy ρ = c²/2·ln(1+(r/c)²); both
+    have ρ'(r)/r as the weight, so the IRLS step is a descent direction of this cost."""
+    cost = a00 = a01 = a11 = b0 = b1 = 0.0
+    for ae, an, dz2, r in rows:
+        de, dn = e - ae, n - an
+        pred = math.sqrt(de * de + dn * dn + dz2)
+        ps = max(pred, 1e-3)
+        je, jn = de / ps, dn / ps
+        res = r - pred
+        if res > 0.0:
+            u2 = (res / c) ** 2
+            cost += 0.5 * c * c * math.log1p(u2)
+            w = 1.0 / (1.0 + u2)
+        else:
+            root = math.sqrt(1.0 + (res / f) ** 2)
+            cost += f * f * (root - 1.0)
+            w = 1.0 / root
+        a00 += w * je * je
+        a01 += w * je * jn
+        a11 += w * jn * jn
+        b0 += w * je * res
+        b1 += w * jn * res
+    return cost, a00, a01, a11, b0, b1
+
+
+def _refine(rows: list[tuple[float, float, float, float]], e: float, n: float, f: float, c: float,
+            iters: int, tol2: float) -> tuple[float, float, float]:
+    """IRLS / Gauss–Newton from (e, n) with step halving, so a step never raises the cost (the
+    plain undamped iteration diverged from starts outside the anchors' hull), until a step is
+    shorter than √tol2 m. (e, n, cost)."""
+    cost, a00, a01, a11, b0, b1 = _normal_equations(rows, e, n, f, c)
+    for _ in range(iters):
+        a00 += 1e-9
+        a11 += 1e-9
+        det = a00 * a11 - a01 * a01
+        if not det > 0.0:
+            break
+        de, dn = (a11 * b0 - a01 * b1) / det, (a00 * b1 - a01 * b0) / det
+        step = 1.0
+        for _half in range(8):
+            trial = _normal_equations(rows, e + step * de, n + step * dn, f, c)
+            if trial[0] <= cost:
+                break
+            step *= 0.5
+        else:
+            break  # no step lowers the cost: at the minimum (to rounding)
+        e, n = e + step * de, n + step * dn
+        cost, a00, a01, a11, b0, b1 = trial
+        if (de * de + dn * dn) * step * step < tol2:
+            break
+    return e, n, cost
+
+
+def trilaterate(r: np.ndarray, a: np.ndarray, cfg: UwbConfig, x0: tuple[float, float] | None = None,
+                iters: int = 20) -> RangeFix | None:
+    """Robust horizontal fix from ≥3 ranges to anchors ``a`` (k, 3), the tag at ``cfg.tag_height``.
+
+    Several starts — ``x0`` (the previous fix), the closed-form solution of all ranges and of
+    each leave-one-out subset (one NLOS or gross range does not bend those), the anchors'
+    centroid — each refined by :func:`_refine`; the lowest robust cost wins. A bad previous fix
+    therefore cannot trap the solution, and the redescending long side, non-convex, gets a start
+    in the right basin. When every range agrees with the first fix there is nothing better to
+    find and the other starts are skipped: most epochs (this runs at 10 Hz), and with anchors
+    near a line, whose mirror fix fits as well, the previous fix keeps its side. Plain floats:
+    for ≤ 8 ranges numpy's per-call overhead was most of the cost. None with fewer than 3
+    ranges or a degenerate geometry; nothing is refused for quality here (:func:`solve_position`).
+    """
+    rows = list(zip(a[:, 0].tolist(), a[:, 1].tolist(), ((cfg.tag_height - a[:, 2]) ** 2).tolist(),
+                    np.asarray(r, float).tolist()))
+    m = len(rows)
+    if m < 3:
+        return None
+    starts = [] if x0 is None else [(float(x0[0]), float(x0[1]))]
+    starts.append(_linear_start(rows))
+    if m >= 4:
+        starts += [_linear_start(rows[:k] + rows[k + 1:]) for k in range(m)]
+    starts.append((sum(row[0] for row in rows) / m, sum(row[1] for row in rows) / m))
+    f, c = cfg.fix_scale, cfg.fix_nlos_scale
+    best: tuple[float, float, float] | None = None
+    tried: list[tuple[float, float]] = []
+    for s in starts:
+        if s is None or not (math.isfinite(s[0]) and math.isfinite(s[1])):
+            continue
+        if any((s[0] - t0) ** 2 + (s[1] - t1) ** 2 < 0.01 for t0, t1 in tried):
+            continue  # within 0.1 m of a start already refined: the same basin
+        tried.append(s)
+        sol = _refine(rows, s[0], s[1], f, c, 6, 1e-4)  # to ~1 cm: enough to rank the basins
+        if math.isfinite(sol[2]) and (best is None or sol[2] < best[2]):
+            best = sol
+        if len(tried) == 1 and all(abs(rr - math.sqrt((sol[0] - ae) ** 2 + (sol[1] - an) ** 2 + dz2)) <= cfg.fix_agree
+                                   for ae, an, dz2, rr in rows):
+            break  # every range agrees with the first fix: no better basin to find
+    if best is None:
+        return None
+    e, n, cost = _refine(rows, best[0], best[1], f, c, iters, 1e-8)
+    # At the fix, in plain floats: residuals, weights, the weighted and the bare geometry.
+    res, wts = [], []
+    g00 = g01 = g11 = h00 = h01 = h11 = wrr = 0.0
+    for ae, an, dz2, rr in rows:
+        de, dn = e - ae, n - an
+        pred = math.sqrt(de * de + dn * dn + dz2)
+        ps = max(pred, 1e-3)
+        je, jn = de / ps, dn / ps
+        u = rr - pred
+        w = 1.0 / (1.0 + (u / c) ** 2) if u > 0.0 else 1.0 / math.sqrt(1.0 + (u / f) ** 2)
+        res.append(u)
+        wts.append(w)
+        g00 += je * je
+        g01 += je * jn
+        g11 += jn * jn
+        h00 += w * je * je
+        h01 += w * je * jn
+        h11 += w * jn * jn
+        wrr += w * u * u
+    gdet, hdet = g00 * g11 - g01 * g01, h00 * h11 - h01 * h01
+    if not (gdet > 1e-12 and hdet > 1e-12):
+        return None
+    # The residuals' own weighted spread when there is redundancy to see it, never below the
+    # LOS sigma: a fix whose ranges disagree says so in its covariance.
+    s2 = max(cfg.sigma**2, wrr / max(m - 2, 1)) / hdet
+    cov = np.array([[h11 * s2, -h01 * s2], [-h01 * s2, h00 * s2]])
+    hdop = math.sqrt((g00 + g11) / gdet)
+    agree = sum(abs(u) <= cfg.fix_agree for u in res)
+    return RangeFix(e, n, cov, np.array(res), np.array(wts), agree, hdop, cost)
+
+
 def solve_position(
     r: np.ndarray, a: np.ndarray, cfg: UwbConfig, x0: tuple[float, float], robust: bool = True, iters: int = 8
 ) -> tuple[float, float, float, int] | None:
-    """Gauss–Newton / IRLS for a horizontal position from ≥3 ranges. Returns (e, n, sigma, quality)."""
+    """Horizontal position from ≥3 ranges. Returns (e, n, sigma, quality 0-100) or None.
+
+    ``robust``: :func:`trilaterate` (its own starts; ``x0`` is one of them), refused when fewer
+    than three ranges agree with the fix (any two always do: nothing checks them), when the
+    geometry is poor (HDOP above ``cfg.max_hdop``) or the ranges are wild. ``robust=False``:
+    the plain Gauss–Newton from ``x0`` (``iters`` steps) that trusts every range, as the
+    DWM1001's own position does.
+    """
+    if robust:
+        fix = trilaterate(r, a, cfg, x0)
+        if fix is None or fix.agree < 3 or fix.hdop > cfg.max_hdop:
+            return None
+        sigma = math.sqrt(max(0.5 * (float(fix.cov[0, 0]) + float(fix.cov[1, 1])), 0.0))
+        wild = sorted(abs(u) for u in fix.residuals.tolist())[len(fix.residuals) // 2] > cfg.max_residual
+        if not math.isfinite(sigma) or sigma > 10.0 or wild:
+            return None
+        return fix.e, fix.n, sigma, min(100, max(0, int(100 * sum(fix.weights.tolist()) / len(fix.weights))))
     x = np.array(x0, dtype=float)
-    w = np.ones(len(r))
     for _ in range(iters):
         pred, jac = predict_ranges(x[0], x[1], a, cfg.tag_height)
         res = r - pred
-        if robust:
-            w = robust_weights(res, cfg.sigma, cfg)
-        jw = jac * w[:, None]
-        h = jac.T @ jw + 1e-6 * np.eye(2)
-        dx = np.linalg.solve(h, jw.T @ res)
+        h = jac.T @ jac + 1e-6 * np.eye(2)
+        dx = np.linalg.solve(h, jac.T @ res)
         x += dx
         if not np.all(np.isfinite(x)):
             return None
@@ -212,17 +401,14 @@ def solve_position(
             break
     pred, jac = predict_ranges(x[0], x[1], a, cfg.tag_height)
     res = r - pred
-    if robust:
-        w = robust_weights(res, cfg.sigma, cfg)
     try:
-        cov = np.linalg.inv(jac.T @ (jac * w[:, None])) * cfg.sigma**2
+        cov = np.linalg.inv(jac.T @ jac) * cfg.sigma**2
     except np.linalg.LinAlgError:
         return None
     sigma = math.sqrt(max(float(np.trace(cov)) / 2, 0.0))
     if not math.isfinite(sigma) or sigma > 10.0 or np.median(np.abs(res)) > cfg.max_residual:
         return None
-    quality = int(np.clip(100 * np.mean(w), 0, 100))
-    return float(x[0]), float(x[1]), sigma, quality
+    return float(x[0]), float(x[1]), sigma, 100
 
 
 def count_crossings(p: np.ndarray, q: np.ndarray, walls: np.ndarray) -> np.ndarray:

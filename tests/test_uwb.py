@@ -149,3 +149,173 @@ def test_anchors_behind_the_wearer_are_the_ones_the_torso_shadows():
     assert east == [True, False, False, True]  # west and north-west are behind; south, a little ahead, is not
     assert behind_wearer(0.0, 0.0, 0.0, anchors) == [False, False, True, False]  # walking north
     assert not any(behind_wearer(0.0, 0.0, float("nan"), anchors))  # no step yet: no heading
+
+
+# --- single-epoch trilateration against a plain soft-L1 least squares (issue 20) --------------
+
+def _soft_l1_reference(r: np.ndarray, a: np.ndarray, tag_height: float, f_scale: float = 0.2) -> np.ndarray:
+    """The yardstick: scipy's soft-L1 least squares in 2-D with the tag height known, from the
+    anchors' centroid (the 40-line robust LS that beat solve_position on real DWM1001 ranges)."""
+    from scipy.optimize import least_squares
+
+    dz2 = (tag_height - a[:, 2]) ** 2
+
+    def fun(p):
+        return r - np.sqrt(((p - a[:, :2]) ** 2).sum(1) + dz2)
+
+    def jac(p):
+        d = p - a[:, :2]
+        return -d / np.sqrt((d**2).sum(1) + dz2)[:, None]
+
+    return least_squares(fun, a[:, :2].mean(0), jac=jac, loss="soft_l1", f_scale=f_scale).x
+
+
+def _room(rng: np.random.Generator, tag_height: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Four anchors around a room 8-30 m a side (2-3 m up) and a tag inside: (truth, anchors, true ranges)."""
+    w, h = rng.uniform(8.0, 30.0, 2)
+    a = np.c_[np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]]) + rng.normal(0, 0.5, (4, 2)), rng.uniform(2.0, 3.0, 4)]
+    p = rng.uniform([0.05 * w, 0.05 * h], [0.95 * w, 0.95 * h])
+    d, _ = predict_ranges(p[0], p[1], a, tag_height)
+    return p, a, d
+
+
+def _nlos(rng: np.random.Generator, m: np.ndarray) -> np.ndarray:
+    """NLOS excess +0.5..3 m on one of the four anchors in 30 % of epochs."""
+    if rng.random() < 0.3:
+        m[rng.integers(len(m))] += rng.uniform(0.5, 3.0)
+    return m
+
+
+def _compare(epochs: list[tuple[np.ndarray, np.ndarray, np.ndarray]], cfg: UwbConfig) -> dict[str, float]:
+    """RMSE of ours — solve_position chained on its previous fix as the node runs it, and the raw
+    trilaterate on every epoch — against the soft-L1 reference."""
+    from fieldnav.uwb import solve_position, trilaterate
+
+    ref, raw, ours, last = [], [], [], None
+    for p, r, a in epochs:
+        ref.append(np.hypot(*(_soft_l1_reference(r, a, cfg.tag_height) - p)))
+        fix = trilaterate(r, a, cfg, last)
+        raw.append(np.hypot(fix.e - p[0], fix.n - p[1]))
+        sol = solve_position(r, a, cfg, last if last is not None else tuple(a[:, :2].mean(0)))
+        ours.append(np.nan if sol is None else np.hypot(sol[0] - p[0], sol[1] - p[1]))
+        if sol is not None:
+            last = (sol[0], sol[1])
+    ref, raw, ours = np.array(ref), np.array(raw), np.array(ours)
+    ok = np.isfinite(ours)
+
+    def rms(x):
+        return float(np.sqrt(np.mean(x**2)))
+
+    return {"ref": rms(ref), "raw": rms(raw), "ours": rms(ours[ok]), "ref_same": rms(ref[ok]), "avail": float(ok.mean())}
+
+
+def _assert_at_least_as_good(s: dict[str, float]) -> None:
+    assert s["raw"] <= 1.05 * s["ref"], s
+    assert s["avail"] >= 0.98 and s["ours"] <= 1.05 * s["ref_same"], s
+
+
+def test_trilateration_is_at_least_as_good_as_a_soft_l1_least_squares():
+    """Synthetic epochs with DWM1001-like errors: LOS noise 5 cm, per-anchor bias N(0, 5 cm),
+    the real range-dependent bias, NLOS on one anchor in 30 % of epochs, 0.5 % gross ranges
+    (mostly long; some short). Measured: ours 0.54 m on the 99.4 % of epochs it fixes, against
+    the reference's 0.84 m on those (0.89 m on all; trilaterate unrefused 0.62 m; before: 1.04 m)."""
+    rng = np.random.default_rng(20)
+    cfg = UwbConfig(tag_height=1.3)
+    epochs = []
+    for _ in range(500):
+        p, a, d = _room(rng, cfg.tag_height)
+        m = d + np.interp(d, [2.0, 10.0, 20.0, 30.0], [-0.07, 0.08, 0.21, 0.23]) + rng.normal(0, 0.05, 4) + rng.normal(0, 0.05, 4)
+        m = _nlos(rng, m)
+        for k in np.flatnonzero(rng.random(4) < 0.005):
+            m[k] = m[k] + rng.uniform(1.0, 15.0) if rng.random() < 0.7 else m[k] * rng.uniform(0.3, 0.9)
+        epochs.append((p, m, a))
+    _assert_at_least_as_good(_compare(epochs, cfg))
+
+
+def _real_range_errors(folder) -> dict[float, np.ndarray]:
+    """Measured minus known distance per file of hanyang_static (2, 10, 20, 30 m); the six summary
+    rows at the end of each file have two fields and are left out."""
+    import csv
+
+    errors = {}
+    for path in sorted(folder.glob("*m.csv")):
+        with path.open(newline="") as fh:
+            rows = list(csv.reader(fh))
+        col = rows[0].index("Distance")
+        known = float(path.stem.rstrip("m"))
+        errors[known] = np.array([float(row[col]) for row in rows[1:] if len(row) == len(rows[0])]) - known
+    return errors
+
+
+@pytest.mark.parametrize("nlos", [False, True], ids=["los", "los+nlos"])
+def test_trilateration_with_real_dwm1001_range_errors(realdata, nlos):
+    """Each anchor's range error drawn from real DWM1001 ranges at the nearest known distance
+    (bias -0.07..+0.23 m, 2-3 cm noise), alone and with NLOS added. Measured: LOS ours 0.167 m vs
+    the reference's 0.170 m (before: 0.176 m); with NLOS 0.41 vs 0.57 m (before: 0.77 m)."""
+    folder = realdata / "uwb_dwm1001" / "hanyang_static"
+    if not folder.is_dir():
+        pytest.skip("hanyang_static is not present")
+    errors = _real_range_errors(folder)
+    assert sorted(errors) == [2.0, 10.0, 20.0, 30.0] and all(len(v) > 80 for v in errors.values())
+    known = np.array(sorted(errors))
+    rng = np.random.default_rng(21)
+    cfg = UwbConfig(tag_height=1.3)
+    epochs = []
+    for _ in range(400):
+        p, a, d = _room(rng, cfg.tag_height)
+        m = d + np.array([rng.choice(errors[known[np.argmin(np.abs(known - x))]]) for x in d])
+        epochs.append((p, _nlos(rng, m) if nlos else m, a))
+    _assert_at_least_as_good(_compare(epochs, cfg))
+
+
+def test_a_bad_previous_fix_does_not_trap_the_trilateration():
+    """Tags inside and outside the anchors' hull, the previous fix 30 m off: the same fix as
+    without one (the undamped Gauss-Newton from such starts ended metres away)."""
+    from fieldnav.uwb import solve_position, trilaterate
+
+    rng = np.random.default_rng(22)
+    cfg = UwbConfig()
+    for _ in range(100):
+        p = rng.uniform([-8.0, -6.0], [38.0, 26.0])
+        r, _ = predict_ranges(p[0], p[1], ANCHORS, cfg.tag_height)
+        r = r + rng.normal(0, 0.05, 4)
+        k = rng.uniform(0.0, 2 * np.pi)
+        far = (p[0] + 30.0 * np.cos(k), p[1] + 30.0 * np.sin(k))
+        sol = solve_position(r, ANCHORS, cfg, far)
+        free = trilaterate(r, ANCHORS, cfg)
+        assert sol is not None and np.hypot(sol[0] - p[0], sol[1] - p[1]) < 0.3
+        assert np.hypot(sol[0] - free.e, sol[1] - free.n) < 1e-3
+
+
+def test_unconfirmed_or_poorly_conditioned_fixes_are_refused():
+    """Three ranges, one of them 3 m long: only two agree with any fix, and two always do, so
+    nothing confirms it. A tag 200 m from a 30 m square sees the anchors along one direction
+    (HDOP far above max_hdop)."""
+    from fieldnav.uwb import solve_position, trilaterate
+
+    cfg = UwbConfig()
+    p = (12.0, 7.0)
+    r, _ = predict_ranges(*p, ANCHORS, cfg.tag_height)
+    fix = solve_position(r + np.array([0.02, -0.03, 0.01, 0.04]), ANCHORS, cfg, p)
+    assert fix is not None and np.hypot(fix[0] - 12.0, fix[1] - 7.0) < 0.1 and fix[3] > 80
+    three = [0, 1, 3]
+    assert solve_position(r[three] + np.array([0.0, 3.0, 0.0]), ANCHORS[three], cfg, p) is None
+    assert trilaterate(r[three] + np.array([0.0, 3.0, 0.0]), ANCHORS[three], cfg, p).agree == 2
+    far = (230.0, 10.0)
+    r, _ = predict_ranges(*far, ANCHORS, cfg.tag_height)
+    assert trilaterate(r, ANCHORS, cfg, far).hdop > cfg.max_hdop
+    assert solve_position(r, ANCHORS, cfg, far) is None
+
+
+def test_anchors_near_a_line_keep_the_previous_fix_side():
+    """Anchors along a corridor: the mirror image across their line fits the ranges as well, and
+    the previous fix decides, not whichever start came first."""
+    from fieldnav.uwb import solve_position
+
+    corridor = np.array([[0.0, 0.1, 2.5], [10.0, -0.1, 2.5], [20.0, 0.15, 2.5], [30.0, 0.0, 2.5]])
+    cfg = UwbConfig()
+    for side in (1.0, -1.0):
+        p = (13.0, 3.0 * side)
+        r, _ = predict_ranges(*p, corridor, cfg.tag_height)
+        sol = solve_position(r, corridor, cfg, (13.5, 2.5 * side))
+        assert sol is not None and np.hypot(sol[0] - p[0], sol[1] - p[1]) < 0.1
