@@ -1,8 +1,11 @@
-"""``fieldnav bench``: every scenario × seed × estimator on the simulator, the paper's table.
+"""``fieldnav bench``: every scenario × walk × estimator on the simulator, the paper's table.
 
 Each walk runs once through one pipeline holding every estimator (so all see identical
-inputs), plus the ESKF without the map for the ablation. Errors are pooled over seeds per
-scenario and estimator; update costs are per estimator call (microseconds).
+inputs), plus the back-ends without the map for the ablation. Errors are pooled per scenario
+and estimator; update costs are per estimator call (microseconds). ``--worlds N`` walks N random
+worlds (:mod:`fieldnav.simulator.world`) the estimators were never tuned on; the demo world is
+reported apart. Every pipeline is set up as a field team would: K from a taped 30 m calibration
+walk by the same walker in the same world, the site file the world's lossy map.
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ from fieldnav.parallel import plan
 from fieldnav.pdr import PdrConfig
 from fieldnav.pipeline import Pipeline
 from fieldnav.settings import PipelineSettings
+from fieldnav.runner import calibrated_k
 from fieldnav.simulator import SCENARIOS, SimRun, simulate
 from fieldnav.site import DEMO_SITE, Site, load_site
 from fieldnav.uwb import WallCrossings
@@ -68,6 +72,8 @@ GNSS_ONLY_SUFFIX = "~gnss_only"
 # of fixes; in a street canyon every one of them shares the same multipath, so a walk's largest
 # errors are often its first estimates. The bench reports both (JSON key "settled").
 SETTLE = 40.0
+WINDOW = 60.0  # s: the outdoor windows each back-end's RMSE is compared with the raw fixes' in
+WINDOW_STEP = 10.0
 
 
 def online_estimators(site: Site, mc: MapConstraint) -> list[Estimator]:
@@ -107,20 +113,25 @@ class WalkResult:
     trajectories: dict[str, np.ndarray] = field(default_factory=dict)
     through_walls: dict[str, int] = field(default_factory=dict)  # estimate-to-estimate moves through a wall
     settled: dict[str, np.ndarray] = field(default_factory=dict)  # errors from SETTLE s after the first estimate
+    windows: dict[str, np.ndarray] = field(default_factory=dict)  # per 60-s window: RMSE / the raw fixes' RMSE
+    world: int | None = None
 
 
-def run_walk(scenario: str, seed: int, site: Site, mc: MapConstraint,
+def run_walk(scenario: str, seed: int, world=None,
              make: Callable[[Site, MapConstraint], list[Estimator]] = online_estimators,
-             ablation: bool = True, baselines: bool = True, offline: bool = True, gnss_only: bool = False) -> WalkResult:
+             ablation: bool = True, baselines: bool = True, offline: bool = True, gnss_only: bool = False,
+             k: float | None = None) -> WalkResult:
     """Simulate one walk and run every estimator over it in one pipeline; ``gnss_only`` withholds
-    every UWB message (GNSS+PDR, as the paper's outdoor column)."""
-    run = simulate(scenario, seed, site)
+    every UWB message (GNSS+PDR, as the paper's outdoor column); ``k`` overrides the calibrated K."""
+    run = simulate(scenario, seed, world)
+    site = run.site
+    mc = MapConstraint(site)
     ests = make(site, mc) + (offline_estimators(site, mc) if offline else [])
     if ablation:
         ests += ablation_estimators(site, mc)
-    if baselines:
-        ests += baseline_estimators(site, run)
-    pipe = Pipeline(site.frame, ests, PdrConfig(k=run.k_true), timing=True)
+    if baselines or "gnss_raw" not in {e.name for e in ests}:
+        ests += baseline_estimators(site, run) if baselines else [GnssRaw()]
+    pipe = Pipeline(site.frame, ests, PdrConfig(k=k if k is not None else calibrated_k(seed, world)), timing=True)
     per: dict[str, list[Estimate]] = {e.name: [] for e in ests}
     msgs = run.messages()
     if gnss_only:
@@ -138,7 +149,34 @@ def run_walk(scenario: str, seed: int, site: Site, mc: MapConstraint,
         nees[name] = nees_values(lst, ref)
         inside[name] = int(mc.forbidden_mask(traj[:, 1], traj[:, 2]).sum()) if len(traj) else 0
         walls[name] = int(mc.crossing_mask(traj[:-1, 1:3], traj[1:, 1:3]).sum()) if len(traj) > 1 else 0
-    return WalkResult(scenario, seed, errors, nees, inside, pipe.update_ns, trajs, walls, settled)
+    raw_t, raw_err = _timed_errors(trajs["gnss_raw"], ref)
+    windows = {name: window_ratios(*_timed_errors(trajs[name], ref), raw_t, raw_err)
+               for name in per if name in ONLINE or name == "batch"}
+    return WalkResult(scenario, seed, errors, nees, inside, pipe.update_ns, trajs, walls, settled, windows,
+                      world if isinstance(world, int) else None)
+
+
+def _timed_errors(traj: np.ndarray, ref: Reference) -> tuple[np.ndarray, np.ndarray]:
+    """(times, errors) of the rows the reference covers."""
+    if not len(traj):
+        return np.zeros(0), np.zeros(0)
+    _, _, ok = ref.at(traj[:, 0])
+    return traj[ok, 0], horizontal_errors(traj, ref)
+
+
+def window_ratios(t: np.ndarray, err: np.ndarray, raw_t: np.ndarray, raw_err: np.ndarray) -> np.ndarray:
+    """Per 60-s window (10-s steps): the back-end's RMSE over the raw fixes' RMSE in that window,
+    for windows where both have at least 10 values (a window indoors without fixes has none)."""
+    if not len(t) or not len(raw_t):
+        return np.zeros(0)
+    out = []
+    t0, t1 = max(t[0], raw_t[0]), min(t[-1], raw_t[-1])
+    for a in np.arange(t0, t1 - WINDOW + 1e-9, WINDOW_STEP):
+        m = (t >= a) & (t < a + WINDOW)
+        r = (raw_t >= a) & (raw_t < a + WINDOW)
+        if m.sum() >= 10 and r.sum() >= 10:
+            out.append(math.sqrt(np.mean(err[m] ** 2)) / max(math.sqrt(np.mean(raw_err[r] ** 2)), 1e-9))
+    return np.array(out)
 
 
 def realtime_factor(site: Site, mc: MapConstraint, seconds: float = 3600.0, seed: int = 1000,
@@ -147,9 +185,10 @@ def realtime_factor(site: Site, mc: MapConstraint, seconds: float = 3600.0, seed
     back-end at once: as the engine runs them (``parallel``: the costliest each in a worker
     process while cores allow, :mod:`fieldnav.parallel`), or all in this one process. Timed
     once the workers are up (their interpreters start once per engine, not per walk)."""
-    run = simulate("seamless", seed, site, distance=seconds * 1.3)
+    run = simulate("seamless", 0, site, distance=seconds * 1.3)
     msgs = [m for m in run.messages() if m.t <= seconds + 10.0]
-    pipe = PipelineSettings(pdr=PdrConfig(k=run.k_true)).build(site, mc, parallel=parallel)
+    pipe = PipelineSettings(pdr=PdrConfig(k=calibrated_k(0, site))).build(run.site, MapConstraint(run.site),
+                                                                       parallel=parallel)
     # The hour of messages held in memory is the benchmark's, not the engine's (a live engine
     # holds a few seconds); keep the garbage collector from rescanning it.
     gc.collect()
@@ -178,7 +217,7 @@ def soak(hours: float = 4.0, seed: int = 2000, progress: bool = True) -> dict:
     run = simulate("seamless", seed, site, distance=hours * 3600.0 * 1.35)
     ids, anchors = [a.id for a in site.anchors], site.anchor_array()
     fgo = Fgo(ids, anchors, mc, FgoConfig(), walls=site.wall_segments())
-    pipe = Pipeline(site.frame, [fgo], PdrConfig(k=run.k_true))
+    pipe = Pipeline(site.frame, [fgo], PdrConfig(k=calibrated_k(seed, site)))
     end = hours * 3600.0
     rss, hour = [], 1
     with _progress(progress, int(math.ceil(hours))) as advance:
@@ -225,10 +264,10 @@ def bench(seeds: int = 3, scenarios: tuple[str, ...] = SCENARIOS, site_path: Pat
     with _progress(progress, len(jobs) + 1) as advance:
         for sc, seed, gnss_only in jobs:
             if gnss_only:
-                results.append(run_walk(sc, seed, site, mc, ablation=False, baselines=False, offline=False, gnss_only=True))
+                results.append(run_walk(sc, seed, site, ablation=False, baselines=False, offline=False, gnss_only=True))
                 results[-1].scenario = sc + GNSS_ONLY_SUFFIX
             else:
-                results.append(run_walk(sc, seed, site, mc))
+                results.append(run_walk(sc, seed, site))
             advance(f"{sc} seed {seed}" + (" (GNSS only)" if gnss_only else ""))
         rtf = {"realtime_factor": realtime_factor(site, mc, rt_seconds) if rt_seconds > 0 else float("nan"),
                "realtime_factor_one_process": realtime_factor(site, mc, rt_seconds, parallel=False)
@@ -280,8 +319,62 @@ def _table(rs: list[WalkResult], names: list[str]) -> dict:
         m["update_us_p99"] = float(np.percentile(ns, 99) / 1e3) if len(ns) else float("nan")
         if name in ONLINE:
             m["nees"] = float(np.mean(np.concatenate([r.nees[name] for r in rs])))
+        wins = np.concatenate([r.windows.get(name, np.zeros(0)) for r in rs])
+        if len(wins):
+            m["worst_window"] = float(wins.max())
         table[name] = m
     return table
+
+
+def bench_worlds(worlds: int = 5, first_world: int = 0, scenarios: tuple[str, ...] = SCENARIOS,
+                 progress: bool = True, seed: int = 0) -> dict:
+    """Random worlds first_world … first_world + worlds − 1, one walker (``seed``) each, every
+    scenario plus the outdoor walk GNSS+PDR only. Worlds from 1000 on are held out."""
+    results: list[WalkResult] = []
+    jobs = [(w, sc, False) for w in range(first_world, first_world + worlds) for sc in scenarios]
+    jobs += [(w, sc, True) for w in range(first_world, first_world + worlds) for sc in GNSS_ONLY if sc in scenarios]
+    with _progress(progress, len(jobs)) as advance:
+        for w, sc, gnss_only in jobs:
+            r = run_walk(sc, seed, w, ablation=False, baselines=not gnss_only, offline=not gnss_only,
+                         gnss_only=gnss_only)
+            if gnss_only:
+                r.scenario = sc + GNSS_ONLY_SUFFIX
+            results.append(r)
+            advance(f"world {w} {sc}" + (" GNSS only" if gnss_only else ""))
+    out: dict = {"worlds": worlds, "first_world": first_world, "seed": seed, "scenarios": {}, "gnss_only": {},
+                 "per_world": []}
+    for sc in dict.fromkeys(r.scenario for r in results):
+        rs = [r for r in results if r.scenario == sc]
+        table = _table(rs, list(rs[0].errors))
+        if sc.endswith(GNSS_ONLY_SUFFIX):
+            out["gnss_only"][sc.removesuffix(GNSS_ONLY_SUFFIX)] = table
+        else:
+            out["scenarios"][sc] = table
+    for r in results:
+        out["per_world"].append({"world": r.world, "scenario": r.scenario, "rmse": {
+            n: float(np.sqrt(np.mean(e ** 2))) if len(e) else float("nan") for n, e in r.errors.items()},
+            "worst_window": {n: float(v.max()) for n, v in r.windows.items() if len(v)}})
+    return out
+
+
+def format_worlds(res: dict) -> str:
+    """The worlds' tables, with each back-end's RMSE against the raw fixes'."""
+    first, n = res["first_world"], res["worlds"]
+    head = (f"{'estimator':<14}" + "".join(f"{m:>8}" for m in METRICS) + f"{'µs med':>9}{'NEES':>8}"
+            f"{'/raw':>7}{'win':>7}")
+    lines = [f"random worlds {first}–{first + n - 1} (walker {res['seed']}), horizontal error (m); "
+             "/raw: RMSE over the raw fixes' RMSE; win: the worst 60-s window's RMSE over the raw fixes' there"]
+    for title, group in (("", res["scenarios"]), (" GNSS+PDR only", res["gnss_only"])):
+        for sc, table in group.items():
+            raw = table.get("gnss_raw", {}).get("rmse")
+            lines += ["", f"{sc}{title}", head, "-" * len(head)]
+            for name, m in table.items():
+                nees = m.get("nees")
+                lines.append(f"{name:<14}" + "".join(f"{m[k]:8.3f}" for k in METRICS) + f"{m['update_us_median']:9.1f}"
+                             + (f"{nees:8.2f}" if nees is not None and nees < 1e4 else f"{nees:8.0f}" if nees else f"{'':8}")
+                             + (f"{m['rmse'] / raw:7.2f}" if raw else f"{'':7}")
+                             + (f"{m['worst_window']:7.2f}" if "worst_window" in m else ""))
+    return "\n".join(lines)
 
 
 class _progress:
@@ -393,7 +486,7 @@ def recording_cost(seconds: float = 300.0, seed: int = 0) -> dict:
 
     run, msgs = simulated_inputs("seamless", seed, seconds)
     settings = PipelineSettings()
-    settings.pdr.k = run.k_true
+    settings.pdr.k = calibrated_k(seed)
     pipe = settings.build(run.site)
     items = []
     for m in msgs:

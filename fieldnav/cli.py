@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 from fieldnav import __version__
@@ -22,8 +23,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if bad:
         print(f"fieldnav bench: unknown scenario {bad[0]!r} (choose from {', '.join(SCENARIOS)})", file=sys.stderr)
         return 2
-    if args.seeds < 1:
-        print("fieldnav bench: --seeds must be at least 1", file=sys.stderr)
+    if args.seeds < (0 if args.worlds else 1):
+        print("fieldnav bench: --seeds must be at least 1 (0 only with --worlds)", file=sys.stderr)
+        return 2
+    if args.worlds < 0 or args.first_world < 0:
+        print("fieldnav bench: --worlds and --first-world must not be negative", file=sys.stderr)
         return 2
     if args.first_seed < 0:
         print("fieldnav bench: --first-seed must not be negative", file=sys.stderr)
@@ -69,9 +73,27 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         if args.json:
             write_json(res, Path(args.json))
         return 0
+    if args.worlds:
+        from fieldnav.bench import bench_worlds, format_worlds
+
+        t0 = time.perf_counter()
+        wres = bench_worlds(args.worlds, args.first_world, scenarios, progress=not args.quiet)
+        wres["wall_s"] = time.perf_counter() - t0
+        print(format_worlds(wres))
+        print(f"\n{args.worlds} worlds in {wres['wall_s']:.0f} s")
+        if args.seeds == 0:
+            if args.json:
+                write_json({"worlds": wres}, Path(args.json))
+            return 0
+        print(f"\ndemo world, seeds {args.first_seed}–{args.first_seed + args.seeds - 1}:")
+    t0 = time.perf_counter()
     res = bench(seeds=args.seeds, scenarios=scenarios, site_path=Path(args.site), progress=not args.quiet,
                 rt_seconds=args.realtime_seconds, first_seed=args.first_seed)
+    res["wall_s"] = time.perf_counter() - t0
+    if args.worlds:
+        res["worlds"] = wres
     print(format_table(res))
+    print(f"\nbench wall time {res['wall_s']:.0f} s")
     if args.json:
         write_json(res, Path(args.json))
         print(f"\nwrote {args.json}")
@@ -275,6 +297,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seeds", type=int, default=3, help="walks per scenario (seeds 0..N-1; default 3)")
     b.add_argument("--first-seed", type=int, default=0, metavar="S",
                    help="start at seed S (S..S+N-1): a held-out check on walks nothing was tuned on")
+    b.add_argument("--worlds", type=int, default=0, metavar="N",
+                   help="also walk N random worlds (indoor, outdoor, seamless, outdoor GNSS+PDR only); "
+                        "--seeds 0 skips the demo world")
+    b.add_argument("--first-world", type=int, default=0, metavar="S",
+                   help="start at world S; worlds from 1000 on are held out for the must-shows")
     b.add_argument("--json", metavar="PATH", help="also write the results as JSON")
     b.add_argument("--scenarios", metavar="LIST", help="comma-separated subset of indoor,outdoor,seamless")
     b.add_argument("--site", default=argparse.SUPPRESS, help=SITE_HELP)

@@ -42,7 +42,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
 def _record_simulated(args: argparse.Namespace) -> int:
     """A simulated walk, in this process: paced like devices, or --fast."""
     from fieldnav.recorder import Labels, Recorder, RecorderError
-    from fieldnav.runner import paced, run_into, simulated_inputs
+    from fieldnav.runner import calibrated_k, paced, run_into, simulated_inputs
     from fieldnav.settings import PipelineSettings, SettingsError
 
     try:
@@ -53,7 +53,7 @@ def _record_simulated(args: argparse.Namespace) -> int:
     stop = threading.Event()
     _stop_on_signals(stop)
     run, msgs = simulated_inputs(args.simulate, args.seed, args.duration)
-    settings.pdr.k = run.k_true  # the simulator knows the walker's true K
+    settings.pdr.k = calibrated_k(args.seed)  # as the operator would: a taped 30 m walk first
     if not args.fast:
         msgs = paced(msgs)
     labels = Labels(args.name, args.scenario or args.simulate, args.operator, args.notes, settings.pdr.k,

@@ -60,10 +60,25 @@ def run_into(messages: Iterable, pipe: Pipeline, rec: Recorder, stop: threading.
     return RunResult(n_in, n_out, (t_last - t_first) if t_first is not None else 0.0, reason)
 
 
-def simulated_inputs(scenario: str, seed: int, duration: float | None = None) -> tuple[SimRun, Iterator]:
+CALIBRATION_DISTANCE = 30.0  # m: the taped line an operator walks to calibrate K
+
+
+def calibrated_k(seed: int, world=None, unit: str = "m/s2") -> float:
+    """K as a field team gets it: the same walker walks a taped 30 m line in the same world and
+    ``fieldnav calibrate``'s code turns the detected steps into K. Nothing from the walker's truth."""
+    from fieldnav.calibration import amplitudes_from_imu, k_from_walk
+    from fieldnav.messages import ImuSample
+    from fieldnav.pdr import PdrConfig
+
+    run = simulate("line30", seed, world)
+    imu = [m for m in run.messages() if isinstance(m, ImuSample)]
+    return k_from_walk(CALIBRATION_DISTANCE, amplitudes_from_imu(imu, PdrConfig(k_unit=unit)), unit)
+
+
+def simulated_inputs(scenario: str, seed: int, duration: float | None = None, world=None) -> tuple[SimRun, Iterator]:
     """A simulated walk's sensor messages with its ground truth merged in, in host-time order;
     ``duration`` (s) walks the scenario's loop until that long."""
-    run = simulate(scenario, seed, distance=duration * 1.6 if duration else None)
+    run = simulate(scenario, seed, world, distance=duration * 1.6 if duration else None)
     msgs = heapq.merge(run.messages(), truth_messages(run), key=lambda m: m.t)
     if duration:
         msgs = (m for m in msgs if m.t <= duration)

@@ -31,7 +31,7 @@ def test_cli_bench_writes_json(tmp_path):
     doc = json.loads(out.read_text())
     assert doc["seeds"] == 1 and set(doc) == {"seeds", "first_seed", "scenarios", "ablation", "gnss_only",
                                               "settled", "realtime_factor", "realtime_factor_one_process",
-                                              "realtime_seconds"}
+                                              "realtime_seconds", "wall_s"}
     table = doc["scenarios"]["indoor"]
     settled = doc["settled"]["indoor"]
     assert set(settled) == {"eskf", "fgo", "pf", "batch"} and "from 40 s after the first estimate" in r.stdout
@@ -39,7 +39,7 @@ def test_cli_bench_writes_json(tmp_path):
         assert set(row) == {"rmse", "max"} and 0 < row["max"] <= table[name]["max"]
     assert {"eskf", "fgo", "pf", "batch", "gnss_raw", "uwb_ls", "pdr_only"} <= set(table)
     for name, row in table.items():
-        assert set(row) == KEYS | ({"nees"} if name in ("eskf", "fgo", "pf") else set()), name
+        assert set(row) - {"worst_window"} == KEYS | ({"nees"} if name in ("eskf", "fgo", "pf") else set()), name
         assert row["rmse"] > 0
     for name in ("eskf", "fgo", "pf", "batch"):
         assert set(doc["ablation"]["indoor"][name]) == ABL
@@ -68,8 +68,8 @@ def test_gnss_only_walks_withhold_every_uwb_message(demo_site, demo_map):
     def make(site, mc):
         return [UwbLs(ids, anchors), GnssRaw()]
 
-    heard = run_walk("seamless", 0, demo_site, demo_map, make=make, ablation=False, baselines=False, offline=False)
-    deaf = run_walk("seamless", 0, demo_site, demo_map, make=make, ablation=False, baselines=False, offline=False,
+    heard = run_walk("seamless", 0, demo_site, make=make, ablation=False, baselines=False, offline=False)
+    deaf = run_walk("seamless", 0, demo_site, make=make, ablation=False, baselines=False, offline=False,
                     gnss_only=True)
     assert len(heard.errors["uwb_ls"]) > 100 and len(deaf.errors["uwb_ls"]) == 0
     # Raw fixes jump about (multipath, indoors): some of their moves go through walls, and the
@@ -81,3 +81,21 @@ def test_gnss_only_walks_withhold_every_uwb_message(demo_site, demo_map):
     res = summarise([heard, deaf], 1, {"realtime_factor": float("nan"), "realtime_factor_one_process": float("nan")})
     assert set(res["gnss_only"]) == {"seamless"} and "gnss_raw" in res["gnss_only"]["seamless"]
     assert "GNSS+PDR only" in format_table(res)
+
+
+def test_cli_bench_on_random_worlds(tmp_path):
+    """--worlds walks random worlds; the table compares each back-end with the raw fixes."""
+    out = tmp_path / "w.json"
+    r = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--worlds", "1", "--first-world", "3", "--seeds",
+                        "0", "--scenarios", "outdoor", "-q", "--json", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "random worlds 3–3" in r.stdout and "GNSS+PDR only" in r.stdout
+    doc = json.loads(out.read_text())["worlds"]
+    assert doc["first_world"] == 3 and set(doc["gnss_only"]) == {"outdoor"}
+    table = doc["scenarios"]["outdoor"]
+    assert {"eskf", "fgo", "pf", "batch", "gnss_raw"} <= set(table)
+    for name in ("eskf", "fgo", "pf"):
+        assert table[name]["nees"] > 0 and table[name]["worst_window"] > 0
+    assert [w["world"] for w in doc["per_world"]] == [3, 3]
+    bad = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--worlds", "-1"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "must not be negative" in bad.stderr

@@ -16,7 +16,7 @@ from fieldnav.calibration import (
     save_profiles,
 )
 from fieldnav.messages import ImuSample
-from fieldnav.simulator import SimParams, simulate
+from fieldnav.simulator import simulate
 from fieldnav.survey import (
     SurveyError,
     fit_similarity,
@@ -25,29 +25,30 @@ from fieldnav.survey import (
     solve_survey,
 )
 
-K_TRUE = 0.47
-
-
-def calibration_walks(n=3):
-    """Three 30 m walks of one walker on one day: K known, every other error model on."""
-    p = SimParams()
-    p.imu.k_true = (K_TRUE, K_TRUE)
-    p.imu.walk_scale_sd = 0.0  # the same walker, the same day: what one calibration session sees
+def calibration_walks(n=3, first=0):
+    """30 m walks of one walker on one day (the simulator's gait is not Weinberg: no true K)."""
     walks = []
-    for seed in range(n):
-        run = simulate("line30", seed, params=p)
+    for k in range(first, first + n):
+        run = simulate("line30", 0, repeat=k)
         imu = [m for m in run.messages() if isinstance(m, ImuSample)]
         dist = float(np.sum(np.hypot(np.diff(run.truth.e), np.diff(run.truth.n))))
         walks.append(Walk(dist, tuple(amplitudes_from_imu(imu))))
     return walks
 
 
+def _k_ref() -> float:
+    """The K that walks four more 30 m lines of the same walker best (a held-out check)."""
+    walks = calibration_walks(4, first=10)
+    return sum(w.distance for w in walks) / sum(np.sum(np.asarray(w.amplitudes) ** 0.25) for w in walks)
+
+
 def test_three_30m_walks_recover_k_within_2_percent():
     walks = calibration_walks()
     assert all(29.0 < w.distance < 31.0 for w in walks)
     res = combine(walks)
-    err = abs(res.k / K_TRUE - 1)
-    print(f"K {res.k:.4f} vs {K_TRUE} ({100 * err:.2f} %), walks {[round(k, 4) for k in res.ks]}, spread {res.spread:.4f}")
+    k_ref = _k_ref()
+    err = abs(res.k / k_ref - 1)
+    print(f"K {res.k:.4f} vs {k_ref:.4f} on other walks ({100 * err:.2f} %), walks {[round(k, 4) for k in res.ks]}, spread {res.spread:.4f}")
     assert err < 0.02
     assert res.spread < 0.02
 
@@ -56,7 +57,7 @@ def test_an_outlier_walk_is_flagged():
     walks = calibration_walks()
     wrong = Walk(walks[0].distance * 1.15, walks[0].amplitudes)  # a tape read 15 % long
     res = combine([*walks, wrong])
-    assert res.outliers == [3] and abs(res.k / K_TRUE - 1) < 0.02
+    assert res.outliers == [3] and abs(res.k / _k_ref() - 1) < 0.02
 
 
 @pytest.mark.parametrize("distance", [0.0, -3.0, float("nan"), 2.0])
@@ -187,12 +188,9 @@ def test_calibrate_and_survey_commands_on_recorded_sessions(tmp_path, monkeypatc
     from fieldnav.site import DEMO_SITE, load_site
 
     monkeypatch.setenv("FIELDNAV_CONFIG_DIR", str(tmp_path / "cfg"))
-    p = SimParams()
-    p.imu.k_true = (K_TRUE, K_TRUE)
-    p.imu.walk_scale_sd = 0.0
     files = []
     for seed in range(3):
-        run = simulate("line30", seed, params=p)
+        run = simulate("line30", 0, repeat=seed)
         st = PipelineSettings(estimators=["eskf"])
         f = tmp_path / f"walk{seed}.mcap"
         rec = Recorder(f, run.site, st, Labels(f"walk{seed}"), epoch_offset=1.8e9, start_t=0.0)
@@ -203,7 +201,7 @@ def test_calibrate_and_survey_commands_on_recorded_sessions(tmp_path, monkeypatc
                          capture_output=True, text=True, env=env)
     assert res.returncode == 0, res.stderr
     profiles, active = load_profiles(tmp_path / "cfg" / "profiles.toml")
-    assert active == "zoe" and abs(profiles["zoe"].k / K_TRUE - 1) < 0.02
+    assert active == "zoe" and abs(profiles["zoe"].k / _k_ref() - 1) < 0.02
     # a survey: the tag 10 s on each marked point, a marker `survey NAME` on arrival
     from tests.test_field_flows import SURVEY, survey_stream
 

@@ -46,7 +46,7 @@ def _connect(emu):
 
 def _fused(frame, msgs, run, site, mc):
     ests = [e for e in online_estimators(site, mc) if e.name in ("eskf", "fgo")]
-    pipe = Pipeline(frame, ests, PdrConfig(k=run.k_true))
+    pipe = Pipeline(frame, ests, PdrConfig(k=0.43))
     out = {"eskf": [], "fgo": []}
     for o in pipe.run(msgs):
         if isinstance(o, Estimate):

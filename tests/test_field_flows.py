@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fieldnav.calibration import load_profiles
+from fieldnav.calibration import amplitudes_from_imu, k_from_walk, load_profiles
 from fieldnav.engine import CannedSource, Engine
 from fieldnav.engine_server import LocalClient
 from fieldnav.messages import ImuSample, UwbRange, UwbRanges
-from fieldnav.simulator import SimParams, simulate
+from fieldnav.simulator import simulate
 from fieldnav.site import DEMO_SITE, load_site
 from screens.app import FieldnavApp
 
@@ -42,11 +42,13 @@ class Rig:
 
 
 def calibration_walk():
-    p = SimParams()
-    p.imu.k_true = (0.47, 0.47)
-    p.imu.walk_scale_sd = 0.0
-    run = simulate("line30", 0, params=p)
+    run = simulate("line30", 0)
     return run, [m for m in run.messages() if isinstance(m, ImuSample)]
+
+
+def library_k(imu) -> float:
+    """K the calibration library gets from the same samples over the taped 30 m."""
+    return k_from_walk(30.0, amplitudes_from_imu(imu))
 
 
 def test_calibration_walk_flow_saves_a_profile_that_persists(config, tmp_path):
@@ -73,7 +75,7 @@ def test_calibration_walk_flow_saves_a_profile_that_persists(config, tmp_path):
             await rig.tick(pilot)
             assert len(rig.engine.calib_walks) == 1
             k = rig.engine.calib_walks[0].k
-            assert abs(k / 0.47 - 1) < 0.03 and "walk 1" in rig.text()
+            assert abs(k / library_k(imu) - 1) < 0.01 and "walk 1" in rig.text()
             rig.app.screen.query_one("#profile").value = "anna"
             await pilot.press("ctrl+s")
             await rig.tick(pilot)
@@ -220,4 +222,4 @@ def test_calibration_distance_from_fixes(config, tmp_path):
     assert not reply["ok"] and "50 m" in reply["message"] and eng.calib is not None
     reply = eng.command({"cmd": "calib_stop", "distance": "uwb"})
     assert reply["ok"], reply
-    assert eng.calib_walks[0].distance == pytest.approx(30.0) and abs(reply["k"] / 0.47 - 1) < 0.03
+    assert eng.calib_walks[0].distance == pytest.approx(30.0) and abs(reply["k"] / library_k(imu) - 1) < 0.01

@@ -33,7 +33,7 @@ def indoor(tmp_path_factory):
 
 def test_eval_matches_bench_for_the_same_walk_and_seed(indoor, demo_site, demo_map):
     res = evaluate(open_session(indoor))
-    walk = run_walk("indoor", 0, demo_site, demo_map, make=online_estimators, ablation=False, baselines=False,
+    walk = run_walk("indoor", 0, demo_site, make=online_estimators, ablation=False, baselines=False,
                     offline=False)
     for name in ("eskf", "fgo", "pf"):
         bench = metrics(walk.errors[name])

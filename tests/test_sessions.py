@@ -27,8 +27,8 @@ FOXGLOVE_NAMES = {"foxglove.LocationFix", "foxglove.PoseInFrame", "foxglove.GeoJ
 def record_sim(path: Path, scenario="indoor", seed=0, duration=60.0, **kw):
     run, msgs = simulated_inputs(scenario, seed, duration)
     settings = PipelineSettings()
-    settings.pdr.k = run.k_true
-    rec = Recorder(path, run.site, settings, Labels("t", scenario, "tester", k=run.k_true), epoch_offset=1.8e9,
+    settings.pdr.k = 0.43  # an operator profile's K
+    rec = Recorder(path, run.site, settings, Labels("t", scenario, "tester", k=0.43), epoch_offset=1.8e9,
                    start_t=0.0, **kw)
     rec.marker(1.0, "start of loop")
     return run, run_into(msgs, settings.build(run.site), rec)
@@ -67,8 +67,8 @@ def test_labels_settings_and_site_travel_with_the_session(session):
     path, run, _ = session
     s = open_session(path)
     assert s.labels["name"] == "t" and s.labels["scenario"] == "seamless" and s.labels["operator"] == "tester"
-    assert float(s.labels["k"]) == run.k_true and s.labels["k_unit"] == "m/s2"
-    assert s.settings.pdr.k == run.k_true and s.settings.estimators == ["eskf", "fgo", "pf"]
+    assert float(s.labels["k"]) == 0.43 and s.labels["k_unit"] == "m/s2"
+    assert s.settings.pdr.k == 0.43 and s.settings.estimators == ["eskf", "fgo", "pf"]
     site = s.site()
     assert site.allowed_id == run.site.allowed_id and [a.id for a in site.anchors] == [a.id for a in run.site.anchors]
     assert s.complete

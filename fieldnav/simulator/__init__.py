@@ -1,20 +1,25 @@
-"""The embedded simulator: a walker on a site and the raw streams its devices would send.
+"""The embedded simulator: a world, a walker in it, and the raw streams its devices would send.
 
-``simulate("seamless", seed=3)`` returns a :class:`SimRun`; ``run.messages()`` yields IMU,
+``simulate("seamless", seed=3)`` walks the demo world; ``simulate("indoor", 0, world=12)`` walks
+random world 12 (:func:`fieldnav.simulator.world.random_world`). A :class:`SimRun` gives IMU,
 GNSS, UWB range and PANS messages in host-time order exactly as drivers would deliver them,
-and ``run.truth`` is the 100 Hz ground truth. Same seed, same bytes. All knobs are in
-:mod:`fieldnav.simulator.params`.
+``run.site`` is the site file a field team would have (a lossy copy of the world), and
+``run.truth`` the 100 Hz ground truth, for scoring only. Same world and seed, same bytes.
+
+The simulator shares no code and no constants with the estimators: it imports nothing from
+``fieldnav.estimators``, ``fieldnav.uwb``, ``fieldnav.mapconstraint``, ``fieldnav.pdr`` or the
+GNSS policy (a test checks). Every parameter is in :mod:`fieldnav.simulator.params`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Iterator
 
 import numpy as np
 import shapely
 
-from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import (
     GnssFix,
     GroundTruth,
@@ -23,15 +28,17 @@ from fieldnav.messages import (
     UwbRange,
     UwbRanges,
 )
-from fieldnav.simulator.gnss import GnssStream, synth_gnss
+from fieldnav.simulator.gnss import GnssStream, draw_sky, synth_gnss
 from fieldnav.simulator.imu import ImuStream, synth_imu
 from fieldnav.simulator.params import SimParams
 from fieldnav.simulator.scenarios import SCENARIOS, waypoints
 from fieldnav.simulator.uwb import UwbStream, synth_uwb
-from fieldnav.simulator.walker import Walk, make_walk
+from fieldnav.simulator.walker import Walk, Walker, make_walk
+from fieldnav.simulator.world import World, random_world, world_from_site
 from fieldnav.site import DEMO_SITE, Site, load_site
 
-__all__ = ["SCENARIOS", "SimParams", "SimRun", "simulate"]
+__all__ = ["SCENARIOS", "SimParams", "SimRun", "World", "simulate", "get_world", "random_world"]
+DEMO_KEY = 10**6  # the demo world's place in the random streams
 
 
 @dataclass
@@ -58,10 +65,8 @@ class SimRun:
     uwb: UwbStream
     truth: Truth
     host: dict[str, np.ndarray] = field(default_factory=dict)  # host receipt times per stream
-
-    @property
-    def k_true(self) -> float:
-        return self.imu.k_true
+    world: World | None = None
+    walker: Walker | None = None  # for scoring and diagnostics only, never for an estimator
 
     @property
     def duration(self) -> float:
@@ -78,7 +83,7 @@ class SimRun:
         frame = self.site.frame
         lat, lon, h = frame.to_geodetic(self.gnss.e, self.gnss.n, self.gnss.u)
         ids = self.uwb.anchor_ids
-        anchors = self.site.anchor_array()
+        anchors = self.uwb.anchors
         imu = self.imu
         for o in order:
             k, i = kind[o], idx[o]
@@ -108,37 +113,75 @@ class SimRun:
                     yield UwbPosition(float(times[o]), float(pe), float(pn), 1.3, int(q), source="pans")
 
 
+@lru_cache(maxsize=8)
+def _random_world(seed: int) -> World:
+    return random_world(seed)
+
+
+@lru_cache(maxsize=1)
+def _demo_world() -> World:
+    return world_from_site(load_site(DEMO_SITE))
+
+
+def get_world(world: "World | Site | int | None" = None) -> World:
+    """The demo world (None), random world N (an int), a world around a site file, or as given."""
+    if world is None:
+        return _demo_world()
+    if isinstance(world, World):
+        return world
+    if isinstance(world, Site):
+        return _demo_world() if world.path == DEMO_SITE else world_from_site(world)
+    return _random_world(int(world))
+
+
 def simulate(
     scenario: str = "seamless",
     seed: int = 0,
-    site: Site | None = None,
+    world: "World | Site | int | None" = None,
     params: SimParams | None = None,
     distance: float | None = None,
+    repeat: int = 0,
 ) -> SimRun:
-    """Simulate one walk of a scenario; ``distance`` (m) repeats its loop to walk at least that far."""
-    site = site or load_site(DEMO_SITE)
+    """Simulate one walk of a scenario in a world; ``seed`` picks the walker and the walk's noise
+    (the same walker in every scenario of a world); ``distance`` (m) repeats the loop; ``repeat``
+    walks it again: the same walker, new noise (a second calibration walk, say)."""
+    w = get_world(world)
     params = params or SimParams()
-    rng = np.random.default_rng([seed, SCENARIOS.index(scenario) if scenario in SCENARIOS else 99])
-    walk = make_walk(waypoints(scenario, distance), site, params.walk, rng)
-    mc = MapConstraint(site)
-    allowed = site.allowed.polygon
+    key = DEMO_KEY if w.seed is None else w.seed
+    walker_rng = np.random.default_rng([key, seed, 11])
+    walker = Walker.draw(params.walk, walker_rng)
+    misalign = np.radians(walker_rng.uniform(-params.imu.misalignment_deg, params.imu.misalignment_deg))
+    rng = np.random.default_rng([key, seed, SCENARIOS.index(scenario) if scenario in SCENARIOS else 99, repeat])
+    walk = make_walk(waypoints(w.routes, scenario, distance), w.doors(), walker, params.walk, rng)
+    site = w.site()
+    segs = w.segments()
+    steel_lines = shapely.union_all([ln for ln, m in w.walls if m == "steel"] or [shapely.LineString()])
+    polys = [b.polygon for b in w.buildings]
+    all_b = shapely.union_all(polys)
 
-    def indoor_at(t):
-        e, n = walk.position(t)
-        return shapely.contains_xy(allowed, e, n)
+    def depth(e, n):
+        inside = shapely.contains_xy(all_b, e, n)
+        return np.where(inside, shapely.distance(all_b.boundary, shapely.points(e, n)), -1.0)
 
-    imu = synth_imu(walk, indoor_at, params.imu, params.walk, rng)
-    gnss = synth_gnss(walk, mc, params.gnss, rng)
-    uwb = synth_uwb(walk, site, params.uwb, rng)
-    tt = imu.t
+    tt = np.arange(0.0, walk.duration, 1.0 / params.imu.rate)
     te, tn = walk.position(tt)
-    truth = Truth(tt, te, tn, walk.heading(tt), indoor_at(tt))
+    indoor = shapely.contains_xy(w.allowed_polygon, te, tn)
+    steel = (shapely.distance(steel_lines, shapely.points(te, tn)) < 3.0) if not steel_lines.is_empty \
+        else np.zeros(len(tt), bool)
+    imu = synth_imu(walk, walker, indoor, steel, float(misalign), params.imu, params.walk, rng)
+    sky = draw_sky(params.gnss, rng)
+    gnss = synth_gnss(walk, w.height_grid(), depth, sky, params.gnss, rng)
+    ids = [a.id for a in w.anchors]
+    true_a = np.array([(a.e, a.n, a.u) for a in w.anchors], float).reshape(-1, 3)
+    site_a = site.anchor_array()
+    uwb = synth_uwb(walk, true_a, site_a, ids, segs, params.uwb, rng)
+    truth = Truth(tt, te, tn, walk.heading(tt), indoor)
     host = {
         "imu": imu.t + rng.uniform(*params.imu.latency, len(imu.t)),
         "gnss": gnss.t + rng.uniform(*params.gnss.latency, len(gnss.t)),
         "uwb": uwb.t + rng.uniform(*params.uwb.latency, len(uwb.t)),
     }
-    return SimRun(scenario, seed, site, walk, imu, gnss, uwb, truth, host)
+    return SimRun(scenario, seed, site, walk, imu, gnss, uwb, truth, host, world=w, walker=walker)
 
 
 def truth_messages(run: SimRun) -> Iterator[GroundTruth]:

@@ -1,102 +1,141 @@
-"""Every simulator parameter, in one documented place (DESIGN.md §5).
+"""Every parameter of the simulated world, with the range it is drawn from and where that comes from.
 
-Ranges are drawn once per walk from the seeded generator (so two seeds are two different
-walkers, receivers and buildings' moods); fixed numbers are the published magnitudes the
-design notes give. Changing a default here changes what every benchmark means: do it only to
-model the world better, never to make an estimator look good.
+A world seed draws each ``Range`` uniformly once (one site, one walker, one receiver, one
+building's radio conditions); fixed numbers are device or physics magnitudes. The estimators
+never see any of it: they get a lossy site file and the sensor messages, nothing else.
+Changing a range here changes what every benchmark means: do it only to model the world
+better, never to make an estimator look good. Sources are given per field: "DESIGN §5" is
+../shared/DESIGN.md, which collects published magnitudes.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-Range = tuple[float, float]  # drawn uniformly per walk
+Range = tuple[float, float]  # drawn uniformly per world (or per walker)
+
+
+@dataclass
+class SiteParams:
+    """The procedural site (DESIGN §5: blocks, heights, streets 8-30 m, a UWB building 20-60 m)."""
+
+    street_width: Range = (8.0, 30.0)  # m, facade to facade (DESIGN §5)
+    block_width: Range = (40.0, 80.0)  # m along the street: European city blocks
+    block_depth: Range = (35.0, 65.0)  # m
+    height: Range = (6.0, 40.0)  # m: two to twelve storeys
+    split_chance: float = 0.4  # a block holds two buildings with an alley between them
+    alley: Range = (3.0, 6.0)  # m
+    uwb_size: Range = (20.0, 60.0)  # m across (DESIGN §5)
+    uwb_height: Range = (5.0, 12.0)  # m: one to three storeys
+    anchors: tuple[int, int] = (4, 8)  # DESIGN §5
+    anchor_height: Range = (2.2, 3.0)  # m above the floor: on walls under the ceiling
+    anchor_survey_sd: float = 0.03  # m: a total-station survey's error in the site file
+    door_width: Range = (1.6, 2.6)  # m
+    interior_walls: tuple[int, int] = (1, 4)
+    pillars: tuple[int, int] = (0, 6)  # concrete, 0.4-0.6 m square, never in the map
+    shelves: tuple[int, int] = (0, 3)  # steel shelving, never in the map
+    # The map is not the world: OSM footprints are offset and rotated (DESIGN §5: 0.3-2 m).
+    map_offset: Range = (0.3, 2.0)  # m per building
+    map_rotation_deg: float = 1.5  # +- per building
+    map_wall_missing: float = 0.35  # chance an interior wall is missing from the site file
+    sidewalk: Range = (1.8, 3.2)  # m from the facade the walker keeps
 
 
 @dataclass
 class WalkParams:
-    cadence_mean: float = 1.9  # steps/s, per-walk mean ~ N(cadence_mean, cadence_sd)
-    cadence_sd: float = 0.15
-    interval_jitter: float = 0.05  # step-to-step interval jitter (fraction)
-    speed_mean: float = 1.3  # m/s
-    speed_sd: float = 0.08
-    length_jitter: float = 0.03  # true step-length variation (fraction)
+    """The walker: an inverted-pendulum gait, not Weinberg (DESIGN §5)."""
+
+    leg_length: Range = (0.80, 1.00)  # m (DESIGN §5)
+    cadence: Range = (1.6, 2.1)  # Hz per walker (DESIGN §5)
+    # Step length s = L (a + b f) per walker (gait studies: step length grows with cadence and leg
+    # length; a, b chosen so 1.6-2.1 Hz gives 0.55-0.85 m for these legs).
+    stride_a: Range = (0.28, 0.38)
+    stride_b: Range = (0.20, 0.26)
+    cadence_jitter: Range = (0.02, 0.05)  # step-to-step interval variation (fraction)
+    length_jitter: Range = (0.02, 0.05)  # step-to-step length variation beyond the cadence relation
+    double_support: Range = (0.05, 0.08)  # s: the smoothing of the pendulum's heel-strike cusp
     stand_start: float = 3.0  # s standing still before walking
-    door_radius: float = 2.5  # m around a doorway where the walker slows and stumbles
-    door_slowdown: float = 0.8  # step length factor at doorways
-    turn_threshold_deg: float = 30.0  # heading change that makes a step a "turn" step
-    turn_slowdown: float = 0.85
-    miss_rate: float = 0.015  # steps the IMU barely sees (1–3 %)
-    extra_rate: float = 0.015  # spurious extra bumps (1–3 %)
-    turn_door_factor: float = 3.0  # miss/extra rates multiply by this at turns and doors
+    door_radius: float = 2.5  # m around a doorway where the walker slows (doors, thresholds)
+    door_cadence: float = 0.85  # cadence factor at doorways and turns
+    turn_threshold_deg: float = 30.0
+    shuffle_chance: float = 0.25  # a turn or door passage starts with a shuffle (a tiny step)
+    bump_rate: float = 0.3  # per door passage: an impact (door push) that looks like a step
+    chest_vibration: Range = (0.08, 0.25)  # m/s2: clothing and soft tissue, low-passed
+    sway: Range = (0.2, 0.6)  # m/s2 lateral sway at stride frequency
 
 
 @dataclass
 class ImuParams:
+    """MTi-300 on a chest plate (Xsens MTi-300 datasheet magnitudes; DESIGN §5 for heading)."""
+
     rate: float = 100.0  # Hz
-    k_true: Range = (0.40, 0.50)  # Weinberg K of this walker (m/s² unit)
-    walk_scale_sd: float = 0.07  # per-walk step-scale error N(1, sd): what calibration removes
-    model_error: Range = (0.03, 0.05)  # per-step Weinberg model error (fraction of length)
-    misalignment_deg: Range = (2.0, 10.0)  # constant body misalignment, random sign
-    drift_indoor_deg: Range = (0.5, 1.0)  # heading random walk, deg per sqrt(minute)
-    drift_outdoor_deg: float = 0.2
-    heading_noise_deg: float = 0.3  # white heading noise of the AHRS
-    mag_rate_indoor: float = 1 / 60.0  # magnetic excursions per second indoors (near steel)
-    mag_amp_deg: Range = (5.0, 15.0)
-    mag_duration: Range = (15.0, 45.0)  # s ("tens of seconds")
-    acc_noise: float = 0.02  # m/s² white (MTi-300 class)
-    body_vibration: float = 0.15  # m/s², soft tissue and clothing, low-passed
-    gyr_noise: float = 0.005  # rad/s
-    gyr_bias_sd: float = 0.002  # rad/s per axis, constant per walk
-    roll_amp_deg: float = 2.0  # gait sway at stride frequency
-    pitch_amp_deg: float = 1.5  # gait bob at step frequency
-    lean_deg: float = 4.0
-    latency: Range = (0.001, 0.003)  # host receipt delay, s
+    acc_noise: float = 0.01  # m/s2 (MTi-300: 60 ug/sqrt(Hz) at 100 Hz is ~0.006)
+    acc_bias_sd: float = 0.02  # m/s2 per axis, constant per walk
+    gyr_noise: float = 0.002  # rad/s (0.01 deg/s/sqrt(Hz) at 100 Hz)
+    gyr_bias_sd: float = 0.001  # rad/s
+    misalignment_deg: float = 10.0  # +-: how the plate sits on this person's chest (DESIGN §5)
+    drift_deg_per_min: Range = (0.5, 1.0)  # heading random walk (DESIGN §5)
+    heading_noise_deg: float = 0.2
+    mag_rate_indoor: Range = (1 / 120.0, 1 / 40.0)  # excursions per second indoors
+    mag_rate_steel: float = 1 / 10.0  # per second within 3 m of steel
+    mag_rate_outdoor: float = 1 / 300.0  # parked cars, street furniture
+    mag_amp_deg: Range = (5.0, 15.0)  # DESIGN §5
+    mag_duration: Range = (10.0, 40.0)  # s ("tens of seconds")
+    roll_amp_deg: Range = (1.0, 3.0)
+    pitch_amp_deg: Range = (0.8, 2.0)
+    lean_deg: Range = (-3.0, 8.0)
+    latency: Range = (0.001, 0.004)  # s host receipt delay over USB
 
 
 @dataclass
 class GnssParams:
-    rate: float = 5.0  # Hz (1–10)
-    base_sigma: Range = (1.0, 1.3)  # m per axis, first-order Gauss–Markov
-    base_tau: Range = (60.0, 300.0)  # s
-    white_sigma: Range = (0.05, 0.1)  # m
-    facade_sigma: Range = (3.0, 10.0)  # m horizontal RMS of multipath at a façade
-    facade_tau: Range = (10.0, 30.0)  # s: multipath decorrelates as the walker moves
-    facade_near: float = 3.0  # m: full exposure at or below this façade distance
-    facade_far: float = 12.0  # m: no multipath beyond this
-    jump_rate: float = 1 / 45.0  # jumps per second at full exposure
-    jump_size: Range = (5.0, 30.0)  # m
-    jump_duration: Range = (1.0, 8.0)  # s ("several epochs")
-    jump_into_building: float = 0.7  # share of jumps thrown toward the nearest footprint
-    indoor_availability: float = 0.3  # chance of any fix per epoch deep indoors
-    indoor_sigma: Range = (8.0, 25.0)  # m, wild indoor fixes
-    indoor_tau: float = 20.0
-    dropout: float = 0.01  # outdoor epochs without a fix
-    h_acc_outdoor: Range = (0.7, 1.6)  # reported hAcc: drawn independently, optimistic
-    h_acc_indoor: Range = (2.0, 5.0)
-    antenna_height: float = 1.3  # m above ground
-    latency: Range = (0.04, 0.08)  # s from epoch to host receipt
+    """A ZED-F9P without RTK, from satellites and the world's buildings (DESIGN §5)."""
+
+    rate: float = 5.0  # Hz (1-10)
+    satellites: tuple[int, int] = (24, 38)  # above a 10 deg mask, GPS+Galileo+GLONASS+BeiDou
+    mask_deg: float = 10.0
+    antenna_height: float = 1.35  # m: chest plate
+    atmos_sigma: Range = (0.4, 1.2)  # m per satellite, slow (iono/tropo residuals, orbit, clock)
+    atmos_tau: Range = (60.0, 400.0)  # s
+    code_noise: Range = (0.2, 0.5)  # m at zenith, grows as 1/sin(elevation)
+    los_multipath: Range = (0.2, 1.0)  # m near facades on direct signals
+    multipath_tau: Range = (2.0, 10.0)  # s
+    reflect_chance: Range = (0.3, 0.8)  # a blocked satellite is tracked through a facade reflection
+    reflect_range: float = 40.0  # m: farther facades reflect too weakly to be tracked
+    indoor_penetration: Range = (0.3, 0.7)  # chance per satellite near a wall indoors
+    indoor_depth: float = 3.0  # m: penetration falls off with depth indoors
+    indoor_excess: Range = (2.0, 20.0)  # m extra path through walls and floors
+    raim_sigma: float = 3.0  # m: the receiver's own residual test
+    rx_smoothing: Range = (0.5, 2.0)  # s: the receiver's navigation filter
+    h_acc_factor: Range = (0.4, 0.8)  # reported hAcc / HDOP x residual RMS: optimistic
+    dropout: float = 0.01
+    latency: Range = (0.03, 0.09)  # s from epoch to host receipt
 
 
 @dataclass
 class UwbParams:
+    """DWM1001 tag and anchors in the world's walls (DESIGN §5, hanyang_static real ranges)."""
+
     rate: float = 10.0  # Hz
-    max_anchors: int = 4  # the DWM1001 tag ranges to at most 4
-    max_range: float = 35.0  # m
-    max_walls: int = 2  # more walls in the way and the anchor is not heard
-    tag_height: float = 1.3  # chest
-    los_sigma: Range = (0.03, 0.1)  # m
-    anchor_bias_sd: float = 0.05  # m, constant per anchor
-    nlos_soft_mean: float = 0.4  # m, Exp mean per wall
-    nlos_hard_share: float = 0.3  # share of NLOS time on a reflected path
-    nlos_hard: Range = (0.5, 3.0)  # m excess on a reflected path
-    nlos_tau: float = 1.0  # s correlation of the NLOS excess (geometry changes slowly)
-    nlos_sigma_factor: float = 2.0
-    body_angle_deg: float = 110.0  # anchor this far behind the wearer's heading is shadowed
-    body_mean: float = 0.3  # m, Exp mean
-    body_share: float = 0.7
-    dropout: float = 0.015
-    outlier: float = 0.004
+    max_anchors: int = 4  # the DWM1001 tag ranges to at most 4 (DWM1001 datasheet)
+    max_range: Range = (25.0, 40.0)  # m indoors
+    max_loss: float = 7.0  # attenuation units beyond which an anchor is not heard
+    tag_height: Range = (1.2, 1.45)  # m: chest
+    los_sigma: Range = (0.03, 0.1)  # m (DESIGN §5)
+    # Range-dependent bias of real DWM1001 ranges (hanyang_static, LOS, 1 m height): metres at
+    # 2, 10, 20, 30 m; a world scales it (antenna delay calibration differs per unit).
+    bias_curve: tuple[tuple[float, float], ...] = ((2.0, -0.07), (10.0, 0.08), (20.0, 0.21), (30.0, 0.23))
+    bias_scale: Range = (0.5, 1.5)
+    anchor_bias_sd: float = 0.05  # m (DESIGN §5)
+    drywall_excess: Range = (0.3, 0.6)  # m, Exp mean per drywall crossing (DESIGN §5)
+    hard_excess: Range = (0.5, 3.0)  # m per concrete/steel/exterior crossing (DESIGN §5)
+    nlos_tau: Range = (0.5, 4.0)  # s: how long an excess holds as the walker moves
+    body_angle_deg: Range = (100.0, 135.0)  # anchor this far off the heading is behind the torso
+    body_excess: Range = (0.15, 0.5)  # m, Exp mean
+    passer_rate: float = 1 / 90.0  # per anchor per second: a passer-by in the line of sight
+    passer_duration: Range = (1.0, 4.0)  # s
+    dropout: Range = (0.01, 0.03)  # DESIGN §5
+    outlier: Range = (0.0, 0.005)  # DESIGN §5
     latency: Range = (0.01, 0.03)
 
 
@@ -104,7 +143,20 @@ class UwbParams:
 class SimParams:
     """All of the simulator's knobs."""
 
+    site: SiteParams = field(default_factory=SiteParams)
     walk: WalkParams = field(default_factory=WalkParams)
     imu: ImuParams = field(default_factory=ImuParams)
     gnss: GnssParams = field(default_factory=GnssParams)
     uwb: UwbParams = field(default_factory=UwbParams)
+
+
+# Attenuation (UWB) and NLOS class of each material the world builds with.
+MATERIALS = {
+    "drywall": (1.0, "soft"),
+    "glass": (1.5, "soft"),
+    "brick": (3.0, "hard"),
+    "concrete": (3.5, "hard"),
+    "steel": (3.5, "hard"),
+    "exterior": (4.0, "hard"),
+    "person": (1.0, "soft"),
+}

@@ -1,4 +1,5 @@
-"""The paper's three scenarios as walks on the demo site (maps/demo_site.toml).
+"""The paper's three scenarios as walks: hand-made on the demo site (maps/demo_site.toml); a
+random world makes its own (:mod:`fieldnav.simulator.world`).
 
 A walk is a list of waypoints ``(e, n, pause_s)`` in the site's ENU metres: the walker goes
 straight from one to the next and stands ``pause_s`` seconds on arrival.
@@ -53,9 +54,14 @@ SEAMLESS: list[Waypoint] = [
 LINE30 = [(-25.0, -2.5, 0.0), (5.0, -2.5, 0.0)]
 
 
-def waypoints(scenario: str, repeat_to: float | None = None) -> list[Waypoint]:
+def demo_routes() -> dict[str, list[Waypoint]]:
+    """The demo site's routes by scenario (and the calibration line)."""
+    return {"indoor": list(INDOOR), "outdoor": list(OUTDOOR), "seamless": list(SEAMLESS), "line30": list(LINE30)}
+
+
+def waypoints(routes: dict[str, list[Waypoint]], scenario: str, repeat_to: float | None = None) -> list[Waypoint]:
     """Waypoints of a scenario; ``repeat_to`` (metres) repeats its loop until the walk is that long."""
-    base = {"indoor": INDOOR, "outdoor": OUTDOOR, "seamless": SEAMLESS, "line30": LINE30}.get(scenario)
+    base = routes.get(scenario)
     if base is None:
         raise ValueError(f"unknown scenario {scenario!r}: choose one of {', '.join(SCENARIOS)}")
     if repeat_to is None:

@@ -1,8 +1,10 @@
 """The simulated walker: true steps along a waypoint path, and the 100 Hz ground truth.
 
-Position moves continuously along the path; step k ends at its heel strike ``t_end[k]``, which
-is where the vertical acceleration peaks (see :mod:`fieldnav.simulator.imu`) and what a step
-detector stamps its step with.
+A walker has a leg length and a cadence; each step's length follows the cadence (longer legs
+and quicker steps make longer steps, with step-to-step variation), slower and shorter at doors
+and turns, where a turn sometimes starts with a shuffle. Step k ends at its heel strike
+``t_end[k]``. Nothing here is Weinberg: the chest's vertical motion that a step detector sees is
+the inverted pendulum's (:mod:`fieldnav.simulator.imu`).
 """
 
 from __future__ import annotations
@@ -11,11 +13,33 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from shapely.geometry import Point
 
 from fieldnav.simulator.params import WalkParams
 from fieldnav.simulator.scenarios import Waypoint
-from fieldnav.site import Site
+
+
+@dataclass(frozen=True)
+class Walker:
+    """One person's gait, drawn once per walker: the same in every scenario of a world."""
+
+    leg: float  # m
+    cadence: float  # Hz
+    stride_a: float
+    stride_b: float
+    cadence_jitter: float
+    length_jitter: float
+    double_support: float  # s
+    vibration: float  # m/s2
+    sway: float  # m/s2
+
+    @classmethod
+    def draw(cls, p: WalkParams, rng: np.random.Generator) -> "Walker":
+        u = lambda r: float(rng.uniform(*r))  # noqa: E731
+        return cls(u(p.leg_length), u(p.cadence), u(p.stride_a), u(p.stride_b), u(p.cadence_jitter),
+                   u(p.length_jitter), u(p.double_support), u(p.chest_vibration), u(p.sway))
+
+    def step_length(self, cadence: float) -> float:
+        return self.leg * (self.stride_a + self.stride_b * cadence)
 
 
 @dataclass
@@ -28,6 +52,7 @@ class Walk:
     psi: np.ndarray  # (k,) true step headings (chord, cw from north)
     turn: np.ndarray  # (k,) bool: a turning step
     door: np.ndarray  # (k,) bool: near a doorway
+    shuffle: np.ndarray  # (k,) bool: a tiny step at the start of a turn or a door passage
     knots_t: np.ndarray  # distance-along-path knots for interpolation
     knots_d: np.ndarray
     path: np.ndarray  # (m, 2) polyline vertices
@@ -47,44 +72,46 @@ class Walk:
         return self.psi[k]
 
 
-def make_walk(wps: list[Waypoint], site: Site, params: WalkParams, rng: np.random.Generator) -> Walk:
-    """Lay true steps along the waypoints with per-walk cadence and speed."""
+def make_walk(wps: list[Waypoint], doors: list[tuple[float, float]], walker: Walker, params: WalkParams,
+              rng: np.random.Generator) -> Walk:
+    """Lay true steps along the waypoints with the walker's gait."""
     path = np.array([(w[0], w[1]) for w in wps], dtype=float)
     seg = np.hypot(*np.diff(path, axis=0).T)
     keep = np.concatenate([[True], seg > 1e-6])
     pauses_at = np.cumsum(np.concatenate([[0.0], seg]))
     pause_of = {round(float(d), 6): float(w[2]) for d, w in zip(pauses_at, wps) if w[2] > 0}
     path, path_d = path[keep], pauses_at[keep]
-    cadence = max(1.4, rng.normal(params.cadence_mean, params.cadence_sd))
-    speed = max(0.9, rng.normal(params.speed_mean, params.speed_sd))
-    base_len = speed / cadence
-    doors = [door.centroid for door in site.doorways]
     pause_ds = sorted(pause_of)
     t = params.stand_start
     d = 0.0
     total = float(path_d[-1])
     rows = []
     knots_t, knots_d = [0.0, t], [0.0, 0.0]
+    was_hard = False
     while d < total - 1e-6:
         x, y = np.interp(d, path_d, path[:, 0]), np.interp(d, path_d, path[:, 1])
-        near_door = any(Point(x, y).distance(c) < params.door_radius for c in doors)
-        length = base_len * (1 + rng.normal(0, params.length_jitter))
-        interval = (1 / cadence) * (1 + rng.normal(0, params.interval_jitter))
-        if near_door:
-            length *= params.door_slowdown
-            interval /= params.door_slowdown ** 0.5
+        near_door = any(math.hypot(x - cx, y - cy) < params.door_radius for cx, cy in doors)
+        f = walker.cadence * (1 + rng.normal(0, walker.cadence_jitter))
+        nominal = walker.step_length(walker.cadence)
         psi_now = _path_heading(path, path_d, d + 0.05)
-        psi_next = _path_heading(path, path_d, min(d + length, total) - 0.05)
+        psi_next = _path_heading(path, path_d, min(d + nominal, total) - 0.05)
         turning = abs(math.remainder(psi_next - psi_now, 2 * math.pi)) > math.radians(params.turn_threshold_deg)
-        if turning:
-            length *= params.turn_slowdown
+        hard = near_door or turning
+        if hard:
+            f *= params.door_cadence
+        length = walker.step_length(f) * (1 + rng.normal(0, walker.length_jitter))
+        shuffle = hard and not was_hard and rng.random() < params.shuffle_chance
+        if shuffle:
+            length = rng.uniform(0.12, 0.3)
+        was_hard = hard
+        interval = 1.0 / f
         # Land exactly on a waypoint where the walker pauses, and on the end of the path.
         nxt = next((p for p in pause_ds if d + 1e-6 < p <= d + length), None)
         end = min(d + length, total) if nxt is None else nxt
-        if end - d < 0.25 * base_len and nxt is None and end < total:
-            end = min(d + 0.25 * base_len, total)
+        if end - d < 0.1 and nxt is None and end < total:
+            end = min(d + 0.1, total)
         x1, y1 = np.interp(end, path_d, path[:, 0]), np.interp(end, path_d, path[:, 1])
-        rows.append((t, t + interval, end - d, math.atan2(x1 - x, y1 - y), turning, near_door))
+        rows.append((t, t + interval, end - d, math.atan2(x1 - x, y1 - y), turning, near_door, shuffle))
         t += interval
         d = end
         knots_t.append(t)
@@ -105,6 +132,7 @@ def make_walk(wps: list[Waypoint], site: Site, params: WalkParams, rng: np.rando
         psi=arr[:, 3],
         turn=arr[:, 4].astype(bool),
         door=arr[:, 5].astype(bool),
+        shuffle=arr[:, 6].astype(bool),
         knots_t=np.array(knots_t),
         knots_d=np.array(knots_d),
         path=path,
