@@ -28,6 +28,7 @@ class SiteParams:
     uwb_size: Range = (20.0, 60.0)  # m across (DESIGN §5)
     uwb_height: Range = (5.0, 12.0)  # m: one to three storeys
     anchors: tuple[int, int] = (4, 8)  # DESIGN §5
+    anchor_spacing: float = 25.0  # m of wall per anchor at most: coverage an installer plans for
     anchor_height: Range = (2.2, 3.0)  # m above the floor: on walls under the ceiling
     anchor_survey_sd: float = 0.03  # m: a total-station survey's error in the site file
     door_width: Range = (1.6, 2.6)  # m
@@ -118,7 +119,7 @@ class UwbParams:
 
     rate: float = 10.0  # Hz
     max_anchors: int = 4  # the DWM1001 tag ranges to at most 4 (DWM1001 datasheet)
-    max_range: Range = (25.0, 40.0)  # m indoors
+    max_range: Range = (30.0, 50.0)  # m indoors (DWM1001: about 60 m line of sight)
     max_loss: float = 7.0  # attenuation units beyond which an anchor is not heard
     tag_height: Range = (1.2, 1.45)  # m: chest
     los_sigma: Range = (0.03, 0.1)  # m (DESIGN §5)

@@ -271,21 +271,16 @@ def _interior(lab: Polygon, loop, p: SiteParams, rng: np.random.Generator):
 
 
 def _anchors(lab: Polygon, p: SiteParams, rng: np.random.Generator) -> list[Anchor]:
-    """Corners first, then points along the longer walls, just inside the walls."""
+    """Anchors evenly round the walls just inside them, from a corner: as many as the site's
+    count draws, and at least one per ``anchor_spacing`` of wall (an installer plans coverage)."""
     x0, y0, x1, y1 = lab.bounds
     m = 0.4
-    spots = [(x0 + m, y0 + m), (x1 - m, y0 + m), (x1 - m, y1 - m), (x0 + m, y1 - m)]
-    n = int(rng.integers(p.anchors[0], p.anchors[1] + 1))
-    long_x = (x1 - x0) >= (y1 - y0)
-    extra = []
-    for k in range(n - 4):
-        f = (k // 2 + 1) / ((n - 4 + 1) // 2 + 1)
-        if long_x:
-            extra.append((x0 + f * (x1 - x0), (y0 + m) if k % 2 == 0 else (y1 - m)))
-        else:
-            extra.append(((x0 + m) if k % 2 == 0 else (x1 - m), y0 + f * (y1 - y0)))
-    return [Anchor(f"{0x0B01 + i:04X}", float(e), float(nn), float(rng.uniform(*p.anchor_height)))
-            for i, (e, nn) in enumerate(spots + extra)]
+    ring = LineString([(x0 + m, y0 + m), (x1 - m, y0 + m), (x1 - m, y1 - m), (x0 + m, y1 - m), (x0 + m, y0 + m)])
+    need = math.ceil(ring.length / p.anchor_spacing)
+    n = int(np.clip(max(int(rng.integers(p.anchors[0], p.anchors[1] + 1)), need), p.anchors[0], p.anchors[1]))
+    pts = [ring.interpolate(k * ring.length / n) for k in range(n)]
+    return [Anchor(f"{0x0B01 + i:04X}", float(q.x), float(q.y), float(rng.uniform(*p.anchor_height)))
+            for i, q in enumerate(pts)]
 
 
 def _routes(lab, loop, door, rows, xs, bw, s_ew, side, plaza, rng) -> dict[str, list[Waypoint]]:
