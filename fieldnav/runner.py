@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 from fieldnav.messages import GroundTruth, RawBytes
@@ -65,7 +66,19 @@ CALIBRATION_DISTANCE = 30.0  # m: the taped line an operator walks to calibrate 
 
 def calibrated_k(seed: int, world=None, unit: str = "m/s2") -> float:
     """K as a field team gets it: the same walker walks a taped 30 m line in the same world and
-    ``fieldnav calibrate``'s code turns the detected steps into K. Nothing from the walker's truth."""
+    ``fieldnav calibrate``'s code turns the detected steps into K. Nothing from the walker's truth.
+    Every scenario of a walker shares it, so the demo and random worlds' values are kept."""
+    from fieldnav.site import DEMO_SITE, Site
+
+    if isinstance(world, Site) and world.path == DEMO_SITE:
+        world = None  # the demo world, however it is named
+    if world is None or isinstance(world, int):
+        return _calibrated_k(seed, world, unit)
+    return _calibrated_k.__wrapped__(seed, world, unit)
+
+
+@lru_cache(maxsize=64)
+def _calibrated_k(seed: int, world, unit: str) -> float:
     from fieldnav.calibration import amplitudes_from_imu, k_from_walk
     from fieldnav.messages import ImuSample
     from fieldnav.pdr import PdrConfig

@@ -57,6 +57,7 @@ class World:
     map_site: Site | None = None
     map_offsets: dict[str, tuple[float, float, float]] = field(default_factory=dict)  # id -> de, dn, rot deg
     survey_error: np.ndarray | None = None  # (a, 3) site-file anchor minus true
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)  # geometry every walk shares
 
     @property
     def allowed_polygon(self) -> Polygon:
@@ -68,6 +69,11 @@ class World:
     def segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every radio-blocking segment (w, 4) with its attenuation and hard-NLOS flag: facades
         (minus doorways), interior walls and obstacles."""
+        if "segments" not in self._cache:
+            self._cache["segments"] = self._segments()
+        return self._cache["segments"]
+
+    def _segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         segs, loss, hard = [], [], []
 
         def add(line: LineString, material: str) -> None:
@@ -91,6 +97,12 @@ class World:
         return np.array(segs, float).reshape(-1, 4), np.array(loss), np.array(hard, bool)
 
     def height_grid(self, cell: float = 1.0) -> "HeightGrid":
+        """Building heights on a grid, made once per world."""
+        if ("grid", cell) not in self._cache:
+            self._cache["grid", cell] = self._height_grid(cell)
+        return self._cache["grid", cell]
+
+    def _height_grid(self, cell: float) -> "HeightGrid":
         polys = [b.polygon for b in self.buildings]
         x0, y0, x1, y1 = shapely.total_bounds(polys)
         pad = 150.0
