@@ -9,7 +9,7 @@ from fieldnav.messages import Decision, GnssFix, Motion, UwbRange, UwbRanges
 
 
 def _fix(t, e, n):
-    return EnuFix(t, e, n, GnssFix(t, 0.0, 0.0, 0.0))
+    return EnuFix(t, e, n, GnssFix(t, 0.0, 0.0, 0.0, h_acc=0.5))  # an F9P in the open
 
 
 def test_eskf_converges_on_gnss_with_biased_pdr():

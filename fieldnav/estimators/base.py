@@ -71,7 +71,7 @@ class FusedEstimator(Estimator):
     """What every fused back-end sets up alike: anchors, walls, the map, the GNSS guard, the start."""
 
     def __init__(self, name: str, anchor_ids, anchors, map_constraint, walls, use_map: bool, gnss_model, uwb_cfg) -> None:
-        from fieldnav.estimators.gnss_policy import GnssGuard, Starter
+        from fieldnav.estimators.gnss_policy import FixNoise, GnssGuard, Starter
         from fieldnav.uwb import UwbConfig, WallCrossings
 
         self.name = name
@@ -83,6 +83,7 @@ class FusedEstimator(Estimator):
         # Wall segments (array) or a WallCrossings shared with the pipeline's other back-ends.
         self.walls = walls if isinstance(walls, WallCrossings) else WallCrossings(walls)
         self.guard = GnssGuard(gnss_model, self.map)
+        self.fix_noise = FixNoise(gnss_model)
         self.starter = Starter(gnss_model, self.guard, len(self.anchors) > 0, self.ucfg)
         self.initialised = False
         self._held_uwb: UwbRanges | None = None  # the last range set heard before the start

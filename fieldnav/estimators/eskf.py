@@ -79,6 +79,9 @@ class EskfConfig:
     uwb_temper: float = 0.3
     # Map
     use_map: bool = True  # the building map: constraint, façade exposure, indoor detection
+    gnss_bias_bound: float = 3.0  # sigmas of its steady state the GNSS error state may reach (see _bound)
+    scale_bounds: tuple[float, float] = (0.7, 1.4)  # step scales a mis-set K or an odd gait can make
+    bias_bound: float = math.radians(30.0)  # rad: the most a chest IMU is misaligned, plus drift
 
 
 class Eskf(FusedEstimator):
@@ -199,7 +202,7 @@ class Eskf(FusedEstimator):
         # Indoors (by the map) GNSS is wild; but a receiver that sees many satellites is not
         # indoors, whatever the state believes.
         indoors = self.guard.indoors(self.x[E], self.x[N], t)
-        sigma = c.gnss.white_sigma * scale if not indoors else c.gnss.indoor_sigma
+        sigma = self.fix_noise.sigma(fix.raw.h_acc) * scale if not indoors else c.gnss.indoor_sigma
         if self.map is None and t - self._last_uwb < c.gnss.uwb_recent:
             sigma = max(sigma, c.gnss.indoor_sigma)  # no map: UWB in range is the best indoor hint
         H = np.zeros((2, 6))
@@ -217,6 +220,8 @@ class Eskf(FusedEstimator):
             self.stats["gnss_rejected"] += 1
             out.append(Gating(t, self.name, "gnss", Decision.REJECTED, reason, nis))
             return out
+        if not indoors:  # the fixes a lost state refuses would teach it that every fix is wild
+            self.fix_noise.learn(fix.raw.h_acc, nu, 0.5 * float(S_[0, 0] + S_[1, 1]) - sigma**2)
         # Between the soft and the hard gate the fix counts, its whole innovation covariance
         # inflated: the gain shrinks by the same factor, so the pull is bounded (it falls off as
         # 1/|ν|) even when the state is vaguer than the fix; inflating only the fix's noise
@@ -348,6 +353,33 @@ class Eskf(FusedEstimator):
         self.x = self.x + K @ nu
         IKH = np.eye(6) - K @ H
         self.P = IKH @ self.P @ IKH.T + K @ R @ K.T
+        self._bound()
+
+    def _bound(self) -> None:
+        """Keep the states within what they can physically be. The position and the GNSS error
+        state are told apart only by the walked path, and when the state is lost the filter can
+        explain fixes tens of metres away by a GNSS error far beyond anything its own model
+        allows (its steady-state sigma is a few metres) — then it claims a small sigma in the
+        wrong place. What the error state holds beyond ``gnss_bias_bound`` sigmas is moved into
+        the position (fix-consistent: position plus error is unchanged), and the position's
+        variance grows by it, so the coming fixes and the map decide where the walker is. Step
+        scale and heading bias are clamped to what a mis-set K or a misaligned plate can be."""
+        c, x, P = self.cfg, self.x, self.P
+        if c.gnss_bias:
+            sd, _ = c.gnss.correlated(max(self.guard.exposure(x[E], x[N]), 0.0))
+            lim = c.gnss_bias_bound * sd
+            mag = math.hypot(x[GE], x[GN])
+            if mag > lim:
+                excess = x[GE:] * (1.0 - lim / mag)
+                x[GE:] -= excess
+                x[:2] += excess
+                grow = float(excess @ excess)
+                P[E, E] += grow
+                P[N, N] += grow
+        if c.step_scale:
+            x[S] = min(max(x[S], c.scale_bounds[0]), c.scale_bounds[1])
+        if c.heading_bias:
+            x[B] = min(max(x[B], -c.bias_bound), c.bias_bound)
 
     def _apply_map(self, t: float, walked: bool = False) -> list[Gating]:
         """Constrained Kalman filtering: a state inside a forbidden building takes the moments

@@ -3,6 +3,8 @@
 * :class:`GnssModel` — the error model the back-ends assume (a slow correlated error in the
   open, faster and larger multipath at façades, wild indoors; each constant's origin is listed
   in docs/RESULTS.md, "Estimator constants").
+* :class:`FixNoise` — each fix's sigma from the receiver's own hAcc, at a ratio learned from
+  the innovations (receivers are optimistic, and more so in multipath).
 * :class:`GnssGuard` — per-estimator bookkeeping: façade exposure from the map, whether the
   walker is indoors, and the multipath-jump detector.
 * :class:`Starter` — where a back-end starts: from GNSS fixes aligned with the walked PDR track
@@ -46,6 +48,11 @@ class GnssModel:
     reacquire_after: float = 25.0  # s of continuous GNSS rejection before the state is given up ...
     uwb_recent: float = 2.0  # ... unless UWB this recent holds it
 
+    # Fix noise learned per hAcc level (FixNoise)
+    hacc_prior_ratio: float = 2.0  # prior: a fix is off by twice the hAcc it claims ...
+    hacc_prior_count: float = 20.0  # ... held as strongly as this many fixes
+    hacc_memory: float = 600.0  # fixes: the learning forgets older ones (2 min at 5 Hz)
+
     def correlated(self, exposure: float) -> tuple[float, float]:
         """Steady-state sigma (m) and time constant (s) of the correlated error at an exposure."""
         x = max(exposure, 0.0)
@@ -62,6 +69,46 @@ class GnssModel:
             r = max(span, 1e-3) / tau
             out += sd * sd * min((2.0 / r) * (1.0 - (1.0 - math.exp(-r)) / r), 1.0)
         return math.sqrt(out)
+
+
+class FixNoise:
+    """Sigma of a fix from the hAcc the receiver claims, learned online (covariance matching).
+
+    hAcc is the receiver's own accuracy estimate from its residuals: it rises with multipath, but
+    by less than the error does (reflections it cannot see in its residuals), and how much less
+    depends on the receiver, the antenna and the street. So fixes are sorted by their hAcc into
+    octave bins, and each bin learns the variance of its fixes' innovations beyond what the
+    state's own uncertainty explains — the noise it actually has, not the noise it claims. A
+    fix without hAcc (NMEA without GST) has a bin of its own. Learning starts from
+    ``hacc_prior_ratio`` × hAcc, held as strongly as ``hacc_prior_count`` fixes.
+    """
+
+    EDGES = (0.35, 0.7, 1.4, 2.8, 5.6, 11.2)  # m of hAcc: octave bins
+
+    def __init__(self, model: GnssModel) -> None:
+        self.model = model
+        mids = [0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0]
+        prior = [max((model.hacc_prior_ratio * h) ** 2, model.white_sigma**2) for h in mids]
+        self.var = prior + [max(model.white_sigma, 3.0) ** 2]  # the last bin: no hAcc
+        self.count = [model.hacc_prior_count] * len(self.var)
+
+    def _bin(self, h_acc: float) -> int:
+        if not math.isfinite(h_acc) or h_acc <= 0:
+            return len(self.var) - 1
+        return int(np.searchsorted(self.EDGES, h_acc))
+
+    def sigma(self, h_acc: float) -> float:
+        """Per-axis sigma (m) of a fix claiming ``h_acc``."""
+        return math.sqrt(max(self.var[self._bin(h_acc)], self.model.white_sigma**2))
+
+    def learn(self, h_acc: float, nu: np.ndarray, state_var: float) -> None:
+        """One innovation (fix minus predicted position, m) with the prediction's variance per
+        axis: the bin's variance moves toward what is left of ν²/2 once that is taken out."""
+        i = self._bin(h_acc)
+        z = max(0.5 * float(nu @ nu) - state_var, 0.0)
+        z = min(z, 100.0 * self.var[i])  # one wild fix moves a bin by at most a bounded amount
+        self.count[i] = min(self.count[i] + 1.0, self.model.hacc_memory)
+        self.var[i] += (z - self.var[i]) / self.count[i]
 
 
 class GnssGuard:

@@ -285,13 +285,16 @@ class GraphBackend(FusedEstimator):
         reason = self.guard.jump(t, nu, here[0], here[1], scale)
         m = self.cfg.gnss
         indoors = self.guard.indoors(here[0], here[1], t)
-        sigma = m.indoor_sigma if indoors else m.white_sigma * scale
+        sigma = m.indoor_sigma if indoors else self.fix_noise.sigma(fix.raw.h_acc) * scale
+        # Whether the fix fits the position, its correlated error at the prior's sigma (not at
+        # the estimated one: the smoother's error variable absorbs a lost position).
+        gsd, _ = m.correlated(max(self.guard.exposure(here[0], here[1]), 0.0))
+        nu0 = np.array([e, n]) - here
+        nis = float(nu0 @ np.linalg.solve(self._bP + np.eye(2) * (sigma**2 + gsd**2), nu0))
+        if not indoors and not reason and nis <= self.cfg.gnss_agree:
+            # Only fixes that fit: those a lost state disagrees with would teach it every fix is wild.
+            self.fix_noise.learn(fix.raw.h_acc, nu, 0.5 * float(self._bP[0, 0] + self._bP[1, 1]))
         if self.relocator is not None:
-            # Whether the fix fits the position, its correlated error at the prior's sigma (not
-            # at the estimated one: the smoother's error variable absorbs a lost position).
-            gsd, _ = m.correlated(max(self.guard.exposure(here[0], here[1]), 0.0))
-            nu0 = np.array([e, n]) - here
-            nis = float(nu0 @ np.linalg.solve(self._bP + np.eye(2) * (sigma**2 + gsd**2), nu0))
             if reason or nis > self.cfg.gnss_agree:
                 note = self.relocator.rejected(t, fix.e, fix.n, indoors, self._last_uwb)
                 reason = reason + note if reason else ""

@@ -200,9 +200,13 @@ class ParticleFilter(FusedEstimator):
         if not usable:
             return out
         m = self.cfg.gnss
-        sigma = m.indoor_sigma if self.guard.indoors(me, mn, t) else m.white_sigma * scale
+        indoors = self.guard.indoors(me, mn, t)
+        sigma = m.indoor_sigma if indoors else self.fix_noise.sigma(fix.raw.h_acc) * scale
         pred = self.w @ (self.p + self.g)
         nu = np.array([e, n]) - pred
+        if not indoors:
+            spread = self.p + self.g - pred
+            self.fix_noise.learn(fix.raw.h_acc, nu, 0.5 * float(self.w @ (spread * spread).sum(1)) + self.g_var)
         reason = self.guard.jump(t, nu, me, mn, scale)
         if reason:
             self.stats["gnss_rejected"] += 1
