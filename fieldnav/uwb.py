@@ -36,6 +36,9 @@ class UwbConfig:
     # s an NLOS excess lasts: the reflected path changes only as the walker moves a metre or so.
     # Ranges through a wall (or the wearer) closer together than this share one error.
     nlos_tau: float = 1.0
+    # s over which each anchor's range noise is learned from its residuals (RangeNoise): long
+    # enough to average a walker's sway, short enough to follow a room's NLOS as one walks on.
+    learn_tau: float = 5.0
 
 
 def behind_wearer(e: float, n: float, psi: float, anchors: np.ndarray) -> list[bool]:
@@ -65,6 +68,36 @@ def nlos_temper(dt: float, cfg: UwbConfig, clear: float) -> float:
     range counts (``clear``, the back-end's temper for line-of-sight ranges).
     """
     return min(max(dt, 1e-3) / cfg.nlos_tau, clear)
+
+
+class RangeNoise:
+    """Each anchor's range variance learned online from its residuals (covariance matching).
+
+    The site's walls say which ranges are NLOS only where the map has the walls; shelving,
+    pillars, passers-by and walls the map lacks make ranges long that the wall count calls
+    clear. So each anchor keeps a running mean, over ``learn_tau`` seconds, of its squared
+    residual beyond what the state's own uncertainty explains, and a range counts with its
+    sigma grown to that (never shrunk below the model's).
+    """
+
+    def __init__(self, n_anchors: int, cfg: UwbConfig) -> None:
+        self.cfg = cfg
+        self.var = np.full(n_anchors, cfg.sigma**2)
+        self.t = np.full(n_anchors, -math.inf)
+
+    def inflation(self, idx: list[int] | np.ndarray, sigma: np.ndarray) -> np.ndarray:
+        """Factor (≥ 1) on the model sigmas of the ranges to anchors ``idx``."""
+        return np.sqrt(np.maximum(self.var[idx] / np.square(sigma), 1.0))
+
+    def learn(self, t: float, idx: list[int] | np.ndarray, res: np.ndarray, pred_var: np.ndarray,
+              gate: np.ndarray) -> None:
+        """Residuals (measured − predicted, m) of one set at the prior, with the prediction's
+        variance per range; a residual beyond its gate (a gross outlier) counts as the gate."""
+        idx = np.asarray(idx, int)
+        z = np.minimum(np.maximum(np.square(res) - pred_var, 0.0), np.square(gate))
+        a = 1.0 - np.exp(-np.maximum(t - self.t[idx], 0.0) / self.cfg.learn_tau)
+        self.var[idx] += a * (z - self.var[idx])
+        self.t[idx] = t
 
 
 def predict_ranges(e: float, n: float, anchors: np.ndarray, tag_height: float) -> tuple[np.ndarray, np.ndarray]:

@@ -67,12 +67,32 @@ class Estimator(ABC):
         return []
 
 
+_last_set: tuple[object, np.ndarray | None] = (None, None)
+
+
+def set_residuals(msg: UwbRanges, r: np.ndarray, a: np.ndarray, cfg) -> np.ndarray | None:
+    """Residuals of a range set at its own robust trilateration (None without redundancy or a
+    trusted fix); the back-ends of one pipeline see the same message, so it is solved once."""
+    global _last_set
+    if _last_set[0] is msg:
+        return _last_set[1]
+    from fieldnav.uwb import trilaterate
+
+    out = None
+    if len(r) >= 4:
+        fix = trilaterate(r, a, cfg, tuple(a[:, :2].mean(axis=0)))
+        if fix is not None and fix.agree >= 3 and fix.hdop <= cfg.max_hdop:
+            out = np.asarray(fix.residuals, float)
+    _last_set = (msg, out)
+    return out
+
+
 class FusedEstimator(Estimator):
     """What every fused back-end sets up alike: anchors, walls, the map, the GNSS guard, the start."""
 
     def __init__(self, name: str, anchor_ids, anchors, map_constraint, walls, use_map: bool, gnss_model, uwb_cfg) -> None:
         from fieldnav.estimators.gnss_policy import FixNoise, GnssGuard, Starter
-        from fieldnav.uwb import UwbConfig, WallCrossings
+        from fieldnav.uwb import RangeNoise, UwbConfig, WallCrossings
 
         self.name = name
         self.ucfg = uwb_cfg or UwbConfig()
@@ -84,10 +104,26 @@ class FusedEstimator(Estimator):
         self.walls = walls if isinstance(walls, WallCrossings) else WallCrossings(walls)
         self.guard = GnssGuard(gnss_model, self.map)
         self.fix_noise = FixNoise(gnss_model)
+        self.range_noise = RangeNoise(len(self.anchors), self.ucfg)
         self.starter = Starter(gnss_model, self.guard, len(self.anchors) > 0, self.ucfg)
         self.initialised = False
         self._held_uwb: UwbRanges | None = None  # the last range set heard before the start
         self._ranges_at = -math.inf  # the last range set this back-end used
+
+    def range_inflation(self, msg: UwbRanges, idx: list[int], r: np.ndarray, a: np.ndarray,
+                        sigma: np.ndarray) -> np.ndarray:
+        """The factors (≥ 1) on this set's range sigmas from what each anchor's residuals have
+        shown (:class:`fieldnav.uwb.RangeNoise`). The residuals are taken at the set's own robust
+        trilateration, not at the state: at a wrong state (or one a wall holds back) every
+        residual is large, and learning from those would widen every range and keep the state
+        where it is; at the set's own fix, what one range disagrees by is that range's own.
+        Sets of fewer than four ranges have no redundancy to show it and teach nothing."""
+        if not self.cfg.uwb_learn:
+            return np.ones(len(r))
+        res = set_residuals(msg, r, a, self.ucfg)
+        if res is not None:
+            self.range_noise.learn(msg.t, idx, res, np.zeros(len(r)), np.full(len(r), self.ucfg.max_residual))
+        return self.range_noise.inflation(idx, sigma)
 
     def range_gap(self, t: float) -> float:
         """Seconds since the range set this back-end used before the one at ``t`` (inf for the

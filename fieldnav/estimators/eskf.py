@@ -77,6 +77,10 @@ class EskfConfig:
     # between sets, so each counts this much, as in the FGO and the PF. A range through a wall or
     # the wearer's torso counts less still: its error lasts (uwb.nlos_temper).
     uwb_temper: float = 0.3
+    # Range noise learned per anchor (RangeNoise). Off here: on worlds 0-4 it halved this
+    # filter's indoor NEES but a state the wall rule held outside the building, its ranges
+    # widened, diverged in two of five seamless walks (17-25 m); the FGO and PF gain from it.
+    uwb_learn: bool = False
     # Map
     use_map: bool = True  # the building map: constraint, façade exposure, indoor detection
     gnss_bias_bound: float = 3.0  # sigmas of its steady state the GNSS error state may reach (see _bound)
@@ -276,7 +280,7 @@ class Eskf(FusedEstimator):
     def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:
         if not self.cfg.tight_uwb:
             return []
-        r, a, _ = match_anchors(msg, self.anchor_index, self.anchors)
+        r, a, ids = match_anchors(msg, self.anchor_index, self.anchors)
         if len(r) == 0:
             return []
         self._advance(msg.t)
@@ -294,8 +298,10 @@ class Eskf(FusedEstimator):
         clear, lasts = math.sqrt(c.uwb_temper), math.sqrt(nlos_temper(dt, uc, c.uwb_temper))
         sig = [uc.sigma * (1.0 + c.uwb_wall_factor * w) / (lasts if long else clear)
                for w, long in zip(walls.tolist(), lasting(e, n, self.psi, a, walls))]
-        upd = robust_range_update(self.x, self.P, r - c.uwb_wall_bias * walls, a, sig, uc,
-                                  c.uwb_gate * (1.0 + walls), c.uwb_iterations)
+        r0, r, gate = r, r - c.uwb_wall_bias * walls, c.uwb_gate * (1.0 + walls)
+        idx = [self.anchor_index[i] for i in ids]
+        sig = np.array(sig) * self.range_inflation(msg, idx, r0, a, uc.sigma * (1.0 + c.uwb_wall_factor * walls))
+        upd = robust_range_update(self.x, self.P, r, a, sig, uc, gate, c.uwb_iterations)
         if upd is None:
             self.stats["uwb_outliers"] += len(r)
             return [Gating(msg.t, self.name, "uwb", Decision.REJECTED, "every range is an outlier")]

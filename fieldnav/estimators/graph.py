@@ -74,6 +74,7 @@ class FgoConfig:
     # 10 Hz ranges whose NLOS errors last ~1 s are not independent: each counts this much (as in
     # the ESKF and the PF). Through a wall or the torso: uwb.nlos_temper.
     uwb_temper: float = 0.3
+    uwb_learn: bool = True  # range noise learned per anchor from its residuals (uwb.RangeNoise)
     uwb_cauchy: float = 1.0  # sigmas: a range a few sigmas long (NLOS the map's walls do not explain) gets little say
     uwb_gate: float = 4.0  # m (per wall in the way, +100 %): the bridge's range gate, as in the ESKF
     uwb_iterations: int = 2
@@ -317,9 +318,13 @@ class GraphBackend(FusedEstimator):
                 return []
             return self._start(st)
         self._last_uwb, dt = msg.t, self.range_gap(msg.t)
-        self._pending.append(("uwb", (r, [self.anchor_index[i] for i in ids], dt), self._since.copy()))
+        idx = [self.anchor_index[i] for i in ids]
+        c, p = self.cfg, self._position()
+        walls = self.walls_to(float(p[0]), float(p[1]), a)
+        infl = self.range_inflation(msg, idx, r, a, self.ucfg.sigma * (1.0 + c.uwb_wall_factor * walls))
+        self._pending.append(("uwb", (r, idx, dt, infl), self._since.copy()))
         if self.bridge:
-            self._bridge_uwb(r, a)
+            self._bridge_uwb(r, a, walls, infl)
         return []
 
     def uwb_position(self, pos: UwbPosition) -> list[Gating]:
@@ -338,6 +343,7 @@ class GraphBackend(FusedEstimator):
         fixes, sigmas = [], []
         ranges: dict[int, list[float]] = {}
         gaps: dict[int, list[float]] = {}  # per range: s since the tag's previous range set
+        learned: dict[int, float] = {}  # per anchor: its sigma's inflation (RangeNoise)
         # Per anchor: squared height difference and the unit vector from it to the node
         # (plain floats: a step brings ~20 ranges and numpy's overhead per tiny array dominated).
         hx, hy = guess.x(), guess.y()
@@ -353,12 +359,13 @@ class GraphBackend(FusedEstimator):
                 fixes.append(z + (ox, oy))
                 sigmas.append(sigma)
                 continue
-            r, idx, dt = data
-            for j, rj in zip(idx, r.tolist()):
+            r, idx, dt, infl = data
+            for j, rj, fj in zip(idx, r.tolist(), infl.tolist()):
                 dz2, ue, un = geo[j]
                 # the range the node would measure: horizontal range, moved along the walk
                 ranges.setdefault(j, []).append(math.sqrt(max(rj * rj - dz2, 0.01)) + ue * ox + un * oy)
                 gaps.setdefault(j, []).append(dt)
+                learned[j] = max(learned.get(j, 1.0), fj)
         self._pending.clear()
         if fixes:
             noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.gnss_huber),
@@ -379,7 +386,7 @@ class GraphBackend(FusedEstimator):
                 for rng, dt in ([(float(np.median(ranges[j])), 1.0)] if grouped else zip(ranges[j], gaps[j])):
                     rr = max(rng - c.uwb_wall_bias * w, 0.1)
                     temper = nlos_temper(dt, uc, c.uwb_temper) if long else c.uwb_temper
-                    sigma = shrink * uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5)) / math.sqrt(temper)
+                    sigma = learned[j] * shrink * uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5)) / math.sqrt(temper)
                     noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
                                                            gtsam.noiseModel.Isotropic.Sigma(1, sigma))
                     self.factors.add(gtsam.RangeFactor2D(X(k), L(j), rr, noise))
@@ -419,13 +426,12 @@ class GraphBackend(FusedEstimator):
         self._bP = self._bP + grown
         self._rP = self._rP + grown
 
-    def _bridge_uwb(self, r: np.ndarray, a: np.ndarray) -> None:
+    def _bridge_uwb(self, r: np.ndarray, a: np.ndarray, walls: np.ndarray, infl: np.ndarray) -> None:
         c, uc = self.cfg, self.ucfg
         p = self._position()
-        walls = self.walls_to(float(p[0]), float(p[1]), a)
         # Untempered (unlike the factors): the bridge lives for one step, and the node that
         # replaces it holds the same ranges as tempered factors.
-        sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
+        sig = infl * uc.sigma * (1.0 + c.uwb_wall_factor * walls)
         upd = robust_range_update(p, self._bP, r - c.uwb_wall_bias * walls, a, sig, uc,
                                   c.uwb_gate * (1.0 + walls), c.uwb_iterations)
         if upd is not None:

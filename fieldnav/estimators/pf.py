@@ -53,6 +53,7 @@ class PfConfig:
     roughen_bias: float = math.radians(0.5)  # ... and of heading bias ...
     roughen_scale: float = 0.005  # ... and of step scale
     uwb_temper: float = 0.3  # 10 Hz ranges whose NLOS errors last ~1 s are not independent: count them less ...
+    uwb_learn: bool = True  # range noise learned per anchor from its residuals (uwb.RangeNoise)
     uwb_every: int = 2  # ... so weigh only every 2nd range set (counted double): the same information, half the cost
     lost_loglik: float = -12.0  # best particle's GNSS core log-likelihood below this: the cloud is lost
     lost_loglik_uwb: float = -20.0  # the same for a UWB range set (about three ranges unexplained)
@@ -231,7 +232,7 @@ class ParticleFilter(FusedEstimator):
 
     # ------------------------------------------------------------------------ UWB
     def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:
-        r, a, _ = match_anchors(msg, self.anchor_index, self.anchors)
+        r, a, ids = match_anchors(msg, self.anchor_index, self.anchors)
         if len(r) == 0:
             return []
         self._advance(msg.t)
@@ -252,6 +253,7 @@ class ParticleFilter(FusedEstimator):
         me, mn = self._mean()
         walls = self.walls_to(me, mn, a)
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
+        sig = sig * self.range_inflation(msg, [self.anchor_index[i] for i in ids], r, a, sig)
         r = r - c.uwb_wall_bias * walls
         # One row per anchor, (k, N): along the particles numpy runs two to three times faster
         # than across a (N, k) layout's short rows.
