@@ -48,6 +48,7 @@ from fieldnav.pdr import PdrConfig
 from fieldnav.pipeline import Pipeline
 from fieldnav.settings import PipelineSettings
 from fieldnav.runner import calibrated_k
+from fieldnav.selfcal import AFTER, format_selfcal, run_selfcal, summarise_selfcal
 from fieldnav.simulator import SCENARIOS, SimRun, simulate
 from fieldnav.site import DEMO_SITE, Site, load_site
 from fieldnav.uwb import WallCrossings
@@ -333,7 +334,9 @@ def bench_worlds(worlds: int = 5, first_world: int = 0, scenarios: tuple[str, ..
     results: list[WalkResult] = []
     jobs = [(w, sc, False) for w in range(first_world, first_world + worlds) for sc in scenarios]
     jobs += [(w, sc, True) for w in range(first_world, first_world + worlds) for sc in GNSS_ONLY if sc in scenarios]
-    with _progress(progress, len(jobs)) as advance:
+    calib = "outdoor" in scenarios
+    selfcal: list[dict] = []
+    with _progress(progress, len(jobs) + (worlds if calib else 0)) as advance:
         for w, sc, gnss_only in jobs:
             r = run_walk(sc, seed, w, ablation=False, baselines=not gnss_only, offline=not gnss_only,
                          gnss_only=gnss_only)
@@ -341,6 +344,9 @@ def bench_worlds(worlds: int = 5, first_world: int = 0, scenarios: tuple[str, ..
                 r.scenario = sc + GNSS_ONLY_SUFFIX
             results.append(r)
             advance(f"world {w} {sc}" + (" GNSS only" if gnss_only else ""))
+        for w in range(first_world, first_world + worlds) if calib else ():
+            selfcal.append({"world": w, **run_selfcal(w, seed)})
+            advance(f"world {w} self-calibration")
     out: dict = {"worlds": worlds, "first_world": first_world, "seed": seed, "scenarios": {}, "gnss_only": {},
                  "per_world": []}
     for sc in dict.fromkeys(r.scenario for r in results):
@@ -354,6 +360,8 @@ def bench_worlds(worlds: int = 5, first_world: int = 0, scenarios: tuple[str, ..
         out["per_world"].append({"world": r.world, "scenario": r.scenario, "rmse": {
             n: float(np.sqrt(np.mean(e ** 2))) if len(e) else float("nan") for n, e in r.errors.items()},
             "worst_window": {n: float(v.max()) for n, v in r.windows.items() if len(v)}})
+    if selfcal:
+        out["selfcal"] = {"k_error": 0.10, "after_s": AFTER, "summary": summarise_selfcal(selfcal), "per_world": selfcal}
     return out
 
 
@@ -374,6 +382,8 @@ def format_worlds(res: dict) -> str:
                              + (f"{nees:8.2f}" if nees is not None and nees < 1e4 else f"{nees:8.0f}" if nees else f"{'':8}")
                              + (f"{m['rmse'] / raw:7.2f}" if raw else f"{'':7}")
                              + (f"{m['worst_window']:7.2f}" if "worst_window" in m else ""))
+    if "selfcal" in res:
+        lines += ["", format_selfcal(res["selfcal"]["summary"], res["selfcal"]["k_error"])]
     return "\n".join(lines)
 
 

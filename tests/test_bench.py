@@ -1,6 +1,10 @@
 import json
+import math
 import subprocess
 import sys
+
+import numpy as np
+import pytest
 
 from fieldnav.evaluation import Reference, ecdf, horizontal_errors, metrics
 
@@ -97,5 +101,29 @@ def test_cli_bench_on_random_worlds(tmp_path):
     for name in ("eskf", "fgo", "pf"):
         assert table[name]["nees"] > 0 and table[name]["worst_window"] > 0
     assert [w["world"] for w in doc["per_world"]] == [3, 3]
+    cal = doc["selfcal"]
+    assert "self-calibration" in r.stdout and [w["world"] for w in cal["per_world"]] == [3]
+    for name in ("eskf", "fgo", "pf"):
+        w = cal["per_world"][0][name]
+        assert 0.8 < w["scale_true"] < 1.0  # K was set 10 % too long
+        assert cal["summary"][name]["walks"] == 1
     bad = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--worlds", "-1"], capture_output=True, text=True)
     assert bad.returncode == 2 and "must not be negative" in bad.stderr
+
+
+def test_true_calibration_recovers_a_known_scale_and_bias():
+    """The truth the self-calibration is scored against: a walk whose PDR steps are 8 % short
+    and whose PDR heading is 6° clockwise of the true direction."""
+    from fieldnav.selfcal import true_calibration
+    from fieldnav.simulator import Truth
+
+    t = np.arange(0.0, 60.0, 0.5)
+    head = np.radians(40.0) + 0.3 * np.sin(t / 10.0)  # true direction of travel (from north)
+    step = 0.7
+    e = np.concatenate([[0.0], np.cumsum(step * np.sin(head[1:]))])
+    n = np.concatenate([[0.0], np.cumsum(step * np.cos(head[1:]))])
+    truth = Truth(t, e, n, head, np.zeros(len(t), bool))
+    steps = np.column_stack([t[1:], np.full(len(t) - 1, step / 1.08), head[1:] + np.radians(6.0)])
+    scale, bias = true_calibration(steps, truth, 10.0, 50.0)
+    assert scale == pytest.approx(1.08, rel=2e-3)
+    assert math.degrees(bias) == pytest.approx(6.0, abs=0.05)

@@ -125,6 +125,11 @@ class FusedEstimator(Estimator):
             self.range_noise.learn(msg.t, idx, res, np.zeros(len(r)), np.full(len(r), self.ucfg.max_residual))
         return self.range_noise.inflation(idx, sigma)
 
+    def calibration(self) -> tuple[float, float]:
+        """What the back-end has learned of the walker: (step scale, heading bias in rad), the
+        scale on the configured K's step lengths and the angle subtracted from the PDR heading."""
+        raise NotImplementedError
+
     def range_gap(self, t: float) -> float:
         """Seconds since the range set this back-end used before the one at ``t`` (inf for the
         first): how much a range whose error lasts may count (``uwb.nlos_temper``). Call it once

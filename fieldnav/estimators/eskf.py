@@ -479,6 +479,9 @@ class Eskf(FusedEstimator):
         self.x = self.x + Ph * (sd * lam / var)
         self.P = self.P - np.outer(Ph, Ph) * ((var - var_new) / (var * var))
 
+    def calibration(self) -> tuple[float, float]:
+        return float(self.x[S]), float(self.x[B])
+
     def estimate(self, t: float) -> Estimate | None:
         if not self.initialised:
             return None

@@ -442,6 +442,10 @@ class GraphBackend(FusedEstimator):
     def _position(self) -> np.ndarray:
         return np.array([self.pose.x(), self.pose.y()]) + self._since + self._delta
 
+    def calibration(self) -> tuple[float, float]:
+        # The newest node's Pose2 angle is the PDR's (at that step) plus the bias; see motion().
+        return float(self.scale), float(wrap(self.pose.theta() - self._theta_prev))
+
     def estimate(self, t: float) -> Estimate | None:
         if not self.initialised:
             return None

@@ -343,6 +343,9 @@ class ParticleFilter(FusedEstimator):
         m = self.w @ self.p
         return float(m[0]), float(m[1])
 
+    def calibration(self) -> tuple[float, float]:
+        return float(self.w @ self.s), float(self.w @ self.b)
+
     def estimate(self, t: float) -> Estimate | None:
         if not self.initialised:
             return None
