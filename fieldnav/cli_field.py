@@ -67,14 +67,19 @@ def _cmd_anchors(args: argparse.Namespace) -> int:
         print("fieldnav anchors: geodetic anchors are already in the site frame; --tie is for local coordinates")
         return 2
     ties = read_ties(args.tie, site.frame) if args.tie else None
-    site, sim = import_anchors(site, anchors, ties)
+    site, sim, changes = import_anchors(site, anchors, ties)
     if sim is not None:
         print(f"tie: scale {sim.scale:.5f}, rotation {math.degrees(sim.rotation):.3f}°, shift "
               f"({sim.shift[0]:.3f}, {sim.shift[1]:.3f}) m; residuals " + ", ".join(f"{r:.3f}" for r in sim.residuals)
               + " m")
-    for a in site.anchors:
-        print(f"  {a.id:<8} e {a.e:8.3f}  n {a.n:8.3f}  u {a.u:5.2f}")
-    print(f"wrote {len(anchors)} anchors ({kind}{', tied' if sim else ''}) into {site.path}")
+    if not changes:
+        print(f"{site.path}: its {len(anchors)} anchors already are where {args.file} puts them; nothing written")
+        return 0
+    for line in changes:
+        print("  " + line)
+    added = sum(line.startswith("+") for line in changes)
+    print(f"{site.path}: {added} anchors added, {len(changes) - added} changed ({kind}{', tied' if sim else ''}); "
+          f"the previous file is {site.path.name}.bak")
     return 0
 
 

@@ -60,7 +60,7 @@ def _record_simulated(args: argparse.Namespace) -> int:
                     settings.pdr.k_unit, {"simulator": {"scenario": args.simulate, "seed": args.seed}})
     path = _session_path(args)
     try:
-        rec = Recorder(path, run.site, settings, labels, epoch_offset=time.time(), start_t=0.0)
+        rec = Recorder(path, run.site, settings, labels, epoch_offset=time.time(), start_t=0.0, overwrite=args.force)
     except RecorderError as exc:
         print(f"fieldnav record: {exc}", file=sys.stderr)
         return 1
@@ -103,7 +103,7 @@ def _record_with_engine(args: argparse.Namespace) -> int:
     stop = threading.Event()
     _stop_on_signals(stop)
     labels = {"name": args.name, "scenario": args.scenario or "other", "operator": args.operator, "notes": args.notes}
-    cmd = {"cmd": "start_recording", "labels": labels, "raw": args.raw}
+    cmd = {"cmd": "start_recording", "labels": labels, "raw": args.raw, "force": args.force}
     if args.output:
         cmd["path"] = str(Path(args.output).resolve())
     reply = client.request(cmd)
@@ -161,8 +161,11 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
     s = open_recorded(args.session)
     est = args.estimators.split(",") if args.estimators else None
-    res = replay(s, Path(args.output), est, args.set or [])
+    res = replay(s, Path(args.output), est, args.set or [], overwrite=args.force)
     print(f"{args.output}: replayed {res.inputs} inputs, {res.outputs} outputs over {res.seconds:.1f} s")
+    if res.stop_reason:
+        print(f"fieldnav replay: {res.stop_reason}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -247,7 +250,7 @@ def _cmd_import(args: argparse.Namespace) -> int:
     used = ", ".join(f"{k} {v}" for k, v in mapping.items())
     labels = Labels(args.name or bag.stem, args.scenario, args.operator, f"imported from {bag.name} ({used})",
                     settings.pdr.k, settings.pdr.k_unit)
-    rec = Recorder(out, site, settings, labels, epoch_offset=start, start_t=0.0)
+    rec = Recorder(out, site, settings, labels, epoch_offset=start, start_t=0.0, overwrite=args.force)
     res = run_into(msgs, settings.build(site), rec)
     print(f"{out}: {res.inputs} messages from {bag.name} ({used}), {res.seconds:.1f} s, {res.outputs} outputs")
     return 0
@@ -273,6 +276,7 @@ def add_parsers(sub) -> None:
     r.add_argument("--estimators", default="eskf,fgo,pf")
     r.add_argument("--set", action="append", metavar="NAME=VALUE", help="a pipeline setting, e.g. pdr.k=0.47")
     r.add_argument("-o", "--output", help="file (default sessions/DATE-TIME-NAME.mcap)")
+    r.add_argument("--force", action="store_true", help="replace an existing output file (once the new one is complete)")
     r.set_defaults(func=_cmd_record)
 
     p = sub.add_parser("replay", help="re-run the estimators on a recorded session into a new one")
@@ -280,6 +284,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--estimators", help="comma-separated subset of eskf,fgo,pf (default: as recorded)")
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="change a setting, e.g. pf.n=500")
     p.add_argument("-o", "--output", required=True)
+    p.add_argument("--force", action="store_true", help="replace an existing output file (once the new one is complete)")
     p.set_defaults(func=_cmd_replay)
 
     s = sub.add_parser("sessions", help="list sessions (labels, duration, sensors, size, health), or recover one",
@@ -313,6 +318,7 @@ def add_parsers(sub) -> None:
     i.add_argument("--estimators", default="eskf,fgo,pf")
     i.add_argument("--set", action="append", metavar="NAME=VALUE")
     i.add_argument("-o", "--output", help="default sessions/BAG.mcap")
+    i.add_argument("--force", action="store_true", help="replace an existing output file (once the new one is complete)")
     i.set_defaults(func=_cmd_import)
 
 

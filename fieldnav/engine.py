@@ -405,10 +405,14 @@ class Engine:
         # A session holds every input its estimators saw, so a replay reproduces it: fresh
         # estimators are warmed up on the last PREROLL_S of inputs, which open the recording.
         preroll = list(self.history)
+        start = preroll[0].t if preroll else self.clock()
+        try:
+            self.recorder = Recorder(path, self.site, self.settings, labels, start_t=start,
+                                     overwrite=bool(cmd.get("force")), **cmd.get("options", {}))
+        except RecorderError as exc:
+            return {"ok": False, "message": str(exc)}
         self.history.clear()
         self._rebuild()
-        start = preroll[0].t if preroll else self.clock()
-        self.recorder = Recorder(path, self.site, self.settings, labels, start_t=start, **cmd.get("options", {}))
         self.rec_info = {"path": str(path), "name": labels.name, "scenario": labels.scenario, "started": self.clock(),
                          "stop_reason": None, "preroll_s": round(self.clock() - start, 1), "raw": bool(cmd.get("raw"))}
         if cmd.get("raw") and self.devices is not None and hasattr(self.devices, "keep_raw"):
@@ -573,9 +577,11 @@ class Engine:
             return {"ok": False, "message": "stop the recording before changing the site"}
         anchors, kind = read_anchor_file(cmd["file"], self.site.frame)
         ties = read_ties(cmd["tie"], self.site.frame) if cmd.get("tie") else None
-        self.site, sim = import_anchors(self.site, anchors, ties)
+        self.site, sim, changes = import_anchors(self.site, anchors, ties)
         self._rebuild()
-        msg = f"{len(anchors)} anchors ({kind}) written into {self.site.path}"
+        added = sum(line.startswith("+") for line in changes)
+        msg = (f"{added} anchors added, {len(changes) - added} changed ({kind}) in {self.site.path}" if changes
+               else f"nothing to change: the anchors are already in {self.site.path}")
         if sim is not None:
             msg += (f"; tie: scale {sim.scale:.4f}, rotation {math.degrees(sim.rotation):.2f}°, residuals "
                     + ", ".join(f"{r:.3f}" for r in sim.residuals) + " m")

@@ -143,8 +143,18 @@ class Recorder:
 
     def __init__(self, path: str | Path, site: Site, settings: PipelineSettings, labels: Labels,
                  epoch_offset: float | None = None, reserve_mib: float = 32.0, flush_every: float = 1.0,
-                 fsync: bool = True, truth_map_hz: float = 5.0, start_t: float | None = None) -> None:
+                 fsync: bool = True, truth_map_hz: float = 5.0, start_t: float | None = None,
+                 overwrite: bool = False) -> None:
         self.path = Path(path)
+        # An existing file is refused unless ``overwrite``; then the session is written beside it
+        # and replaces it only when complete (close()): a failed run must not cost the old one.
+        self._replaces: Path | None = None
+        if self.path.is_dir():
+            raise RecorderError(f"{self.path} is a folder: give a file name")
+        if self.path.exists():
+            if not overwrite:
+                raise RecorderError(f"{self.path} exists: choose another output, or --force to replace it")
+            self._replaces, self.path = self.path, self.path.with_name(f".{self.path.name}.partial")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.reserve = int(reserve_mib * 2**20)
         free = shutil.disk_usage(self.path.parent).free
@@ -217,6 +227,21 @@ class Recorder:
             self._disk_failed(exc)
         finally:
             self._file.close()
+        if self._replaces is not None:
+            if self.stop_reason is None:
+                os.replace(self.path, self._replaces)
+                self.path = self._replaces
+            else:  # incomplete: the file it was to replace stays, this one is kept beside it
+                self.stop_reason += f"; {self._replaces.name} is unchanged, what was written is in {self.path.name}"
+
+    def abandon(self) -> None:
+        """The run that fed this recording failed: close it and delete what it wrote (a file it
+        was to replace stays as it was). For derived sessions (replay, import, simulation), which
+        a rerun makes again; a live recording is closed, never abandoned."""
+        self._replaces = None
+        self.stop_reason = self.stop_reason or "abandoned"
+        self.close()
+        self.path.unlink(missing_ok=True)
 
     # -- writing ----------------------------------------------------------------------------
     def _guard(self, fn) -> None:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from fieldnav.messages import GroundTruth, RawBytes
 from fieldnav.pipeline import Pipeline
-from fieldnav.recorder import Labels, Recorder
+from fieldnav.recorder import Labels, Recorder, RecorderError
 from fieldnav.sessions import Session
 from fieldnav.simulator import SimRun, simulate, truth_messages
 
@@ -55,10 +55,11 @@ def run_into(messages: Iterable, pipe: Pipeline, rec: Recorder, stop: threading.
         for out in pipe.flush():
             rec.write(out)
             n_out += 1
-    finally:  # whatever happens, the file gets its summary and footer
-        reason = rec.stop_reason
-        rec.close()
-    return RunResult(n_in, n_out, (t_last - t_first) if t_first is not None else 0.0, reason)
+    except BaseException:
+        rec.abandon()  # a half-made derived session is not kept (nor does it replace an old one)
+        raise
+    rec.close()  # the file gets its summary and footer (and replaces the old one, with --force)
+    return RunResult(n_in, n_out, (t_last - t_first) if t_first is not None else 0.0, rec.stop_reason)
 
 
 CALIBRATION_DISTANCE = 30.0  # m: the taped line an operator walks to calibrate K
@@ -110,8 +111,11 @@ def paced(messages: Iterable, speed: float = 1.0, clock: Callable[[], float] = t
 
 
 def replay(session: Session, out: Path, estimators: list[str] | None = None,
-           overrides: list[str] | None = None, name: str | None = None) -> RunResult:
-    """Re-run the pipeline on a session's recorded inputs into a new session file."""
+           overrides: list[str] | None = None, name: str | None = None, overwrite: bool = False) -> RunResult:
+    """Re-run the pipeline on a session's recorded inputs into a new session file (never the
+    session itself; an existing one only with ``overwrite``)."""
+    if out.exists() and out.resolve() == session.path.resolve():
+        raise RecorderError(f"{out} is the session being replayed: give another output")
     settings = session.settings.with_overrides(overrides or [])
     if estimators:
         settings = settings.with_overrides([f"estimators={','.join(estimators)}"])
@@ -123,5 +127,5 @@ def replay(session: Session, out: Path, estimators: list[str] | None = None,
                     lab.get("operator", ""), notes, settings.pdr.k, settings.pdr.k_unit)
     inputs = list(session.inputs())
     start = inputs[0].t if inputs else 0.0
-    rec = Recorder(out, site, settings, labels, epoch_offset=session.epoch_offset, start_t=start)
+    rec = Recorder(out, site, settings, labels, epoch_offset=session.epoch_offset, start_t=start, overwrite=overwrite)
     return run_into(inputs, settings.build(site), rec)

@@ -195,6 +195,7 @@ def recover(path: str | Path) -> Recovered:
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     n, t_first, t_last = 0, None, None
+    ours = False  # a fieldnav session's metadata was seen
     with open(path, "rb") as src, open(tmp, "wb") as dst:
         w = Writer(dst, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
         w.start(profile=PROFILE, library="fieldnav recover")
@@ -225,6 +226,7 @@ def recover(path: str | Path) -> Recovered:
                     channels[rec.id] = rec
                 elif isinstance(rec, Metadata):
                     w.add_metadata(rec.name, rec.metadata)
+                    ours = ours or rec.name.startswith("fieldnav.")
                 elif isinstance(rec, Attachment):
                     w.add_attachment(rec.log_time, rec.create_time, rec.name, rec.media_type, rec.data)
                 elif isinstance(rec, Chunk):
@@ -240,6 +242,10 @@ def recover(path: str | Path) -> Recovered:
         except READ_ERRORS:
             pass  # the data ends here: everything before it is kept
         w.finish()
+    if n == 0 or not ours:
+        tmp.unlink(missing_ok=True)
+        what = "is empty" if path.stat().st_size == 0 else "holds no fieldnav session data"
+        raise SessionError(f"{path.name} {what}: nothing to recover (the file is left as it is)")
     backup = path.with_suffix(".mcap.damaged")
     path.replace(backup)
     tmp.replace(path)

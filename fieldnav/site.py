@@ -8,6 +8,7 @@ never sees lat/lon. Loading errors raise :class:`SiteError` with a one-line mess
 from __future__ import annotations
 
 import math
+import shutil
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -207,6 +208,56 @@ def site_toml(name: str, lat: float, lon: float, height: float, footprints_file:
     for a in anchors:
         out.append(f"[[anchors]]\nid = {q(a.id)}\ne = {a.e!r}\nn = {a.n!r}\nu = {a.u!r}\n")
     return "\n".join(out)
+
+
+DEFAULT_ANCHOR_HEIGHT = 2.5  # m: a new anchor given without a height (ceiling mount)
+
+
+def edit_anchors(path: str | Path, anchors: dict[str, tuple[float, float, float | None]],
+                 out: str | Path | None = None) -> tuple[Site, list[str]]:
+    """Set anchors (id: e, n, u; u None keeps the anchor's height) in the site file at ``path``
+    and write it to ``out`` (default: the same file), keeping everything else as the user wrote
+    it — comments, order, layout (tomlkit round trip). An anchor the file has is changed in
+    place; a new one is appended. The file replaced is kept as ``*.bak``; nothing is written
+    when nothing changes. Returns the new site and one line per anchor added or changed."""
+    import tomlkit
+
+    path = Path(path)
+    out = Path(out) if out is not None else path
+    if not anchors:
+        raise SiteError("no anchors given: nothing written")
+    try:
+        doc = tomlkit.parse(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise SiteError(f"cannot read site file {path}: {exc.strerror or exc}") from None
+    except (tomlkit.exceptions.TOMLKitError, UnicodeDecodeError) as exc:
+        raise SiteError(f"{path.name}: not valid TOML ({exc})") from None
+    if "anchors" not in doc:
+        doc.append("anchors", tomlkit.aot())
+    table = {str(t.get("id")): t for t in doc["anchors"]}
+    changes = []
+    for aid, (e, n, u) in anchors.items():
+        t = table.get(aid)
+        if t is None:
+            u = DEFAULT_ANCHOR_HEIGHT if u is None else u
+            new = tomlkit.table()
+            new.update({"id": aid, "e": round(float(e), 4), "n": round(float(n), 4), "u": round(float(u), 4)})
+            doc["anchors"].append(new)
+            changes.append(f"+ {aid:<8} e {e:8.3f}  n {n:8.3f}  u {u:5.2f}  (new)")
+            continue
+        old = (float(t.get("e", 0.0)), float(t.get("n", 0.0)), float(t.get("u", 0.0)))
+        u = old[2] if u is None else u
+        if max(abs(e - old[0]), abs(n - old[1]), abs(u - old[2])) < 5e-4:
+            continue
+        t["e"], t["n"], t["u"] = round(float(e), 4), round(float(n), 4), round(float(u), 4)
+        moved = math.dist(old, (e, n, u))
+        changes.append(f"~ {aid:<8} e {old[0]:8.3f} → {e:8.3f}  n {old[1]:8.3f} → {n:8.3f}  "
+                       f"u {old[2]:5.2f} → {u:5.2f}  (moved {moved:.3f} m)")
+    if not changes and out == path:
+        return load_site(path), []
+    if out.exists():
+        shutil.copy2(out, out.with_name(out.name + ".bak"))
+    return save_site(out, tomlkit.dumps(doc)), changes
 
 
 def save_site(path: str | Path, text: str) -> Site:

@@ -266,25 +266,18 @@ def solve_from_samples(points: dict[str, tuple[float, float, float]], samples: d
 
 
 def save_anchors(site, results: list[AnchorResult], path=None):
-    """Write the surveyed anchor positions into the site file (validated before it replaces it)."""
-    import tomllib
-    from pathlib import Path
+    """Write the surveyed anchor positions into the site file (heights kept as written; the file
+    validated before it replaces the old one, which stays as ``*.bak``). Returns the new site."""
+    from fieldnav.site import edit_anchors
 
-    from fieldnav.site import Anchor, save_site, site_toml
-
-    path = Path(path or site.path)
-    doc = tomllib.loads(Path(site.path).read_text())
-    new = {r.id: r for r in results}
-    anchors = [Anchor(a.id, new[a.id].e, new[a.id].n, a.u) if a.id in new else a for a in site.anchors]
-    f = site.frame
-    text = site_toml(site.name, f.lat0, f.lon0, f.h0, doc["footprints"]["file"], site.allowed_id, anchors,
-                     site.walls, site.doorways)
-    return save_site(path, text)
+    site_out, _ = edit_anchors(site.path, {r.id: (r.e, r.n, None) for r in results}, path)
+    return site_out
 
 
-def read_anchor_file(path, frame) -> tuple[dict[str, tuple[float, float, float]], str]:
+def read_anchor_file(path, frame) -> tuple[dict[str, tuple[float, float, float | None]], str]:
     """Anchors from a CSV: ``id,e,n[,u]`` (local metres) or ``id,lat,lon[,u]`` (degrees, by the
-    header); geodetic ones are converted to the site's ENU at once. Returns (anchors, kind)."""
+    header); geodetic ones are converted to the site's ENU at once. A missing ``u`` is None (an
+    anchor the site has keeps its height). A file without anchors is refused. Returns (anchors, kind)."""
     from pathlib import Path
 
     try:
@@ -303,13 +296,15 @@ def read_anchor_file(path, frame) -> tuple[dict[str, tuple[float, float, float]]
         f = [x.strip() for x in ln.split(",")]
         try:
             a, b = float(f[col["lat" if geo else "e"]]), float(f[col["lon" if geo else "n"]])
-            u = float(f[col["u"]]) if "u" in col and len(f) > col["u"] and f[col["u"]] else 2.5
+            u = float(f[col["u"]]) if "u" in col and len(f) > col["u"] and f[col["u"]] else None
         except (ValueError, IndexError, KeyError):
             raise SurveyError(f"{path}: line {i} is not {','.join(head)}") from None
         if geo:
             e, n, _ = frame.to_enu(a, b)
             a, b = float(e), float(n)
         out[f[col.get("id", 0)]] = (a, b, u)
+    if not out:
+        raise SurveyError(f"{path}: a header but no anchors: nothing to write")
     return out, "geodetic" if geo else "local"
 
 
@@ -333,26 +328,20 @@ def read_ties(path, frame) -> tuple[np.ndarray, np.ndarray]:
     return np.array(local).reshape(-1, 2), np.array(enu).reshape(-1, 2)
 
 
-def import_anchors(site, anchors: dict[str, tuple[float, float, float]], ties=None, path=None):
+def import_anchors(site, anchors: dict[str, tuple[float, float, float | None]], ties=None, path=None):
     """Put anchors (site ENU, or local coordinates tied by ``ties`` = (local, enu)) into the site
-    file; returns (site, the transform or None)."""
-    import tomllib
-    from pathlib import Path
-
-    from fieldnav.site import Anchor, save_site, site_toml
+    file (see :func:`fieldnav.site.edit_anchors`); returns (site, the transform or None, the
+    lines saying what was added or changed)."""
+    from fieldnav.site import edit_anchors
 
     sim = None
-    pts = {k: v for k, v in anchors.items()}
+    pts = dict(anchors)
     if ties is not None:
         sim = fit_similarity(*ties)
         for k, (e, n, u) in anchors.items():
             (x, y), = sim.apply([(e, n)])
             pts[k] = (float(x), float(y), u)
-    old = {a.id: a for a in site.anchors}
-    merged = [Anchor(k, *pts[k]) if k in pts else a for k, a in old.items()]
-    merged += [Anchor(k, *v) for k, v in pts.items() if k not in old]
-    doc = tomllib.loads(Path(site.path).read_text())
-    f = site.frame
-    text = site_toml(site.name, f.lat0, f.lon0, f.h0, doc["footprints"]["file"], site.allowed_id, merged,
-                     site.walls, site.doorways)
-    return save_site(path or site.path, text), sim
+    new_site, changes = edit_anchors(site.path, pts, path)
+    return new_site, sim, changes
+
+

@@ -264,3 +264,41 @@ def test_anchor_import_tied_by_similarity(tmp_path):
     res = subprocess.run([sys.executable, "-m", "fieldnav", "anchors", str(tmp_path / "a.csv"), "--site",
                           str(tmp_path / "demo_site.toml"), "--tie", str(one_tie)], capture_output=True, text=True)
     assert res.returncode == 2 and "at least two points" in res.stderr
+
+
+def test_anchor_import_edits_the_site_in_place_and_says_what_changed(tmp_path):
+    """`fieldnav anchors` used to rewrite the site TOML: every comment gone, no backup, an omitted
+    `u` reset to 2.50, "wrote 0 anchors" for a header-only CSV, and no word of what changed."""
+    import shutil
+    import subprocess
+    import sys
+
+    from fieldnav.site import DEMO_SITE, load_site
+
+    for fn in ("demo_site.toml", "demo_buildings.geojson"):
+        shutil.copy(DEMO_SITE.parent / fn, tmp_path / fn)
+    toml = tmp_path / "demo_site.toml"
+    original = toml.read_text()
+
+    def anchors(csv_text):
+        (tmp_path / "a.csv").write_text(csv_text)
+        return subprocess.run([sys.executable, "-m", "fieldnav", "anchors", str(tmp_path / "a.csv"), "--site",
+                               str(toml)], capture_output=True, text=True)
+
+    res = anchors("id,e,n\n0A02,29.7,0.4\nB7,12.0,3.0\n")
+    assert res.returncode == 0, res.stderr
+    assert "0A02" in res.stdout and "29.500 →   29.700" in res.stdout and "(new)" in res.stdout
+    assert "1 anchors added, 1 changed" in res.stdout
+    text = toml.read_text()
+    assert "# UWB anchors: id = the DWM1001 16-bit address" in text  # comments kept
+    assert (tmp_path / "demo_site.toml.bak").read_text() == original
+    got = {a.id: a for a in load_site(toml).anchors}
+    assert (got["0A02"].e, got["0A02"].n, got["0A02"].u) == (29.7, 0.4, 2.6)  # u kept as surveyed
+    assert got["B7"].u == 2.5 and got["0A01"].e == 0.5  # a new one at the default height; others untouched
+    edited = toml.read_text()
+    for empty in ("id,e,n\n", "id,e,n\n# nothing yet\n"):
+        res = anchors(empty)
+        assert res.returncode == 2 and "no anchors" in res.stderr and "Traceback" not in res.stderr
+        assert toml.read_text() == edited
+    res = anchors("id,e,n\n0A02,29.7,0.4\n")
+    assert res.returncode == 0 and "nothing written" in res.stdout and toml.read_text() == edited

@@ -277,3 +277,69 @@ def test_foxglove_layout_shows_recorded_topics(session):
     with open(path, "rb") as f:
         recorded = {ch.topic for ch in make_reader(f).get_summary().channels.values()}
     assert wanted <= recorded, wanted - recorded
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "fieldnav", *map(str, args)], capture_output=True, text=True)
+
+
+def test_replay_never_overwrites_its_session_or_an_existing_file(session, tmp_path):
+    """`replay X -o X` used to overwrite the recording; an existing -o was replaced silently."""
+    path, _, _ = session
+    before = path.read_bytes()
+    res = _cli("replay", path, "-o", path)
+    assert res.returncode == 2 and "is the session being replayed" in res.stderr and "Traceback" not in res.stderr
+    assert path.read_bytes() == before
+    out = tmp_path / "other.mcap"
+    out.write_bytes(b"keep me")
+    res = _cli("replay", path, "-o", out, "--estimators", "eskf")
+    assert res.returncode == 2 and "exists" in res.stderr and "--force" in res.stderr
+    assert out.read_bytes() == b"keep me"
+    res = _cli("replay", path, "-o", out, "--estimators", "eskf", "--force")
+    assert res.returncode == 0, res.stderr
+    s = open_session(out)
+    assert s.complete and s.settings.estimators == ["eskf"]
+    assert not list(tmp_path.glob(".*.partial"))
+
+
+def test_a_failed_run_keeps_the_file_it_was_to_replace(tmp_path):
+    """A run that fails part way (here: its input breaks) used to leave a truncated file where the
+    old output had been; now the old one stays and nothing half-made is left."""
+    out = tmp_path / "old.mcap"
+    record_sim(out, duration=5.0)
+    before = out.read_bytes()
+    run, msgs = simulated_inputs("indoor", 0, 30.0)
+
+    def breaking():
+        for i, m in enumerate(msgs):
+            if i == 2000:
+                raise OSError("the USB stick went away")
+            yield m
+
+    rec = Recorder(out, run.site, PipelineSettings(), Labels("t", "indoor"), start_t=0.0, overwrite=True)
+    with pytest.raises(OSError):
+        run_into(breaking(), PipelineSettings().build(run.site), rec)
+    assert out.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.mcap"]
+    with pytest.raises(RecorderError, match="exists"):
+        Recorder(out, run.site, PipelineSettings(), Labels("t", "indoor"), start_t=0.0)
+
+
+def test_record_refuses_an_existing_output(tmp_path):
+    out = tmp_path / "taken.mcap"
+    out.write_bytes(b"someone's walk")
+    res = _cli("record", "--headless", "--simulate", "indoor", "--fast", "--duration", "5", "-o", out)
+    assert res.returncode != 0 and "exists" in res.stderr and "Traceback" not in res.stderr
+    assert out.read_bytes() == b"someone's walk"
+
+
+def test_recover_refuses_a_file_without_a_session(tmp_path):
+    """`sessions recover empty.mcap` used to say "recovered 0 messages", exit 0 and write a
+    non-session over the file."""
+    for name, data in (("empty.mcap", b""), ("junk.mcap", b"\x89MCAP0\r\n" + bytes(64))):
+        f = tmp_path / name
+        f.write_bytes(data)
+        res = _cli("sessions", "recover", f)
+        assert res.returncode == 2 and "nothing to recover" in res.stderr and "Traceback" not in res.stderr
+        assert f.read_bytes() == data
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty.mcap", "junk.mcap"]
