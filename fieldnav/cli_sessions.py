@@ -50,6 +50,13 @@ def _record_simulated(args: argparse.Namespace) -> int:
     except SettingsError as exc:
         print(f"fieldnav record: {exc}", file=sys.stderr)
         return 2
+    from fieldnav.site import DEMO_SITE, load_site
+
+    site = load_site(args.site)  # a missing or broken file is one line (SiteError), not the demo site
+    if Path(site.path).resolve() != DEMO_SITE.resolve():
+        print(f"fieldnav record: --simulate walks the demo world's routes and cannot walk {args.site}; "
+              "record it with its devices, or drop --site", file=sys.stderr)
+        return 2
     stop = threading.Event()
     _stop_on_signals(stop)
     run, msgs = simulated_inputs(args.simulate, args.seed, args.duration)
@@ -183,6 +190,10 @@ def _cmd_sessions(args: argparse.Namespace) -> int:
     if words[:1] == ["list"]:
         words = words[1:]
     folder = Path(words[0] if words else SESSIONS_DIR)
+    if folder.is_file():
+        print(f"fieldnav sessions: {folder} is a file: `fieldnav sessions` lists a folder; "
+              f"`fieldnav eval {folder}` scores that session, `fieldnav sessions recover {folder}` repairs it", file=sys.stderr)
+        return 2
     if not folder.is_dir():
         print(f"fieldnav sessions: {folder}: no such folder", file=sys.stderr)
         return 2
@@ -204,6 +215,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from fieldnav.evaluation import ascii_cdf, plot_cdf_png
     from fieldnav.review import evaluate, format_eval
 
+    if args.json and Path(args.json).is_dir():
+        print(f"fieldnav eval: --json {args.json} is a folder: give a file name", file=sys.stderr)
+        return 2
     s = open_recorded(args.session)
     res = evaluate(s, args.reference)
     errors = res.pop("_errors")
@@ -225,8 +239,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 def _cmd_export(args: argparse.Namespace) -> int:
     from fieldnav.review import export
 
+    out = Path(args.output_dir) if args.output_dir else None
+    if out is not None and out.exists() and not out.is_dir():
+        print(f"fieldnav export: -o {out} is a file; -o takes the folder the tracks go in", file=sys.stderr)
+        return 2
     s = open_recorded(args.session)
-    for p in export(s, args.format, Path(args.output_dir or s.path.parent)):
+    for p in export(s, args.format, out or s.path.parent):
         print(p)
     return 0
 

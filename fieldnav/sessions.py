@@ -91,6 +91,8 @@ class Session:
 
 def open_session(path: str | Path) -> Session:
     path = Path(path)
+    if path.is_dir():
+        raise SessionError(f"{path} is a folder: give one session file (`fieldnav sessions {path}` lists them)")
     if not path.is_file():
         raise SessionError(f"{path}: no such session file")
     if path.stat().st_size == 0:
@@ -187,6 +189,8 @@ class Recovered:
 def recover(path: str | Path) -> Recovered:
     """Rewrite a killed recording into a complete file; the original is kept as ``*.damaged``."""
     path = Path(path)
+    if path.is_dir():
+        raise SessionError(f"{path} is a folder: give one session file (`fieldnav sessions {path}` lists them)")
     if not path.is_file():
         raise SessionError(f"{path}: no such session file")
     if _has_footer(path):

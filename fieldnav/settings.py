@@ -8,6 +8,7 @@ operator saw. ``--set eskf.uwb_iterations=1`` style overrides reach any field, n
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 
@@ -48,6 +49,7 @@ class PipelineSettings:
                                 else "choose at least one estimator")
         if self.primary not in self.estimators:
             self.primary = self.estimators[0]
+        _check_ranges(self)
 
     def build_estimators(self, site: Site, mc: MapConstraint) -> list[Estimator]:
         ids, anchors = [a.id for a in site.anchors], site.anchor_array()
@@ -99,6 +101,44 @@ class PipelineSettings:
             raise  # says what is wrong already (an unknown estimator, from --estimators too)
         except (TypeError, ValueError) as exc:
             raise SettingsError(f"--set: {exc}") from None
+
+
+# Where a setting's range differs from its type's default: ints at least 1, floats at least 0
+# (every number finite). (low, high), None for no bound; both inclusive.
+RANGES: dict[str, tuple[float | None, float | None]] = {
+    "n": (10, None), "seed": (0, None), "sky_num_sv": (0, None),
+    "adapt": (0.0, 1.0), "gnss_outlier": (0.0, 1.0), "uwb_outlier": (0.0, 1.0), "uwb_nlos": (0.0, 1.0),
+    "ess_threshold": (0.0, 1.0), "forbidden_weight": (0.0, 1.0), "wall_weight": (0.0, 1.0),
+    "uwb_temper": (1e-3, 1.0), "k": (0.05, 2.0), "fs": (10.0, 2000.0),
+    "heading_offset": (None, None), "lost_loglik": (None, None), "lost_loglik_uwb": (None, None),
+}
+# Used as divisors or as the width of a distribution: zero is as wrong as negative.
+POSITIVE = {"white_sigma", "bias_tau", "facade_tau", "indoor_sigma", "hacc_prior_ratio", "hacc_prior_count",
+            "hacc_memory", "lowpass", "min_interval", "max_interval", "max_length", "uwb_nlos_mean", "lag",
+            "gnss_gate", "gnss_soft", "uwb_gate", "gnss_huber", "uwb_cauchy", "anchor_sd", "map_sd",
+            "step_min_sd", "init_spread", "jump_timeout", "facade_far", "standing_gap"}
+
+
+def _check_ranges(obj, prefix: str = "") -> None:
+    """Every number of the settings within its range (one line naming the setting if not): a
+    count of zero particles or a negative sigma would otherwise end in a traceback mid-walk."""
+    for f in dataclasses.fields(obj):
+        v, name = getattr(obj, f.name), prefix + f.name
+        if dataclasses.is_dataclass(v):
+            _check_ranges(v, name + ".")
+        elif isinstance(v, tuple) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v):
+            if not (all(math.isfinite(x) for x in v) and 0 < v[0] < v[1]):
+                raise SettingsError(f"{name} must be two positive numbers, the first smaller, not {list(v)}")
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            lo, hi = RANGES.get(f.name, (1 if isinstance(v, int) else 0.0, None))
+            if not math.isfinite(v):
+                raise SettingsError(f"{name} must be a finite number, not {v}")
+            if f.name in POSITIVE and v <= 0:
+                raise SettingsError(f"{name} must be more than 0, not {v}")
+            if (lo is not None and v < lo) or (hi is not None and v > hi):
+                span = f"between {lo} and {hi}" if lo is not None and hi is not None else f"at least {lo}" \
+                    if lo is not None else f"at most {hi}"
+                raise SettingsError(f"{name} must be {span}, not {v}")
 
 
 def _optional(dotted: str) -> bool:

@@ -343,3 +343,43 @@ def test_recover_refuses_a_file_without_a_session(tmp_path):
         assert res.returncode == 2 and "nothing to recover" in res.stderr and "Traceback" not in res.stderr
         assert f.read_bytes() == data
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty.mcap", "junk.mcap"]
+
+
+def test_settings_out_of_range_are_refused_in_one_line(session, tmp_path):
+    """`--set pf.n=0` used to end in `math domain error` and a 0-byte file."""
+    from fieldnav.settings import SettingsError
+
+    for bad, words in (("pf.n=0", "pf.n must be at least 10"), ("pf.n=-5", "at least 10"),
+                       ("eskf.gnss.white_sigma=-1", "more than 0"), ("pf.gnss_outlier=2", "between 0.0 and 1.0"),
+                       ("fgo.lag=nan", "finite"), ("pdr.band=3,1", "the first smaller")):
+        with pytest.raises(SettingsError, match=words):
+            PipelineSettings().with_overrides([bad])
+    path, _, _ = session
+    out = tmp_path / "o.mcap"
+    res = _cli("replay", path, "-o", out, "--set", "pf.n=0")
+    assert res.returncode == 2 and "pf.n must be at least 10, not 0" in res.stderr and "Traceback" not in res.stderr
+    assert not out.exists()
+
+
+def test_simulated_recording_takes_the_site_it_is_given_or_refuses(tmp_path):
+    """`record --headless --simulate` used to ignore --site: a bad TOML, a missing file and a
+    folder all recorded the demo site with rc 0."""
+    (tmp_path / "bad.toml").write_text("junk = [")
+    for site, words in ((tmp_path / "bad.toml", "not valid TOML"), (tmp_path / "none.toml", "cannot read"),
+                        (tmp_path, "cannot read")):
+        out = tmp_path / "o.mcap"
+        res = _cli("record", "--headless", "--simulate", "indoor", "--fast", "--duration", "3", "--site", site, "-o", out)
+        assert res.returncode == 2 and words in res.stderr and "Traceback" not in res.stderr, res.stderr
+        assert not out.exists()
+
+
+def test_a_folder_for_a_file_and_a_file_for_a_folder_are_named(session, tmp_path):
+    path, _, _ = session
+    res = _cli("eval", tmp_path)
+    assert res.returncode == 2 and "is a folder" in res.stderr
+    res = _cli("sessions", path)
+    assert res.returncode == 2 and "is a file" in res.stderr
+    res = _cli("export", path, "--format", "tum", "-o", path)
+    assert res.returncode == 2 and "is a file" in res.stderr
+    res = _cli("eval", path, "--json", tmp_path)
+    assert res.returncode == 2 and "is a folder" in res.stderr and res.stdout == ""

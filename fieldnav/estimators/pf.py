@@ -53,8 +53,8 @@ class PfConfig:
     roughen_bias: float = math.radians(0.5)  # ... and of heading bias ...
     roughen_scale: float = 0.005  # ... and of step scale
     uwb_temper: float = 0.3  # 10 Hz ranges whose NLOS errors last ~1 s are not independent: count them less ...
-    uwb_learn: bool = True  # range noise learned per anchor from its residuals (uwb.RangeNoise)
     uwb_every: int = 2  # ... so weigh only every 2nd range set (counted double): the same information, half the cost
+    uwb_learn: bool = True  # range noise learned per anchor from its residuals (uwb.RangeNoise)
     lost_loglik: float = -12.0  # best particle's GNSS core log-likelihood below this: the cloud is lost
     lost_loglik_uwb: float = -20.0  # the same for a UWB range set (about three ranges unexplained)
     lost_after: int = 15  # consecutive lost measurements before re-seeding
