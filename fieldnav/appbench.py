@@ -168,3 +168,29 @@ def format_app(r: dict) -> str:
         f"with the app p99 {r['stamp_ms_app_p99']:.1f} ms, max {r['stamp_ms_app_max']:.1f} ms "
         f"({r['imu_samples']} samples; target: the app adds ≤ 20 ms)",
     ])
+
+
+CLI_COMMANDS = (["--help"], ["sessions"], ["engine", "--status"])
+
+
+def cli_latency(repeats: int = 5) -> dict:
+    """Wall time from starting ``fieldnav`` to its exit for the commands an operator types most
+    (median and worst of ``repeats`` runs, each a fresh interpreter, as from the shell). A Pi 5 is
+    several times slower than a desktop: what is instant here must stay well under a second."""
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "FIELDNAV_RUNTIME_DIR": tmp}  # no engine here: --status answers at once
+        for cmd in CLI_COMMANDS:
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                subprocess.run([sys.executable, "-m", "fieldnav", *cmd], cwd=tmp, env=env, capture_output=True)
+                times.append(time.perf_counter() - t0)
+            out[" ".join(cmd)] = {"median_s": float(np.median(times)), "max_s": float(max(times))}
+    return out
+
+
+def format_cli(res: dict) -> str:
+    lines = [f"{'command':<24}{'median s':>10}{'max s':>8}"]
+    lines += [f"fieldnav {cmd:<15}{r['median_s']:10.2f}{r['max_s']:8.2f}" for cmd, r in res.items()]
+    return "\n".join(lines)

@@ -51,6 +51,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         if args.json:
             write_json(r, Path(args.json))
         return 0
+    if args.cli:
+        from fieldnav.appbench import cli_latency, format_cli
+
+        res = cli_latency()
+        print(format_cli(res))
+        if args.json:
+            write_json(res, Path(args.json))
+        return 0
     if args.drivers:
         from drivers.benchmark import bench_drivers, format_drivers
 
@@ -204,12 +212,24 @@ def _emulate(args: argparse.Namespace) -> int:
                       f"{', '.join(emu.devices)})", flush=True)
 
 
+def _engine_status(reply: dict) -> str:
+    """The engine's status reply as an operator reads it."""
+    rec = reply.get("recording") or {}
+    line = f"engine {reply.get('message', '?')} on {reply.get('mode', '?')}"
+    if rec.get("active"):
+        line += (f"; recording {rec.get('name', '?')} for {rec.get('duration', 0):.0f} s, "
+                 f"{rec.get('size_mib', 0):.1f} MiB, into {rec.get('path', '?')}")
+    else:
+        line += "; not recording" + (f" (last: {rec['path']})" if rec.get("path") else "")
+    if "free_mib" in rec:
+        line += f"; {rec['free_mib'] / 1024:.1f} GiB free for sessions"
+    return line
+
+
 def _cmd_engine(args: argparse.Namespace) -> int:
     import signal
 
-    from fieldnav.engine import Engine
-    from fieldnav.engine_server import Server, engine_alive, socket_path
-    from fieldnav.site import load_site
+    from fieldnav.engine_server import engine_alive, socket_path
 
     if args.stop or args.status:
         from fieldnav.engine_server import EngineClient
@@ -219,9 +239,13 @@ def _cmd_engine(args: argparse.Namespace) -> int:
             return 1 if args.status else 0
         client = EngineClient(subscribe=False)
         reply = client.request({"cmd": "shutdown" if args.stop else "status"})
-        print(reply.get("message"), reply.get("recording", "") if args.status else "")
         client.close()
+        print(_engine_status(reply) if args.status else reply.get("message"))
         return 0
+    from fieldnav.engine import Engine
+    from fieldnav.engine_server import Server
+    from fieldnav.site import load_site
+
     if not args.foreground:
         print("fieldnav engine: use --foreground (under systemd), or just run `fieldnav`, which starts one",
               file=sys.stderr)
@@ -313,6 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--app-seconds", type=float, default=30.0, help="length of each --app phase")
     b.add_argument("--recording", action="store_true", help="instead: CPU cost of recording a session at full rates")
     b.add_argument("--drivers", action="store_true", help="instead: parse throughput of each device protocol, one core")
+    b.add_argument("--cli", action="store_true", help="instead: how long --help, sessions and engine --status take")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_cmd_bench)
 
@@ -349,29 +374,36 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
+def _one_line_errors() -> tuple[type[Exception], ...]:
+    """The exceptions that are the operator's to fix, told in one line. Imported only when
+    something went wrong: importing them up front cost every command seconds."""
+    from fieldnav import cli_field, cli_sessions
     from fieldnav.engine_server import EngineStartError
     from fieldnav.footprints import MapFileError
     from fieldnav.site import SiteError
 
+    return (SiteError, MapFileError, EngineStartError, *cli_sessions.errors(), *cli_field.errors())
+
+
+def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         args.func = _cmd_app
-    from fieldnav import cli_field, cli_sessions
-
     try:
         return args.func(args)
-    except (SiteError, MapFileError, EngineStartError, *cli_sessions.errors(), *cli_field.errors()) as exc:
-        print(f"fieldnav: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # a folder that cannot be made, a full disk, a file not allowed
-        where = f"{exc.filename}: " if exc.filename else ""
-        print(f"fieldnav: {where}{exc.strerror or exc}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
         print("fieldnav: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        if isinstance(exc, _one_line_errors()):
+            print(f"fieldnav: {exc}", file=sys.stderr)
+            return 2
+        if isinstance(exc, OSError):  # a folder that cannot be made, a full disk, a file not allowed
+            where = f"{exc.filename}: " if exc.filename else ""
+            print(f"fieldnav: {where}{exc.strerror or exc}", file=sys.stderr)
+            return 1
+        raise
 
 
 if __name__ == "__main__":

@@ -25,9 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
+from typing import TYPE_CHECKING
+
 from fieldnav.codec import encode
-from fieldnav.engine import Engine
 from fieldnav.paths import runtime_dir
+
+if TYPE_CHECKING:  # the engine (estimators, scipy) is imported by whoever makes one, not by its clients
+    from fieldnav.engine import Engine
 
 SNAPSHOT_HZ = 10.0
 PUMP_S = 0.01

@@ -1,10 +1,14 @@
-"""Where fieldnav keeps per-user runtime files (engine socket, the emulated-device registry)."""
+"""Where fieldnav keeps per-user runtime files (engine socket, the emulated-device registry), and
+where its bundled files are (light: the command line imports it before parsing)."""
 
 from __future__ import annotations
 
 import os
 import tempfile
 from pathlib import Path
+
+
+DEMO_SITE = Path(__file__).resolve().parent.parent / "maps" / "demo_site.toml"
 
 
 def runtime_dir() -> Path:

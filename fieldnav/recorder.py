@@ -47,8 +47,11 @@ from fieldnav.messages import (
     UwbRanges,
 )
 from fieldnav.schemas import SCHEMAS
-from fieldnav.settings import PipelineSettings
-from fieldnav.site import Site
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the settings import every estimator; a recorder only stores them
+    from fieldnav.settings import PipelineSettings
+    from fieldnav.site import Site
 
 MAGIC = bytes((137, 77, 67, 65, 80, 48, 13, 10))
 SCENARIOS = ("indoor", "outdoor", "seamless", "other")

@@ -23,8 +23,12 @@ from mcap.writer import CompressionType, Writer
 
 from fieldnav.codec import decode
 from fieldnav.recorder import PROFILE, SENSOR_TOPICS
-from fieldnav.settings import PipelineSettings
+from typing import TYPE_CHECKING
+
 from fieldnav.site import Site, load_site
+
+if TYPE_CHECKING:  # the settings import every estimator: only a session that is opened needs them
+    from fieldnav.settings import PipelineSettings
 
 # What reading a damaged or cut-off MCAP file raises (the mcap library's own errors, and
 # struct.error where a record's length field is cut off mid-way).
@@ -120,6 +124,8 @@ def open_session(path: str | Path) -> Session:
         raise SessionError(f"{path.name}: not a readable MCAP session ({str(exc) or type(exc).__name__})") from None
     if not labels:
         raise SessionError(f"{path.name}: no fieldnav labels (not a fieldnav session; `fieldnav import` converts ROS 2 bags)")
+    from fieldnav.settings import PipelineSettings
+
     return Session(path, labels, meta, PipelineSettings.from_dict(settings or {}), attachments, complete)
 
 

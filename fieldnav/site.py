@@ -21,7 +21,7 @@ from shapely.geometry.base import BaseGeometry
 from fieldnav.footprints import Footprint, MapFileError, load_footprints
 from fieldnav.frame import LocalFrame
 
-DEMO_SITE = Path(__file__).resolve().parent.parent / "maps" / "demo_site.toml"
+from fieldnav.paths import DEMO_SITE  # noqa: E402  (re-exported: where every caller looks for it)
 
 
 class SiteError(ValueError):

@@ -127,3 +127,26 @@ def test_true_calibration_recovers_a_known_scale_and_bias():
     scale, bias = true_calibration(steps, truth, 10.0, 50.0)
     assert scale == pytest.approx(1.08, rel=2e-3)
     assert math.degrees(bias) == pytest.approx(6.0, abs=0.05)
+
+
+def test_cli_latency_bench_reports_each_command(tmp_path):
+    out = tmp_path / "cli.json"
+    r = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--cli", "--json", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(out.read_text())
+    assert set(doc) == {"--help", "sessions", "engine --status"}
+    assert all(0 < v["median_s"] <= v["max_s"] for v in doc.values())
+    assert "fieldnav engine --status" in r.stdout
+
+
+def test_the_command_line_does_not_import_the_estimators_to_parse():
+    """`fieldnav --help` took 2.5 s: main() imported the engine, scipy.signal and the estimators
+    before argparse ran."""
+    code = ("import sys; from fieldnav import cli\n"
+            "try:\n    cli.main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "heavy = [m for m in ('fieldnav.engine', 'fieldnav.settings', 'scipy.signal', 'gtsam') if m in sys.modules]\n"
+            "print(heavy)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "[]"
