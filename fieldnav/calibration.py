@@ -27,6 +27,11 @@ class CalibrationError(ValueError):
     """Bad input to a calibration; the message is one line for the operator."""
 
 
+
+def plural(n: int, word: str) -> str:
+    """``1 walk``, ``3 walks``."""
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
 @dataclass(frozen=True)
 class Walk:
     distance: float  # m
@@ -60,7 +65,7 @@ class CalibrationResult:
 
     def describe(self) -> str:
         walks = ", ".join(f"{k:.4f}{' (outlier)' if i in self.outliers else ''}" for i, k in enumerate(self.ks))
-        return f"K = {self.k:.4f} ({self.unit}) from {len(self.ks) - len(self.outliers)} walks; " \
+        return f"K = {self.k:.4f} ({self.unit}) from {plural(len(self.ks) - len(self.outliers), 'walk')}; " \
                f"spread {self.spread:.4f}; walks: {walks}"
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from fieldnav.calibration import add_walk, calibrate_session, combine
+    from fieldnav.calibration import add_walk, calibrate_session, combine, plural
     from fieldnav.cli_sessions import open_recorded
 
     walks = [calibrate_session(open_recorded(p), args.distance, args.unit) for p in args.sessions]
@@ -20,7 +20,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     if args.profile:
         for w in walks:
             prof, res = add_walk(args.profile, w.k, w.unit)
-        print(f"profile {prof.name}: K = {prof.k:.4f} ({prof.k_unit}) from {len(prof.walks)} walks, "
+        print(f"profile {prof.name}: K = {prof.k:.4f} ({prof.k_unit}) from {plural(len(prof.walks), 'walk')}, "
               f"spread {res.spread:.4f}; now the active profile")
     return 0
 

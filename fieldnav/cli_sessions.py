@@ -17,6 +17,14 @@ from pathlib import Path
 SESSIONS_DIR = Path("sessions")
 
 
+def _default_name(args: argparse.Namespace) -> None:
+    """A session without --name is named for what it is and when it began: `sessions` listed
+    every headless recording as "session"."""
+    if not args.name:
+        what = f"{args.simulate} simulated (seed {args.seed})" if args.simulate else (args.scenario or "walk")
+        args.name = f"{what} {time.strftime('%Y-%m-%d %H:%M')}"
+
+
 def _session_path(args: argparse.Namespace) -> Path:
     if args.output:
         return Path(args.output)
@@ -36,6 +44,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
     if not args.headless:
         print("fieldnav record: the app records interactively; use --headless here", file=sys.stderr)
         return 2
+    _default_name(args)
     return _record_simulated(args) if args.simulate else _record_with_engine(args)
 
 
@@ -285,7 +294,7 @@ def add_parsers(sub) -> None:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--fast", action="store_true", help="--simulate as fast as the machine can (default: real time)")
     r.add_argument("--duration", type=float, help="stop after this many seconds")
-    r.add_argument("--name", default="session")
+    r.add_argument("--name", help="the session's name (default: its scenario and start time)")
     r.add_argument("--scenario", choices=("indoor", "outdoor", "seamless", "other"))
     r.add_argument("--operator", default="")
     r.add_argument("--notes", default="")

@@ -7,6 +7,8 @@ recording: quitting, or losing the terminal, leaves the engine running.
 from __future__ import annotations
 
 import gc
+import math
+import time
 from pathlib import Path
 
 from textual.app import App, ComposeResult
@@ -75,18 +77,28 @@ class QuitScreen(ModalScreen[str]):
 class FieldnavApp(App):
     CSS_PATH = "app.tcss"
     TITLE = "fieldnav"
-    # Letters when no text field has focus; F-keys always (escape leaves a text field).
-    # Letters when no text field has focus; F-keys always (escape leaves a text field). The
-    # screen keys stay out of the footer (its key widgets are rebuilt on every switch, which made
-    # switching slow); the status line names them and ? lists everything.
+    # Letters when no text field has focus; F-keys always, a field included (priority: a text
+    # box must not swallow them; escape leaves a field). The screen keys stay out of the footer
+    # (its key widgets are rebuilt on every switch, which made switching slow); the status line
+    # names them and ? lists everything.
+    AUTO_FOCUS = None  # a screen is entered with nothing focused: see EngineScreen.on_screen_resume
     BINDINGS = [
-        Binding("l,f2", "show('live')", "live", show=False), Binding("d,f3", "show('devices')", "devices", show=False),
-        Binding("s,f4", "show('site')", "site", show=False), Binding("r,f5", "show('record')", "record", show=False),
-        Binding("b,f6", "show('sessions')", "sessions", show=False),
-        Binding("k,f7", "show('calibrate')", "calibrate", show=False),
-        Binding("v,f8", "show('survey')", "survey", show=False),
-        Binding("question_mark,f1", "help", "help", key_display="?"),
-        Binding("q,f10", "quit_app", "quit", key_display="q"),
+        Binding("l", "show('live')", "live", show=False), Binding("d", "show('devices')", "devices", show=False),
+        Binding("s", "show('site')", "site", show=False), Binding("r", "show('record')", "record", show=False),
+        Binding("b", "show('sessions')", "sessions", show=False),
+        Binding("k", "show('calibrate')", "calibrate", show=False),
+        Binding("v", "show('survey')", "survey", show=False),
+        Binding("f2", "show('live')", "live", show=False, priority=True),
+        Binding("f3", "show('devices')", "devices", show=False, priority=True),
+        Binding("f4", "show('site')", "site", show=False, priority=True),
+        Binding("f5", "show('record')", "record", show=False, priority=True),
+        Binding("f6", "show('sessions')", "sessions", show=False, priority=True),
+        Binding("f7", "show('calibrate')", "calibrate", show=False, priority=True),
+        Binding("f8", "show('survey')", "survey", show=False, priority=True),
+        Binding("question_mark", "help", "help", key_display="?"),
+        Binding("f1", "help", "help", show=False, priority=True),
+        Binding("q", "quit_app", "quit", key_display="q"),
+        Binding("f10", "quit_app", "quit", show=False, priority=True),
         Binding("escape", "blur", "leave field", show=False),
     ]
 
@@ -96,6 +108,8 @@ class FieldnavApp(App):
         self.sessions_dir = sessions_dir
         self.last_events: list[dict] = []
         self._engine_gone = False  # told once, not at every poll
+        self._toasts: dict[str, tuple[float, int]] = {}  # text: (when last shown, repeats since)
+        self.ready = False
 
     async def on_mount(self) -> None:
         self.install_screen(LiveScreen(), "live")
@@ -110,6 +124,7 @@ class FieldnavApp(App):
             await self.push_screen(name)  # first visit to a screen is as quick as the others
             await self.pop_screen()
         gc.freeze()  # the app's long-lived objects need no more collecting: shorter GC pauses
+        self.ready = True  # every screen composed, Live on top (tests wait for this)
 
     # -- talking to the engine ----------------------------------------------------------------
     def command(self, cmd: dict) -> dict:
@@ -117,16 +132,31 @@ class FieldnavApp(App):
         self.notify(reply.get("message", ""), severity="information" if reply.get("ok") else "error", timeout=4)
         return reply
 
+    REPEAT_S = 30.0  # the same toast again within this long is counted, not shown
+
+    def toast(self, text: str, severity: str = "information", timeout: float = 4.0) -> None:
+        """A toast, unless the same one was shown less than ``REPEAT_S`` ago: a GNSS fix lost and
+        found every few seconds would otherwise stack toasts over the screen. The next one shown
+        says how often it repeated meanwhile."""
+        now = time.monotonic()
+        shown, repeats = self._toasts.get(text, (-math.inf, 0))
+        if now - shown < self.REPEAT_S:
+            self._toasts[text] = (shown, repeats + 1)
+            return
+        self._toasts[text] = (now, 0)
+        more = f" (and {repeats} more times in the last {self.REPEAT_S:.0f} s)" if repeats else ""
+        self.notify(text + more, severity=severity, timeout=timeout)
+
     def note_events(self) -> None:
         """Device lost / back, fix lost, recording started / stopped: toasts as they happen."""
         for ev in self.client.events():
             self.last_events = (self.last_events + [ev])[-50:]
             if ev["kind"] in ("device_lost", "fix_lost"):
-                self.notify(ev["text"], severity="warning", timeout=6)
+                self.toast(ev["text"], severity="warning", timeout=6)
             elif ev["kind"] == "error":
-                self.notify(ev["text"] + " (details in the engine's log)", severity="error", timeout=15)
+                self.toast(ev["text"] + " (details in the engine's log)", severity="error", timeout=15)
             elif ev["kind"] in ("device_back", "recording_started", "recording_stopped"):
-                self.notify(ev["text"], timeout=4)
+                self.toast(ev["text"], timeout=4)
         if not self.client.connected and not self._engine_gone:
             self._engine_gone = True
             self.notify("the engine is gone (stopped or killed). A recording it had is kept up to about its last "

@@ -61,6 +61,11 @@ class EngineScreen(Screen):
     def on_mount(self) -> None:
         self.set_interval(self.POLL_S, self.refresh_state)
 
+    def on_screen_resume(self) -> None:
+        # Arrive on the screen, not in a field: the footer's letter keys (q quit, r record …)
+        # must reach the app, not type into the first input. Tab or a click enters a field.
+        self.set_focus(None)
+
     def refresh_state(self) -> None:
         if not self.is_current:  # switched away (or the app is closing): nothing to draw
             return

@@ -77,14 +77,23 @@ class Rig:
             self.engine.pump()
 
     async def tick(self, pilot, seconds: float = 0.0) -> None:
+        await self.settled(pilot)
         self.advance(seconds)
         self.app.screen.refresh_state()
         await pilot.pause()
 
+    async def settled(self, pilot, deadline: float = 60.0) -> None:
+        """Until the app has composed every screen (it cycles through them once at start; a
+        test that pumps meanwhile may refresh a screen about to be covered)."""
+        end = time.monotonic() + deadline
+        while not self.app.ready and time.monotonic() < end:
+            await pilot.pause(0.05)
+        assert self.app.ready, "the app did not finish starting"
+
     def text(self) -> str:
         """Everything the screen shows, as text."""
         scr = self.app.screen
-        parts = [str(w.render()) for w in scr.query("Static")]
+        parts = [str(w.content) for w in scr.query("Static")]  # what update() set, not yet-to-render visuals
         parts += ["\n".join(m.text_rows()) for m in scr.query(BrailleMap)]
         for t in scr.query("DataTable"):
             parts += [" ".join(str(c) for c in t.get_row_at(i)) for i in range(t.row_count)]
@@ -320,8 +329,9 @@ def test_real_terminal_smoke(tmp_path):
         raise AssertionError(f"{text!r} never appeared:\n{screen()}")
 
     try:
-        s = wait_for("fieldnav · demo")
-        assert "ESKF" in s and "steps" in s
+        wait_for("fieldnav · demo")  # the status line comes first; the panels a moment later under load
+        wait_for("ESKF")
+        wait_for("steps")
         subprocess.run(["tmux", "send-keys", "-t", name, "d"], check=True)
         wait_for("ublox")
         subprocess.run(["tmux", "send-keys", "-t", name, "?"], check=True)
@@ -338,3 +348,57 @@ def test_real_terminal_smoke(tmp_path):
         subprocess.run([sys.executable, "-c", "from fieldnav.engine_server import EngineClient as C;"
                         "C(subscribe=False).request({'cmd': 'shutdown'})"], env={**__import__("os").environ,
                        "FIELDNAV_RUNTIME_DIR": str(env_rt)}, capture_output=True, timeout=20)
+
+
+def test_letter_keys_reach_the_app_on_arrival_and_f_keys_work_in_every_field(rig):
+    """Site, Record and Calibrate focused a text field on arrival, so `r` typed into the site
+    path and `q` into a label; F6/F7 did nothing in Survey's points box."""
+    from textual.widgets import Input, TextArea
+
+    async def go():
+        async with rig.app.run_test(size=(100, 30)) as pilot:
+            await rig.tick(pilot, 1)
+            for key, name in (("s", "site"), ("r", "record"), ("k", "calibrate"), ("v", "survey")):
+                await pilot.press(key)
+                await pilot.pause()
+                assert rig.app.screen.name == name
+                assert not isinstance(rig.app.focused, (Input, TextArea)), (name, rig.app.focused)
+                await rig.tick(pilot)  # the screen fills its fields from the engine
+                before = {w.id: w.value for w in rig.app.screen.query(Input)}
+                await pilot.press("l")  # a letter goes to the app: back to Live, no field typed into
+                await pilot.pause()
+                assert rig.app.screen.name == "live"
+                await pilot.press(key)
+                await rig.tick(pilot)
+                assert {w.id: w.value for w in rig.app.screen.query(Input)} == before
+            boxes = list(rig.app.screen.query(TextArea)) + list(rig.app.screen.query(Input))
+            assert boxes
+            for box in boxes:  # survey: every field, F-keys leave it
+                await pilot.press("v")
+                await pilot.pause()
+                box.focus()
+                await pilot.pause()
+                await pilot.press("f6")
+                await pilot.pause()
+                assert rig.app.screen.name == "sessions", box
+    run_app(go())
+
+
+def test_repeated_toasts_are_counted_not_stacked(rig):
+    """Six "GNSS: no fix for 3 s" toasts covered the Record screen."""
+    async def go():
+        async with rig.app.run_test(size=(100, 30)) as pilot:
+            await rig.tick(pilot, 1)
+            rig.app.clear_notifications()
+            for _ in range(6):
+                rig.engine._event("fix_lost", "GNSS: no fix for 3 s")
+                await rig.tick(pilot)
+            rig.engine._event("device_lost", "IMU: no data for 2 s")
+            await rig.tick(pilot)
+            texts = [n.message for n in rig.app._notifications]
+            assert texts.count("GNSS: no fix for 3 s") == 1 and "IMU: no data for 2 s" in texts
+            rig.app._toasts["GNSS: no fix for 3 s"] = (-1e9, 5)  # as if 30 s had gone by, 5 repeats unseen
+            rig.engine._event("fix_lost", "GNSS: no fix for 3 s")
+            await rig.tick(pilot)
+            assert any("and 5 more times" in n.message for n in rig.app._notifications)
+    run_app(go())
