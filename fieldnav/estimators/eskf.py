@@ -83,7 +83,7 @@ class EskfConfig:
     uwb_learn: bool = False
     # Map
     use_map: bool = True  # the building map: constraint, façade exposure, indoor detection
-    gnss_bias_bound: float = 3.0  # sigmas of its steady state the GNSS error state may reach (see _bound)
+    gnss_bias_bound: float = 5.0  # sigmas of its steady state the GNSS error state may reach (see _bound)
     scale_bounds: tuple[float, float] = (0.7, 1.4)  # step scales a mis-set K or an odd gait can make
     bias_bound: float = math.radians(30.0)  # rad: the most a chest IMU is misaligned, plus drift
 
@@ -365,23 +365,19 @@ class Eskf(FusedEstimator):
         """Keep the states within what they can physically be. The position and the GNSS error
         state are told apart only by the walked path, and when the state is lost the filter can
         explain fixes tens of metres away by a GNSS error far beyond anything its own model
-        allows (its steady-state sigma is a few metres) — then it claims a small sigma in the
-        wrong place. What the error state holds beyond ``gnss_bias_bound`` sigmas is moved into
-        the position (fix-consistent: position plus error is unchanged), and the position's
-        variance grows by it, so the coming fixes and the map decide where the walker is. Step
-        scale and heading bias are clamped to what a mis-set K or a misaligned plate can be."""
-        c, x, P = self.cfg, self.x, self.P
+        allows (its steady-state sigma is a few metres), and then claim a small sigma in the
+        wrong place. The error state is clamped at ``gnss_bias_bound`` sigmas: what it held
+        beyond that shows again in the innovations, where the gates and the re-acquisition see
+        it. (Moving the excess into the position instead threw a state 15 m off at a façade on
+        the demo world, where 8 m of multipath is real.) Step scale and heading bias are clamped
+        to what a mis-set K or a misaligned plate can be."""
+        c, x = self.cfg, self.x
         if c.gnss_bias:
             sd, _ = c.gnss.correlated(max(self.guard.exposure(x[E], x[N]), 0.0))
             lim = c.gnss_bias_bound * sd
             mag = math.hypot(x[GE], x[GN])
             if mag > lim:
-                excess = x[GE:] * (1.0 - lim / mag)
-                x[GE:] -= excess
-                x[:2] += excess
-                grow = float(excess @ excess)
-                P[E, E] += grow
-                P[N, N] += grow
+                x[GE:] *= lim / mag
         if c.step_scale:
             x[S] = min(max(x[S], c.scale_bounds[0]), c.scale_bounds[1])
         if c.heading_bias:
