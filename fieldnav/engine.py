@@ -396,6 +396,11 @@ class Engine:
     def _cmd_start_recording(self, cmd: dict) -> dict:
         if self.recorder is not None:
             return {"ok": False, "message": f"already recording {self.rec_info['path']}"}
+        if not self.sources:
+            # As `record --headless` says: a recording now would be an empty file however long
+            # the walk (the engine takes the devices that answer when it starts).
+            return {"ok": False, "message": "no devices answered when the engine started: plug them in and "
+                                            "restart fieldnav (`fieldnav devices` lists what answers), or run --demo"}
         lab = cmd.get("labels", {})
         devices = {s.kind: {k: s.health().get(k) for k in ("port", "setup")} for s in self.sources}
         labels = Labels(lab.get("name", "session"), lab.get("scenario", "other"), lab.get("operator", ""),

@@ -323,3 +323,15 @@ def test_recording_without_devices_is_refused(tmp_path):
     assert not (tmp_path / "sessions").exists() or not list((tmp_path / "sessions").glob("*.mcap"))
     time.sleep(0.5)
     assert not engine_alive(tmp_path / "rt" / "engine.sock")  # the engine it started is gone again
+
+
+def test_no_devices_no_recording(tmp_path):
+    """The app used to record with no devices answering (a 0-s session listed as ok), where
+    `record --headless` refuses."""
+    from fieldnav.engine import Engine
+    from fieldnav.site import DEMO_SITE, load_site
+
+    eng = Engine(load_site(DEMO_SITE), sources=[], sessions_dir=tmp_path)
+    reply = eng.command({"cmd": "start_recording", "labels": {"name": "x"}})
+    assert not reply["ok"] and "no devices answered" in reply["message"]
+    assert eng.recorder is None and not list(tmp_path.glob("*.mcap"))
