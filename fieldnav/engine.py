@@ -418,7 +418,8 @@ class Engine:
             return {"ok": False, "message": str(exc)}
         self.history.clear()
         self._rebuild()
-        self.rec_info = {"path": str(path), "name": labels.name, "scenario": labels.scenario, "started": self.clock(),
+        self.rec_info = {"path": str(path), "name": labels.name, "scenario": labels.scenario, "operator": labels.operator,
+                         "notes": labels.notes, "started": self.clock(),
                          "stop_reason": None, "preroll_s": round(self.clock() - start, 1), "raw": bool(cmd.get("raw"))}
         if cmd.get("raw") and self.devices is not None and hasattr(self.devices, "keep_raw"):
             self.devices.keep_raw(True)

@@ -42,8 +42,11 @@ class RecordScreen(EngineScreen):
         yield Static("ctrl+r starts · ctrl+x stops · m (on Live) or ctrl+m here adds an event marker", classes="hint")
         yield KeyHints(markup=False)
 
+    _locked = False
+
     def show(self, snap: dict, tracks: dict) -> None:
         rec = snap["recording"]
+        self._lock_labels(rec)
         if rec.get("active"):
             text = (f"● RECORDING {rec['name']} ({rec['scenario']})\n  {rec['path']}\n"
                     f"  {rec.get('duration', 0):.0f} s   {rec.get('size_mib', 0):.2f} MiB   "
@@ -54,6 +57,25 @@ class RecordScreen(EngineScreen):
         else:
             text = f"not recording   free {rec.get('free_mib', 0):,} MiB"
         self.query_one("#rec_state", Static).update(text)
+
+    def _lock_labels(self, rec: dict) -> None:
+        """While a recording runs its labels are the file's (written when it started): the fields
+        show them and cannot be edited — an edit there was silently lost. After re-attaching to a
+        running recording they show its labels, not empty fields."""
+        active = bool(rec.get("active"))
+        if active == self._locked:
+            return
+        self._locked = active
+        fields = {"name": self.query_one("#name", Input), "operator": self.query_one("#operator", Input),
+                  "notes": self.query_one("#notes", Input)}
+        if active:
+            for key, box in fields.items():
+                box.value = str(rec.get(key, box.value))
+            if rec.get("scenario") in dict(SCENARIOS):
+                self.query_one("#scenario", Select).value = rec["scenario"]
+        for w in [*fields.values(), self.query_one("#scenario", Select)]:
+            w.disabled = active
+            w.tooltip = "the running recording's label (stop it to change)" if active else None
 
     def labels(self) -> dict:
         return {"name": self.query_one("#name", Input).value.strip() or "session",

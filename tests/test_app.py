@@ -149,11 +149,21 @@ def test_record_label_marker_stop_then_browse_and_evaluate(rig):
             await rig.tick(pilot, 5)
             assert rig.engine.recorder is not None and rig.engine.rec_info["name"] == "lab-loop"
             assert "RECORDING lab-loop" in rig.text()
+            # While recording the labels are the file's: shown, and locked (an edit was lost).
+            from textual.widgets import Input
+
+            name = rig.app.screen.query_one("#name", Input)
+            assert name.disabled and name.value == "lab-loop"
+            name.value = ""  # as a fresh app re-attaching to the recording finds it
+            rig.app.screen._locked = False
+            await rig.tick(pilot)
+            assert name.value == "lab-loop" and name.disabled
             await pilot.press("ctrl+m")
             await rig.tick(pilot, 5)
             await pilot.press("ctrl+x")
             await rig.tick(pilot)
             assert rig.engine.recorder is None and "Last:" in rig.text()
+            assert not name.disabled
             path = Path(rig.engine.rec_info["last_path"])
             s = open_session(path)
             assert s.labels["name"] == "lab-loop"
