@@ -154,6 +154,7 @@ class Engine:
         self.pipe = self.settings.build(self.site, parallel=self.parallel, replacing=self.pipe)
         self.tri = Trilateration([a.id for a in self.site.anchors], self.site.anchor_array())
         self.latest: dict[str, dict] = {}
+        self.waiting: dict[str, str] = {}  # a back-end not started yet: what it last said it waits for
         self.tracks: dict[str, Track] = {name: Track() for name in (*self.settings.estimators, "gnss", "uwb", "truth")}
         self.gating: deque[dict] = deque(maxlen=12)
         self.nis: dict[str, deque] = {name: deque(maxlen=60) for name in self.settings.estimators}
@@ -255,6 +256,8 @@ class Engine:
             g = {"t": out.t, "estimator": out.estimator, "source": out.source, "decision": out.decision.value,
                  "reason": out.reason, "nis": out.nis if math.isfinite(out.nis) else None}
             self.gating.append(g)
+            if out.estimator not in self.latest and out.decision is Decision.REJECTED and out.reason:
+                self.waiting[out.estimator] = out.reason
             if math.isfinite(out.nis) and out.estimator in self.nis:
                 self.nis[out.estimator].append(round(out.nis, 3))
             if out.decision is Decision.REJECTED and out.t - self._reject_times.get(out.estimator, -math.inf) > 1.0:
@@ -297,7 +300,7 @@ class Engine:
             "t": self.clock(), "mode": self.mode, "inputs": self.inputs,
             "site": {"name": self.site.name, "path": str(self.site.path or ""), "allowed": self.site.allowed_id},
             "estimators": {"selected": list(self.settings.estimators), "primary": self.settings.primary,
-                           "state": self.latest},
+                           "state": self.latest, "waiting": {k: v for k, v in self.waiting.items() if k not in self.latest}},
             "tracks": tracks, "gating": list(self.gating), "nis": {k: list(v) for k, v in self.nis.items()},
             "steps": self.steps, "distance": round(self.distance, 2),
             "devices": [src.health() for src in self.sources],

@@ -104,8 +104,9 @@ class LiveScreen(EngineScreen):
                 lines.append(f"   e {s['e']:7.1f} n {s['n']:7.1f}")
                 err = f"  err {fmt_num(s.get('error'), '.2f')} m" if s.get("error") is not None else ""
                 lines.append(f"   σ {fmt_num(sd, '.2f')} m  {s['status']}{err}")
-            elif on:
-                lines.append("   initialising…")
+            elif on:  # what it waits for: "initialising: 12/20 s of fixes", "waiting for UWB" …
+                why = (est.get("waiting") or {}).get(name, "waiting for the first fix or ranges")
+                lines.append(f"   {why}"[:40])
         return "\n".join(lines)
 
     @staticmethod
