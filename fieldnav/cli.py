@@ -7,6 +7,7 @@ core never pulls in the app or the serial drivers.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -390,6 +391,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         args.func = _cmd_app
+    if "help" in (getattr(args, "set", None) or []):
+        from fieldnav.settings import describe
+
+        try:
+            print("every --set NAME=VALUE, with its default and range:")
+            print("\n".join("  " + line for line in describe()), flush=True)
+        except BrokenPipeError:  # `… --set help | head`
+            sys.stdout = open(os.devnull, "w")
+        return 0
     try:
         return args.func(args)
     except KeyboardInterrupt:

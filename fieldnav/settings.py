@@ -119,6 +119,33 @@ POSITIVE = {"white_sigma", "bias_tau", "facade_tau", "indoor_sigma", "hacc_prior
             "step_min_sd", "init_spread", "jump_timeout", "facade_far", "standing_gap"}
 
 
+def describe(obj=None, prefix: str = "") -> list[str]:
+    """Every setting ``--set`` reaches: its name, default and the range it is checked against."""
+    obj = obj if obj is not None else PipelineSettings()
+    out = []
+    for f in dataclasses.fields(obj):
+        v, name = getattr(obj, f.name), prefix + f.name
+        if dataclasses.is_dataclass(v):
+            out += describe(v, name + ".")
+            continue
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            lo, hi = RANGES.get(f.name, (1 if isinstance(v, int) else 0.0, None))
+            if f.name in POSITIVE:
+                span = "> 0"
+            elif lo is None and hi is None:
+                span = "any number"
+            else:
+                span = f"{lo} … {hi}" if hi is not None else f"≥ {lo}"
+        elif isinstance(v, bool):
+            span = "true / false"
+        elif v is None:
+            span = "off, or a value to turn it on"
+        else:
+            span = ""
+        out.append(f"{name} = {v!r}" + (f"   ({span})" if span else ""))
+    return out
+
+
 def _check_ranges(obj, prefix: str = "") -> None:
     """Every number of the settings within its range (one line naming the setting if not): a
     count of zero particles or a negative sigma would otherwise end in a traceback mid-walk."""

@@ -383,3 +383,10 @@ def test_a_folder_for_a_file_and_a_file_for_a_folder_are_named(session, tmp_path
     assert res.returncode == 2 and "is a file" in res.stderr
     res = _cli("eval", path, "--json", tmp_path)
     assert res.returncode == 2 and "is a folder" in res.stderr and res.stdout == ""
+
+
+def test_set_help_lists_every_setting_with_its_range():
+    res = _cli("replay", "any.mcap", "-o", "out.mcap", "--set", "help")
+    assert res.returncode == 0, res.stderr
+    assert "pf.n = 2000   (10 … None)" not in res.stdout and "pf.n = 2000   (≥ 10)" in res.stdout
+    assert "eskf.gnss.white_sigma = 0.6   (> 0)" in res.stdout and "pf.gnss_outlier = 0.05   (0.0 … 1.0)" in res.stdout
