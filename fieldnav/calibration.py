@@ -37,10 +37,36 @@ class Walk:
     distance: float  # m
     amplitudes: tuple[float, ...]  # m/s², as the step detector measured them
     unit: str = "m/s2"
+    cadence: float = float("nan")  # steps per second over the walk
+    heading_spread_deg: float = float("nan")  # circular standard deviation of the steps' headings
 
     @property
     def k(self) -> float:
         return k_from_walk(self.distance, self.amplitudes, self.unit)
+
+    def doubts(self) -> list[str]:
+        """Why this walk may not calibrate K: a K no walker has, a cadence that is not walking,
+        or a walk that was not straight (the taped distance is then not what was walked)."""
+        out = []
+        lo, hi = (k * _ACC_UNITS[self.unit] ** -0.25 for k in PLAUSIBLE_K)
+        if not lo <= self.k <= hi:
+            out.append(f"K = {self.k:.4f} is outside {lo:.2f}–{hi:.2f} ({self.unit}), where walkers' K lie")
+        if math.isfinite(self.cadence) and not PLAUSIBLE_CADENCE[0] <= self.cadence <= PLAUSIBLE_CADENCE[1]:
+            out.append(f"{self.cadence:.2f} steps/s is not walking ({PLAUSIBLE_CADENCE[0]}–{PLAUSIBLE_CADENCE[1]}): "
+                       "steps were missed or doubled")
+        if math.isfinite(self.heading_spread_deg) and self.heading_spread_deg > MAX_HEADING_SPREAD:
+            out.append(f"the heading spread {self.heading_spread_deg:.0f}° says the walk was not straight "
+                       f"(≤ {MAX_HEADING_SPREAD:.0f}° on a taped line): the distance walked is not the one given")
+        return out
+
+
+# Plausibility of a calibration walk (Walk.doubts). Weinberg K with the amplitude in m/s²: about
+# 0.4–0.5 for adults with a waist or chest IMU (Weinberg 2002; Jimenez et al. 2009), widened
+# for children, tall walkers and sensor placements; normal walking cadence 1.4–2.2 steps/s,
+# widened; the sway of a chest IMU along a straight line is 5–10°.
+PLAUSIBLE_K = (0.30, 0.65)
+PLAUSIBLE_CADENCE = (1.2, 2.6)
+MAX_HEADING_SPREAD = 20.0
 
 
 def k_from_walk(distance: float, amplitudes, unit: str = "m/s2") -> float:
@@ -94,15 +120,20 @@ def combine_ks(ks: list[float], unit: str = "m/s2") -> CalibrationResult:
     return CalibrationResult(float(np.median(kept)), unit, list(ks), spread, outliers)
 
 
-def amplitudes_from_imu(samples, config: PdrConfig | None = None) -> list[float]:
-    """Run the step detector over IMU samples; the detected steps' amplitudes."""
+def steps_from_imu(samples, config: PdrConfig | None = None) -> list:
+    """Run the step detector over IMU samples; the detected steps."""
     det = StepDetector(config or PdrConfig())
     out = []
     for s in samples:
         step = det.push(s)
         if step is not None:
-            out.append(step.amplitude)
+            out.append(step)
     return out
+
+
+def amplitudes_from_imu(samples, config: PdrConfig | None = None) -> list[float]:
+    """The detected steps' amplitudes."""
+    return [st.amplitude for st in steps_from_imu(samples, config)]
 
 
 # -- operator profiles ----------------------------------------------------------------------------
@@ -171,14 +202,30 @@ def calibrate_session(session, distance: float, unit: str = "m/s2") -> Walk:
     imu = [m for m in session.inputs() if isinstance(m, ImuSample)]
     if not imu:
         raise CalibrationError(f"{session.path.name}: no IMU data to count steps in")
-    walk = Walk(distance, tuple(amplitudes_from_imu(imu, session.settings.pdr)), unit)
+    steps = steps_from_imu(imu, session.settings.pdr)
+    walk = Walk(distance, tuple(st.amplitude for st in steps), unit, *_gait(steps))
     walk.k  # noqa: B018 - validates distance and step count now, with the operator's message
     return walk
 
 
-def add_walk(name: str, k: float, unit: str, path: Path | None = None) -> tuple[Profile, CalibrationResult]:
-    """Append a calibration walk to a profile (created if new), recompute its K, make it active."""
-    profiles, _ = load_profiles(path)
+def _gait(steps) -> tuple[float, float]:
+    """(cadence in steps/s, circular standard deviation of the step headings in degrees)."""
+    if len(steps) < 3:
+        return float("nan"), float("nan")
+    span = steps[-1].t - steps[0].t
+    cadence = (len(steps) - 1) / span if span > 0 else float("nan")
+    psi = np.array([st.psi for st in steps if math.isfinite(st.psi)])
+    if len(psi) < 3:
+        return cadence, float("nan")
+    r = min(float(np.hypot(np.cos(psi).mean(), np.sin(psi).mean())), 1.0)
+    return cadence, math.degrees(math.sqrt(-2.0 * math.log(max(r, 1e-12))))
+
+
+def add_walk(name: str, k: float, unit: str, path: Path | None = None,
+             activate: bool = True) -> tuple[Profile, CalibrationResult]:
+    """Append a calibration walk to a profile (created if new), recompute its K, and make it
+    the active profile (unless ``activate`` is False: the active one stays)."""
+    profiles, active = load_profiles(path)
     prof = profiles.get(name) or Profile(name, k, unit)
     if prof.k_unit != unit:
         raise CalibrationError(f"profile {name} is calibrated in {prof.k_unit}, this walk in {unit}")
@@ -186,5 +233,5 @@ def add_walk(name: str, k: float, unit: str, path: Path | None = None) -> tuple[
     res = combine_ks(prof.walks, unit)
     prof.k = res.k
     profiles[name] = prof
-    save_profiles(profiles, name, path)
+    save_profiles(profiles, name if activate else active, path)
     return prof, res

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 
@@ -17,6 +18,17 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     res = combine(walks)
     if len(walks) > 1:
         print(res.describe())
+    doubts = [f"{Path(p).name}: {d}" for p, w in zip(args.sessions, walks) for d in w.doubts()]
+    for d in doubts:
+        print(f"warning: {d}", file=sys.stderr)
+    if args.profile and doubts and not args.yes:
+        if not (sys.stdin and sys.stdin.isatty()):
+            print(f"fieldnav calibrate: not added to profile {args.profile} (see the warnings); "
+                  "walk again, or add --yes to keep it anyway", file=sys.stderr)
+            return 1
+        if input(f"add to profile {args.profile} and make it active anyway? [y/N] ").strip().lower() not in ("y", "yes"):
+            print(f"profile {args.profile} left as it was")
+            return 1
     if args.profile:
         for w in walks:
             prof, res = add_walk(args.profile, w.k, w.unit)
@@ -123,6 +135,7 @@ def add_parsers(sub) -> None:
     c.add_argument("--distance", type=float, required=True, help="the walk's length in metres (each session)")
     c.add_argument("--unit", default="m/s2", choices=("m/s2", "g"), help="acceleration unit of K")
     c.add_argument("--profile", help="add the walks to this operator profile and make it active")
+    c.add_argument("--yes", action="store_true", help="keep a walk the plausibility checks doubt (K, cadence, straightness)")
     c.set_defaults(func=_cmd_calibrate)
 
     s = sub.add_parser("survey", help="solve a recorded anchor survey (markers `survey NAME` at each point)")

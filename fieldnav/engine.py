@@ -142,6 +142,7 @@ class Engine:
         self.calib: list[float] | None = None  # amplitudes of the calibration walk under way
         self.calib_t0 = 0.0
         self.calib_walks: list = []
+        self._calib_confirmed = False  # the operator saw the doubts about these walks and saves again
         self.survey_point: str | None = None  # where the tag stands while ranges are collected
         self.survey_samples: dict[str, dict[str, list[float]]] = {}
         self.survey_results: list = []
@@ -514,8 +515,11 @@ class Engine:
             return {"ok": False, "message": f"{exc}; the walk is still running"}
         self.calib = None
         self.calib_walks.append(walk)
+        self._calib_confirmed = False
+        doubt = "; ".join(walk.doubts())
         return {"ok": True, "message": f"walk {len(self.calib_walks)}: {len(walk.amplitudes)} steps over "
-                                       f"{walk.distance:g} m → K = {k:.4f}", "k": k}
+                                       f"{walk.distance:g} m → K = {k:.4f}" + (f" — warning: {doubt}" if doubt else ""),
+                "k": k}
 
     def _cmd_calib_discard(self, cmd: dict) -> dict:
         self.calib, self.calib_walks = None, []
@@ -527,6 +531,11 @@ class Engine:
         name = str(cmd.get("profile") or "").strip()
         if not name or not self.calib_walks:
             return {"ok": False, "message": "walk at least once and name the profile"}
+        doubts = [f"walk {i + 1}: {d}" for i, w in enumerate(self.calib_walks) for d in w.doubts()]
+        if doubts and not (cmd.get("force") or self._calib_confirmed):
+            self._calib_confirmed = True  # the next save keeps them: the operator was asked
+            return {"ok": False, "message": "; ".join(doubts) + ". Save again to keep it anyway, or discard and walk again"}
+        self._calib_confirmed = False
         for w in self.calib_walks:
             prof, res = add_walk(name, w.k, w.unit)
         self.calib_walks = []

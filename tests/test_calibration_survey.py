@@ -202,6 +202,16 @@ def test_calibrate_and_survey_commands_on_recorded_sessions(tmp_path, monkeypatc
     assert res.returncode == 0, res.stderr
     profiles, active = load_profiles(tmp_path / "cfg" / "profiles.toml")
     assert active == "zoe" and abs(profiles["zoe"].k / _k_ref() - 1) < 0.02
+    # The same 30 m walk given as 60 m: an implausible K is warned about and, without a terminal
+    # to ask on, not kept (it used to be saved and made active without a word).
+    before = (tmp_path / "cfg" / "profiles.toml").read_text()
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "calibrate", files[0], "--distance", "60", "--profile", "max"],
+                         capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL)
+    assert res.returncode == 1 and "warning" in res.stderr and "outside" in res.stderr and "--yes" in res.stderr
+    assert (tmp_path / "cfg" / "profiles.toml").read_text() == before
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "calibrate", files[0], "--distance", "60", "--profile", "max",
+                          "--yes"], capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL)
+    assert res.returncode == 0 and load_profiles(tmp_path / "cfg" / "profiles.toml")[1] == "max"
     # a survey: the tag 10 s on each marked point, a marker `survey NAME` on arrival
     from tests.test_field_flows import SURVEY, survey_stream
 
@@ -302,3 +312,16 @@ def test_anchor_import_edits_the_site_in_place_and_says_what_changed(tmp_path):
         assert toml.read_text() == edited
     res = anchors("id,e,n\n0A02,29.7,0.4\n")
     assert res.returncode == 0 and "nothing written" in res.stdout and toml.read_text() == edited
+
+
+def test_calibration_walk_doubts():
+    """K outside walkers' range, a cadence that is not walking, a walk that was not straight."""
+    from fieldnav.calibration import Walk
+
+    amps = (3.0,) * 40
+    good = Walk(30.0, amps, cadence=1.8, heading_spread_deg=6.0)
+    assert 0.3 < good.k < 0.65 and good.doubts() == []
+    assert any("outside" in d for d in Walk(60.0, amps, cadence=1.8, heading_spread_deg=6.0).doubts())
+    assert any("not walking" in d for d in Walk(30.0, amps, cadence=3.4, heading_spread_deg=6.0).doubts())
+    assert any("not straight" in d for d in Walk(30.0, amps, cadence=1.8, heading_spread_deg=70.0).doubts())
+    assert Walk(30.0, amps, "g", 1.8, 6.0).doubts() == []  # the same walk with K in g units

@@ -335,3 +335,20 @@ def test_no_devices_no_recording(tmp_path):
     reply = eng.command({"cmd": "start_recording", "labels": {"name": "x"}})
     assert not reply["ok"] and "no devices answered" in reply["message"]
     assert eng.recorder is None and not list(tmp_path.glob("*.mcap"))
+
+
+def test_an_implausible_calibration_walk_is_questioned_before_it_is_saved(tmp_path, monkeypatch):
+    """A 60-s loop saved as 30 m gave K 0.17, saved and made active without a word."""
+    from fieldnav.engine import Engine
+    from fieldnav.site import DEMO_SITE, load_site
+
+    monkeypatch.setenv("FIELDNAV_CONFIG_DIR", str(tmp_path / "cfg"))
+    eng = Engine(load_site(DEMO_SITE), sources=[], sessions_dir=tmp_path)
+    eng.calib = [3.0] * 40  # 40 steps of 3 m/s²: 30 m gives K 0.57, 12 m an implausible 0.23
+    reply = eng.command({"cmd": "calib_stop", "distance": 12.0})
+    assert reply["ok"] and "warning" in reply["message"] and "outside" in reply["message"]
+    first = eng.command({"cmd": "calib_save", "profile": "ann"})
+    assert not first["ok"] and "Save again" in first["message"]
+    assert not (tmp_path / "cfg" / "profiles.toml").exists()
+    again = eng.command({"cmd": "calib_save", "profile": "ann"})
+    assert again["ok"] and (tmp_path / "cfg" / "profiles.toml").exists()
