@@ -105,8 +105,10 @@ class LiveScreen(EngineScreen):
                 err = f"  err {fmt_num(s.get('error'), '.2f')} m" if s.get("error") is not None else ""
                 lines.append(f"   σ {fmt_num(sd, '.2f')} m  {s['status']}{err}")
             elif on:  # what it waits for: "initialising: 12/20 s of fixes", "waiting for UWB" …
-                why = (est.get("waiting") or {}).get(name, "waiting for the first fix or ranges")
-                lines.append(f"   {why}"[:40])
+                why = (est.get("waiting") or {}).get(name, "waiting for fixes or ranges")
+                why = why.replace("initialising: ", "start: ").replace("indoors: waiting for UWB to initialise",
+                                                                     "start: waiting for UWB")
+                lines.append(f"   {why}"[:30])  # the panel's width
         return "\n".join(lines)
 
     @staticmethod

@@ -117,7 +117,7 @@ def test_live_screen_shows_estimators_map_and_gating(rig):
             assert list(rig.app.screen.query_one("#nis", Sparkline).data) == []  # nothing to show yet, not full bars
             # Before a back-end starts it says what it waits for, not a bare "initialising…".
             text = rig.text()
-            assert "initialising…" not in text and text.count("waiting") + text.count("initialising:") >= 3
+            assert "initialising…" not in text and text.count("waiting") + text.count("start:") >= 3
             await rig.tick(pilot, 25)
             assert len(rig.app.screen.query_one("#nis", Sparkline).data) > 1
             text = rig.text()
