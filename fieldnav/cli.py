@@ -15,6 +15,16 @@ from pathlib import Path
 from fieldnav import __version__
 
 
+def _report(res: dict, text: str, args: argparse.Namespace) -> int:
+    """A benchmark's table on stdout, its numbers in ``--json`` too."""
+    from fieldnav.bench import write_json
+
+    print(text)
+    if args.json:
+        write_json(res, Path(args.json))
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from fieldnav.bench import bench, format_table, write_json
     from fieldnav.simulator import SCENARIOS
@@ -37,37 +47,24 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from fieldnav.appbench import bench_app, format_app
 
         r = bench_app(args.app_seconds)
-        print(format_app(r))
-        if args.json:
-            write_json(r, Path(args.json))
-        return 0
+        return _report(r, format_app(r), args)
     if args.recording:
         from fieldnav.bench import recording_cost
 
         r = recording_cost()
-        print(f"Recording a {r['seconds']:.0f} s seamless walk at full rates ({r['messages']} messages, "
-              f"fsync once a recorded second):")
-        print(f"  CPU {r['cpu_s']:.2f} s = {r['core_percent']:.1f} % of one core (target ≤ 10 %); "
-              f"file growth {r['mib_per_hour']:.0f} MiB per hour")
-        if args.json:
-            write_json(r, Path(args.json))
-        return 0
+        return _report(r, f"Recording a {r['seconds']:.0f} s seamless walk at full rates ({r['messages']} messages, "
+                          f"fsync once a recorded second):\n  CPU {r['cpu_s']:.2f} s = {r['core_percent']:.1f} % of "
+                          f"one core (target ≤ 10 %); file growth {r['mib_per_hour']:.0f} MiB per hour", args)
     if args.cli:
         from fieldnav.appbench import cli_latency, format_cli
 
-        res = cli_latency()
-        print(format_cli(res))
-        if args.json:
-            write_json(res, Path(args.json))
-        return 0
+        r = cli_latency()
+        return _report(r, format_cli(r), args)
     if args.drivers:
         from drivers.benchmark import bench_drivers, format_drivers
 
-        res = bench_drivers()
-        print(format_drivers(res))
-        if args.json:
-            write_json(res, Path(args.json))
-        return 0
+        r = bench_drivers()
+        return _report(r, format_drivers(r), args)
     if args.soak_hours:
         from fieldnav.bench import soak
 

@@ -20,8 +20,7 @@ from shapely.geometry.base import BaseGeometry
 
 from fieldnav.footprints import Footprint, MapFileError, load_footprints
 from fieldnav.frame import LocalFrame
-
-from fieldnav.paths import DEMO_SITE  # noqa: E402  (re-exported: where every caller looks for it)
+from fieldnav.paths import DEMO_SITE  # noqa: F401  (re-exported: where every caller looks for it)
 
 
 class SiteError(ValueError):

@@ -76,8 +76,9 @@ class RangeNoise:
     The site's walls say which ranges are NLOS only where the map has the walls; shelving,
     pillars, passers-by and walls the map lacks make ranges long that the wall count calls
     clear. So each anchor keeps a running mean, over ``learn_tau`` seconds, of its squared
-    residual beyond what the state's own uncertainty explains, and a range counts with its
-    sigma grown to that (never shrunk below the model's).
+    residual at its range set's own robust trilateration (not at the state, whose own error
+    would show in every residual), and a range counts with its sigma grown to that (never
+    shrunk below the model's).
     """
 
     def __init__(self, n_anchors: int, cfg: UwbConfig) -> None:
@@ -89,12 +90,11 @@ class RangeNoise:
         """Factor (≥ 1) on the model sigmas of the ranges to anchors ``idx``."""
         return np.sqrt(np.maximum(self.var[idx] / np.square(sigma), 1.0))
 
-    def learn(self, t: float, idx: list[int] | np.ndarray, res: np.ndarray, pred_var: np.ndarray,
-              gate: np.ndarray) -> None:
-        """Residuals (measured − predicted, m) of one set at the prior, with the prediction's
-        variance per range; a residual beyond its gate (a gross outlier) counts as the gate."""
+    def learn(self, t: float, idx: list[int] | np.ndarray, res: np.ndarray, gate: np.ndarray) -> None:
+        """Residuals (measured − predicted, m) of one set at its own trilateration; a residual
+        beyond its gate (a gross outlier) counts as the gate."""
         idx = np.asarray(idx, int)
-        z = np.minimum(np.maximum(np.square(res) - pred_var, 0.0), np.square(gate))
+        z = np.minimum(np.square(res), np.square(gate))
         a = 1.0 - np.exp(-np.maximum(t - self.t[idx], 0.0) / self.cfg.learn_tau)
         self.var[idx] += a * (z - self.var[idx])
         self.t[idx] = t
@@ -272,6 +272,14 @@ def _linear_start(rows: list[tuple[float, float, float, float]]) -> tuple[float,
     return me + (s11 * b0 - s01 * b1) / det, mn + (s00 * b1 - s01 * b0) / det
 
 
+def _range_at(e: float, n: float, ae: float, an: float, dz2: float) -> tuple[float, float, float]:
+    """Predicted 3-D range from (e, n) to an anchor and its unit e/n Jacobian, in plain floats."""
+    de, dn = e - ae, n - an
+    pred = math.sqrt(de * de + dn * dn + dz2)
+    ps = max(pred, 1e-3)
+    return pred, de / ps, dn / ps
+
+
 def _normal_equations(rows: list[tuple[float, float, float, float]], e: float, n: float, f: float, c: float
                       ) -> tuple[float, float, float, float, float, float]:
     """Robust cost at (e, n) and the IRLS normal equations there: (cost, a00, a01, a11, b0, b1).
@@ -279,10 +287,7 @@ def _normal_equations(rows: list[tuple[float, float, float, float]], e: float, n
     have ρ'(r)/r as the weight, so the IRLS step is a descent direction of this cost."""
     cost = a00 = a01 = a11 = b0 = b1 = 0.0
     for ae, an, dz2, r in rows:
-        de, dn = e - ae, n - an
-        pred = math.sqrt(de * de + dn * dn + dz2)
-        ps = max(pred, 1e-3)
-        je, jn = de / ps, dn / ps
+        pred, je, jn = _range_at(e, n, ae, an, dz2)
         res = r - pred
         if res > 0.0:
             u2 = (res / c) ** 2
@@ -374,10 +379,7 @@ def trilaterate(r: np.ndarray, a: np.ndarray, cfg: UwbConfig, x0: tuple[float, f
     res, wts = [], []
     g00 = g01 = g11 = h00 = h01 = h11 = wrr = 0.0
     for ae, an, dz2, rr in rows:
-        de, dn = e - ae, n - an
-        pred = math.sqrt(de * de + dn * dn + dz2)
-        ps = max(pred, 1e-3)
-        je, jn = de / ps, dn / ps
+        pred, je, jn = _range_at(e, n, ae, an, dz2)
         u = rr - pred
         w = 1.0 / (1.0 + (u / c) ** 2) if u > 0.0 else 1.0 / math.sqrt(1.0 + (u / f) ** 2)
         res.append(u)

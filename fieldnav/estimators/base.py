@@ -122,13 +122,13 @@ class FusedEstimator(Estimator):
             return np.ones(len(r))
         res = set_residuals(msg, r, a, self.ucfg)
         if res is not None:
-            self.range_noise.learn(msg.t, idx, res, np.zeros(len(r)), np.full(len(r), self.ucfg.max_residual))
+            self.range_noise.learn(msg.t, idx, res, np.full(len(r), self.ucfg.max_residual))
         return self.range_noise.inflation(idx, sigma)
 
+    @abstractmethod
     def calibration(self) -> tuple[float, float]:
         """What the back-end has learned of the walker: (step scale, heading bias in rad), the
         scale on the configured K's step lengths and the angle subtracted from the PDR heading."""
-        raise NotImplementedError
 
     def range_gap(self, t: float) -> float:
         """Seconds since the range set this back-end used before the one at ``t`` (inf for the
