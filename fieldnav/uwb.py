@@ -139,13 +139,16 @@ class RangeUpdate:
 
 
 def robust_range_update(x: np.ndarray, P: np.ndarray, r: np.ndarray, a: np.ndarray, sigma: np.ndarray,
-                        cfg: UwbConfig, gate: np.ndarray, iterations: int = 2) -> RangeUpdate | None:
+                        cfg: UwbConfig, gate: np.ndarray, iterations: int = 2,
+                        bound: np.ndarray | None = None) -> RangeUpdate | None:
     """Tightly coupled, NLOS-robust Kalman update with a set of ranges, for any state whose first
     two components are the horizontal position (the ESKF's six, the FGO's two-state bridge).
 
     Iterated (relinearised at the updated position) with IRLS weights from the innovation
     sigma, so a long NLOS range is down-weighted rather than trusted or thrown away; ranges
-    farther than ``gate`` (m, per range) from the prediction are left out.
+    farther than ``gate`` (m, per range) from the prediction are left out. A range flagged in
+    ``bound`` only bounds the distance from above (:func:`one_sided`): longer than predicted, it
+    has no weight.
 
     Ranges observe only the position, so the update runs in information form on 2×2 blocks
     (push-through identity: Jᵀ(J P Jᵀ + R)⁻¹ = (I + A P)⁻¹ JᵀR⁻¹ with A = JᵀR⁻¹J) — no m×m
@@ -157,21 +160,23 @@ def robust_range_update(x: np.ndarray, P: np.ndarray, r: np.ndarray, a: np.ndarr
     e0, n0 = float(x0[0]), float(x0[1])
     p00, p01, p11 = float(P[0, 0]), float(P[0, 1]), float(P[1, 1])
     Pcol = P[:, :2]
+    bound = np.zeros(len(r), bool) if bound is None else np.asarray(bound, bool)
     rows = list(zip(a[:, 0].tolist(), a[:, 1].tolist(), ((cfg.tag_height - a[:, 2]) ** 2).tolist(),
-                    np.asarray(r, float).tolist(), np.asarray(sigma, float).tolist(), np.asarray(gate, float).tolist()))
+                    np.asarray(r, float).tolist(), np.asarray(sigma, float).tolist(), np.asarray(gate, float).tolist(),
+                    bound.tolist()))
     e, n = e0, n0
     used, weights = [False] * len(rows), [1.0] * len(rows)
     for _ in range(max(1, iterations)):
         a00 = a01 = a11 = b0 = b1 = q = 0.0
-        for i, (ae, an, dz2, ri, si, gi) in enumerate(rows):
+        for i, (ae, an, dz2, ri, si, gi, bi) in enumerate(rows):
             de, dn = e - ae, n - an
             pred = math.sqrt(de * de + dn * dn + dz2)
             je, jn = de / max(pred, 1e-3), dn / max(pred, 1e-3)
             res = ri - pred
             s_inn = math.sqrt(je * je * p00 + 2.0 * je * jn * p01 + jn * jn * p11 + si * si)
-            weights[i] = w = range_weight(res / s_inn, cfg)
+            weights[i] = w = 0.0 if bi and res > 0.0 else range_weight(res / s_inn, cfg)
             used[i] = abs(res) < gi
-            if used[i]:
+            if used[i] and w > 0.0:
                 iw = max(w, 1e-3) / (si * si)  # R⁻¹
                 nu = res - je * (e0 - e) - jn * (n0 - n)  # linearised at (e, n)
                 a00 += iw * je * je

@@ -676,3 +676,60 @@ def test_pf_cloud_beside_a_wall_is_not_led_through_it_by_multipath(demo_site, de
         pf.gnss(_fix(t, -2.65 + 0.7 * k, 3.0))
     share_in = float(pf.w[shapely.contains_xy(demo_site.allowed.polygon, pf.p[:, 0], pf.p[:, 1])].sum())
     assert share_in < 1e-4, share_in  # with the forbidden building's 1e-3 it was 0.8 %
+
+
+def test_fgo_bound_range_factor_error_and_jacobians():
+    """The one-sided range factor: zero (and flat) when the anchor is nearer than the range, the
+    excess distance otherwise, with Jacobians that match finite differences on Pose2's chart."""
+    import gtsam
+
+    from fieldnav.estimators.graph import range_bound_error
+
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, 1.0)
+    f = gtsam.CustomFactor(noise, [gtsam.symbol("x", 0), gtsam.symbol("l", 0)], range_bound_error(5.0))
+    pose, anchor = gtsam.Pose2(3.0, 4.0, 0.7), np.array([-2.0, 0.5])
+    v = gtsam.Values()
+    v.insert(gtsam.symbol("x", 0), pose)
+    v.insert(gtsam.symbol("l", 0), anchor)
+    d = math.hypot(5.0, 3.5)
+    assert abs(f.unwhitenedError(v)[0] - (d - 5.0)) < 1e-9
+    jac = f.linearize(v).jacobian()[0]
+    eps = 1e-6
+    for i in range(3):
+        dv = np.zeros(3)
+        dv[i] = eps
+        w = gtsam.Values()
+        w.insert(gtsam.symbol("x", 0), pose.retract(dv))
+        w.insert(gtsam.symbol("l", 0), anchor)
+        assert abs((f.unwhitenedError(w)[0] - f.unwhitenedError(v)[0]) / eps - jac[0, i]) < 1e-4
+    near = gtsam.CustomFactor(noise, [gtsam.symbol("x", 0), gtsam.symbol("l", 0)], range_bound_error(9.0))
+    assert near.unwhitenedError(v)[0] == 0.0
+
+
+def test_ranges_through_the_envelope_do_not_hold_a_walker_outside_off(demo_site, demo_map):
+    """Outside the allowed building, ranges its envelope makes long must not pull a back-end off
+    the fixes: walking past the lab 8 m south of it on clean fixes while hearing every anchor
+    3 m long, every back-end stays with the fixes."""
+    from fieldnav.estimators import Fgo, ParticleFilter
+
+    ids, anchors = [a.id for a in demo_site.anchors], demo_site.anchor_array()
+    walls = demo_site.wall_segments()
+    for est in (Eskf(ids, anchors, demo_map, walls=walls), Fgo(ids, anchors, demo_map, walls=walls),
+                ParticleFilter(ids, anchors, demo_map, walls=walls)):
+        rng = np.random.default_rng(0)
+        t, pos, errs = 0.0, np.array([-5.0, -8.0]), []
+        for k in range(8):  # standing: a second of fixes starts every back-end
+            est.gnss(_fix(t, *(pos + rng.normal(0, 0.5, 2))))
+            t += 0.2
+        for k in range(80):  # eastwards, a step every 0.5 s, ranges at 10 Hz, a fix per step
+            for j in range(5):
+                t += 0.1
+                d = np.sqrt(((anchors[:, :2] - pos) ** 2).sum(1) + (1.3 - anchors[:, 2]) ** 2) + 3.0
+                est.uwb_ranges(UwbRanges(t, tuple(UwbRange(i, float(r)) for i, r in zip(ids, d))))
+            pos = pos + (0.7, 0.0)
+            est.motion(Motion(t, 0.7, math.pi / 2, 1.0, k))
+            est.gnss(_fix(t, *(pos + rng.normal(0, 0.5, 2))))
+            x = est.estimate(t)
+            if k >= 20:
+                errs.append(math.hypot(x.e - pos[0], x.n - pos[1]))
+        assert math.sqrt(np.mean(np.square(errs))) < 1.0, est.name

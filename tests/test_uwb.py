@@ -319,3 +319,17 @@ def test_anchors_near_a_line_keep_the_previous_fix_side():
         r, _ = predict_ranges(*p, corridor, cfg.tag_height)
         sol = solve_position(r, corridor, cfg, (13.5, 2.5 * side))
         assert sol is not None and np.hypot(sol[0] - p[0], sol[1] - p[1]) < 0.1
+
+
+def test_bound_ranges_only_pull_the_state_nearer():
+    """A range through the allowed building's envelope bounds the distance from above: ranges
+    longer than the state predicts leave it alone, shorter ones pull it in as before."""
+    cfg = UwbConfig()
+    x, P = np.array([10.0, 8.0, 0, 1, 0, 0]), np.eye(6) * 4.0
+    pred, _ = predict_ranges(10.0, 8.0, ANCHORS, cfg.tag_height)
+    sig, gate, bound = np.full(4, 0.12), np.full(4, 10.0), np.ones(4, bool)
+    long = robust_range_update(x, P, pred + 3.0, ANCHORS, sig, cfg, gate, 2, bound)
+    assert np.allclose(long.x, x) and np.allclose(long.P, P)
+    short = robust_range_update(x, P, pred - 1.0, ANCHORS, sig, cfg, gate, 2, bound)
+    two_sided = robust_range_update(x, P, pred - 1.0, ANCHORS, sig, cfg, gate, 2)
+    assert np.allclose(short.x, two_sided.x) and np.trace(short.P) < np.trace(P)

@@ -151,6 +151,15 @@ class FusedEstimator(Estimator):
             return []
         return self.uwb_ranges(msg)
 
+    def outside(self, e: float, n: float) -> bool:
+        """Whether the map puts (e, n) outside the allowed building (False without a map). Its
+        ranges to the anchors inside pass the building's envelope, whose excess (metres through
+        concrete, metal-coated glass) no wall count predicts and which lasts as long as the
+        walker stays on that side: such a range says only that the anchor is no farther than it
+        (NLOS makes ranges long, never short), so the back-ends use it one-sided. Two-sided,
+        10 Hz of them outweighed the fixes and held outdoor walks metres off."""
+        return self.map is not None and self.guard.exposure(e, n) >= 0.0
+
     def walls_to(self, e: float, n: float, anchors: np.ndarray) -> np.ndarray:
         """Walls between (e, n) and each anchor (read-only)."""
         return self.walls.count(e, n, anchors)

@@ -301,7 +301,8 @@ class Eskf(FusedEstimator):
         r0, r, gate = r, r - c.uwb_wall_bias * walls, c.uwb_gate * (1.0 + walls)
         idx = [self.anchor_index[i] for i in ids]
         sig = np.array(sig) * self.range_inflation(msg, idx, r0, a, uc.sigma * (1.0 + c.uwb_wall_factor * walls))
-        upd = robust_range_update(self.x, self.P, r, a, sig, uc, gate, c.uwb_iterations)
+        bound = np.full(len(r), self.outside(e, n))
+        upd = robust_range_update(self.x, self.P, r, a, sig, uc, gate, c.uwb_iterations, bound)
         if upd is None:
             self.stats["uwb_outliers"] += len(r)
             return [Gating(msg.t, self.name, "uwb", Decision.REJECTED, "every range is an outlier")]

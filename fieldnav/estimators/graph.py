@@ -118,6 +118,27 @@ def gnss_error(z: np.ndarray):
     return error
 
 
+def range_bound_error(r: float):
+    """Custom factor on (Pose2, anchor Point2): how much farther the anchor is than the range
+    ``r`` allows, zero when nearer — a range through the allowed building's envelope bounds the
+    distance from above only (:meth:`FusedEstimator.outside`)."""
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
+        pose = v.atPose2(this.keys()[0])
+        anchor = v.atPoint2(this.keys()[1])
+        de, dn = pose.x() - anchor[0], pose.y() - anchor[1]
+        d = max(math.hypot(de, dn), 1e-3)
+        over = d - r
+        if H is not None:
+            ue, un = (de / d, dn / d) if over > 0.0 else (0.0, 0.0)
+            c, s = math.cos(pose.theta()), math.sin(pose.theta())
+            H[0] = np.array([[ue * c + un * s, -ue * s + un * c, 0.0]])
+            H[1] = np.array([[-ue, -un]])
+        return np.array([max(over, 0.0)])
+
+    return error
+
+
 class GraphBackend(FusedEstimator):
     """What the sliding window and the batch share: turning steps and fixes into factors."""
 
@@ -377,6 +398,7 @@ class GraphBackend(FusedEstimator):
             a = self.anchors[ids]
             walls = self.walls_to(float(here[0]), float(here[1]), a)
             lasts = lasting(float(here[0]), float(here[1]), float(wrap(math.pi / 2 - guess.theta())), a, walls)
+            bound = self.outside(float(here[0]), float(here[1]))
             for j, w, long, dz in zip(ids, walls, lasts, uc.tag_height - a[:, 2]):
                 # A group's median of n line-of-sight ranges carries about their information
                 # (1.25 σ/√n); through a wall the NLOS excess lasts about a second, so the ranges
@@ -389,7 +411,10 @@ class GraphBackend(FusedEstimator):
                     sigma = learned[j] * shrink * uc.sigma * (1.0 + c.uwb_wall_factor * w) * max(1.0, math.hypot(rr, dz) / max(rr, 0.5)) / math.sqrt(temper)
                     noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
                                                            gtsam.noiseModel.Isotropic.Sigma(1, sigma))
-                    self.factors.add(gtsam.RangeFactor2D(X(k), L(j), rr, noise))
+                    if bound:
+                        self.factors.add(gtsam.CustomFactor(noise, [X(k), L(j)], range_bound_error(rr)))
+                    else:
+                        self.factors.add(gtsam.RangeFactor2D(X(k), L(j), rr, noise))
                     self.stats["uwb_factors"] += 1
         return []
 
@@ -433,7 +458,8 @@ class GraphBackend(FusedEstimator):
         # replaces it holds the same ranges as tempered factors.
         sig = infl * uc.sigma * (1.0 + c.uwb_wall_factor * walls)
         upd = robust_range_update(p, self._bP, r - c.uwb_wall_bias * walls, a, sig, uc,
-                                  c.uwb_gate * (1.0 + walls), c.uwb_iterations)
+                                  c.uwb_gate * (1.0 + walls), c.uwb_iterations,
+                                  np.full(len(r), self.outside(float(p[0]), float(p[1]))))
         if upd is not None:
             self._delta += upd.x - p
             self._bP = upd.P

@@ -260,6 +260,8 @@ class ParticleFilter(FusedEstimator):
         dx = self.p[:, 0] - a[:, 0, None]
         dy = self.p[:, 1] - a[:, 1, None]
         res = r[:, None] - np.sqrt(dx * dx + dy * dy + ((uc.tag_height - a[:, 2]) ** 2)[:, None])  # measured − predicted
+        if self.outside(me, mn):
+            res = np.minimum(res, 0.0)  # through the building's envelope: an upper bound only
         # Mixture in linear space (one exp each, one log): Gaussian core, exponential NLOS tail
         # on the long side, uniform outlier floor over 30 m.
         lam = 1.0 / c.uwb_nlos_mean
