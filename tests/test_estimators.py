@@ -289,16 +289,17 @@ def test_fgo_reports_the_node_covariance_grown_by_the_walk_not_the_bridges():
             fgo.uwb_ranges(ranges(t, p))
     t += 0.1
     fgo.motion(Motion(t, 0.7, math.pi / 2, fraction=0.2, step_index=8, step_end=False))
-    before = fgo.estimate(t)
+    before, reported = fgo.estimate(t), fgo._rP.copy()
     fgo.uwb_ranges(ranges(t + 0.01, p + (1.0, 0.0)))  # a range set 1 m ahead of the output
     after = fgo.estimate(t + 0.01)
     assert after.e > before.e + 0.05  # the bridge moved the output ...
-    assert after.cov == before.cov  # ... not the covariance it reports
+    assert np.array_equal(fgo._rP, reported)  # ... not the covariance it reports ...
     assert np.trace(fgo._bP) < np.trace(fgo._rP)  # (which the bridge's own would have shrunk)
+    floor = fgo._floor[1]  # ... but for the floor of one range set (Fgo.floored)
+    assert after.cov[0] >= max(floor[0, 0], reported[0, 0]) - 1e-12 and after.cov[2] >= max(floor[1, 1], reported[1, 1]) - 1e-12
     t += 0.1
     fgo.motion(Motion(t, 0.7, math.pi / 2, fraction=0.2, step_index=8, step_end=False))
-    grown = fgo.estimate(t)
-    assert grown.cov[0] + grown.cov[2] > after.cov[0] + after.cov[2]  # walking grows it
+    assert np.trace(fgo._rP) > np.trace(reported)  # walking grows it
 
 
 def test_start_at_a_facade_is_moved_out_of_the_building_the_multipath_threw_it_into(demo_site, demo_map):
@@ -733,3 +734,31 @@ def test_ranges_through_the_envelope_do_not_hold_a_walker_outside_off(demo_site,
             if k >= 20:
                 errs.append(math.hypot(x.e - pos[0], x.n - pos[1]))
         assert math.sqrt(np.mean(np.square(errs))) < 1.0, est.name
+
+
+def test_ranges_never_let_a_back_end_claim_more_than_one_set_knows():
+    """Ten range sets a second share their errors (an anchor's bias at a distance lasts): after
+    a minute of them every back-end still reports at least a one-epoch fix's covariance, and
+    once the ranges stop for longer than FLOOR_HOLD the floor goes with them."""
+    from fieldnav.estimators import Fgo, ParticleFilter
+    from fieldnav.estimators.base import FLOOR_HOLD
+    from fieldnav.uwb import UwbConfig, predict_ranges
+
+    anchors = np.array([[0, 0, 2.6], [30, 0, 2.6], [30, 20, 2.6], [0, 20, 2.6]], float)
+    ids, p, cfg = ["A", "B", "C", "D"], np.array([12.0, 7.0]), UwbConfig()
+    _, jac = predict_ranges(p[0], p[1], anchors, cfg.tag_height)
+    floor = np.linalg.inv(jac.T @ jac / cfg.sigma**2)
+    rng = np.random.default_rng(2)
+    for est in (Eskf(ids, anchors), Fgo(ids, anchors), ParticleFilter(ids, anchors)):
+        t = 0.0
+        for k in range(600):
+            t += 0.1
+            if k % 5 == 4:
+                est.motion(Motion(t, 0.0, 0.0, 1.0, k // 5))
+            d = np.sqrt(((anchors[:, :2] - p) ** 2).sum(1) + (1.3 - 2.6) ** 2) + rng.normal(0, 0.05, 4)
+            est.uwb_ranges(UwbRanges(t, tuple(UwbRange(i, float(r)) for i, r in zip(ids, d))))
+        c = est.estimate(t).cov
+        cov = np.array([[c[0], c[1]], [c[1], c[2]]])
+        assert np.linalg.eigvalsh(cov - floor).min() > -1e-4, est.name  # (the floor is at the state, not at p)
+        later = est.floored(t + FLOOR_HOLD + 0.1, floor * 0.01)
+        assert later == pytest.approx((floor[0, 0] * 0.01, floor[0, 1] * 0.01, floor[1, 1] * 0.01)), est.name

@@ -23,8 +23,10 @@ from fieldnav.messages import (
     UwbPosition,
     UwbRanges,
 )
+from fieldnav.uwb import predict_ranges
 
 HOLD_UWB = 0.3  # s: how old a range set may be to join a GNSS start (tags range at ≥ 4 Hz)
+FLOOR_HOLD = 1.0  # s a range set's covariance floor holds (tags range at ≥ 4 Hz; see note_ranges)
 
 
 @dataclass(frozen=True)
@@ -109,21 +111,47 @@ class FusedEstimator(Estimator):
         self.initialised = False
         self._held_uwb: UwbRanges | None = None  # the last range set heard before the start
         self._ranges_at = -math.inf  # the last range set this back-end used
+        self._floor: tuple[float, np.ndarray] | None = None  # (t, covariance) see note_ranges
 
     def range_inflation(self, msg: UwbRanges, idx: list[int], r: np.ndarray, a: np.ndarray,
-                        sigma: np.ndarray) -> np.ndarray:
+                        sigma: np.ndarray, at: tuple[float, float]) -> np.ndarray:
         """The factors (≥ 1) on this set's range sigmas from what each anchor's residuals have
-        shown (:class:`fieldnav.uwb.RangeNoise`). The residuals are taken at the set's own robust
-        trilateration, not at the state: at a wrong state (or one a wall holds back) every
-        residual is large, and learning from those would widen every range and keep the state
-        where it is; at the set's own fix, what one range disagrees by is that range's own.
-        Sets of fewer than four ranges have no redundancy to show it and teach nothing."""
-        if not self.cfg.uwb_learn:
-            return np.ones(len(r))
+        shown (:class:`fieldnav.uwb.RangeNoise`; ones unless ``uwb_learn``). The residuals are
+        taken at the set's own robust trilateration, not at the state: at a wrong state (or one a
+        wall holds back) every residual is large, and learning from those would widen every range
+        and keep the state where it is; at the set's own fix, what one range disagrees by is that
+        range's own. Sets of fewer than four ranges have no redundancy to show it and teach
+        nothing. The learned sigmas also set the reported covariance's floor
+        (:meth:`note_ranges`) at the state's position ``at``."""
         res = set_residuals(msg, r, a, self.ucfg)
         if res is not None:
             self.range_noise.learn(msg.t, idx, res, np.full(len(r), self.ucfg.max_residual))
-        return self.range_noise.inflation(idx, sigma)
+        infl = self.range_noise.inflation(idx, sigma)
+        self.note_ranges(msg.t, at, a, sigma * infl)
+        return infl if self.cfg.uwb_learn else np.ones(len(r))
+
+    def note_ranges(self, t: float, at: tuple[float, float], a: np.ndarray, sigma: np.ndarray) -> None:
+        """Keep the covariance of a one-epoch fix from this set at ``at``: the floor of what the
+        back-end may claim while it hears the anchors (:meth:`floored`). A range's error lasts —
+        its anchor's bias at this distance, a reflection for as long as one stands in a spot —
+        so ten sets a second do not know ten times what one knows, and tempering them by a
+        constant still let every back-end claim a few centimetres while 0.4 m off indoors.
+        Outside the allowed building the ranges only bound the distance (:meth:`outside`) and
+        set no floor."""
+        if self.outside(*at):
+            return
+        _, jac = predict_ranges(at[0], at[1], a, self.ucfg.tag_height)
+        info = (jac.T / np.square(sigma)) @ jac
+        if np.linalg.det(info) > 1e-9:
+            self._floor = (t, np.linalg.inv(info))
+
+    def floored(self, t: float, cov: np.ndarray) -> tuple[float, float, float]:
+        """A 2×2 position covariance raised to the last range set's one-epoch floor (while that
+        set is recent, ``FLOOR_HOLD`` s), as an Estimate's (var_e, cov_en, var_n)."""
+        if self._floor is not None and 0.0 <= t - self._floor[0] <= FLOOR_HOLD:
+            lam, vec = np.linalg.eigh(self._floor[1] - cov)
+            cov = cov + (vec * np.maximum(lam, 0.0)) @ vec.T
+        return float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
 
     @abstractmethod
     def calibration(self) -> tuple[float, float]:

@@ -80,7 +80,7 @@ class EskfConfig:
     # Range noise learned per anchor (RangeNoise). Off here: on worlds 0-4 it halved this
     # filter's indoor NEES but a state the wall rule held outside the building, its ranges
     # widened, diverged in two of five seamless walks (17-25 m); the FGO and PF gain from it.
-    uwb_learn: bool = False
+    uwb_learn: bool = False  # learned range noise applied to the updates (it always sets the covariance floor)
     # Map
     use_map: bool = True  # the building map: constraint, façade exposure, indoor detection
     gnss_bias_bound: float = 5.0  # sigmas of its steady state the GNSS error state may reach (see _bound)
@@ -300,7 +300,7 @@ class Eskf(FusedEstimator):
                for w, long in zip(walls.tolist(), lasting(e, n, self.psi, a, walls))]
         r0, r, gate = r, r - c.uwb_wall_bias * walls, c.uwb_gate * (1.0 + walls)
         idx = [self.anchor_index[i] for i in ids]
-        sig = np.array(sig) * self.range_inflation(msg, idx, r0, a, uc.sigma * (1.0 + c.uwb_wall_factor * walls))
+        sig = np.array(sig) * self.range_inflation(msg, idx, r0, a, uc.sigma * (1.0 + c.uwb_wall_factor * walls), (e, n))
         bound = np.full(len(r), self.outside(e, n))
         upd = robust_range_update(self.x, self.P, r, a, sig, uc, gate, c.uwb_iterations, bound)
         if upd is None:
@@ -483,6 +483,6 @@ class Eskf(FusedEstimator):
         if not self.initialised:
             return None
         P = self.P
-        return Estimate(t, self.name, float(self.x[E]), float(self.x[N]), (float(P[E, E]), float(P[E, N]), float(P[N, N])),
+        return Estimate(t, self.name, float(self.x[E]), float(self.x[N]), self.floored(t, P[:2, :2]),
                         float(self.psi), "ok")
 

@@ -342,7 +342,8 @@ class GraphBackend(FusedEstimator):
         idx = [self.anchor_index[i] for i in ids]
         c, p = self.cfg, self._position()
         walls = self.walls_to(float(p[0]), float(p[1]), a)
-        infl = self.range_inflation(msg, idx, r, a, self.ucfg.sigma * (1.0 + c.uwb_wall_factor * walls))
+        infl = self.range_inflation(msg, idx, r, a, self.ucfg.sigma * (1.0 + c.uwb_wall_factor * walls),
+                                    (float(p[0]), float(p[1])))
         self._pending.append(("uwb", (r, idx, dt, infl), self._since.copy()))
         if self.bridge:
             self._bridge_uwb(r, a, walls, infl)
@@ -485,7 +486,7 @@ class GraphBackend(FusedEstimator):
         else:
             c = self.cov + np.eye(2) * float(self._since @ self._since) * self.cfg.step_length_sd**2
         e, n = self.admissible(float(p[0]), float(p[1]))
-        return Estimate(t, self.name, e, n, (float(c[0, 0]), float(c[0, 1]), float(c[1, 1])),
+        return Estimate(t, self.name, e, n, self.floored(t, c),
                         float(wrap(math.pi / 2 - self.pose.theta())), "ok")
 
     def _short_of_walls(self, p: np.ndarray) -> np.ndarray:

@@ -253,7 +253,7 @@ class ParticleFilter(FusedEstimator):
         me, mn = self._mean()
         walls = self.walls_to(me, mn, a)
         sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
-        sig = sig * self.range_inflation(msg, [self.anchor_index[i] for i in ids], r, a, sig)
+        sig = sig * self.range_inflation(msg, [self.anchor_index[i] for i in ids], r, a, sig, (me, mn))
         r = r - c.uwb_wall_bias * walls
         # One row per anchor, (k, N): along the particles numpy runs two to three times faster
         # than across a (N, k) layout's short rows.
@@ -367,7 +367,7 @@ class ParticleFilter(FusedEstimator):
         psi = self.psi - float(w @ self.b) if math.isfinite(self.psi) else float("nan")
         status = "reseeding" if self._pending_reseed else "ok"
         e, n = self.admissible(float(m[0]), float(m[1]))
-        return Estimate(t, self.name, e, n, (float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])),
+        return Estimate(t, self.name, e, n, self.floored(t, cov),
                         psi, status)
 
 
