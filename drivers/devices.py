@@ -102,7 +102,7 @@ class UbloxDriver:
 
     def messages(self, rec: ublox.GnssRecord, t_host: float) -> list[SensorMessage]:
         self._status.update(fix=rec.fix, num_sv=rec.num_sv, h_acc=rec.h_acc)
-        if rec.source == "NAV-PVT":
+        if rec.source.startswith("NAV-"):
             self._status["protocol"] = "UBX"
         return [rec.to_message(t_host)] if self.epochs.accept(rec, t_host) else []
 

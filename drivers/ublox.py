@@ -6,9 +6,11 @@ field from a blocking stream, so a short read from a serial port loses the frame
 in a length field swallows up to 64 KiB of good data. The framer here is fed whatever bytes
 arrive, checks each frame's checksum itself, and on a failure resynchronises one byte later.
 
-Fixes come from NAV-PVT (one atomic message per epoch, DESIGN.md §4) or, on NMEA-only receivers,
-from GGA / RMC / GNS / GLL with the accuracy from GST; no fix ever waits for a second message of
-its epoch.
+Fixes come from NAV-PVT (one atomic message per epoch, DESIGN.md §4); from the older per-topic
+messages where a receiver sends no NAV-PVT (M8 timing and HNR set-ups: NAV-POSLLH / NAV-HPPOSLLH /
+NAV-SOL / NAV-POSECEF with NAV-STATUS, time from NAV-TIMEUTC or NAV-TIMEGPS, gathered per epoch by
+:class:`_Epoch`, as gpsd does); or, on NMEA-only receivers, from GGA / RMC / GNS / GLL with the
+accuracy from GST. A NAV-PVT fix never waits for a second message of its epoch.
 """
 
 from __future__ import annotations
@@ -192,6 +194,79 @@ def _tod(t: dt.time | str | None) -> float | None:
     return t.hour * 3600 + t.minute * 60 + t.second + t.microsecond * 1e-6
 
 
+# GPS − UTC, for a receiver that has not yet said (NAV-TIMEGPS leapS): 18 s since 2017-01-01.
+DEFAULT_LEAP_SECONDS = 18
+_GPS_EPOCH = dt.datetime(1980, 1, 6)
+# A position with no fix status in its epoch (NAV-POSLLH alone) counts as 3-D when it claims
+# this accuracy or better; u-blox keeps sending the last position, with a growing hAcc, once lost.
+_NO_STATUS_MAX_ACC = 50.0  # m
+_LEGACY_NAV = frozenset(("NAV-POSLLH", "NAV-HPPOSLLH", "NAV-SOL", "NAV-POSECEF", "NAV-STATUS", "NAV-TIMEUTC",
+                         "NAV-TIMEGPS", "NAV-EOE"))
+_ECEF_TO_LLH = None
+
+
+def _ecef_to_llh(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """WGS-84 ECEF (m) -> latitude, longitude (deg), ellipsoidal height (m), through pyproj."""
+    global _ECEF_TO_LLH
+    if _ECEF_TO_LLH is None:
+        from pyproj import Transformer
+
+        _ECEF_TO_LLH = Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True)
+    lon, lat, h = _ECEF_TO_LLH.transform(x, y, z)
+    return float(lat), float(lon), float(h)
+
+
+@dataclass
+class _Epoch:
+    """What the per-topic NAV messages of one receiver epoch (one iTOW) said so far."""
+
+    itow: int  # ms
+    source: str = ""
+    llh: tuple[float, float, float | None, float | None] | None = None  # lat, lon, height (m), h_acc (m)
+    fix: int | None = None
+    num_sv: int | None = None
+    utc: tuple[dt.date | None, float] | None = None  # from NAV-TIMEUTC
+    week: int | None = None
+    done: bool = False
+
+    def take(self, msg: UBXMessage) -> None:
+        ident = msg.identity
+        if ident == "NAV-HPPOSLLH" and not msg.invalidLlh:
+            self.source, self.llh = ident, (float(msg.lat), float(msg.lon), msg.height / 1000.0, msg.hAcc / 1000.0)
+        elif ident == "NAV-POSLLH" and self.source != "NAV-HPPOSLLH":
+            self.source, self.llh = ident, (float(msg.lat), float(msg.lon), msg.height / 1000.0, msg.hAcc / 1000.0)
+        elif ident in ("NAV-SOL", "NAV-POSECEF") and self.llh is None:
+            if (msg.ecefX, msg.ecefY, msg.ecefZ) != (0, 0, 0):
+                lat, lon, h = _ecef_to_llh(msg.ecefX / 100.0, msg.ecefY / 100.0, msg.ecefZ / 100.0)
+                self.source, self.llh = ident, (lat, lon, h, msg.pAcc / 100.0)  # 3-D accuracy: conservative
+        if ident == "NAV-SOL":
+            self.fix, self.num_sv, self.week = int(msg.gpsFix) if msg.gpsfixOK else 0, int(msg.numSV), int(msg.week)
+        elif ident == "NAV-STATUS":
+            self.fix = int(msg.gpsFix) if msg.gpsFixOk else 0
+        elif ident == "NAV-TIMEUTC" and msg.validUTC:
+            tod = msg.hour * 3600 + msg.min * 60 + msg.sec + msg.nano * 1e-9
+            self.utc = (dt.date(msg.year, msg.month, msg.day) if msg.validWKN else None, tod)
+        elif ident == "NAV-TIMEGPS" and msg.weekValid:
+            self.week = int(msg.week)
+
+    def complete(self) -> bool:
+        """A position with its fix status: nothing later in the epoch changes the fix."""
+        return self.llh is not None and self.fix is not None
+
+    def record(self, leap: int) -> GnssRecord | None:
+        if self.llh is None:
+            return None
+        lat, lon, height, h_acc = self.llh
+        fix = self.fix if self.fix is not None else (3 if h_acc is not None and h_acc <= _NO_STATUS_MAX_ACC else 0)
+        if self.utc is not None:
+            date, tod = self.utc
+        else:  # GPS time of week, less the leap seconds, is UTC
+            utc = self.itow / 1000.0 - leap
+            tod = utc % 86_400.0
+            date = (_GPS_EPOCH + dt.timedelta(weeks=self.week, seconds=utc)).date() if self.week is not None else None
+        return GnssRecord(self.source, tod, date, lat, lon, height, h_acc, fix, self.num_sv, itow=self.itow / 1000.0)
+
+
 def _num(v: object) -> float | None:
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
 
@@ -209,6 +284,10 @@ class GnssDecoder:
         self._date_tod: float = 0.0
         self._nav_mode: int | None = None  # from GSA: 1 none, 2 2-D, 3 3-D
         self._gst: tuple[float, float] | None = None  # (tod, h_acc)
+        self._pvt = False  # the receiver sends NAV-PVT: the per-topic NAV messages are ignored
+        self._epoch: _Epoch | None = None
+        self._leap = DEFAULT_LEAP_SECONDS
+        self._ready: list[GnssRecord] = []  # legacy-epoch fixes not yet returned
 
     def feed(self, chunk: bytes) -> list[GnssRecord]:
         out: list[GnssRecord] = []
@@ -219,9 +298,10 @@ class GnssDecoder:
             except Exception:  # noqa: BLE001 - pyubx2/pynmeagps raise many types on odd content
                 self.stats.parse_errors += 1
                 continue
-            if rec is not None:
+            for r in [rec, *self._ready] if rec is not None else self._ready:
                 self.stats.messages += 1
-                out.append(rec)
+                out.append(r)
+            self._ready.clear()
         return out
 
     def _decode(self, kind: str, frame: bytes) -> GnssRecord | None:
@@ -239,8 +319,11 @@ class GnssDecoder:
             self.acks.append(Ack(msg.clsID, msg.msgID, ident == "ACK-ACK"))
             del self.acks[:-32]
             return None
+        if ident in _LEGACY_NAV and not self._pvt:
+            return self._legacy(msg)
         if ident != "NAV-PVT":
             return None
+        self._pvt, self._epoch = True, None
         date = None
         if msg.validDate:
             date = dt.date(msg.year, msg.month, msg.day)
@@ -249,6 +332,37 @@ class GnssDecoder:
         self.no_fix = fix == 0
         return GnssRecord("NAV-PVT", tod, date, float(msg.lat), float(msg.lon), msg.height / 1000.0,
                           msg.hAcc / 1000.0, fix, int(msg.numSV), itow=msg.iTOW / 1000.0)
+
+    def _legacy(self, msg: UBXMessage) -> GnssRecord | None:
+        """Gather one epoch's per-topic NAV messages; its fix as soon as position and status are
+        in, else when the epoch ends (NAV-EOE, or the first message of the next iTOW). A message
+        can end one epoch and complete the next: the earlier fix waits in ``_ready``."""
+        if msg.identity == "NAV-TIMEGPS" and msg.leapSValid:
+            self._leap = int(msg.leapS)
+        ep = self._epoch
+        if ep is not None and ep.itow != msg.iTOW:
+            self._finish(ep)
+            ep = None
+        if ep is None:
+            ep = self._epoch = _Epoch(int(msg.iTOW))
+        if msg.identity == "NAV-EOE":
+            self._finish(ep)
+        elif not ep.done:
+            ep.take(msg)
+            if ep.complete():
+                self._finish(ep)
+        return self._ready.pop(0) if self._ready else None
+
+    def _finish(self, ep: _Epoch) -> None:
+        if ep.done:
+            return
+        ep.done = True
+        rec = ep.record(self._leap)
+        if rec is not None:
+            self.no_fix = rec.fix == 0
+            self._ready.append(rec)
+        elif ep.fix == 0:
+            self.no_fix = True
 
     # -- NMEA --------------------------------------------------------------------------------
     def _nmea(self, msg) -> GnssRecord | None:
@@ -319,7 +433,7 @@ class GnssDecoder:
 
 
 class EpochFilter:
-    """Passes one fix per receiver epoch to the estimators, NAV-PVT in preference to NMEA.
+    """Passes one fix per receiver epoch to the estimators, UBX in preference to NMEA.
 
     ``fieldnav decode`` prints every message; the estimators must see each epoch once, or a
     GGA and an RMC of the same second would count as two independent measurements.
@@ -333,7 +447,7 @@ class EpochFilter:
     def accept(self, rec: GnssRecord, t_host: float) -> bool:
         if rec.fix < 2:
             return False
-        if rec.source == "NAV-PVT":
+        if rec.source.startswith("NAV-"):
             self._last_ubx_host = t_host
         elif t_host - self._last_ubx_host < self.prefer_ubx_for:
             return False

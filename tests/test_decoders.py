@@ -63,6 +63,72 @@ def test_gpsd_tpv_fixes_are_reproduced(realdata, name):
         assert hits, f"{name}: TPV {tpv.get('time')} {tpv['lat']} {tpv['lon']} not reproduced"
 
 
+def _without_nav_pvt(data: bytes) -> bytes:
+    """The capture as a receiver that sends no NAV-PVT would have sent it."""
+    from drivers.ublox import GnssFramer
+
+    return b"".join(f for kind, f in GnssFramer(ParseStats()).feed(strip_comment_header(data))
+                    if not (kind == "ubx" and f[2:4] == b"\x01\x07"))
+
+
+def test_a_receiver_without_nav_pvt_still_gives_gpsds_fixes(realdata):
+    """The F9P capture with its NAV-PVT frames removed: NAV-POSECEF and NAV-TIMEGPS alone give
+    every TPV gpsd decoded from the whole capture (lat/lon within 2e-7°, UTC clock exact)."""
+    log = realdata / "gnss" / "gpsd" / "ublox-zed-f9p-rtk.log"
+    tpvs = [json.loads(x) for x in log.with_suffix(".log.chk").read_text().splitlines() if x.startswith('{"class":"TPV"')]
+    recs = [r for r in decode_bytes("ublox", _without_nav_pvt(log.read_bytes())) if r["lat"] is not None]
+    assert len(recs) >= len(tpvs) >= 5
+    for tpv in tpvs:
+        assert any(abs(r["lat"] - tpv["lat"]) <= 2e-7 and abs(r["lon"] - tpv["lon"]) <= 2e-7
+                   and r["time"] == tpv["time"] for r in recs), tpv["time"]
+
+
+def _ubx_nav(name: str, **fields) -> bytes:
+    from pyubx2 import GET, UBXMessage
+
+    return UBXMessage("NAV", name, GET, **fields).serialize()
+
+
+def test_legacy_nav_messages_make_one_fix_per_epoch():
+    """An M8 set-up: NAV-POSLLH + NAV-STATUS + NAV-TIMEUTC per epoch (a fix as soon as position
+    and status are in), NAV-SOL alone (time from its week and iTOW less the leap seconds), a lost
+    fix, and NAV-PVT taking over without a duplicate once the receiver sends it."""
+    dec = GnssDecoder()
+    itow = 388_818_000  # Thursday 12:00:18 GPS of week 2300: 12:00:00 UTC
+    out = dec.feed(_ubx_nav("NAV-POSLLH", iTOW=itow, lon=15.2, lat=47.1, height=869000, hMSL=826000, hAcc=1500, vAcc=2000)
+                   + _ubx_nav("NAV-STATUS", iTOW=itow, gpsFix=3, gpsFixOk=1)
+                   + _ubx_nav("NAV-TIMEUTC", iTOW=itow, year=2024, month=2, day=8, hour=12, min=0, sec=0,
+                              validUTC=1, validTOW=1, validWKN=1))
+    assert [(r.source, r.lat, r.lon, r.height, r.h_acc, r.fix) for r in out] == [("NAV-POSLLH", 47.1, 15.2, 869.0, 1.5, 3)]
+    assert out[0].time == "12:00:00.000"  # from the iTOW: the status came before NAV-TIMEUTC, no week yet
+    sol = dec.feed(_ubx_nav("NAV-TIMEGPS", iTOW=itow + 1000, week=2300, leapS=18, towValid=1, weekValid=1, leapSValid=1)
+                   + _ubx_nav("NAV-SOL", iTOW=itow + 1000, week=2300, gpsFix=3, gpsfixOK=1, ecefX=419543203,
+                              ecefY=114082066, ecefZ=465217770, pAcc=85, numSV=17))
+    assert len(sol) == 1 and sol[0].source == "NAV-SOL" and sol[0].num_sv == 17 and sol[0].h_acc == 0.85
+    assert abs(sol[0].lat - 47.1290927) < 2e-7 and abs(sol[0].lon - 15.2120432) < 2e-7
+    assert sol[0].time == "2024-02-08T12:00:01.000Z"
+    lost = dec.feed(_ubx_nav("NAV-SOL", iTOW=itow + 2000, week=2300, gpsFix=0, gpsfixOK=0, ecefX=419543203,
+                             ecefY=114082066, ecefZ=465217770, pAcc=5000, numSV=2))
+    assert [r.fix for r in lost] == [0] and dec.no_fix
+    pvt = dec.feed(_ubx_nav("NAV-PVT", iTOW=itow + 3000, fixType=3, gnssFixOk=1, lon=15.2, lat=47.1, numSV=12)
+                   + _ubx_nav("NAV-POSLLH", iTOW=itow + 3000, lon=15.2, lat=47.1, height=0, hMSL=0, hAcc=1500, vAcc=2000)
+                   + _ubx_nav("NAV-EOE", iTOW=itow + 3000))
+    assert [r.source for r in pvt] == ["NAV-PVT"]
+
+
+def test_a_position_without_status_waits_for_the_end_of_its_epoch():
+    dec = GnssDecoder()
+    first = dec.feed(_ubx_nav("NAV-HPPOSLLH", iTOW=1000, lon=15.2, lat=47.1, height=869000, hMSL=826000, hAcc=150, vAcc=200))
+    assert first == []
+    ended = dec.feed(_ubx_nav("NAV-TIMEUTC", iTOW=1000, year=2024, month=2, day=8, hour=9, min=30, sec=5, nano=-2000,
+                              validUTC=1, validTOW=1, validWKN=1) + _ubx_nav("NAV-EOE", iTOW=1000))
+    assert [(r.source, r.fix, r.h_acc, r.time) for r in ended] == [("NAV-HPPOSLLH", 3, 0.15, "2024-02-08T09:30:05.000Z")]
+    # Without NAV-EOE the next epoch's first message ends it; a 90 m claim is no fix.
+    dec.feed(_ubx_nav("NAV-POSLLH", iTOW=2000, lon=15.2, lat=47.1, height=0, hMSL=0, hAcc=90_000, vAcc=2000))
+    nxt = dec.feed(_ubx_nav("NAV-POSLLH", iTOW=3000, lon=15.2, lat=47.1, height=0, hMSL=0, hAcc=1500, vAcc=2000))
+    assert [(r.itow, r.fix) for r in nxt] == [(2.0, 0)]
+
+
 def _nmea(body: str) -> bytes:
     cs = 0
     for c in body.encode():
