@@ -321,8 +321,9 @@ def add_parsers(sub) -> None:
 
     e = sub.add_parser("eval", help="the paper's table per estimator against a reference, with CDF plots")
     e.add_argument("session")
-    e.add_argument("--reference", metavar="FILE|TOPIC",
-                   help="a t,lat,lon or t,e,n CSV, a TUM file, or a topic of the session (default /truth)")
+    e.add_argument("--reference", metavar="truth|batch|FILE|TOPIC",
+                   help="truth (the session's /truth, the default), batch (the batch smoother over the session's "
+                        "inputs), a t,lat,lon or t,e,n CSV, a TUM file, or another topic of the session")
     e.add_argument("--json", metavar="PATH", help="also write the numbers (same per-estimator keys as bench)")
     e.add_argument("--plots", metavar="DIR", help="where the CDF PNG goes (default: beside the session)")
     e.set_defaults(func=_cmd_eval)

@@ -29,17 +29,44 @@ from fieldnav.sessions import Session, SessionError
 EXPORT_FORMATS = ("tum", "csv", "geojson", "gpx", "ros2")
 
 
+REFERENCES = ("truth", "batch")  # the named references; anything else is a file or a topic
+
+
 def session_reference(session: Session, reference: str | None) -> tuple[Reference, str]:
-    """The reference: a file (CSV or TUM), else a ground-truth topic of the session (``/truth``)."""
-    if reference and (Path(reference).is_file() or not reference.startswith("/")):
+    """The reference: ``truth`` (the session's ``/truth`` topic, the default), ``batch`` (the
+    batch smoother over the session's own inputs: the best these measurements allow, but not
+    independent of them), a file (CSV or TUM), or another topic of the session."""
+    if reference == "batch":
+        return batch_reference(session), "batch"
+    if reference and reference != "truth" and (Path(reference).is_file() or not reference.startswith("/")):
         return load_reference(reference, session.site().frame, session.epoch_offset), reference
-    topic = reference or "/truth"
+    topic = "/truth" if reference in (None, "", "truth") else reference
     rows = [(d["t"], d["e"], d["n"]) for _, d, _ in session.messages(topics=[topic])]
     if len(rows) < 2:
         raise SessionError(f"{session.path.name}: no reference: topic {topic} is empty "
-                           "(give --reference FILE, a t,lat,lon / t,e,n CSV or a TUM file)")
+                           "(give --reference batch, a t,lat,lon / t,e,n CSV or a TUM file)")
     arr = np.array(rows, dtype=float)
     return Reference(arr[:, 0], arr[:, 1], arr[:, 2]), topic
+
+
+def batch_reference(session: Session) -> Reference:
+    """Run the batch smoother (the FGO's whole-walk solve, with the session's own settings for
+    K and the step detector) over the recorded inputs."""
+    from fieldnav.estimators import BatchSmoother
+    from fieldnav.mapconstraint import MapConstraint
+    from fieldnav.messages import Estimate
+    from fieldnav.pipeline import Pipeline
+
+    site, st = session.site(), session.settings
+    batch = BatchSmoother([a.id for a in site.anchors], site.anchor_array(), MapConstraint(site), st.fgo,
+                          name="batch", walls=site.wall_segments())
+    pipe = Pipeline(site.frame, [batch], st.pdr, lag=st.lag, standing_gap=st.standing_gap)
+    est = [o for o in pipe.run(m for m in session.inputs() if type(m).__name__ != "GroundTruth")
+           if isinstance(o, Estimate)]
+    if len(est) < 2:
+        raise SessionError(f"{session.path.name}: the batch smoother found no solution (no fixes or ranges to start from)")
+    arr = estimates_array(est)
+    return Reference(arr[:, 0], arr[:, 1], arr[:, 2])
 
 
 def evaluate(session: Session, reference: str | None = None) -> dict:

@@ -1,16 +1,20 @@
-"""Sessions: browse recordings, evaluate one (table and ASCII CDF), recover a damaged one."""
+"""Sessions: browse recordings, evaluate one against a chosen reference (table and ASCII CDF),
+recover a damaged one. Evaluation runs in a worker thread: a long session, or the batch smoother
+as the reference, takes seconds, and the app must keep answering keys meanwhile."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from textual import work
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import VerticalScroll
-from textual.widgets import DataTable, Static
+from textual.widgets import DataTable, Input, Static
 
 from fieldnav.evaluation import ascii_cdf
-from fieldnav.review import evaluate, format_eval
+from fieldnav.evaluation import ReferenceFileError
+from fieldnav.review import REFERENCES, evaluate, format_eval
 from fieldnav.sessions import SessionError, list_sessions, open_session, recover
 from screens.common import EngineScreen, KeyHints
 
@@ -19,6 +23,7 @@ class SessionsScreen(EngineScreen):
     POLL_S = 0.5  # slow-changing: twice a second is plenty
     BINDINGS = [
         Binding("enter", "evaluate", "evaluate"),
+        Binding("g", "next_reference", "reference"),
         Binding("R", "recover", "recover"),
         Binding("ctrl+l", "reload", "reload", priority=True),
     ]
@@ -31,6 +36,7 @@ class SessionsScreen(EngineScreen):
     def compose(self) -> ComposeResult:
         yield Static(id="status", classes="status", markup=False)
         yield DataTable(id="list", cursor_type="row")
+        yield Input(value="truth", id="reference", placeholder="reference: truth, batch, or a CSV / TUM file")
         with VerticalScroll(id="result_box"):
             yield Static("select a session and press enter to evaluate it", id="result", markup=False)
         yield KeyHints(markup=False)
@@ -63,18 +69,33 @@ class SessionsScreen(EngineScreen):
         t = self.query_one("#list", DataTable)
         return self.infos[t.cursor_row] if self.infos and 0 <= t.cursor_row < len(self.infos) else None
 
+    def action_next_reference(self) -> None:
+        """``g``: the next named reference (truth, batch); a file is typed in the field."""
+        box = self.query_one("#reference", Input)
+        i = REFERENCES.index(box.value) + 1 if box.value in REFERENCES else 0
+        box.value = REFERENCES[i % len(REFERENCES)]
+
+    def on_input_submitted(self, event: Input.Submitted) -> None:
+        self.action_evaluate()
+
     def action_evaluate(self) -> None:
         info = self._current()
         if info is None:
             return
-        out = self.query_one("#result", Static)
+        ref = self.query_one("#reference", Input).value.strip() or "truth"
+        self.query_one("#result", Static).update(f"evaluating {info.path.name} against {ref}…")
+        self._evaluate(info.path, ref)
+
+    @work(thread=True, exclusive=True, group="evaluate")
+    def _evaluate(self, path: Path, ref: str) -> None:
         try:
-            res = evaluate(open_session(info.path))
-        except SessionError as exc:
-            out.update(f"cannot evaluate: {exc}")
-            return
-        errors = res.pop("_errors")
-        out.update(format_eval(res) + "\n\n" + ascii_cdf(errors, width=50, height=8))
+            res = evaluate(open_session(path), ref)
+        except (SessionError, ReferenceFileError) as exc:
+            text = f"cannot evaluate: {exc}"
+        else:
+            errors = res.pop("_errors")
+            text = format_eval(res) + "\n\n" + ascii_cdf(errors, width=50, height=8)
+        self.app.call_from_thread(self.query_one("#result", Static).update, text)
 
     def on_data_table_row_selected(self, event: DataTable.RowSelected) -> None:
         self.action_evaluate()  # enter on a row

@@ -90,6 +90,15 @@ class Rig:
             await pilot.pause(0.05)
         assert self.app.ready, "the app did not finish starting"
 
+    async def until(self, pilot, done, deadline: float = 120.0) -> str:
+        """The screen's text once ``done(text)`` holds (work in a worker thread), failing after a
+        generous deadline rather than after a guess at this machine's speed."""
+        end = time.monotonic() + deadline
+        while not done(text := self.text()) and time.monotonic() < end:
+            await pilot.pause(0.05)
+        assert done(text), text[-400:]
+        return text
+
     def text(self) -> str:
         """Everything the screen shows, as text."""
         scr = self.app.screen
@@ -178,9 +187,11 @@ def test_record_label_marker_stop_then_browse_and_evaluate(rig):
             assert rig.app.screen.name == "sessions" and "lab-loop" in rig.text()
             assert "empty" in rig.text() and "unreadable" in rig.text()  # what is wrong, not "?"
             await pilot.press("enter")
-            await pilot.pause()
-            text = rig.text()
-            assert "rmse" in text and "eskf" in text and "E = eskf" in text
+            text = await rig.until(pilot, lambda t: "rmse" in t)  # evaluated in a worker thread
+            assert "against /truth" in text and "eskf" in text and "E = eskf" in text
+            await pilot.press("g", "enter")  # the batch smoother as the reference
+            text = await rig.until(pilot, lambda t: "against batch" in t)
+            assert "rmse" in text
     run_app(go())
 
 

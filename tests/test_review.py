@@ -75,6 +75,25 @@ def test_file_references_give_the_same_numbers(indoor, tmp_path):
     assert res.returncode == 2 and "Traceback" not in res.stderr and "bad.csv" in res.stderr
 
 
+def test_the_batch_smoother_as_the_reference(indoor, demo_site):
+    """``--reference batch``: the batch smoother over the session's inputs. It is the bench's
+    batch for the same walk (its track, not the truth), so each back-end's error against it is
+    its distance from the batch's track."""
+    s = open_session(indoor)
+    res = evaluate(s, "batch")
+    assert res["reference"] == "batch"
+    walk = run_walk("indoor", 0, demo_site, ablation=False, baselines=False)
+    batch = walk.trajectories["batch"]
+    from fieldnav.evaluation import Reference, estimates_array, horizontal_errors
+
+    want = horizontal_errors(estimates_array(s.estimates()["fgo"]), Reference(batch[:, 0], batch[:, 1], batch[:, 2]))
+    assert res["estimators"]["fgo"]["rmse"] == pytest.approx(float(np.sqrt(np.mean(want**2))), rel=1e-9)
+    assert 0.0 < res["estimators"]["fgo"]["rmse"] < 1.0
+    out = subprocess.run([sys.executable, "-m", "fieldnav", "eval", str(indoor), "--reference", "batch"],
+                         capture_output=True, text=True)
+    assert out.returncode == 0 and "against batch" in out.stdout, out.stderr
+
+
 def test_exports_are_readable(indoor, tmp_path):
     s = open_session(indoor)
     n = {k: len(v) for k, v in s.estimates().items()}
