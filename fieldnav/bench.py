@@ -14,6 +14,7 @@ import gc
 import json
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -46,6 +47,7 @@ from fieldnav.messages import Estimate, UwbPosition, UwbRanges
 from fieldnav.parallel import plan
 from fieldnav.pdr import PdrConfig
 from fieldnav.pipeline import Pipeline
+from fieldnav.progress import progress as progress_bar
 from fieldnav.settings import PipelineSettings
 from fieldnav.runner import calibrated_k
 from fieldnav.selfcal import AFTER, format_selfcal, run_selfcal, summarise_selfcal
@@ -387,29 +389,18 @@ def format_worlds(res: dict) -> str:
     return "\n".join(lines)
 
 
-class _progress:
-    """A rich progress bar on stderr, or nothing."""
+@contextmanager
+def _progress(enabled: bool, total: int):
+    """A bar on stderr (:mod:`fieldnav.progress`) advanced by one per finished walk."""
+    with progress_bar("bench", total, quiet=not enabled) as update:
+        done = 0
 
-    def __init__(self, enabled: bool, total: int) -> None:
-        self.enabled, self.total = enabled, total
+        def advance(desc: str) -> None:
+            nonlocal done
+            done += 1
+            update(done, desc)
 
-    def __enter__(self):
-        if not self.enabled:
-            return lambda desc: None
-        from rich.console import Console
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self._p = Progress(TextColumn("[bold]bench[/] {task.description:<22}"), BarColumn(),
-                           TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
-                           console=Console(stderr=True), transient=True)
-        self._p.__enter__()
-        task = self._p.add_task("", total=self.total)
-        return lambda desc: self._p.update(task, advance=1, description=desc)
-
-    def __exit__(self, *exc):
-        if self.enabled:
-            self._p.__exit__(*exc)
-        return False
+        yield advance
 
 
 def format_table(res: dict) -> str:

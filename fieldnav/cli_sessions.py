@@ -81,7 +81,10 @@ def _record_simulated(args: argparse.Namespace) -> int:
         print(f"fieldnav record: {exc}", file=sys.stderr)
         return 1
     print(f"recording {path} (simulated {args.simulate}); Ctrl-C stops", flush=True)
-    res = run_into(msgs, settings.build(run.site), rec, stop)
+    from fieldnav.progress import walk_progress
+
+    with walk_progress("record", 0.0, float(run.truth.t[-1]), quiet=not args.fast) as on_input:
+        res = run_into(msgs, settings.build(run.site), rec, stop, on_input=on_input)
     print(f"{path}: {res.seconds:.1f} s, {res.inputs} inputs, {res.outputs} outputs, "
           f"{path.stat().st_size / 2**20:.1f} MiB")
     if res.stop_reason:
@@ -177,7 +180,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
     s = open_recorded(args.session)
     est = args.estimators.split(",") if args.estimators else None
-    res = replay(s, Path(args.output), est, args.set or [], overwrite=args.force)
+    res = replay(s, Path(args.output), est, args.set or [], overwrite=args.force, quiet=False)
     print(f"{args.output}: replayed {res.inputs} inputs, {res.outputs} outputs over {res.seconds:.1f} s")
     if res.stop_reason:
         print(f"fieldnav replay: {res.stop_reason}", file=sys.stderr)
@@ -228,7 +231,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         print(f"fieldnav eval: --json {args.json} is a folder: give a file name", file=sys.stderr)
         return 2
     s = open_recorded(args.session)
-    res = evaluate(s, args.reference)
+    res = evaluate(s, args.reference, quiet=False)
     errors = res.pop("_errors")
     print(format_eval(res))
     print()
@@ -278,7 +281,10 @@ def _cmd_import(args: argparse.Namespace) -> int:
     labels = Labels(args.name or bag.stem, args.scenario, args.operator, f"imported from {bag.name} ({used})",
                     settings.pdr.k, settings.pdr.k_unit)
     rec = Recorder(out, site, settings, labels, epoch_offset=start, start_t=0.0, overwrite=args.force)
-    res = run_into(msgs, settings.build(site), rec)
+    from fieldnav.progress import walk_progress
+
+    with walk_progress("import", msgs[0].t if msgs else 0.0, msgs[-1].t if msgs else 0.0) as on_input:
+        res = run_into(msgs, settings.build(site), rec, on_input=on_input)
     print(f"{out}: {res.inputs} messages from {bag.name} ({used}), {res.seconds:.1f} s, {res.outputs} outputs")
     return 0
 

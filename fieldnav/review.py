@@ -24,6 +24,7 @@ from fieldnav.evaluation import (
     metrics,
     nees_values,
 )
+from fieldnav.progress import walk_progress
 from fieldnav.sessions import Session, SessionError
 
 EXPORT_FORMATS = ("tum", "csv", "geojson", "gpx", "ros2")
@@ -32,12 +33,12 @@ EXPORT_FORMATS = ("tum", "csv", "geojson", "gpx", "ros2")
 REFERENCES = ("truth", "batch")  # the named references; anything else is a file or a topic
 
 
-def session_reference(session: Session, reference: str | None) -> tuple[Reference, str]:
+def session_reference(session: Session, reference: str | None, quiet: bool = True) -> tuple[Reference, str]:
     """The reference: ``truth`` (the session's ``/truth`` topic, the default), ``batch`` (the
     batch smoother over the session's own inputs: the best these measurements allow, but not
     independent of them), a file (CSV or TUM), or another topic of the session."""
     if reference == "batch":
-        return batch_reference(session), "batch"
+        return batch_reference(session, quiet), "batch"
     if reference and reference != "truth" and (Path(reference).is_file() or not reference.startswith("/")):
         return load_reference(reference, session.site().frame, session.epoch_offset), reference
     topic = "/truth" if reference in (None, "", "truth") else reference
@@ -49,9 +50,9 @@ def session_reference(session: Session, reference: str | None) -> tuple[Referenc
     return Reference(arr[:, 0], arr[:, 1], arr[:, 2]), topic
 
 
-def batch_reference(session: Session) -> Reference:
+def batch_reference(session: Session, quiet: bool = True) -> Reference:
     """Run the batch smoother (the FGO's whole-walk solve, with the session's own settings for
-    K and the step detector) over the recorded inputs."""
+    K and the step detector) over the recorded inputs (a progress bar unless ``quiet``)."""
     from fieldnav.estimators import BatchSmoother
     from fieldnav.mapconstraint import MapConstraint
     from fieldnav.messages import Estimate
@@ -61,17 +62,22 @@ def batch_reference(session: Session) -> Reference:
     batch = BatchSmoother([a.id for a in site.anchors], site.anchor_array(), MapConstraint(site), st.fgo,
                           name="batch", walls=site.wall_segments())
     pipe = Pipeline(site.frame, [batch], st.pdr, lag=st.lag, standing_gap=st.standing_gap)
-    est = [o for o in pipe.run(m for m in session.inputs() if type(m).__name__ != "GroundTruth")
-           if isinstance(o, Estimate)]
+    inputs = [m for m in session.inputs() if type(m).__name__ != "GroundTruth"]
+    est = []
+    with walk_progress("batch", inputs[0].t if inputs else 0.0, inputs[-1].t if inputs else 0.0, quiet) as seen:
+        for m in inputs:
+            seen(m)
+            est += [o for o in pipe.push(m) if isinstance(o, Estimate)]
+        est += [o for o in pipe.flush() if isinstance(o, Estimate)]
     if len(est) < 2:
         raise SessionError(f"{session.path.name}: the batch smoother found no solution (no fixes or ranges to start from)")
     arr = estimates_array(est)
     return Reference(arr[:, 0], arr[:, 1], arr[:, 2])
 
 
-def evaluate(session: Session, reference: str | None = None) -> dict:
+def evaluate(session: Session, reference: str | None = None, quiet: bool = True) -> dict:
     """Per estimator the paper's metrics (same keys as ``fieldnav bench``) and the errors."""
-    ref, name = session_reference(session, reference)
+    ref, name = session_reference(session, reference, quiet)
     out: dict = {"session": str(session.path), "reference": name, "estimators": {}}
     errors: dict[str, np.ndarray] = {}
     for est, lst in session.estimates().items():

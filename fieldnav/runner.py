@@ -18,6 +18,7 @@ from pathlib import Path
 
 from fieldnav.messages import GroundTruth, RawBytes
 from fieldnav.pipeline import Pipeline
+from fieldnav.progress import walk_progress
 from fieldnav.recorder import Labels, Recorder, RecorderError
 from fieldnav.sessions import Session
 from fieldnav.simulator import SimRun, simulate, truth_messages
@@ -111,7 +112,8 @@ def paced(messages: Iterable, speed: float = 1.0, clock: Callable[[], float] = t
 
 
 def replay(session: Session, out: Path, estimators: list[str] | None = None,
-           overrides: list[str] | None = None, name: str | None = None, overwrite: bool = False) -> RunResult:
+           overrides: list[str] | None = None, name: str | None = None, overwrite: bool = False,
+           quiet: bool = True) -> RunResult:
     """Re-run the pipeline on a session's recorded inputs into a new session file (never the
     session itself; an existing one only with ``overwrite``)."""
     if out.exists() and out.resolve() == session.path.resolve():
@@ -128,4 +130,5 @@ def replay(session: Session, out: Path, estimators: list[str] | None = None,
     inputs = list(session.inputs())
     start = inputs[0].t if inputs else 0.0
     rec = Recorder(out, site, settings, labels, epoch_offset=session.epoch_offset, start_t=start, overwrite=overwrite)
-    return run_into(inputs, settings.build(site), rec)
+    with walk_progress("replay", start, inputs[-1].t if inputs else start, quiet) as on_input:
+        return run_into(inputs, settings.build(site), rec, on_input=on_input)

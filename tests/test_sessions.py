@@ -390,3 +390,29 @@ def test_set_help_lists_every_setting_with_its_range():
     assert res.returncode == 0, res.stderr
     assert "pf.n = 2000   (10 … None)" not in res.stdout and "pf.n = 2000   (≥ 10)" in res.stdout
     assert "eskf.gnss.white_sigma = 0.6   (> 0)" in res.stdout and "pf.gnss_outlier = 0.05   (0.0 … 1.0)" in res.stdout
+
+
+def test_long_commands_show_progress_on_a_terminal_and_nothing_in_a_pipe(session, tmp_path):
+    """`replay` draws a bar on a terminal's stderr; piped, stderr stays empty for scripts."""
+    import os
+    import pty
+
+    path, _, _ = session
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "fieldnav", "replay", str(path), "-o", str(tmp_path / "a.mcap")],
+                            stdout=subprocess.PIPE, stderr=slave, env={**os.environ, "COLUMNS": "100"})
+    os.close(slave)
+    seen = b""
+    while True:
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:  # the child closed its end
+            break
+        if not chunk:
+            break
+        seen += chunk
+    proc.wait(timeout=120)
+    os.close(master)
+    assert proc.returncode == 0 and b"replay" in seen and b"s of walk" in seen, seen[-300:]
+    piped = _cli("replay", path, "-o", tmp_path / "b.mcap")
+    assert piped.returncode == 0 and piped.stderr == ""
