@@ -224,7 +224,7 @@ def _cmd_sessions(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     import json
 
-    from fieldnav.evaluation import ascii_cdf, plot_cdf_png
+    from fieldnav.evaluation import ascii_cdf, plot_cdf_png, plot_errors_png, plot_tracks_png
     from fieldnav.review import evaluate, format_eval
 
     if args.json and Path(args.json).is_dir():
@@ -232,14 +232,18 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         return 2
     s = open_recorded(args.session)
     res = evaluate(s, args.reference, quiet=False)
-    errors = res.pop("_errors")
+    errors, tracks, ref = res.pop("_errors"), res.pop("_tracks"), res.pop("_reference")
     print(format_eval(res))
     print()
     print(ascii_cdf(errors))
-    png = Path(args.plots or s.path.parent) / f"{s.path.stem}.cdf.png"
-    png.parent.mkdir(parents=True, exist_ok=True)
-    plot_cdf_png(errors, png, f"{s.labels.get('name', s.path.stem)}: error CDF against {res['reference']}")
-    print(f"\nCDF plot: {png}")
+    folder = Path(args.plots or s.path.parent)
+    folder.mkdir(parents=True, exist_ok=True)
+    name, against = s.labels.get("name", s.path.stem), res["reference"]
+    pngs = [folder / f"{s.path.stem}.{kind}.png" for kind in ("cdf", "tracks", "errors")]
+    plot_cdf_png(errors, pngs[0], f"{name}: error CDF against {against}")
+    plot_tracks_png(s.site(), tracks, ref, pngs[1], f"{name}: tracks and {against}")
+    plot_errors_png(tracks, ref, pngs[2], f"{name}: error against {against}")
+    print("\nplots: " + ", ".join(str(p) for p in pngs))
     if args.json:
         from fieldnav.codec import encode
 
@@ -331,7 +335,8 @@ def add_parsers(sub) -> None:
                    help="truth (the session's /truth, the default), batch (the batch smoother over the session's "
                         "inputs), a t,lat,lon or t,e,n CSV, a TUM file, or another topic of the session")
     e.add_argument("--json", metavar="PATH", help="also write the numbers (same per-estimator keys as bench)")
-    e.add_argument("--plots", metavar="DIR", help="where the CDF PNG goes (default: beside the session)")
+    e.add_argument("--plots", metavar="DIR", help="where the PNGs go — error CDF, tracks on the site map, error over "
+                                                  "time (default: beside the session)")
     e.set_defaults(func=_cmd_eval)
 
     x = sub.add_parser("export", help="each estimator's track as TUM (evo), CSV, GeoJSON or GPX; or ROS 2 topics")

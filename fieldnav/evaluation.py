@@ -149,11 +149,7 @@ def ascii_cdf(errors: dict[str, np.ndarray], width: int = 60, height: int = 12) 
 
 def plot_cdf_png(errors: dict[str, np.ndarray], path, title: str) -> None:
     """The error CDFs as a PNG (matplotlib, no display needed)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     for name, err in errors.items():
         x, y = ecdf(err[np.isfinite(err)])
@@ -163,6 +159,66 @@ def plot_cdf_png(errors: dict[str, np.ndarray], path, title: str) -> None:
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_tracks_png(site, tracks: dict[str, np.ndarray], ref: Reference, path, title: str) -> None:
+    """Each estimator's track (rows t, e, n) and the reference on the site's footprints,
+    anchors marked; metres east / north of the site origin, equal axes."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7.0, 6.0), dpi=120)
+    for b in site.buildings:
+        for poly in getattr(b.polygon, "geoms", [b.polygon]):
+            x, y = poly.exterior.xy
+            allowed = b.osm_id == site.allowed_id
+            ax.fill(x, y, color="#c8d8f0" if allowed else "#dddddd", edgecolor="#777777", lw=0.6, zorder=0)
+    anchors = site.anchor_array()
+    if len(anchors):
+        ax.plot(anchors[:, 0], anchors[:, 1], "k^", ms=5, label="anchors", zorder=3)
+    ax.plot(ref.e, ref.n, color="black", lw=1.2, ls="--", label="reference", zorder=2)
+    for name, traj in tracks.items():
+        if len(traj):
+            ax.plot(traj[:, 1], traj[:, 2], lw=0.9, label=name, zorder=1)
+    pts = np.vstack([np.c_[ref.e, ref.n]] + [t[:, 1:3] for t in tracks.values() if len(t)])
+    lo, hi = np.nanpercentile(pts, 0.5, axis=0), np.nanpercentile(pts, 99.5, axis=0)
+    pad = 0.08 * float(max(hi - lo)) + 5.0
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_errors_png(tracks: dict[str, np.ndarray], ref: Reference, path, title: str) -> None:
+    """Each estimator's horizontal error over time against the reference."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8.0, 3.6), dpi=120)
+    for name, traj in tracks.items():
+        if len(traj):
+            _, _, ok = ref.at(traj[:, 0])
+            ax.plot(traj[ok, 0], horizontal_errors(traj, ref), lw=0.8, label=name)
+    ax.set_xlabel("session time (s)")
+    ax.set_ylabel("horizontal error (m)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

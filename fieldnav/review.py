@@ -80,14 +80,17 @@ def evaluate(session: Session, reference: str | None = None, quiet: bool = True)
     ref, name = session_reference(session, reference, quiet)
     out: dict = {"session": str(session.path), "reference": name, "estimators": {}}
     errors: dict[str, np.ndarray] = {}
+    tracks: dict[str, np.ndarray] = {}
     for est, lst in session.estimates().items():
-        err = horizontal_errors(estimates_array(lst), ref)
+        tracks[est] = traj = estimates_array(lst)
+        err = horizontal_errors(traj, ref)
         m = metrics(err)
         m["nees"] = float(np.mean(nees_values(lst, ref))) if lst else float("nan")
         m["count"] = int(len(err))
         out["estimators"][est] = m
         errors[est] = err
-    return {**out, "_errors": errors}
+    # Underscored: for the plots, not the JSON.
+    return {**out, "_errors": errors, "_tracks": tracks, "_reference": ref}
 
 
 def format_eval(res: dict) -> str:
@@ -111,12 +114,19 @@ def export(session: Session, fmt: str, out_dir: Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     frame, epoch = session.site().frame, session.epoch_offset
     paths = []
-    for name, lst in session.estimates().items():
-        arr = np.array([(x.t, x.e, x.n, *x.cov, x.psi) for x in lst], dtype=float).reshape(-1, 7)
+    estimates = session.estimates()
+    tracks = {name: (np.array([(x.t, x.e, x.n, *x.cov, x.psi) for x in lst], dtype=float).reshape(-1, 7),
+                     [x.status for x in lst]) for name, lst in estimates.items()}
+    if fmt == "tum":  # the reference beside the tracks, so `evo_ape tum S.truth.tum S.eskf.tum` runs at once
+        truth = [(d["t"], d["e"], d["n"], 0.0, 0.0, 0.0, d.get("psi", float("nan")))
+                 for _, d, _ in session.messages(topics=["/truth"])]
+        if truth:
+            tracks["truth"] = (np.array(truth, dtype=float), ["truth"] * len(truth))
+    writer = {"tum": _tum, "csv": _csv, "geojson": _geojson, "gpx": _gpx}[fmt]
+    for name, (arr, status) in tracks.items():
         lat, lon, _ = frame.to_geodetic(arr[:, 1], arr[:, 2])
         path = out_dir / f"{session.path.stem}.{name}.{fmt}"
-        writer = {"tum": _tum, "csv": _csv, "geojson": _geojson, "gpx": _gpx}[fmt]
-        path.write_text(writer(name, arr, np.atleast_1d(lat), np.atleast_1d(lon), epoch, [x.status for x in lst]))
+        path.write_text(writer(name, arr, np.atleast_1d(lat), np.atleast_1d(lon), epoch, status))
         paths.append(path)
     return paths
 

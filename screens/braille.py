@@ -126,6 +126,31 @@ class BrailleMap(Widget, can_focus=True):
         self.anchor_marks = anchors
         self.redraw()
 
+    def show_site(self, site) -> None:
+        """A :class:`fieldnav.site.Site`'s footprints (the allowed building apart), walls and
+        anchors as the map's base layers; centred on the allowed building."""
+        buildings, allowed = [], []
+        for b in site.buildings:
+            for poly in getattr(b.polygon, "geoms", [b.polygon]):
+                (allowed if b.osm_id == site.allowed_id else buildings).append(np.asarray(poly.exterior.coords)[:, :2])
+        walls = [np.asarray(w.coords)[:, :2] for w in site.walls]
+        self.set_site(buildings, allowed, walls, [(a.e, a.n, a.id) for a in site.anchors])
+        if allowed:
+            self.center = tuple(np.mean(np.concatenate(allowed), axis=0))
+
+    def fit(self, points: np.ndarray) -> None:
+        """Centre on ``points`` (k, 2) and zoom so they all show, for a fixed picture (no follow)."""
+        pts = np.asarray(points, float).reshape(-1, 2)
+        pts = pts[np.isfinite(pts).all(1)]
+        if not len(pts):
+            return
+        lo, hi = pts.min(0), pts.max(0)
+        self.follow = None
+        self.center = (float(lo[0] + hi[0]) / 2, float(lo[1] + hi[1]) / 2)
+        w, h = max(self.size.width, 20), max(self.size.height, 6)
+        self.mpc = float(np.clip(max((hi[0] - lo[0]) / (0.9 * w), (hi[1] - lo[1]) / (2 * 0.9 * h), 0.1), 0.1, 50.0))
+        self.redraw()
+
     def set_layers(self, layers: dict[str, np.ndarray], heads: dict[str, tuple[float, float]]) -> None:
         sig = (tuple((k, len(v)) for k, v in layers.items()), tuple(sorted(heads.items())))
         if sig == self._sig:

@@ -53,17 +53,7 @@ class LiveScreen(EngineScreen):
             site = load_site(Path(path))
         except SiteError:
             return
-        def rings(poly):
-            return [np.asarray(poly.exterior.coords)[:, :2]]
-        buildings, allowed = [], []
-        for b in site.buildings:
-            for poly in getattr(b.polygon, "geoms", [b.polygon]):
-                (allowed if b.osm_id == site.allowed_id else buildings).extend(rings(poly))
-        walls = [np.asarray(w.coords)[:, :2] for w in site.walls]
-        m = self.query_one(BrailleMap)
-        m.set_site(buildings, allowed, walls, [(a.e, a.n, a.id) for a in site.anchors])
-        if allowed:
-            m.center = tuple(np.mean(np.concatenate(allowed), axis=0))
+        self.query_one(BrailleMap).show_site(site)
 
     def show(self, snap: dict, tracks: dict) -> None:
         site_path = snap["site"]["path"]

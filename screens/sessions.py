@@ -12,10 +12,13 @@ from textual.binding import Binding
 from textual.containers import VerticalScroll
 from textual.widgets import DataTable, Input, Static
 
+import numpy as np
+
 from fieldnav.evaluation import ascii_cdf
 from fieldnav.evaluation import ReferenceFileError
 from fieldnav.review import REFERENCES, evaluate, format_eval
 from fieldnav.sessions import SessionError, list_sessions, open_session, recover
+from screens.braille import BrailleMap
 from screens.common import EngineScreen, KeyHints
 
 
@@ -39,10 +42,12 @@ class SessionsScreen(EngineScreen):
         yield Input(value="truth", id="reference", placeholder="reference: truth, batch, or a CSV / TUM file")
         with VerticalScroll(id="result_box"):
             yield Static("select a session and press enter to evaluate it", id="result", markup=False)
+            yield BrailleMap(id="tracks")
         yield KeyHints(markup=False)
 
     def on_mount(self) -> None:
         super().on_mount()
+        self.query_one("#tracks", BrailleMap).display = False
         self.query_one("#list", DataTable).add_columns("file", "name", "scenario", "operator", "dur", "MiB", "health")
         self.action_reload()
 
@@ -89,13 +94,28 @@ class SessionsScreen(EngineScreen):
     @work(thread=True, exclusive=True, group="evaluate")
     def _evaluate(self, path: Path, ref: str) -> None:
         try:
-            res = evaluate(open_session(path), ref)
+            session = open_session(path)
+            res = evaluate(session, ref)
+            site = session.site()
         except (SessionError, ReferenceFileError) as exc:
-            text = f"cannot evaluate: {exc}"
-        else:
-            errors = res.pop("_errors")
-            text = format_eval(res) + "\n\n" + ascii_cdf(errors, width=50, height=8)
-        self.app.call_from_thread(self.query_one("#result", Static).update, text)
+            self.app.call_from_thread(self._show, f"cannot evaluate: {exc}", None, None)
+            return
+        text = format_eval(res) + "\n\n" + ascii_cdf(res["_errors"], width=50, height=8)
+        self.app.call_from_thread(self._show, text, site, res)
+
+    def _show(self, text: str, site, res: dict | None) -> None:
+        """The evaluation's table and CDF, and its tracks with the reference (T) on the map."""
+        self.query_one("#result", Static).update(text)
+        m = self.query_one("#tracks", BrailleMap)
+        m.display = res is not None
+        if res is None:
+            return
+        ref = res["_reference"]
+        layers = {name: traj[:, 1:3] for name, traj in res["_tracks"].items() if len(traj)}
+        layers["truth"] = np.c_[ref.e, ref.n]
+        m.show_site(site)
+        m.set_layers(layers, {name: tuple(v[-1]) for name, v in layers.items()})
+        m.fit(layers["truth"])
 
     def on_data_table_row_selected(self, event: DataTable.RowSelected) -> None:
         self.action_evaluate()  # enter on a row

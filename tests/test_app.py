@@ -189,6 +189,10 @@ def test_record_label_marker_stop_then_browse_and_evaluate(rig):
             await pilot.press("enter")
             text = await rig.until(pilot, lambda t: "rmse" in t)  # evaluated in a worker thread
             assert "against /truth" in text and "eskf" in text and "E = eskf" in text
+            from screens.braille import BrailleMap
+
+            tracks = rig.app.screen.query_one("#tracks", BrailleMap)
+            assert tracks.display and {"eskf", "fgo", "pf", "truth"} <= set(tracks.live_layers)
             await pilot.press("g", "enter")  # the batch smoother as the reference
             text = await rig.until(pilot, lambda t: "against batch" in t)
             assert "rmse" in text

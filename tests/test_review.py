@@ -50,8 +50,9 @@ def test_eval_command_json_and_plots(indoor, tmp_path):
     assert "rmse" in res.stdout and "E = eskf" in res.stdout
     data = json.loads(out.read_text())
     assert {"mean", "median", "rmse", "std", "max", "p95", "nees"} <= set(data["estimators"]["eskf"])
-    png = tmp_path / "indoor.cdf.png"
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for kind in ("cdf", "tracks", "errors"):  # the CDF, the tracks on the site map, the error over time
+        png = tmp_path / f"indoor.{kind}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000, kind
 
 
 def test_file_references_give_the_same_numbers(indoor, tmp_path):
@@ -97,9 +98,10 @@ def test_the_batch_smoother_as_the_reference(indoor, demo_site):
 def test_exports_are_readable(indoor, tmp_path):
     s = open_session(indoor)
     n = {k: len(v) for k, v in s.estimates().items()}
+    n["truth"] = sum(1 for _ in s.messages(topics=["/truth"]))
     for fmt in ("tum", "csv", "geojson", "gpx"):
         paths = export(s, fmt, tmp_path)
-        assert len(paths) == 3
+        assert len(paths) == (4 if fmt == "tum" else 3)  # TUM: the reference too, for evo_ape
         for p in paths:
             name = p.name.split(".")[-2]
             text = p.read_text()
