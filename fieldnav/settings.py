@@ -106,7 +106,7 @@ class PipelineSettings:
 # Where a setting's range differs from its type's default: ints at least 1, floats at least 0
 # (every number finite). (low, high), None for no bound; both inclusive.
 RANGES: dict[str, tuple[float | None, float | None]] = {
-    "n": (10, None), "seed": (0, None), "sky_num_sv": (0, None),
+    "n": (10, None), "seed": (0, None), "sky_num_sv": (0, None), "jump_sv_step": (0, None),
     "adapt": (0.0, 1.0), "gnss_outlier": (0.0, 1.0), "uwb_outlier": (0.0, 1.0), "uwb_nlos": (0.0, 1.0),
     "ess_threshold": (0.0, 1.0), "forbidden_weight": (0.0, 1.0), "wall_weight": (0.0, 1.0),
     "uwb_temper": (1e-3, 1.0), "k": (0.05, 2.0), "fs": (10.0, 2000.0),

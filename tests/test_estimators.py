@@ -762,3 +762,37 @@ def test_ranges_never_let_a_back_end_claim_more_than_one_set_knows():
         assert np.linalg.eigvalsh(cov - floor).min() > -1e-4, est.name  # (the floor is at the state, not at p)
         later = est.floored(t + FLOOR_HOLD + 0.1, floor * 0.01)
         assert later == pytest.approx((floor[0, 0] * 0.01, floor[0, 1] * 0.01, floor[1, 1] * 0.01)), est.name
+
+
+def test_the_receivers_satellite_count_says_which_side_of_a_jump_to_believe():
+    """A jump to fewer satellites (blocked, reflected) is refused past jump_timeout; one to more
+    satellites at no worse hAcc ends at once and flags the state as the one that is off."""
+    from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel
+
+    def feed(guard, t, nu, sv, hacc):
+        guard.saw(GnssFix(t, 0.0, 0.0, 0.0, h_acc=hacc, num_sv=sv), t)
+        return guard.jump(t, np.array(nu, float), 0.0, 0.0)
+
+    m = GnssModel(jump_sv_step=3)
+    g = GnssGuard(m, None)
+    t = 0.0
+    for _ in range(100):  # 20 s of 26-satellite fixes on the state
+        t += 0.2
+        assert feed(g, t, (0.1, 0.0), 26, 0.6) == ""
+    held = [feed(g, t + 0.2 * (k + 1), (15.0, 0.0), 18, 1.0) for k in range(150)]  # 30 s, 8 satellites fewer
+    assert all(held) and "fewer satellites" in held[-1]  # beyond jump_timeout (15 s), up to jump_hold
+    assert not g.take_recovered()
+    g2 = GnssGuard(m, None)
+    t = 0.0
+    for _ in range(100):  # 20 s of an 18-satellite level the state followed
+        t += 0.2
+        feed(g2, t, (0.1, 0.0), 18, 1.0)
+    assert feed(g2, t + 0.2, (15.0, 0.0), 18, 1.0)  # the jump opens ...
+    assert feed(g2, t + 0.4, (15.0, 0.0), 25, 0.5) == "" and g2.take_recovered()  # ... better fixes end it
+    off = GnssGuard(GnssModel(), None)  # the default model (ESKF, PF): the plain timeout
+    t = 0.0
+    for _ in range(100):
+        t += 0.2
+        feed(off, t, (0.1, 0.0), 26, 0.6)
+    late = [feed(off, t + 0.2 * (k + 1), (15.0, 0.0), 18, 1.0) for k in range(100)]
+    assert late[0] and late[-1] == ""

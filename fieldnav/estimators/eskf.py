@@ -217,6 +217,8 @@ class Eskf(FusedEstimator):
         S_ = H @ self.P @ H.T + np.eye(2) * sigma**2
         nis = float(nu @ np.linalg.solve(S_, nu))
         reason = self.guard.jump(t, nu, self.x[E], self.x[N], scale)
+        if not reason and self.guard.take_recovered():
+            reason = self.relocator.restart(t, fix.e, fix.n)
         if not reason and nis > c.gnss_gate * c.gnss_soft:
             reason = f"χ² gate (NIS {nis:.1f})"
         if reason:

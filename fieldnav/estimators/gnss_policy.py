@@ -37,7 +37,14 @@ class GnssModel:
     sky_num_sv: int = 10  # a fix with this many satellites means the sky is in view ...
     sky_recent: float = 3.0  # ... for this long (s): not indoors
     continuity_tol: float = 2.0  # m: floor of the jump detector's tolerance
-    jump_timeout: float = 15.0  # s: a "jump" that lasts longer is the new truth
+    jump_timeout: float = 15.0  # s: a "jump" that lasts longer is the new truth ...
+    # ... unless the receiver itself says which side of the jump to believe: satellites blocked
+    # or reflected drop out of its solution, so a jump to this many fewer satellites is held for
+    # up to jump_hold s, and one to this many more (at no worse hAcc) means the state followed
+    # multipath and is re-acquired from the coming fixes. 0: off — on in the FGO only, where it
+    # paid on the development worlds (docs/RESULTS.md, "Estimator constants").
+    jump_sv_step: int = 0
+    jump_hold: float = 60.0
     # Start
     init_fixes: int = 5  # fixes needed to start from GNSS
     init_window: float = 1.0  # s of consistent fixes to start in the open ...
@@ -120,10 +127,20 @@ class GnssGuard:
         self.sky_seen = -math.inf  # last fix with many satellites (open sky)
         self._last_nu: tuple[float, np.ndarray] | None = None
         self._jump_base: tuple[float, np.ndarray] | None = None
+        self._fix: GnssFix | None = None  # the fix at hand (its satellites and hAcc)
+        self._level: tuple[float, float] | None = None  # satellites and hAcc of the fixes outside a jump (~10 s EMA)
+        self._jump_level: tuple[float, float] | None = None  # ... at the jump's start
+        self.recovered = False  # the last jump ended on better fixes: the state followed multipath
 
     def saw(self, fix: GnssFix, t: float) -> None:
         if fix.num_sv >= self.model.sky_num_sv:
             self.sky_seen = t
+        self._fix = fix
+        if self._jump_base is None and fix.num_sv > 0 and math.isfinite(fix.h_acc):
+            if self._level is None:
+                self._level = (float(fix.num_sv), fix.h_acc)
+            else:  # ~10 s at 5 Hz
+                self._level = tuple(v + 0.02 * (x - v) for v, x in zip(self._level, (fix.num_sv, fix.h_acc)))
 
     def exposure(self, e: float, n: float) -> float:
         """Façade exposure 0..1 from the map: 1 inside a forbidden building, -1 inside the allowed
@@ -141,7 +158,7 @@ class GnssGuard:
         return self.exposure(e, n) < 0 and t - self.sky_seen >= self.model.sky_recent
 
     def reset_jump(self) -> None:
-        self._jump_base = None
+        self._jump_base, self.recovered = None, False
 
     def jump(self, t: float, nu: np.ndarray, e: float, n: float, scale: float = 1.0) -> str:
         """Multipath jumps: a sudden step in the innovation that the walked path does not explain.
@@ -162,15 +179,36 @@ class GnssGuard:
         if self._jump_base is not None:
             t0, base = self._jump_base
             off = float(np.hypot(*(nu - base)))
-            if off < tol or t - t0 > m.jump_timeout:
+            quality = self._quality()
+            if quality > 0:
+                self._jump_base, self.recovered = None, True
+                return ""
+            if off < tol or t - t0 > (m.jump_hold if quality < 0 else m.jump_timeout):
                 self._jump_base = None
                 return ""
-            return f"multipath jump: {off:.1f} m from the level before it"
+            return f"multipath jump: {off:.1f} m from the level before it" + (
+                " (fewer satellites)" if quality < 0 else "")
         step = float(np.hypot(*(nu - prev[1])))
         if step > tol and dt < 2.0:
-            self._jump_base = (t, prev[1])
+            self._jump_base, self._jump_level = (t, prev[1]), self._level
             return f"multipath jump: innovation moved {step:.1f} m in {dt:.1f} s"
         return ""
+
+    def _quality(self) -> int:
+        """The fix at hand against the fixes before the jump, by the receiver's own account:
+        +1 with ``jump_sv_step`` more satellites at no worse hAcc, −1 with that many fewer,
+        else 0 (also without satellite counts, as from NMEA-only receivers)."""
+        fix, level, step = self._fix, self._jump_level, self.model.jump_sv_step
+        if fix is None or level is None or fix.num_sv <= 0 or step <= 0:
+            return 0
+        if fix.num_sv >= level[0] + step and not fix.h_acc > level[1]:
+            return 1
+        return -1 if fix.num_sv <= level[0] - step else 0
+
+    def take_recovered(self) -> bool:
+        """Whether a jump just ended on better fixes (then the state, not the fixes, is off)."""
+        out, self.recovered = self.recovered, False
+        return out
 
 
 @dataclass(frozen=True)
@@ -297,6 +335,13 @@ class Relocator:
         self.starter = Starter(self.model, self.guard, self.has_anchors, self.ucfg)
         self.starter.gnss(t, e, n)
         return "; lost for long: re-acquiring from the coming fixes"
+
+    def restart(self, t: float, e: float, n: float) -> str:
+        """Give the state up now (better fixes after a jump: it followed multipath)."""
+        if self.starter is None:
+            self.starter = Starter(self.model, self.guard, self.has_anchors, self.ucfg)
+            self.starter.gnss(t, e, n)
+        return "fixes better after a jump (more satellites): re-acquiring from the coming fixes"
 
     def agreed(self) -> None:
         """A fix (or UWB) agreed with the state: it is not lost."""

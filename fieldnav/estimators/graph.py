@@ -68,7 +68,7 @@ class FgoConfig:
     init_heading_sd: float = math.radians(12.0)
     init_scale_sd: float = 0.12
     scale_rw: float = 0.01  # per sqrt(minute)
-    gnss: GnssModel = field(default_factory=GnssModel)
+    gnss: GnssModel = field(default_factory=lambda: GnssModel(jump_sv_step=3))  # see GnssModel.jump_sv_step
     gnss_huber: float = 1.345
     uwb: UwbConfig | None = None
     # 10 Hz ranges whose NLOS errors last ~1 s are not independent: each counts this much (as in
@@ -305,6 +305,8 @@ class GraphBackend(FusedEstimator):
             return out
         nu = np.array([e, n]) - here - self.g
         reason = self.guard.jump(t, nu, here[0], here[1], scale)
+        if self.guard.take_recovered() and self.relocator is not None:
+            reason = self.relocator.restart(t, fix.e, fix.n)
         m = self.cfg.gnss
         indoors = self.guard.indoors(here[0], here[1], t)
         sigma = m.indoor_sigma if indoors else self.fix_noise.sigma(fix.raw.h_acc) * scale

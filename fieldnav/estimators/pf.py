@@ -209,6 +209,9 @@ class ParticleFilter(FusedEstimator):
             spread = self.p + self.g - pred
             self.fix_noise.learn(fix.raw.h_acc, nu, 0.5 * float(self.w @ (spread * spread).sum(1)) + self.g_var)
         reason = self.guard.jump(t, nu, me, mn, scale)
+        if not reason and self.guard.take_recovered():
+            self._pending_reseed = True  # the cloud followed multipath: start again from the coming fixes
+            reason = "fixes better after a jump (more satellites): re-seeding from the coming fixes"
         if reason:
             self.stats["gnss_rejected"] += 1
             return out + [Gating(t, self.name, "gnss", Decision.REJECTED, reason)]
