@@ -83,7 +83,8 @@ def _record_simulated(args: argparse.Namespace) -> int:
     print(f"recording {path} (simulated {args.simulate}); Ctrl-C stops", flush=True)
     from fieldnav.progress import walk_progress
 
-    with walk_progress("record", 0.0, float(run.truth.t[-1]), quiet=not args.fast) as on_input:
+    end = float(run.truth.t[-1]) if args.duration is None else min(float(args.duration), float(run.truth.t[-1]))
+    with walk_progress("record", 0.0, end, quiet=not args.fast) as on_input:
         res = run_into(msgs, settings.build(run.site), rec, stop, on_input=on_input)
     print(f"{path}: {res.seconds:.1f} s, {res.inputs} inputs, {res.outputs} outputs, "
           f"{path.stat().st_size / 2**20:.1f} MiB")

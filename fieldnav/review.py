@@ -44,8 +44,9 @@ def session_reference(session: Session, reference: str | None, quiet: bool = Tru
     topic = "/truth" if reference in (None, "", "truth") else reference
     rows = [(d["t"], d["e"], d["n"]) for _, d, _ in session.messages(topics=[topic])]
     if len(rows) < 2:
-        raise SessionError(f"{session.path.name}: no reference: topic {topic} is empty "
-                           "(give --reference batch, a t,lat,lon / t,e,n CSV or a TUM file)")
+        what = f"topic {topic} is empty" if topic == "/truth" else f"{topic} is neither a file nor a topic of the session"
+        raise SessionError(f"{session.path.name}: no reference: {what} "
+                           "(a reference is truth, batch, a t,lat,lon / t,e,n CSV or a TUM file)")
     arr = np.array(rows, dtype=float)
     return Reference(arr[:, 0], arr[:, 1], arr[:, 2]), topic
 
@@ -95,10 +96,11 @@ def evaluate(session: Session, reference: str | None = None, quiet: bool = True)
 
 def format_eval(res: dict) -> str:
     cols = ("mean", "median", "rmse", "std", "max", "p95", "nees")
+    # 75 columns: it fits an 80-column terminal and the app's Sessions pane.
     lines = [f"{Path(res['session']).name} against {res['reference']} (horizontal error, m)",
-             f"{'estimator':<10}" + "".join(f"{c:>9}" for c in cols) + f"{'n':>8}"]
+             f"{'estimator':<10}" + "".join(f"{c:>8}" for c in cols) + f"{'n':>8}"]
     for name, m in res["estimators"].items():
-        lines.append(f"{name:<10}" + "".join(f"{m[c]:>9.3f}" for c in cols) + f"{m['count']:>8d}")
+        lines.append(f"{name:<10}" + "".join(f"{m[c]:>8.3f}" for c in cols) + f"{m['count']:>8d}")
     return "\n".join(lines)
 
 

@@ -116,6 +116,7 @@ class SessionsScreen(EngineScreen):
         m.show_site(site)
         m.set_layers(layers, {name: tuple(v[-1]) for name, v in layers.items()})
         m.fit(layers["truth"])
+        self.call_after_refresh(m.fit, layers["truth"])  # once the map has its size on screen
 
     def on_data_table_row_selected(self, event: DataTable.RowSelected) -> None:
         self.action_evaluate()  # enter on a row

@@ -69,6 +69,10 @@ def test_file_references_give_the_same_numbers(indoor, tmp_path):
     assert evaluate(s, str(enu))["estimators"]["eskf"]["rmse"] == base
     assert evaluate(s, str(ll))["estimators"]["eskf"]["rmse"] == pytest.approx(base, abs=1e-6)
     assert evaluate(s, str(tum))["estimators"]["eskf"]["rmse"] == pytest.approx(base, abs=1e-5)  # UNIX-time rounding
+    from fieldnav.sessions import SessionError
+
+    with pytest.raises(SessionError, match="neither a file nor a topic"):
+        evaluate(s, "/nosuch/ref.csv")  # an absolute path that is not there is not "an empty topic"
     bad = tmp_path / "bad.csv"
     bad.write_text("x,y\n1,2\n")
     res = subprocess.run([sys.executable, "-m", "fieldnav", "eval", str(indoor), "--reference", str(bad)],
