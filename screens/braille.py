@@ -189,6 +189,9 @@ class BrailleMap(Widget, can_focus=True):
         labels = [(e, n, "A", "anchor") for e, n, _ in self.anchor_marks]
         labels += [(e, n, HEAD_LETTERS.get(name, name[:1].upper()), name) for name, (e, n) in self.heads.items()]
         rows = canvas.render(layers, labels)
+        if h >= 3 and w >= 16:
+            rows[-1] = _overlay(rows[-1], 0, scale_bar(self.mpc))
+            rows[0] = _overlay(rows[0], w - 2, "N↑")
         self._strips = [Strip([Segment(text, style) for text, style in runs]) for runs in rows]
         self._size = Size(w, h)
         self.refresh()
@@ -204,3 +207,31 @@ class BrailleMap(Widget, can_focus=True):
     def text_rows(self) -> list[str]:
         """The map as plain text (tests, screenshots)."""
         return ["".join(seg.text for seg in strip) for strip in self._strips]
+
+
+def scale_bar(metres_per_cell: float) -> str:
+    """A scale bar of a round length (1, 2 or 5 × 10ᵏ m) some 6–15 cells long, e.g. ``├────┤ 10 m``."""
+    length = 1.0
+    for k in range(-1, 5):
+        for m in (1, 2, 5):
+            length = m * 10.0**k
+            if length / metres_per_cell >= 6:
+                cells = max(int(round(length / metres_per_cell)), 2)
+                return "├" + "─" * (cells - 2) + "┤ " + f"{length:g} m"
+    return f"{length:g} m"
+
+
+def _overlay(runs: list[tuple[str, Style]], col: int, text: str) -> list[tuple[str, Style]]:
+    """A rendered row with ``text`` written over it from column ``col`` (plain style), cut at
+    the row's end: the scale bar and the north mark sit on the map."""
+    cells = [(ch, st) for chunk, st in runs for ch in chunk]
+    for k, ch in enumerate(text):
+        if 0 <= col + k < len(cells):
+            cells[col + k] = (ch, Style(bold=True))
+    out: list[tuple[str, Style]] = []
+    for ch, st in cells:
+        if out and out[-1][1] == st:
+            out[-1] = (out[-1][0] + ch, st)
+        else:
+            out.append((ch, st))
+    return out

@@ -132,8 +132,18 @@ def test_live_screen_shows_estimators_map_and_gating(rig):
             text = rig.text()
             assert "ESKF" in text and "FGO" in text and "PF" in text and "primary" in text
             assert "steps" in text and "gating" in text
-            rows = rig.app.screen.query_one(BrailleMap).text_rows()
+            m = rig.app.screen.query_one(BrailleMap)
+            rows = m.text_rows()
             assert any("E" in r for r in rows) and any("A" in r for r in rows)  # heads and anchors, no colour needed
+            assert rows[0].endswith("N↑") and rows[-1].startswith("├")  # north mark, scale bar
+            from screens.braille import scale_bar
+
+            bar = scale_bar(m.mpc)  # a round length whose cells match the map's scale
+            metres = float(bar.split()[-2])
+            assert rows[-1].startswith(bar) and abs((len(bar.split()[0])) * m.mpc - metres) <= m.mpc
+            await pilot.press("plus")  # zoomed in, the bar stands for fewer metres
+            assert float(scale_bar(m.mpc).split()[-2]) <= metres
+            await pilot.press("minus")
             await pilot.press("2")  # FGO off
             await rig.tick(pilot, 1)
             assert rig.engine.settings.estimators == ["eskf", "pf"]
