@@ -796,3 +796,20 @@ def test_the_receivers_satellite_count_says_which_side_of_a_jump_to_believe():
         feed(off, t, (0.1, 0.0), 26, 0.6)
     late = [feed(off, t + 0.2 * (k + 1), (15.0, 0.0), 18, 1.0) for k in range(100)]
     assert late[0] and late[-1] == ""
+
+
+def test_the_covariance_floor_is_the_positive_part_of_floor_minus_cov():
+    """The closed-form 2×2 floor equals cov + the positive part of (floor − cov) from eigh."""
+    rng = np.random.default_rng(1)
+    e = Eskf()
+    for k in range(3000):
+        L, M = rng.normal(size=(2, 2)), rng.normal(size=(2, 2))
+        F, C = L @ L.T * rng.uniform(0, 3), M @ M.T * rng.uniform(0, 3)
+        if k % 10 == 1:
+            C = F.copy()
+        elif k % 10 == 2:  # axis-aligned, one direction short (the eigenvector must not flip)
+            F, C = np.diag([F[0, 0], 0.5]), np.diag([C[0, 0], 0.7])
+        e._floor = (0.0, F)
+        lam, vec = np.linalg.eigh(F - C)
+        want = C + (vec * np.maximum(lam, 0.0)) @ vec.T
+        assert e.floored(0.0, C) == pytest.approx((want[0, 0], want[0, 1], want[1, 1]), abs=1e-12)

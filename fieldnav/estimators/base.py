@@ -148,10 +148,24 @@ class FusedEstimator(Estimator):
     def floored(self, t: float, cov: np.ndarray) -> tuple[float, float, float]:
         """A 2×2 position covariance raised to the last range set's one-epoch floor (while that
         set is recent, ``FLOOR_HOLD`` s), as an Estimate's (var_e, cov_en, var_n)."""
-        if self._floor is not None and 0.0 <= t - self._floor[0] <= FLOOR_HOLD:
-            lam, vec = np.linalg.eigh(self._floor[1] - cov)
-            cov = cov + (vec * np.maximum(lam, 0.0)) @ vec.T
-        return float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+        a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+        if self._floor is None or not 0.0 <= t - self._floor[0] <= FLOOR_HOLD:
+            return a, b, c
+        # The positive part of (floor − cov), in closed form for 2×2 (numpy's eigh cost 20 µs
+        # per output, a tenth of a back-end's update).
+        f = self._floor[1]
+        da, db, dc = float(f[0, 0]) - a, float(f[0, 1]) - b, float(f[1, 1]) - c
+        mid, rad = 0.5 * (da + dc), math.hypot(0.5 * (da - dc), db)
+        hi, lo = mid + rad, mid - rad
+        if hi <= 0.0:
+            return a, b, c
+        if lo >= 0.0:
+            return a + da, b + db, c + dc
+        # One positive eigenvalue: add hi·v·vᵀ along its eigenvector v.
+        # Both (db, hi − da) and (hi − dc, db) solve (D − hi·I)v = 0; the longer is the stable one.
+        ve, vn = (db, hi - da) if abs(hi - da) >= abs(hi - dc) else (hi - dc, db)
+        k = hi / (ve * ve + vn * vn)
+        return a + k * ve * ve, b + k * ve * vn, c + k * vn * vn
 
     @abstractmethod
     def calibration(self) -> tuple[float, float]:
