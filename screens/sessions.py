@@ -39,7 +39,9 @@ class SessionsScreen(EngineScreen):
     def compose(self) -> ComposeResult:
         yield Static(id="status", classes="status", markup=False)
         yield DataTable(id="list", cursor_type="row")
-        yield Input(value="truth", id="reference", placeholder="reference: truth, batch, or a CSV / TUM file")
+        box = Input(value="truth", id="reference", placeholder="reference: truth, batch, or a CSV / TUM file")
+        box.border_title = "reference: g switches truth / batch; tab here to type a CSV or TUM file"
+        yield box
         with VerticalScroll(id="result_box"):
             yield Static("select a session and press enter to evaluate it", id="result", markup=False)
             yield BrailleMap(id="tracks")
