@@ -41,6 +41,7 @@ from fieldnav.evaluation import (
     horizontal_errors,
     metrics,
     nees_values,
+    timed_errors,
 )
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Estimate, UwbPosition, UwbRanges
@@ -152,19 +153,11 @@ def run_walk(scenario: str, seed: int, world=None,
         nees[name] = nees_values(lst, ref)
         inside[name] = int(mc.forbidden_mask(traj[:, 1], traj[:, 2]).sum()) if len(traj) else 0
         walls[name] = int(mc.crossing_mask(traj[:-1, 1:3], traj[1:, 1:3]).sum()) if len(traj) > 1 else 0
-    raw_t, raw_err = _timed_errors(trajs["gnss_raw"], ref)
-    windows = {name: window_ratios(*_timed_errors(trajs[name], ref), raw_t, raw_err)
+    raw_t, raw_err = timed_errors(trajs["gnss_raw"], ref)
+    windows = {name: window_ratios(*timed_errors(trajs[name], ref), raw_t, raw_err)
                for name in per if name in ONLINE or name == "batch"}
     return WalkResult(scenario, seed, errors, nees, inside, pipe.update_ns, trajs, walls, settled, windows,
                       world if isinstance(world, int) else None)
-
-
-def _timed_errors(traj: np.ndarray, ref: Reference) -> tuple[np.ndarray, np.ndarray]:
-    """(times, errors) of the rows the reference covers."""
-    if not len(traj):
-        return np.zeros(0), np.zeros(0)
-    _, _, ok = ref.at(traj[:, 0])
-    return traj[ok, 0], horizontal_errors(traj, ref)
 
 
 def window_ratios(t: np.ndarray, err: np.ndarray, raw_t: np.ndarray, raw_err: np.ndarray) -> np.ndarray:

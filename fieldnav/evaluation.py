@@ -45,6 +45,14 @@ def horizontal_errors(traj: np.ndarray, ref: Reference) -> np.ndarray:
     return np.hypot(traj[ok, 1] - re[ok], traj[ok, 2] - rn[ok])
 
 
+def timed_errors(traj: np.ndarray, ref: Reference) -> tuple[np.ndarray, np.ndarray]:
+    """(times, horizontal errors) of the (t, e, n) rows the reference covers."""
+    if not len(traj):
+        return np.zeros(0), np.zeros(0)
+    _, _, ok = ref.at(traj[:, 0])
+    return traj[ok, 0], horizontal_errors(traj, ref)
+
+
 def metrics(errors: np.ndarray) -> dict[str, float]:
     """mean / median / RMSE / STD / max / p95 of horizontal errors (NaN when there are none)."""
     err = np.asarray(errors, dtype=float)
@@ -147,37 +155,43 @@ def ascii_cdf(errors: dict[str, np.ndarray], width: int = 60, height: int = 12) 
     return "\n".join(lines + ["     " + legend + "   (* = overlap)"])
 
 
-def plot_cdf_png(errors: dict[str, np.ndarray], path, title: str) -> None:
-    """The error CDFs as a PNG (matplotlib, no display needed)."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
-    for name, err in errors.items():
-        x, y = ecdf(err[np.isfinite(err)])
-        ax.plot(x, y, label=name)
-    ax.set_xlabel("horizontal error (m)")
-    ax.set_ylabel("share of estimates")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-
-
-def _pyplot():
+def _figure(size: tuple[float, float]):
+    """A matplotlib figure and axes for a PNG (the Agg backend: no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    return plt
+    return plt.subplots(figsize=size, dpi=120)
+
+
+def _save(fig, ax, path, xlabel: str, ylabel: str, title: str, legend_size=None) -> None:
+    """Label, grid and legend the axes, write the PNG and free the figure."""
+    import matplotlib.pyplot as plt
+
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=legend_size)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_cdf_png(errors: dict[str, np.ndarray], path, title: str) -> None:
+    """The error CDFs as a PNG."""
+    fig, ax = _figure((6.4, 4.0))
+    for name, err in errors.items():
+        x, y = ecdf(err[np.isfinite(err)])
+        ax.plot(x, y, label=name)
+    _save(fig, ax, path, "horizontal error (m)", "share of estimates", title)
 
 
 def plot_tracks_png(site, tracks: dict[str, np.ndarray], ref: Reference, path, title: str) -> None:
     """Each estimator's track (rows t, e, n) and the reference on the site's footprints,
     anchors marked; metres east / north of the site origin, equal axes."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7.0, 6.0), dpi=120)
+    fig, ax = _figure((7.0, 6.0))
     for b in site.buildings:
         for poly in getattr(b.polygon, "geoms", [b.polygon]):
             x, y = poly.exterior.xy
@@ -196,29 +210,13 @@ def plot_tracks_png(site, tracks: dict[str, np.ndarray], ref: Reference, path, t
     ax.set_xlim(lo[0] - pad, hi[0] + pad)
     ax.set_ylim(lo[1] - pad, hi[1] + pad)
     ax.set_aspect("equal")
-    ax.set_xlabel("east (m)")
-    ax.set_ylabel("north (m)")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _save(fig, ax, path, "east (m)", "north (m)", title, 8)
 
 
 def plot_errors_png(tracks: dict[str, np.ndarray], ref: Reference, path, title: str) -> None:
     """Each estimator's horizontal error over time against the reference."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8.0, 3.6), dpi=120)
+    fig, ax = _figure((8.0, 3.6))
     for name, traj in tracks.items():
         if len(traj):
-            _, _, ok = ref.at(traj[:, 0])
-            ax.plot(traj[ok, 0], horizontal_errors(traj, ref), lw=0.8, label=name)
-    ax.set_xlabel("session time (s)")
-    ax.set_ylabel("horizontal error (m)")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+            ax.plot(*timed_errors(traj, ref), lw=0.8, label=name)
+    _save(fig, ax, path, "session time (s)", "horizontal error (m)", title, 8)

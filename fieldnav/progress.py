@@ -35,29 +35,18 @@ def progress(label: str, total: float, unit: str = "", quiet: bool = False) -> I
         yield update
 
 
-def walk_progress(label: str, t0: float, t1: float, quiet: bool = False):
-    """:func:`progress` over a walk's seconds, as an ``on_input`` callback for
+@contextmanager
+def walk_progress(label: str, t0: float, t1: float, quiet: bool = False) -> Iterator[Callable[[object], None]]:
+    """:func:`progress` over a walk's seconds; yields an ``on_input`` callback for
     :func:`fieldnav.runner.run_into` (a message's ``t`` says how far the walk has got)."""
-    return _WalkProgress(label, t0, t1, quiet)
+    with progress(label, t1 - t0, "s of walk", quiet) as update:
+        shown = -1.0
 
+        def on_input(msg: object) -> None:
+            nonlocal shown
+            done = getattr(msg, "t", t0) - t0
+            if done - shown >= 1.0:  # once per walk second: a redraw per IMU sample would cost more than the work
+                shown = done
+                update(done)
 
-class _WalkProgress:
-    def __init__(self, label: str, t0: float, t1: float, quiet: bool) -> None:
-        self._cm = progress(label, t1 - t0, "s of walk", quiet)
-        self.t0 = t0
-        self._update: Callable[..., None] = lambda completed, description="": None
-        self._shown = -1.0
-
-    def __enter__(self) -> Callable[[object], None]:
-        self._update = self._cm.__enter__()
-        return self.on_input
-
-    def __exit__(self, *exc) -> bool:
-        self._cm.__exit__(*exc)
-        return False
-
-    def on_input(self, msg: object) -> None:
-        done = getattr(msg, "t", self.t0) - self.t0
-        if done - self._shown >= 1.0:  # once per walk second: a bar redraw per IMU sample would cost more than the work
-            self._shown = done
-            self._update(done)
+        yield on_input

@@ -56,14 +56,14 @@ def batch_reference(session: Session, quiet: bool = True) -> Reference:
     K and the step detector) over the recorded inputs (a progress bar unless ``quiet``)."""
     from fieldnav.estimators import BatchSmoother
     from fieldnav.mapconstraint import MapConstraint
-    from fieldnav.messages import Estimate
+    from fieldnav.messages import Estimate, GroundTruth
     from fieldnav.pipeline import Pipeline
 
     site, st = session.site(), session.settings
     batch = BatchSmoother([a.id for a in site.anchors], site.anchor_array(), MapConstraint(site), st.fgo,
                           name="batch", walls=site.wall_segments())
     pipe = Pipeline(site.frame, [batch], st.pdr, lag=st.lag, standing_gap=st.standing_gap)
-    inputs = [m for m in session.inputs() if type(m).__name__ != "GroundTruth"]
+    inputs = [m for m in session.inputs() if not isinstance(m, GroundTruth)]
     est = []
     with walk_progress("batch", inputs[0].t if inputs else 0.0, inputs[-1].t if inputs else 0.0, quiet) as seen:
         for m in inputs:

@@ -117,7 +117,6 @@ class SessionsScreen(EngineScreen):
         layers["truth"] = np.c_[ref.e, ref.n]
         m.show_site(site)
         m.set_layers(layers, {name: tuple(v[-1]) for name, v in layers.items()})
-        m.fit(layers["truth"])
         self.call_after_refresh(m.fit, layers["truth"])  # once the map has its size on screen
 
     def on_data_table_row_selected(self, event: DataTable.RowSelected) -> None:

@@ -142,8 +142,10 @@ class FusedEstimator(Estimator):
             return
         _, jac = predict_ranges(at[0], at[1], a, self.ucfg.tag_height)
         info = (jac.T / np.square(sigma)) @ jac
-        if np.linalg.det(info) > 1e-9:
-            self._floor = (t, np.linalg.inv(info))
+        a, b, c = float(info[0, 0]), float(info[0, 1]), float(info[1, 1])
+        det = a * c - b * b
+        if det > 1e-9:
+            self._floor = (t, np.array([[c, -b], [-b, a]]) / det)
 
     def floored(self, t: float, cov: np.ndarray) -> tuple[float, float, float]:
         """A 2×2 position covariance raised to the last range set's one-epoch floor (while that
