@@ -813,3 +813,23 @@ def test_the_covariance_floor_is_the_positive_part_of_floor_minus_cov():
         lam, vec = np.linalg.eigh(F - C)
         want = C + (vec * np.maximum(lam, 0.0)) @ vec.T
         assert e.floored(0.0, C) == pytest.approx((want[0, 0], want[0, 1], want[1, 1]), abs=1e-12)
+
+
+def test_a_start_beside_a_facade_comes_once_the_longest_window_is_filled(demo_map):
+    """Walking along the West hall's sidewalk (full façade exposure, so the longest window is
+    asked for) with fixes a little slower than 1 Hz: every back-end starts within a couple of
+    seconds of that window, not when the walker leaves the façade."""
+    from fieldnav.estimators import Fgo, ParticleFilter
+
+    for f in (Eskf(map_constraint=demo_map), Fgo(map_constraint=demo_map),
+              ParticleFilter(map_constraint=demo_map)):
+        need = f.cfg.gnss.init_window_facade
+        t, e, fix_t = 0.0, -45.0, 0.0
+        while not f.initialised and t < 3 * need:
+            t += 0.5
+            e += 0.35
+            f.motion(Motion(t, 0.35, math.pi / 2))
+            if t >= fix_t:
+                f.gnss(_fix(t, e, -1.5))
+                fix_t = t + 1.05
+        assert f.initialised and t <= need + 3.0, (f.name, t)

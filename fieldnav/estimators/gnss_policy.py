@@ -252,7 +252,9 @@ class Starter:
         m = self.model
         pdr = self.pdr.copy()
         self._fixes.append((t, e, n, pdr[0], pdr[1]))
-        self._fixes = [f for f in self._fixes if t - f[0] <= m.init_window_facade]
+        # Keep a little more than the longest window asked for: fixes are not exactly periodic,
+        # and a window pruned to exactly init_window_facade would never span it at a façade.
+        self._fixes = [f for f in self._fixes if t - f[0] <= m.init_window_facade + 2.0]
         arr = np.array(self._fixes)
         fixes, track = arr[:, 1:3], arr[:, 3:5]
         med = np.median(fixes - track, axis=0) + pdr
