@@ -141,6 +141,16 @@ class MapConstraint:
             out[edge] = shapely.contains_xy(self.forbidden, e[edge], n[edge])
         return out
 
+    def allowed_mask(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """Inside the allowed building (a building, not a forbidden one), at raster accuracy."""
+        e = np.asarray(e, dtype=float)
+        n = np.asarray(n, dtype=float)
+        i, j = self._cell_index(e, n)
+        ok = (i >= 0) & (i < self._dist.shape[0]) & (j >= 0) & (j < self._dist.shape[1])
+        out = np.zeros(e.shape, bool)
+        out[ok] = self._dist[i[ok], j[ok]] <= 0.0
+        return out & ~self.forbidden_mask(e, n)
+
     def crossing_mask(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         """For steps p → q (N, 2): True where a step goes through a wall — a building's outline
         (its doorways are gaps) or an interior wall. People walk through doors, not walls.

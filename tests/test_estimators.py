@@ -6,6 +6,7 @@ import shapely
 
 from fieldnav.estimators import EnuFix, Eskf, EskfConfig
 from fieldnav.messages import Decision, GnssFix, Motion, UwbRange, UwbRanges
+from fieldnav.estimators.gnss_policy import Start
 
 
 def _fix(t, e, n):
@@ -833,3 +834,55 @@ def test_a_start_beside_a_facade_comes_once_the_longest_window_is_filled(demo_ma
                 f.gnss(_fix(t, e, -1.5))
                 fix_t = t + 1.05
         assert f.initialised and t <= need + 3.0, (f.name, t)
+
+
+def test_facade_multipath_strength_is_learned_from_the_fixes(demo_map):
+    """Two slow walks along the West hall's sidewalk (full façade exposure by the map): fixes with
+    only white noise teach that this façade hardly reflects; fixes carrying the model's own
+    worst-case multipath (5 m, 20 s) leave the share near its ceiling."""
+    from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel
+
+    model = GnssModel()
+    shares = []
+    for multipath in (0.0, model.facade_sigma):
+        rng = np.random.default_rng(4)
+        guard = GnssGuard(model, demo_map)
+        g, t, e = np.zeros(2), 0.0, -45.0
+        phi = math.exp(-1.0 / model.facade_tau)
+        while t < 180.0:
+            t += 1.0
+            e += 0.2 if e < 40 else 0.0
+            guard.walked(Motion(t, 0.2, math.pi / 2))
+            g = phi * g + multipath * math.sqrt(1 - phi * phi) * rng.normal(size=2)
+            fe, fn = e + g[0] + rng.normal(0, 0.5), -1.5 + g[1] + rng.normal(0, 0.5)
+            guard.saw(GnssFix(t, 0.0, 0.0, 0.0, h_acc=0.5), t, fe, fn)
+        shares.append(guard.facade.share)
+    assert shares[0] < 0.2 and shares[1] > 0.5, shares
+
+
+def test_a_state_held_outside_may_enter_the_lab_when_the_sensors_say_the_walker_is_in(demo_site, demo_map):
+    """The wall rule holds a state outside the Lab whose step goes through its wall (the walker
+    used the doorway a few metres on) — until the receiver has lost the sky and a range set's
+    own fix agrees inside: then the state may follow. The particle filter's walls likewise."""
+    from fieldnav.estimators import ParticleFilter
+
+    ids, anchors = [a.id for a in demo_site.anchors], demo_site.anchor_array()
+    walls = demo_site.wall_segments()
+    inside = np.array([15.0, 3.0])
+    d = np.sqrt(((anchors[:, :2] - inside) ** 2).sum(1) + (1.3 - anchors[:, 2]) ** 2)
+    f = Eskf(ids, anchors, demo_map, walls=walls)
+    f._init(0.0, 10.0, -1.5, 1.0)
+    f.guard.saw(GnssFix(0.0, 0.0, 0.0, 0.0, num_sv=14), 0.0)  # the sky, just before the door
+    f.uwb_ranges(UwbRanges(1.0, tuple(UwbRange(i, float(r)) for i, r in zip(ids, d))))
+    assert f.walled((10.0, -1.5), 10.0, 0.8, 1.0)  # the sky was seen a second ago
+    f.uwb_ranges(UwbRanges(5.0, tuple(UwbRange(i, float(r)) for i, r in zip(ids, d))))
+    assert not f.walled((10.0, -1.5), 10.0, 0.8, 5.0)  # sky lost, the ranges agree inside
+    assert f.walled((10.0, -1.5), 10.0, 0.8, 5.0 + 2 * f.cfg.gnss.uwb_recent)  # ranges gone quiet
+    assert f.walled((10.0, 0.8), 10.0, -1.5, 5.0)  # leaving without the sky: held in
+
+    pf = ParticleFilter(ids, anchors, demo_map, walls=walls)
+    pf._seed(Start(0.0, 12.0, -0.5, 0.2))
+    pf.guard.saw(GnssFix(0.0, 0.0, 0.0, 0.0, num_sv=14), 0.0)
+    pf._uwb_inside = 5.0
+    pf.motion(Motion(5.0, 1.5, 0.0, 1.0, 0))  # every particle's step north ends inside the Lab
+    assert pf.w.max() / pf.w.min() < 1e3  # no particle weighed down for the wall

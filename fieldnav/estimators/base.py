@@ -72,9 +72,10 @@ class Estimator(ABC):
 _last_set: tuple[object, np.ndarray | None] = (None, None)
 
 
-def set_residuals(msg: UwbRanges, r: np.ndarray, a: np.ndarray, cfg) -> np.ndarray | None:
-    """Residuals of a range set at its own robust trilateration (None without redundancy or a
-    trusted fix); the back-ends of one pipeline see the same message, so it is solved once."""
+def set_fix(msg: UwbRanges, r: np.ndarray, a: np.ndarray, cfg):
+    """A range set's own robust trilateration when it has redundancy (≥ 4 ranges, 3 agreeing,
+    a usable geometry), else None; the back-ends of one pipeline see the same message, so it is
+    solved once."""
     global _last_set
     if _last_set[0] is msg:
         return _last_set[1]
@@ -84,7 +85,7 @@ def set_residuals(msg: UwbRanges, r: np.ndarray, a: np.ndarray, cfg) -> np.ndarr
     if len(r) >= 4:
         fix = trilaterate(r, a, cfg, tuple(a[:, :2].mean(axis=0)))
         if fix is not None and fix.agree >= 3 and fix.hdop <= cfg.max_hdop:
-            out = np.asarray(fix.residuals, float)
+            out = fix
     _last_set = (msg, out)
     return out
 
@@ -111,6 +112,7 @@ class FusedEstimator(Estimator):
         self.initialised = False
         self._held_uwb: UwbRanges | None = None  # the last range set heard before the start
         self._ranges_at = -math.inf  # the last range set this back-end used
+        self._uwb_inside = -math.inf  # the last range set whose own fix agreed inside the allowed building
         self._floor: tuple[float, np.ndarray] | None = None  # (t, covariance) see note_ranges
 
     def range_inflation(self, msg: UwbRanges, idx: list[int], r: np.ndarray, a: np.ndarray,
@@ -123,9 +125,13 @@ class FusedEstimator(Estimator):
         range's own. Sets of fewer than four ranges have no redundancy to show it and teach
         nothing. The learned sigmas also set the reported covariance's floor
         (:meth:`note_ranges`) at the state's position ``at``."""
-        res = set_residuals(msg, r, a, self.ucfg)
-        if res is not None:
+        fix = set_fix(msg, r, a, self.ucfg)
+        if fix is not None:
+            res = np.asarray(fix.residuals, float)
             self.range_noise.learn(msg.t, idx, res, np.full(len(r), self.ucfg.max_residual))
+            if (self.map is not None and self.guard.exposure(fix.e, fix.n) < 0
+                    and float(np.sqrt(np.mean(res * res))) <= self.guard.model.uwb_init_residual):
+                self._uwb_inside = msg.t
         infl = self.range_noise.inflation(idx, sigma)
         self.note_ranges(msg.t, at, a, sigma * infl)
         return infl if self.cfg.uwb_learn else np.ones(len(r))
@@ -210,14 +216,25 @@ class FusedEstimator(Estimator):
 
     def walled(self, prev: tuple[float, float] | None, e: float, n: float, t: float) -> bool:
         """Whether the map's wall rule holds a move of the state from ``prev`` to (e, n): it went
-        through a wall — unless it leaves the allowed building while the receiver sees the sky.
-        Then the walker is outside and the state was wrong to be in: holding it in would push a
-        state that drifted into the building beside a walker on the sidewalk back in at every
-        step, further from the walker each time."""
+        through a wall — unless it crosses the allowed building's outline the way the sensors
+        say the walker went. Leaving while the receiver sees the sky: the walker is outside, and
+        holding the state in would push a state that drifted into the building beside a walker
+        on the sidewalk back in at every step. Entering while the receiver has lost the sky and a
+        range set's own fix agrees inside: the walker is in, through a door the lossy map has
+        elsewhere or a state a few metres beside it, and holding the state out would leave it
+        pacing the façade while the ranges call from inside."""
         if prev is None or self.map is None or not self.map.crosses_wall(prev[0], prev[1], e, n):
             return False
-        leaving = self.guard.exposure(prev[0], prev[1]) < 0 <= self.guard.exposure(e, n)
-        return not (leaving and not self.guard.indoors(prev[0], prev[1], t))
+        was, now = self.guard.exposure(prev[0], prev[1]), self.guard.exposure(e, n)
+        if was < 0 <= now:
+            return self.guard.indoors(prev[0], prev[1], t)
+        return not (now < 0 <= was and self.may_enter(t))
+
+    def may_enter(self, t: float) -> bool:
+        """Whether the sensors say the walker is inside the allowed building now: the receiver
+        has lost the sky and a range set's own fix agreed inside (:meth:`walled`)."""
+        m = self.guard.model
+        return t - self.guard.sky_seen >= m.sky_recent and t - self._uwb_inside <= m.uwb_recent
 
     def map_fix(self, t: float, e: float, n: float) -> tuple[list[Gating], float, float, float, bool]:
         """The building map's verdict on a fix: (decisions, e, n, sigma scale, usable).

@@ -137,7 +137,7 @@ class Eskf(FusedEstimator):
             # Correlated GNSS error: slow (minutes) in the open; near a façade multipath adds a
             # larger, faster-decorrelating part, so the state's sigma and time constant follow
             # the façade exposure the map gives at the current position.
-            sd, tau = c.gnss.correlated(self.guard.exposure(self.x[E], self.x[N]))
+            sd, tau = self.guard.correlated(self.x[E], self.x[N])
             phi = math.exp(-dt / tau)
             self.x[GE:] *= phi
             P[GE:, :] *= phi
@@ -150,6 +150,7 @@ class Eskf(FusedEstimator):
     def motion(self, m: Motion) -> list[Gating]:
         if not math.isfinite(m.psi) or not math.isfinite(m.length) or m.length < 0:
             return [Gating(m.t, self.name, "pdr", Decision.REJECTED, "non-finite step")]
+        self.guard.walked(m)
         self._advance(m.t)
         if not self.initialised:
             self.starter.motion(m)
@@ -186,7 +187,7 @@ class Eskf(FusedEstimator):
         if not (math.isfinite(fix.e) and math.isfinite(fix.n)):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
         e, n, scale = fix.e, fix.n, 1.0
-        self.guard.saw(fix.raw, t)
+        self.guard.saw(fix.raw, t, fix.e, fix.n)
         start = self.relocator.offer(t, e, n)
         if start is not None:
             self._advance(t)
@@ -376,7 +377,7 @@ class Eskf(FusedEstimator):
         to what a mis-set K or a misaligned plate can be."""
         c, x = self.cfg, self.x
         if c.gnss_bias:
-            sd, _ = c.gnss.correlated(max(self.guard.exposure(x[E], x[N]), 0.0))
+            sd, _ = self.guard.correlated(x[E], x[N])
             lim = c.gnss_bias_bound * sd
             mag = math.hypot(x[GE], x[GN])
             if mag > lim:

@@ -45,6 +45,13 @@ class GnssModel:
     # paid on the development worlds (docs/RESULTS.md, "Estimator constants").
     jump_sv_step: int = 0
     jump_hold: float = 60.0
+    # Façade multipath learned (FacadeNoise): the map says how close a building is, not how
+    # much its reflections hurt. facade_sigma is the ceiling; the learned share of its variance
+    # starts at 1, held as strongly as facade_prior windows of facade_window s of fixes.
+    facade_learn: bool = True
+    facade_window: float = 30.0
+    facade_prior: float = 3.0
+    facade_min: float = 0.05
     # Start
     init_fixes: int = 5  # fixes needed to start from GNSS
     init_window: float = 1.0  # s of consistent fixes to start in the open ...
@@ -60,10 +67,12 @@ class GnssModel:
     hacc_prior_count: float = 20.0  # ... held as strongly as this many fixes
     hacc_memory: float = 600.0  # fixes: the learning forgets older ones (2 min at 5 Hz)
 
-    def correlated(self, exposure: float) -> tuple[float, float]:
-        """Steady-state sigma (m) and time constant (s) of the correlated error at an exposure."""
+    def correlated(self, exposure: float, share: float = 1.0) -> tuple[float, float]:
+        """Steady-state sigma (m) and time constant (s) of the correlated error at an exposure,
+        with ``share`` of the façade part's variance (learned: :class:`FacadeNoise`)."""
         x = max(exposure, 0.0)
-        return math.hypot(self.bias_sd, x * self.facade_sigma), self.bias_tau + x * (self.facade_tau - self.bias_tau)
+        return (math.hypot(self.bias_sd, x * self.facade_sigma * math.sqrt(share)),
+                self.bias_tau + x * (self.facade_tau - self.bias_tau))
 
     def averaged_sd(self, exposure: float, span: float) -> float:
         """Sigma (m, per axis) of the correlated error left in the mean of fixes over ``span``
@@ -131,8 +140,20 @@ class GnssGuard:
         self._level: tuple[float, float] | None = None  # satellites and hAcc of the fixes outside a jump (~10 s EMA)
         self._jump_level: tuple[float, float] | None = None  # ... at the jump's start
         self.recovered = False  # the last jump ended on better fixes: the state followed multipath
+        self.facade = FacadeNoise(model)
 
-    def saw(self, fix: GnssFix, t: float) -> None:
+    def walked(self, m: Motion) -> None:
+        """Every PDR increment, started or not (the façade learning fits fixes onto the walk)."""
+        self.facade.motion(m)
+
+    def correlated(self, e: float, n: float) -> tuple[float, float]:
+        """The correlated error's sigma and time constant at (e, n), façade part as learned."""
+        return self.model.correlated(self.exposure(e, n), self.facade.share)
+
+    def saw(self, fix: GnssFix, t: float, e: float = math.nan, n: float = math.nan) -> None:
+        """Every fix (``e``, ``n``: in the local frame), before any decision on it."""
+        if math.isfinite(e) and math.isfinite(n):
+            self.facade.fix(t, e, n, self.exposure(e, n))
         if fix.num_sv >= self.model.sky_num_sv:
             self.sky_seen = t
         self._fix = fix
@@ -174,7 +195,7 @@ class GnssGuard:
         if prev is None:
             return ""
         dt = max(t - prev[0], 0.0)
-        sd, tau = m.correlated(self.exposure(e, n))
+        sd, tau = self.correlated(e, n)
         tol = m.continuity_tol + 3.0 * sd * math.sqrt(2.0 * min(dt / tau, 1.0)) + 0.3 * (scale - 1.0)
         if self._jump_base is not None:
             t0, base = self._jump_base
@@ -209,6 +230,86 @@ class GnssGuard:
         """Whether a jump just ended on better fixes (then the state, not the fixes, is off)."""
         out, self.recovered = self.recovered, False
         return out
+
+
+def retained(span: float, tau: float, count: int = 30) -> float:
+    """Share of a Gauss–Markov error's variance (time constant ``tau``) left in ``count`` samples
+    over ``span`` seconds once their mean and linear trend are fitted out — what a fit of the
+    walked track onto the fixes (offset, rotation, scale: a straight walk's trend) leaves of it."""
+    t = np.linspace(0.0, span, count)
+    c = np.exp(-np.abs(t[:, None] - t[None, :]) / tau)
+    x = np.stack([np.ones(count), t - t.mean()], axis=1)
+    m = np.eye(count) - x @ np.linalg.solve(x.T @ x, x.T)
+    return float(np.trace(m @ c @ m)) / count
+
+
+class FacadeNoise:
+    """How strong façade multipath is where this walker walks, learned from the fixes themselves.
+
+    The model's façade sigma is the worst a building does; a low building, a wide street or a
+    lucky receiver does far less, and an estimator that assumes the worst dead-reckons past good
+    fixes. Every ``facade_window``/3 s the last ``facade_window`` s of fixes are fitted onto the
+    raw PDR track (:func:`fit_track`: offset, rotation, scale — which also absorbs the PDR's own
+    heading and scale error). What the fixes scatter by about the fitted track, less their white
+    part (from consecutive fixes, in which a correlated error cancels) and less the open-sky
+    part the model keeps, is the façade error the window showed; the model predicts its
+    exposure² · facade_sigma² · :func:`retained`. The learned share is the ratio of the two
+    (sums over windows, forgetting older ones, the prior as ``facade_prior`` windows of full
+    exposure), bounded to [facade_min, 1]. Robust statistics (medians) throughout: a multipath
+    jump in the window is for the jump detector.
+    """
+
+    MEMORY = 20  # windows (~200 s)
+
+    def __init__(self, model: GnssModel) -> None:
+        self.model = model
+        m = model
+        self._rf = retained(m.facade_window, m.facade_tau)
+        self._rb = retained(m.facade_window, m.bias_tau)
+        full = self._rf * m.facade_sigma**2
+        self._num = self._den = m.facade_prior * full
+        self.share = 1.0
+        self.pdr = np.zeros(2)
+        self._rows: list[tuple[float, float, float, float, float, float]] = []  # t, e, n, pdr e, pdr n, exposure
+        self._next = -math.inf
+
+    def motion(self, m: Motion) -> None:
+        if math.isfinite(m.psi) and math.isfinite(m.length):
+            d = m.length * m.fraction
+            self.pdr += (d * math.sin(m.psi), d * math.cos(m.psi))
+
+    def fix(self, t: float, e: float, n: float, exposure: float) -> None:
+        """Offer a fix (local frame) taken at façade ``exposure`` (< 0: indoors, not used)."""
+        m = self.model
+        if not (m.facade_learn and math.isfinite(e) and math.isfinite(n)) or exposure < 0:
+            self._rows = []
+            return
+        self._rows.append((t, e, n, float(self.pdr[0]), float(self.pdr[1]), exposure))
+        self._rows = [r for r in self._rows if t - r[0] <= m.facade_window]
+        if t < self._next or t - self._rows[0][0] < 0.8 * m.facade_window or len(self._rows) < 15:
+            return
+        self._next = t + m.facade_window / 3.0
+        self._learn(np.array(self._rows))
+
+    def _learn(self, arr: np.ndarray) -> None:
+        m = self.model
+        x = float(np.mean(arr[:, 5]))
+        if x < 0.3:
+            return  # too far from any building to say anything about its reflections
+        fixes, track = arr[:, 1:3], arr[:, 3:5]
+        theta, scale, offset, _ = fit_track(track, fixes, m.init_spread)
+        ct, st = math.cos(theta), math.sin(theta)
+        placed = track @ (scale * np.array([[ct, st], [-st, ct]])) + offset
+        res = fixes - placed
+        ln4 = 2.0 * math.log(2.0)  # median |r|² of a 2-D Gaussian over its per-axis variance
+        total = float(np.median((res * res).sum(1))) / ln4
+        d = np.diff(res, axis=0)
+        white = 0.5 * float(np.median((d * d).sum(1))) / ln4
+        seen = max(total - white - self._rb * m.bias_sd**2, 0.0)
+        k = 1.0 - 1.0 / self.MEMORY
+        self._num = k * self._num + seen
+        self._den = k * self._den + self._rf * (x * m.facade_sigma) ** 2
+        self.share = min(max(self._num / self._den, m.facade_min), 1.0)
 
 
 @dataclass(frozen=True)

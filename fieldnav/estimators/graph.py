@@ -187,7 +187,7 @@ class GraphBackend(FusedEstimator):
         self.values.insert(X(0), self.pose)
         self.factors.add(gtsam.PriorFactorPose2(X(0), self.pose, gtsam.noiseModel.Diagonal.Sigmas(
             np.array([st.sd, st.sd, c.init_heading_sd]))))
-        sd, _ = c.gnss.correlated(max(self.guard.exposure(st.e, st.n), 0.0))
+        sd, _ = self.guard.correlated(st.e, st.n)
         self.values.insert(S(0), float(st.scale))
         self.factors.add(gtsam.PriorFactorDouble(S(0), float(st.scale), gtsam.noiseModel.Isotropic.Sigma(1, c.init_scale_sd)))
         self.scale = float(st.scale)
@@ -208,6 +208,7 @@ class GraphBackend(FusedEstimator):
     def motion(self, m: Motion) -> list[Gating]:
         if not (math.isfinite(m.psi) and math.isfinite(m.length)) or m.length < 0:
             return [Gating(m.t, self.name, "pdr", Decision.REJECTED, "non-finite step")]
+        self.guard.walked(m)
         theta_pdr = math.pi / 2 - m.psi  # the PDR heading as a Pose2 angle (CCW from east)
         if not self.initialised:
             self.starter.motion(m)
@@ -249,7 +250,7 @@ class GraphBackend(FusedEstimator):
         self.stamps[S(k1)] = self._stamp(m.t, k1)
         # Correlated GNSS error: Gauss–Markov from node to node, its sigma and time constant set
         # by the façade exposure where the walker is.
-        sd, tau = c.gnss.correlated(self.guard.exposure(guess.x(), guess.y()))
+        sd, tau = self.guard.correlated(guess.x(), guess.y())
         phi = math.exp(-dt / tau)
         self.values.insert(G(k1), phi * self.g)
         self.factors.add(gm_factor(G(k0), G(k1), phi, sd * math.sqrt(1 - phi * phi) + 1e-3))
@@ -288,7 +289,7 @@ class GraphBackend(FusedEstimator):
         t = fix.t
         if not (math.isfinite(fix.e) and math.isfinite(fix.n)):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
-        self.guard.saw(fix.raw, t)
+        self.guard.saw(fix.raw, t, fix.e, fix.n)
         if not self.initialised:
             st, why = self.starter.gnss(t, fix.e, fix.n)
             if st is None:
@@ -312,7 +313,7 @@ class GraphBackend(FusedEstimator):
         sigma = m.indoor_sigma if indoors else self.fix_noise.sigma(fix.raw.h_acc) * scale
         # Whether the fix fits the position, its correlated error at the prior's sigma (not at
         # the estimated one: the smoother's error variable absorbs a lost position).
-        gsd, _ = m.correlated(max(self.guard.exposure(here[0], here[1]), 0.0))
+        gsd, _ = self.guard.correlated(here[0], here[1])
         nu0 = np.array([e, n]) - here
         nis = float(nu0 @ np.linalg.solve(self._bP + np.eye(2) * (sigma**2 + gsd**2), nu0))
         if not indoors and not reason and nis <= self.cfg.gnss_agree:

@@ -119,7 +119,7 @@ class ParticleFilter(FusedEstimator):
         c = self.cfg
         self._rw_dt += dt  # bias and scale random walks are drawn at the next step (fewer draws)
         e, nn = self._mean()
-        sd, tau = c.gnss.correlated(self.guard.exposure(e, nn))
+        sd, tau = self.guard.correlated(e, nn)
         phi = math.exp(-dt / tau)
         self.g *= phi
         self.g_var = phi * phi * self.g_var + sd * sd * (1 - phi * phi)
@@ -129,6 +129,7 @@ class ParticleFilter(FusedEstimator):
     def motion(self, m: Motion) -> list[Gating]:
         if not (math.isfinite(m.psi) and math.isfinite(m.length)) or m.length < 0:
             return [Gating(m.t, self.name, "pdr", Decision.REJECTED, "non-finite step")]
+        self.guard.walked(m)
         self._advance(m.t)
         if not self.initialised:
             self.starter.motion(m)
@@ -165,6 +166,9 @@ class ParticleFilter(FusedEstimator):
             # the cloud follows them in. A building is softer: a whole cloud inside one must
             # survive until the fixes lead it out.
             through = self.map.crossing_mask(self._p_step, self.p)
+            if through.any() and self.may_enter(m.t):  # into the allowed building (see walled)
+                entering = self.map.allowed_mask(self.p[:, 0], self.p[:, 1]) & ~self.map.allowed_mask(*self._p_step.T)
+                through &= ~entering
             if through.any():
                 self.logw[through] += math.log(self.cfg.wall_weight)
         self._p_step = self.p.copy()
@@ -185,7 +189,7 @@ class ParticleFilter(FusedEstimator):
         t = fix.t
         if not (math.isfinite(fix.e) and math.isfinite(fix.n)):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
-        self.guard.saw(fix.raw, t)
+        self.guard.saw(fix.raw, t, fix.e, fix.n)
         self._advance(t)
         if not self.initialised or self._pending_reseed:
             start, why = self.starter.gnss(t, fix.e, fix.n)
