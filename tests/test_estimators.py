@@ -886,3 +886,40 @@ def test_a_state_held_outside_may_enter_the_lab_when_the_sensors_say_the_walker_
     pf._uwb_inside = 5.0
     pf.motion(Motion(5.0, 1.5, 0.0, 1.0, 0))  # every particle's step north ends inside the Lab
     assert pf.w.max() / pf.w.min() < 1e3  # no particle weighed down for the wall
+
+
+def test_a_state_whose_gnss_error_absorbed_an_offset_is_re_acquired():
+    """A state 10 m off whose GNSS error state holds the 10 m (its bound raised to allow it)
+    accepts every clean fix and claims a small sigma; the integrity monitor's windows of fixes
+    find it and move it, after the time a multipath jump is held off. The same walk without the
+    offset is left alone."""
+    for offset in (10.0, 0.0):
+        f = Eskf(config=EskfConfig(gnss_bias_bound=10.0))
+        f._init(0.0, -offset, 0.0, 0.3)
+        f.x[4] = offset  # the GNSS error state took the offset
+        f.P[4, 4] = f.P[5, 5] = 0.3**2
+        rng = np.random.default_rng(2)
+        t, e, out = 0.0, 0.0, []
+        for k in range(120):
+            t += 0.5
+            e += 0.7
+            f.motion(Motion(t, 0.7, math.pi / 2))
+            out += f.gnss(_fix(t, e + rng.normal(0, 0.5), rng.normal(0, 0.5)))
+        moved = [o for o in out if "integrity" in o.reason]
+        assert len(moved) == (1 if offset else 0), [o.reason for o in moved]
+        if offset:
+            assert moved[0].t >= f.cfg.gnss.jump_timeout
+        est = f.estimate(t)
+        assert math.hypot(est.e - e, est.n) < 1.5
+
+
+def test_a_particles_gnss_error_is_bounded(demo_map):
+    """A particle's GNSS error cannot grow past gnss_bias_bound sigmas of its steady state."""
+    from fieldnav.estimators import ParticleFilter
+
+    pf = ParticleFilter()
+    pf._seed(Start(0.0, 0.0, 0.0, 0.5))
+    pf.g[:] = (40.0, 0.0)
+    pf._bound_g(0.0, 0.0)
+    sd, _ = pf.guard.correlated(0.0, 0.0)
+    assert np.allclose(np.hypot(*pf.g.T), pf.cfg.gnss_bias_bound * sd)

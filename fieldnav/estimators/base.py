@@ -201,6 +201,16 @@ class FusedEstimator(Estimator):
             return []
         return self.uwb_ranges(msg)
 
+    def integrity_here(self, t: float) -> tuple[float, float, float] | None:
+        """The state for the integrity monitor (:class:`Relocator`): east, north and per-axis
+        variance — None before the start, indoors, or while ranges from inside hold it."""
+        est = self.estimate(t) if self.initialised else None
+        if est is None or self.guard.indoors(est.e, est.n, t):
+            return None
+        if t - self._ranges_at < self.guard.model.uwb_recent and not self.outside(est.e, est.n):
+            return None
+        return est.e, est.n, 0.5 * (est.cov[0] + est.cov[2])
+
     def outside(self, e: float, n: float) -> bool:
         """Whether the map puts (e, n) outside the allowed building (False without a map). Its
         ranges to the anchors inside pass the building's envelope, whose excess (metres through

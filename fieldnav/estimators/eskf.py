@@ -151,11 +151,11 @@ class Eskf(FusedEstimator):
         if not math.isfinite(m.psi) or not math.isfinite(m.length) or m.length < 0:
             return [Gating(m.t, self.name, "pdr", Decision.REJECTED, "non-finite step")]
         self.guard.walked(m)
+        self.relocator.motion(m)
         self._advance(m.t)
         if not self.initialised:
             self.starter.motion(m)
             return []
-        self.relocator.motion(m)
         c = self.cfg
         base = m.length * m.fraction
         psi = m.psi - self.x[B]
@@ -188,12 +188,11 @@ class Eskf(FusedEstimator):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
         e, n, scale = fix.e, fix.n, 1.0
         self.guard.saw(fix.raw, t, fix.e, fix.n)
-        start = self.relocator.offer(t, e, n)
+        self._advance(t)
+        start = self.relocator.offer(t, e, n, self.integrity_here(t))
         if start is not None:
-            self._advance(t)
             return self._relocate(start)
         if not self.initialised:
-            self._advance(t)
             start, why = self.starter.gnss(t, e, n)
             if start is None:
                 return [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
@@ -276,7 +275,7 @@ class Eskf(FusedEstimator):
             self.P[GE:, :] = 0.0
             self.P[:, GE:] = 0.0
             self.P[GE, GE] = self.P[GN, GN] = self.cfg.gnss.bias_sd**2
-        g = Gating(st.t, self.name, "gnss", Decision.ACCEPTED, f"re-acquired after long rejection, moved {d:.1f} m: {st.note}")
+        g = Gating(st.t, self.name, "gnss", Decision.ACCEPTED, f"re-acquired, moved {d:.1f} m: {st.note}")
         return [g] + self._apply_map(st.t)
 
     # ------------------------------------------------------------------------ UWB

@@ -159,7 +159,7 @@ class Fgo(GraphBackend):
         self.cov = np.eye(2) * st.sd**2
         self._delta[:] = 0.0
         self._bridge_from_node()
-        return [Gating(st.t, self.name, "gnss", Decision.ACCEPTED, f"re-acquired after long rejection, moved {d:.1f} m: {st.note}")]
+        return [Gating(st.t, self.name, "gnss", Decision.ACCEPTED, f"re-acquired, moved {d:.1f} m: {st.note}")]
 
     def _rebuild(self, t: float, exc: Exception) -> None:
         """gtsam gave up: start a fresh smoother at the last good estimate; the walk goes on."""

@@ -15,7 +15,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -61,6 +61,10 @@ class GnssModel:
     # Re-acquisition (Relocator)
     reacquire_after: float = 25.0  # s of continuous GNSS rejection before the state is given up ...
     uwb_recent: float = 2.0  # ... unless UWB this recent holds it
+    # Integrity monitor (Relocator.offer): a state this far from windows of fixes (χ² in 2 dof at
+    # 0.999 on both sigmas, and at least integrity_min), two in a row for jump_timeout, is re-acquired.
+    integrity_chi2: float = 13.8
+    integrity_min: float = 3.0  # m
 
     # Fix noise learned per hAcc level (FixNoise)
     hacc_prior_ratio: float = 2.0  # prior: a fix is off by twice the hAcc it claims ...
@@ -74,14 +78,15 @@ class GnssModel:
         return (math.hypot(self.bias_sd, x * self.facade_sigma * math.sqrt(share)),
                 self.bias_tau + x * (self.facade_tau - self.bias_tau))
 
-    def averaged_sd(self, exposure: float, span: float) -> float:
+    def averaged_sd(self, exposure: float, span: float, share: float = 1.0) -> float:
         """Sigma (m, per axis) of the correlated error left in the mean of fixes over ``span``
         seconds: a Gauss–Markov error with time constant τ averages down only as
         σ²·(2τ/T)·(1 − (τ/T)(1 − e^(−T/τ))) — over 20 s at a façade (τ 20 s) it keeps 86 % of
-        its sigma, so a start there must not claim much better."""
+        its sigma, so a start there must not claim much better. ``share``: of the façade part's
+        variance, as learned (:class:`FacadeNoise`)."""
         x = max(exposure, 0.0)
         out = 0.0
-        for sd, tau in ((self.bias_sd, self.bias_tau), (x * self.facade_sigma, self.facade_tau)):
+        for sd, tau in ((self.bias_sd, self.bias_tau), (x * self.facade_sigma * math.sqrt(share), self.facade_tau)):
             r = max(span, 1e-3) / tau
             out += sd * sd * min((2.0 / r) * (1.0 - (1.0 - math.exp(-r)) / r), 1.0)
         return math.sqrt(out)
@@ -375,7 +380,7 @@ class Starter:
         rot = scale * np.array([[ct, st], [-st, ct]])
         shift = self._admissible_shift(track @ rot + offset)
         pos = pdr @ rot + offset + shift
-        sd = max(math.hypot(m.white_sigma, 1.5 * spread, m.averaged_sd(expo, span)), 1.0)
+        sd = max(math.hypot(m.white_sigma, 1.5 * spread, m.averaged_sd(expo, span, self.guard.facade.share)), 1.0)
         self._fixes = []
         moved = f", moved {math.hypot(*shift):.1f} m out of buildings" if shift.any() else ""
         return Start(t, float(pos[0]), float(pos[1]), sd, theta, scale, "gnss",
@@ -416,28 +421,44 @@ class Starter:
 
 
 class Relocator:
-    """Re-acquisition of a state that every fix has disagreed with for ``reacquire_after``
-    seconds (outdoors, no UWB holding it): the state is what is wrong, so a fresh
-    :class:`Starter` collects the coming fixes against the walked track and offers a new start,
-    as at the beginning of a walk. The one fix at hand may carry tens of metres of multipath:
-    a state moved onto it would be lost again."""
+    """Re-acquisition of a state that is wrong, as at the beginning of a walk: a
+    :class:`Starter` collects the coming fixes against the walked track and offers a new start
+    (the one fix at hand may carry tens of metres of multipath: a state moved onto it would be
+    lost again). Two ways to find a state wrong:
+
+    * every fix has disagreed with it for ``reacquire_after`` seconds (outdoors, no UWB holding
+      it), or a jump ended on better fixes;
+    * the integrity monitor: a Starter of its own runs all along, and when — the fixes being
+      accepted — its windows put the walker further from the state than both their sigmas allow (``integrity_chi2``,
+      ``integrity_min``) two in a row and for longer than a multipath jump is held off
+      (``jump_timeout``), the state is re-acquired at the last. A state
+      whose GNSS error absorbed an offset accepts every fix while tens of metres off and
+      claiming a small sigma; no gate sees it, a window of fixes fitted to the walk does.
+    """
 
     def __init__(self, model: GnssModel, guard: GnssGuard, has_anchors: bool, uwb: UwbConfig | None = None) -> None:
         self.model, self.guard, self.has_anchors, self.ucfg = model, guard, has_anchors, uwb
         self.since: float | None = None  # start of the current run of rejected fixes
         self.starter: Starter | None = None  # collecting fixes for a new start
+        self.watch = Starter(model, guard, has_anchors, uwb)  # the integrity monitor's windows
+        self._far: tuple[float, int] | None = None  # since when, and how many windows in a row, far from the state
 
     def rejected(self, t: float, e: float, n: float, indoors: bool, last_uwb: float) -> str:
         """A fix (raw e, n) was refused. Returns a note for the gating record when the state is
         given up now."""
-        if self.since is None:
-            self.since = t
+        self.refused(t)
         if self.starter is not None or indoors or t - last_uwb < self.model.uwb_recent \
                 or t - self.since <= self.model.reacquire_after:
             return ""
         self.starter = Starter(self.model, self.guard, self.has_anchors, self.ucfg)
         self.starter.gnss(t, e, n)
         return "; lost for long: re-acquiring from the coming fixes"
+
+    def refused(self, t: float) -> None:
+        """A fix was refused (the run of refusals starts): the integrity monitor waits, the
+        jump detector and the gates are judging these fixes."""
+        if self.since is None:
+            self.since = t
 
     def restart(self, t: float, e: float, n: float) -> str:
         """Give the state up now (better fixes after a jump: it followed multipath)."""
@@ -453,15 +474,37 @@ class Relocator:
     def motion(self, m: Motion) -> None:
         if self.starter is not None:
             self.starter.motion(m)
+        self.watch.motion(m)
 
-    def offer(self, t: float, e: float, n: float) -> Start | None:
-        """Every raw fix while collecting; the new start once the window is long and consistent."""
-        if self.starter is None:
+    def offer(self, t: float, e: float, n: float, here: tuple[float, float, float] | None = None) -> Start | None:
+        """Every raw fix; a new start once a window is long and consistent — while collecting
+        for a lost state, or when the monitor finds the state (``here``: e, n and per-axis
+        variance; None when UWB or the building holds it) far from its windows."""
+        if self.starter is not None:
+            st, _ = self.starter.gnss(t, e, n)
+            if st is not None:
+                self.agreed()
+            return st
+        st, _ = self.watch.gnss(t, e, n)
+        if self.since is not None:
+            self._far = None  # fixes are being refused: whether they or the state are wrong is
+            return None  # for the jump detector and the long-rejection rule above
+        if st is None or here is None:
             return None
-        st, _ = self.starter.gnss(t, e, n)
-        if st is not None:
-            self.agreed()
-        return st
+        d2 = (st.e - here[0]) ** 2 + (st.n - here[1]) ** 2
+        m = self.model
+        if not (d2 > m.integrity_chi2 * (st.sd**2 + here[2]) and d2 > m.integrity_min**2):
+            self._far = None
+            return None
+        if self._far is None:
+            self._far = (t, 0)
+        self._far = (self._far[0], self._far[1] + 1)
+        if self._far[1] < 2 or t - self._far[0] < m.jump_timeout:
+            return None  # a multipath jump the jump detector is holding off lasts up to that
+        self.agreed()
+        self._far = None
+        return replace(st, note=f"{math.sqrt(d2):.1f} m from two windows of fixes while claiming "
+                                f"{math.sqrt(here[2]):.1f} m (integrity)")
 
 
 def fit_track(track: np.ndarray, fixes: np.ndarray, scale_m: float, max_angle_sd: float = math.radians(4.0),

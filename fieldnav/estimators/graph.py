@@ -209,13 +209,13 @@ class GraphBackend(FusedEstimator):
         if not (math.isfinite(m.psi) and math.isfinite(m.length)) or m.length < 0:
             return [Gating(m.t, self.name, "pdr", Decision.REJECTED, "non-finite step")]
         self.guard.walked(m)
+        if self.relocator is not None:
+            self.relocator.motion(m)
         theta_pdr = math.pi / 2 - m.psi  # the PDR heading as a Pose2 angle (CCW from east)
         if not self.initialised:
             self.starter.motion(m)
             self._theta_prev = theta_pdr
             return []
-        if self.relocator is not None:
-            self.relocator.motion(m)
         d = m.length * m.fraction * self.scale
         # Dead reckoning of the newest node's heading, turned by the PDR's relative heading.
         th = self.pose.theta() + wrap(theta_pdr - self._theta_prev)
@@ -296,7 +296,7 @@ class GraphBackend(FusedEstimator):
                 return [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
             return self._start(st) + self.catch_up(t)
         if self.relocator is not None:
-            st = self.relocator.offer(t, fix.e, fix.n)
+            st = self.relocator.offer(t, fix.e, fix.n, self.integrity_here(t))
             if st is not None:
                 return self._relocate(st)
         e, n, scale = fix.e, fix.n, 1.0

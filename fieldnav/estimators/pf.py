@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from fieldnav.estimators.base import EnuFix, FusedEstimator
-from fieldnav.estimators.gnss_policy import GnssModel, Start
+from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
 from fieldnav.mapconstraint import MapConstraint
 from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.uwb import UwbConfig, lasting, match_anchors, nlos_temper
@@ -55,6 +55,7 @@ class PfConfig:
     uwb_temper: float = 0.3  # 10 Hz ranges whose NLOS errors last ~1 s are not independent: count them less ...
     uwb_every: int = 2  # ... so weigh only every 2nd range set (counted double): the same information, half the cost
     uwb_learn: bool = True  # range noise learned per anchor from its residuals (uwb.RangeNoise)
+    gnss_bias_bound: float = 5.0  # sigmas of its steady state a particle's GNSS error may reach (as the ESKF's)
     lost_loglik: float = -12.0  # best particle's GNSS core log-likelihood below this: the cloud is lost
     lost_loglik_uwb: float = -20.0  # the same for a UWB range set (about three ranges unexplained)
     lost_after: int = 15  # consecutive lost measurements before re-seeding
@@ -90,6 +91,7 @@ class ParticleFilter(FusedEstimator):
         self._rw_dt = 0.0
         self._uwb_seen = 0
         self._dir: tuple[int, np.ndarray, np.ndarray] | None = None  # heading of the step under way
+        self.relocator = Relocator(c.gnss, self.guard, len(self.anchors) > 0, self.ucfg)  # its integrity monitor
         self.stats = {"resamples": 0, "reseeds": 0, "gnss_rejected": 0, "gnss_accepted": 0, "uwb_updates": 0,
                       "lost_measurements": 0}
 
@@ -130,6 +132,7 @@ class ParticleFilter(FusedEstimator):
         if not (math.isfinite(m.psi) and math.isfinite(m.length)) or m.length < 0:
             return [Gating(m.t, self.name, "pdr", Decision.REJECTED, "non-finite step")]
         self.guard.walked(m)
+        self.relocator.motion(m)
         self._advance(m.t)
         if not self.initialised:
             self.starter.motion(m)
@@ -199,6 +202,10 @@ class ParticleFilter(FusedEstimator):
                 self.stats["reseeds"] += 1
                 self._pending_reseed = False
             return self._seed(start) + self.catch_up(t)
+        start = self.relocator.offer(t, fix.e, fix.n, self.integrity_here(t))
+        if start is not None:
+            self.stats["reseeds"] += 1
+            return self._seed(start)
         e, n, scale = fix.e, fix.n, 1.0
         me, mn = self._mean()
         out, e, n, scale, usable = self.map_fix(t, e, n)
@@ -218,6 +225,7 @@ class ParticleFilter(FusedEstimator):
             reason = "fixes better after a jump (more satellites): re-seeding from the coming fixes"
         if reason:
             self.stats["gnss_rejected"] += 1
+            self.relocator.refused(t)
             return out + [Gating(t, self.name, "gnss", Decision.REJECTED, reason)]
         var = self.g_var + sigma * sigma
         res = np.array([e, n]) - self.p - self.g
@@ -230,12 +238,29 @@ class ParticleFilter(FusedEstimator):
             k = self.g_var / var
             self.g += k * res
             self.g_var *= 1 - k
+            self._bound_g(me, mn)
+            self.relocator.agreed()
             self.stats["gnss_accepted"] += 1
             out.append(Gating(t, self.name, "gnss", Decision.ACCEPTED, "", float(nu @ nu / var)))
         else:
+            self.relocator.refused(t)
             out.append(Gating(t, self.name, "gnss", Decision.REJECTED, "no particle explains the fix"))
         self._maybe_resample()
         return out
+
+    def _bound_g(self, e: float, n: float) -> None:
+        """Clamp each particle's GNSS error at ``gnss_bias_bound`` sigmas of its steady state.
+        Given a particle's position the error absorbs whatever offset the fixes show, so a
+        cloud that drifted off (a start in multipath, then dead reckoning) explains clean fixes
+        tens of metres away by an error far beyond the model and claims a small sigma there;
+        clamped, the offset shows in the likelihood, where the weights and the lost-cloud
+        re-seed see it (the ESKF's error state is bounded alike)."""
+        sd, _ = self.guard.correlated(e, n)
+        lim = self.cfg.gnss_bias_bound * sd
+        mag = np.hypot(self.g[:, 0], self.g[:, 1])
+        over = mag > lim
+        if over.any():
+            self.g[over] *= (lim / mag[over])[:, None]
 
     # ------------------------------------------------------------------------ UWB
     def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:
