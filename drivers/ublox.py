@@ -32,6 +32,20 @@ _MAX_UBX = 8192  # longest UBX payload we accept (MON-VER / RXM-RAWX fit easily)
 _MAX_NMEA = 255  # NMEA 0183 says 82; u-blox high-precision and proprietary lines run longer
 _UBX_CLASSES = frozenset((0x01, 0x02, 0x04, 0x05, 0x06, 0x09, 0x0A, 0x0B, 0x0C, 0x0D, 0x10, 0x13, 0x21, 0x27, 0x28, 0x29))
 _FIX_FROM_GGA = {0: 0, 1: 3, 2: 3, 3: 3, 4: 3, 5: 3, 6: 1, 7: 0, 8: 0}
+_RTK_FROM_GGA = {4: "fixed", 5: "float"}  # GGA quality 4 RTK fixed, 5 RTK float
+_RTK_FROM_MODE = {"R": "fixed", "F": "float"}  # RMC / GNS / GLL position mode letters
+_RTK_FROM_CARR = {1: "float", 2: "fixed"}  # NAV-PVT carrSoln
+
+
+def _rtk(msg) -> str | None:
+    """The carrier-phase (RTK) solution an NMEA position sentence reports, if any."""
+    if msg.msgID == "GGA":
+        return _RTK_FROM_GGA.get(msg.quality) if isinstance(msg.quality, int) else None
+    mode = str(getattr(msg, "posMode", "") or "")
+    for letter in ("R", "F"):  # GNS: a letter per constellation; the best one counts
+        if letter in mode:
+            return _RTK_FROM_MODE[letter]
+    return None
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,6 +62,7 @@ class GnssRecord:
     fix: int  # u-blox fixType: 0 none, 1 dead reckoning, 2 2-D, 3 3-D, 4 GNSS+DR, 5 time only
     num_sv: int | None
     itow: float | None = None  # GPS time of week, seconds (UBX only)
+    rtk: str | None = None  # carrier-phase solution: "float", "fixed", or None (none, or not said)
 
     @property
     def time(self) -> str | None:
@@ -68,7 +83,7 @@ class GnssRecord:
 
     def to_json(self) -> dict:
         return {"type": "gnss", "time": self.time, "lat": self.lat, "lon": self.lon, "height": self.height,
-                "h_acc": self.h_acc, "fix": self.fix, "num_sv": self.num_sv}
+                "h_acc": self.h_acc, "fix": self.fix, "rtk": self.rtk, "num_sv": self.num_sv}
 
     def to_message(self, t_host: float) -> GnssFix:
         return GnssFix(t=t_host, lat=self.lat, lon=self.lon, height=self.height if self.height is not None else 0.0,
@@ -331,7 +346,8 @@ class GnssDecoder:
         fix = int(msg.fixType) if msg.gnssFixOk else 0
         self.no_fix = fix == 0
         return GnssRecord("NAV-PVT", tod, date, float(msg.lat), float(msg.lon), msg.height / 1000.0,
-                          msg.hAcc / 1000.0, fix, int(msg.numSV), itow=msg.iTOW / 1000.0)
+                          msg.hAcc / 1000.0, fix, int(msg.numSV), itow=msg.iTOW / 1000.0,
+                          rtk=_RTK_FROM_CARR.get(int(getattr(msg, "carrSoln", 0) or 0)) if fix else None)
 
     def _legacy(self, msg: UBXMessage) -> GnssRecord | None:
         """Gather one epoch's per-topic NAV messages; its fix as soon as position and status are
@@ -386,7 +402,8 @@ class GnssDecoder:
             return None
         self.no_fix = False
         return GnssRecord(mid, tod, self._date_for(tod), lat, lon, self._height(msg), self._h_acc(tod),
-                          self._fix(msg), int(msg.numSV) if isinstance(getattr(msg, "numSV", None), int) else None)
+                          self._fix(msg), int(msg.numSV) if isinstance(getattr(msg, "numSV", None), int) else None,
+                          rtk=_rtk(msg))
 
     def _remember_date(self, msg, tod: float | None) -> None:
         if msg.msgID == "RMC" and isinstance(msg.date, dt.date):

@@ -139,11 +139,29 @@ def _nmea(body: str) -> bytes:
 def test_gnss_record_schema_and_date(realdata):
     recs = list(decode_file("ublox", realdata / "gnss" / "gpsd" / "ublox-zed-f9p-nmea.log"))
     r = recs[0]
-    assert set(r) == {"type", "time", "lat", "lon", "height", "h_acc", "fix", "num_sv"}
+    assert set(r) == {"type", "time", "lat", "lon", "height", "h_acc", "fix", "rtk", "num_sv"}
     assert r["time"] == "2019-04-12T00:39:56.000Z"
     assert any(x["h_acc"] is not None for x in recs)  # GST accuracy attached
     nodate = GnssDecoder().feed(_nmea("GPGGA,123519.25,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"))
     assert nodate[0].time == "12:35:19.250"
+
+
+def test_rtk_float_and_fixed_are_told_apart_from_a_plain_3d_fix():
+    """GGA quality 4/5, the GNS/RMC mode letters R/F and NAV-PVT's carrSoln: a decoded fix says
+    which carrier-phase solution it is, beside fix 3."""
+    def one(frame):
+        recs = GnssDecoder().feed(frame)
+        return recs[0].fix, recs[0].to_json()["rtk"]
+
+    gga = "GPGGA,123519.00,4807.038,N,01131.000,E,{},12,0.9,545.4,M,46.9,M,,"
+    assert one(_nmea(gga.format(1))) == (3, None)
+    assert one(_nmea(gga.format(4))) == (3, "fixed")
+    assert one(_nmea(gga.format(5))) == (3, "float")
+    assert one(_nmea("GNGNS,123519.00,4807.038,N,01131.000,E,RFNN,12,0.9,545.4,46.9,,,V")) == (3, "fixed")
+    pvt = dict(iTOW=100_000, fixType=3, gnssFixOk=1, lon=15.2, lat=47.1, numSV=20)
+    assert one(_ubx_nav("NAV-PVT", **pvt)) == (3, None)
+    assert one(_ubx_nav("NAV-PVT", carrSoln=1, **pvt)) == (3, "float")
+    assert one(_ubx_nav("NAV-PVT", carrSoln=2, **pvt)) == (3, "fixed")
 
 
 def test_corrupted_pyubx2_captures_count_errors(realdata):
