@@ -37,6 +37,7 @@ from fieldnav.messages import (
     UwbPosition,
     UwbRanges,
 )
+from fieldnav.health import back_text, lost_text
 from fieldnav.recorder import Labels, Recorder, RecorderError
 from fieldnav.settings import ONLINE, PipelineSettings, SettingsError
 from fieldnav.site import Site, SiteError, load_site
@@ -137,6 +138,7 @@ class Engine:
         self.rec_info: dict = {}
         self.running = True
         self._device_states: dict[str, str] = {}
+        self._lost_at: dict[str, tuple[float, int]] = {}  # when each lost device went, and its reconnects then
         self.history: deque = deque()  # the last PREROLL_S of inputs
         self.profile: str | None = None  # operator profile in use
         self.calib: list[float] | None = None  # amplitudes of the calibration walk under way
@@ -277,13 +279,16 @@ class Engine:
 
     def _watch_devices(self) -> None:
         for src in self.sources:
-            state = src.health().get("state", "?")
+            h = src.health()
+            state = h.get("state", "?")
             before = self._device_states.get(src.kind)
             if before is not None and before != state:
                 if state == "lost":
-                    self._event("device_lost", f"{src.kind} lost", device=src.kind)
+                    self._lost_at[src.kind] = (self.clock(), h.get("reconnects", 0))
+                    self._event("device_lost", lost_text(src.kind, h), device=src.kind)
                 elif before == "lost":
-                    self._event("device_back", f"{src.kind} back", device=src.kind)
+                    since, reconnects = self._lost_at.pop(src.kind, (self.clock(), 0))
+                    self._event("device_back", back_text(src.kind, h, self.clock() - since, reconnects), device=src.kind)
             self._device_states[src.kind] = state
         gnss = [s for s in self.sources if s.kind == "ublox"]
         if gnss and math.isfinite(self.last_gnss_t) and self.clock() - self.last_gnss_t > 3.0:

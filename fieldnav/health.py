@@ -17,8 +17,26 @@ def status_text(kind: str, st: dict) -> str:
     if kind == "xsens":
         word = st.get("status_word")
         w = f"{word:#010x}" if isinstance(word, int) else "–"
-        return f"status {w} counter gaps {st.get('counter_gaps', 0)} ({st.get('missed_packets', 0)} missed)"
+        missed = st.get("missed_packets", 0)
+        return f"status {w} gaps {st.get('counter_gaps', 0)}" + (f" ({missed} lost)" if missed else "")
     if kind == "dwm1001":
         anchors = st.get("anchors") or []
-        return f"{len(anchors)} anchors ({','.join(anchors)}) qf {_num(st.get('quality'), 'd')} {st.get('mode', '')}".strip()
+        noun = "anchor" if len(anchors) == 1 else "anchors"
+        return f"{len(anchors)} {noun} {','.join(anchors)} qf {_num(st.get('quality'), 'd')} {st.get('mode', '')}".replace("  ", " ").strip()
     return ""
+
+
+def lost_text(kind: str, h: dict) -> str:
+    """Why a device went lost: its port closed (unplugged, or the link dropped), or an open
+    port went silent (the device stalled, or this host was too busy to read it)."""
+    gaps = h.get("gaps") or []
+    if gaps and gaps[-1][1] is None:
+        return f"{kind} lost: its port closed (unplugged?); reconnecting"
+    return f"{kind} lost: no data for {_num(h.get('last_age'), '.0f')} s on an open port (device or host stalled)"
+
+
+def back_text(kind: str, h: dict, gap: float, reconnects_before: int) -> str:
+    """What ended the loss: a reconnect, or data resuming on the same port."""
+    if h.get("reconnects", 0) > reconnects_before:
+        return f"{kind} back after {gap:.1f} s: reconnected on {h.get('port') or 'its port'}"
+    return f"{kind} back after {gap:.1f} s: data resumed on the same port (no reconnect)"

@@ -38,7 +38,7 @@ class SiteScreen(EngineScreen):
             with Vertical(id="site_form"):
                 yield Label("site file")
                 yield Input(id="site_path")
-                yield Label("footprints (GeoJSON / Overpass JSON / OSM XML)")
+                yield Label("footprints (GeoJSON, Overpass, OSM XML)")
                 yield Input(id="fp_path")
                 yield Label("origin lat, lon, height")
                 yield Input(id="origin")

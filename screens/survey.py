@@ -58,10 +58,10 @@ class SurveyScreen(EngineScreen):
                     yield Input(placeholder="name", id="point")
                 with Horizontal(classes="row"):
                     yield Label("tapes ")
-                    yield Input(placeholder="A,B,metres; … (optional)", id="tapes")
-                yield Label("import anchors: CSV (id,e,n or id,lat,lon), tie CSV (name,x,y,lat,lon)")
+                    yield Input(placeholder="A,B,m; … (optional)", id="tapes")
+                yield Label("import anchors (id,e,n or id,lat,lon)")
                 yield Input(placeholder="anchors.csv", id="anchor_file")
-                yield Input(placeholder="ties.csv (only for a local grid)", id="tie_file")
+                yield Input(placeholder="ties: name,x,y,lat,lon (grid)", id="tie_file")
                 yield Static(id="import_msg", markup=False)
             with Vertical():
                 yield Static(id="survey_state", markup=False)

@@ -1,6 +1,7 @@
 """The engine: commands, snapshots, recordings that outlive their client, the socket's guard."""
 
 import os
+import re
 import stat
 import subprocess
 import sys
@@ -251,15 +252,21 @@ def test_options_before_the_command_reach_it():
 
 
 class _Unplugged(CannedSource):
-    """A canned device whose cable is pulled for a while (its health says lost)."""
+    """A canned device whose cable is pulled for a while (its health says lost, its port closed
+    and reconnected as a serial link's does) — or, ``stall``, whose open port goes silent."""
 
-    def __init__(self, *a, gone=(3.0, 6.0)) -> None:
+    def __init__(self, *a, gone=(3.0, 6.0), stall=False) -> None:
         super().__init__(*a)
-        self.gone = gone
+        self.gone, self.stall = gone, stall
 
     def health(self) -> dict:
         h = super().health()
-        h["state"] = "lost" if self.gone[0] <= self._clock() < self.gone[1] else "ok"
+        now = self._clock()
+        h["state"] = "lost" if self.gone[0] <= now < self.gone[1] else "ok"
+        if now >= self.gone[0] and not self.stall:
+            h["gaps"] = [[self.gone[0], None if now < self.gone[1] else self.gone[1]]]
+            h["reconnects"] = int(now >= self.gone[1])
+        h["last_age"] = now - self.gone[0] if h["state"] == "lost" else 0.0
         return h
 
 
@@ -274,7 +281,21 @@ def test_a_pulled_cable_is_in_the_recording(tmp_path):
     advance(eng, clock, 9)
     eng.command({"cmd": "stop_recording"})
     logs = [(d["name"], d["level"], d["message"]) for _, d, _ in open_session(r["path"]).messages(topics=["/events"])]
-    assert logs == [("device_lost", 3, "xsens lost"), ("device_back", 2, "xsens back")]
+    assert logs[0] == ("device_lost", 3, "xsens lost: its port closed (unplugged?); reconnecting")
+    assert len(logs) == 2 and logs[1][:2] == ("device_back", 2)
+    assert re.fullmatch(r"xsens back after 3\.\d s: reconnected on canned", logs[1][2])
+
+
+def test_a_stalled_device_is_told_apart_from_a_pulled_cable(tmp_path):
+    """An open port that goes silent (the device or a loaded host stalled) is not a reconnect."""
+    run, msgs = simulated_inputs("indoor", 0, 30.0)
+    clock = Clock()
+    eng = Engine(run.site, sources=[_Unplugged("xsens", list(msgs), clock, gone=(4.0, 7.0), stall=True)],
+                 clock=clock, mode="canned", sessions_dir=tmp_path / "sessions")
+    advance(eng, clock, 9)
+    said = [e["text"] for e in eng.events if e["kind"].startswith("device_")]
+    assert said[0].startswith("xsens lost: no data for") and "on an open port (device or host stalled)" in said[0]
+    assert re.fullmatch(r"xsens back after 3\.\d s: data resumed on the same port \(no reconnect\)", said[1])
 
 
 def test_a_pump_that_raises_does_not_stop_the_engine(canned, tmp_path, monkeypatch, capsys):
