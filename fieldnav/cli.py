@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -254,7 +255,10 @@ def _cmd_engine(args: argparse.Namespace) -> int:
     site = load_site(args.site)
     from drivers.manager import DriverManager
 
+    # Stages a waiting `fieldnav` shows (spawn_engine reads the last line of this log).
+    print(f"fieldnav: {'emulating the devices' if args.demo else 'looking for the devices'}", flush=True)
     manager = DriverManager(emulate=args.demo, scenario=args.scenario)
+    print("fieldnav: starting the estimators", flush=True)
     engine = Engine(site, devices=manager, sessions_dir=Path(args.sessions), mode="demo" if args.demo else "devices",
                     parallel=True)
     from fieldnav.calibration import CalibrationError, load_profiles
@@ -291,7 +295,14 @@ def _cmd_app(args: argparse.Namespace) -> int:
             if not discover() and sys.stdin.isatty():
                 answer = input("No devices found. Run the demo on emulated devices? [Y/n] ").strip().lower()
                 demo = answer in ("", "y", "yes")
-        spawn_engine((["--demo"] if demo else []) + ["--site", args.site])
+        say = None
+        if sys.stdout.isatty():
+            def say(line: str) -> None:
+                print(f"\r{line[:shutil.get_terminal_size().columns - 1]}\033[K", end="", flush=True)
+            say("starting the engine")
+        spawn_engine((["--demo"] if demo else []) + ["--site", args.site], say=say)
+        if say is not None:
+            print("\r\033[Kopening the app", end="", flush=True)
     from screens.app import FieldnavApp
 
     client = EngineClient()

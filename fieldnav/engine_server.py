@@ -21,6 +21,7 @@ import threading
 import time
 import traceback
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -317,10 +318,12 @@ class EngineStartError(RuntimeError):
     """The engine could not be started; the message says why (the last line it logged)."""
 
 
-def spawn_engine(args: list[str], wait: float = 30.0) -> Path:
+def spawn_engine(args: list[str], wait: float = 30.0, say: Callable[[str], None] | None = None) -> Path:
     """Start ``fieldnav engine --foreground ARGS`` detached (its own session, so closing the
     terminal or the SSH link does not stop it) and wait until its socket answers. An engine
-    that exits first (a broken site file) ends the wait at once, with its own one-line reason."""
+    that exits first (a broken site file) ends the wait at once, with its own one-line reason.
+    ``say`` hears, about twice a second, what it is waiting for and for how long (a cold start
+    imports the estimators and starts their worker processes: seconds on a Pi)."""
     path = socket_path()
     log_path = runtime_dir() / "engine.log"
     start = log_path.stat().st_size if log_path.exists() else 0
@@ -328,18 +331,24 @@ def spawn_engine(args: list[str], wait: float = 30.0) -> Path:
         child = subprocess.Popen([sys.executable, "-m", "fieldnav", "engine", "--foreground", *args],
                                  stdin=subprocess.DEVNULL, stdout=log, stderr=log, start_new_session=True,
                                  cwd=os.getcwd())
-    end = time.monotonic() + wait
-    while time.monotonic() < end:
+    t0 = time.monotonic()
+    told = t0
+    while time.monotonic() < t0 + wait:
         if engine_alive(path):
             return path
         if child.poll() is not None:
             break
         time.sleep(0.1)
+        if say is not None and time.monotonic() - told >= 0.5:
+            told = time.monotonic()
+            stage = _last_word(log_path, start, "loading")
+            say(f"starting the engine{' on emulated devices' if '--demo' in args else ''}: {stage} ({told - t0:.0f} s)")
     raise EngineStartError(f"the engine did not start: {_last_word(log_path, start)} (log: {log_path})")
 
 
-def _last_word(log_path: Path, start: int) -> str:
-    """The last line the engine logged since ``start`` (byte offset), without its prefix."""
+def _last_word(log_path: Path, start: int, silent: str = "it said nothing") -> str:
+    """The last line the engine logged since ``start`` (byte offset), without its prefix
+    (``silent`` when it logged nothing yet)."""
     try:
         with open(log_path, "rb") as f:
             f.seek(start)
@@ -348,6 +357,6 @@ def _last_word(log_path: Path, start: int) -> str:
         text = ""
     lines = [line.strip() for line in text.splitlines() if line.strip()]
     if not lines:
-        return "it said nothing"
+        return silent
     last = lines[-1]
     return last.removeprefix("fieldnav: ")

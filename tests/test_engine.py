@@ -373,3 +373,21 @@ def test_an_implausible_calibration_walk_is_questioned_before_it_is_saved(tmp_pa
     assert not (tmp_path / "cfg" / "profiles.toml").exists()
     again = eng.command({"cmd": "calib_save", "profile": "ann"})
     assert again["ok"] and (tmp_path / "cfg" / "profiles.toml").exists()
+
+
+def test_a_cold_start_says_what_it_is_waiting_for(tmp_path, monkeypatch):
+    """`fieldnav --demo` waits seconds for a cold engine: the terminal hears each stage."""
+    from fieldnav.engine_server import spawn_engine
+
+    monkeypatch.setenv("FIELDNAV_RUNTIME_DIR", str(tmp_path / "rt"))
+    monkeypatch.chdir(tmp_path)
+    lines: list[str] = []
+    t0 = time.monotonic()
+    sock = spawn_engine(["--demo", "--sessions", str(tmp_path / "sessions")], say=lines.append)
+    took = time.monotonic() - t0
+    EngineClient(sock).request({"cmd": "shutdown"})
+    stages = {"loading", "emulating the devices", "starting the estimators"}
+    for line in lines:
+        head, _, tail = line.partition(": ")
+        assert head == "starting the engine on emulated devices" and tail.rsplit(" (", 1)[0] in stages, line
+    assert len(lines) >= int(took / 0.5) - 2  # about twice a second
