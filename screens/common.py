@@ -43,6 +43,9 @@ def status_line(snap: dict | None) -> str:
     rec = snap.get("recording", {})
     # the screen keys first: on an 80-column terminal the end of this line is cut off
     parts = [f"fieldnav · {snap.get('mode', '?')} · keys l d s r b k v ?", snap.get("site", {}).get("name", "")]
+    devices = snap.get("devices", [])
+    if snap.get("mode") == "devices" and all(d.get("state") == "lost" for d in devices):
+        parts.insert(1, "NO DEVICES answering: plug them in; d, then ctrl+f rescans")
     if rec.get("active"):
         parts.append(f"● REC {rec.get('name')} {rec.get('duration', 0):.0f} s {rec.get('size_mib', 0):.1f} MiB")
     else:

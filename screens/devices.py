@@ -115,6 +115,7 @@ class DevicesScreen(EngineScreen):
             vid = f"{port['vid']:04x}:{port['pid']:04x}" if port.get("vid") is not None else "-"
             p.add_row(port["port"], vid, port.get("serial_number") or "-", port.get("found") or "nothing",
                       port.get("assigned") or "-", port.get("description", "")[:30])
+        self.notify(scan_summary(self._ports), timeout=6)
 
     def action_assign(self) -> None:
         """Assign the selected port to the next device kind (override auto-detection)."""
@@ -127,3 +128,14 @@ class DevicesScreen(EngineScreen):
         kind = KINDS[(KINDS.index(cur) + 1) % len(KINDS)] if cur in KINDS else KINDS[0]
         self.app.command({"cmd": "assign", "port": port["port"], "kind": kind})
         self.action_scan()
+
+
+def scan_summary(ports: list[dict]) -> str:
+    """One line on what a rescan found (the table below says which port is which)."""
+    if not ports:
+        return ("no serial ports found: plug the devices in (USB), check that you are in the dialout "
+                "group, or quit and run fieldnav --demo")
+    kinds = sorted({p["found"] for p in ports if p.get("found")})
+    found = f"answering: {', '.join(kinds)}" if kinds else "none answering as a u-blox, an Xsens or a DWM1001"
+    return f"{len(ports)} serial port{'s' if len(ports) != 1 else ''}, {found}"
+

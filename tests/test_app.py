@@ -302,6 +302,7 @@ def test_pick_devices_and_write_configuration(tmp_path, monkeypatch):
             await pilot.press("ctrl+f")
             await pilot.pause()
             assert "/dev/ttyUSB0" in rig.text() and "F9P-1" in rig.text()
+            assert "2 serial ports, answering: ublox" in [n.message for n in rig.app._notifications]
             ports = rig.app.screen.query_one("#ports")
             ports.focus()
             ports.move_cursor(row=1)
@@ -440,3 +441,17 @@ def test_repeated_toasts_are_counted_not_stacked(rig):
             await rig.tick(pilot)
             assert any("and 5 more times" in n.message for n in rig.app._notifications)
     run_app(go())
+
+
+def test_no_devices_is_a_banner_and_an_empty_rescan_says_what_to_do():
+    from screens.common import status_line
+    from screens.devices import scan_summary
+
+    snap = {"mode": "devices", "site": {"name": "campus"}, "recording": {}}
+    assert "NO DEVICES answering" in status_line({**snap, "devices": []})
+    assert "NO DEVICES answering" in status_line({**snap, "devices": [{"kind": "ublox", "state": "lost"}]})
+    assert "NO DEVICES" not in status_line({**snap, "devices": [{"kind": "ublox", "state": "ok"}]})
+    assert "NO DEVICES" not in status_line({**snap, "mode": "demo", "devices": []})
+    assert "dialout" in scan_summary([]) and "fieldnav --demo" in scan_summary([])
+    assert scan_summary([{"port": "/dev/ttyS0", "found": None}]) == \
+        "1 serial port, none answering as a u-blox, an Xsens or a DWM1001"
