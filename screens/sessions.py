@@ -27,6 +27,7 @@ class SessionsScreen(EngineScreen):
     BINDINGS = [
         Binding("enter", "evaluate", "evaluate"),
         Binding("g", "next_reference", "reference"),
+        Binding("t", "toggle_map", "table / map"),
         Binding("R", "recover", "recover"),
         Binding("ctrl+l", "reload", "reload", priority=True),
     ]
@@ -35,6 +36,8 @@ class SessionsScreen(EngineScreen):
         super().__init__(name="sessions")
         self.folder = folder
         self.infos = []
+        self._evaluated = False
+        self._fit_to = None
 
     def compose(self) -> ComposeResult:
         yield Static(id="status", classes="status", markup=False)
@@ -105,19 +108,34 @@ class SessionsScreen(EngineScreen):
         text = format_eval(res) + "\n\n" + ascii_cdf(res["_errors"], width=50, height=8)
         self.app.call_from_thread(self._show, text, site, res)
 
-    def _show(self, text: str, site, res: dict | None) -> None:
-        """The evaluation's table and CDF, and its tracks with the reference (T) on the map."""
-        self.query_one("#result", Static).update(text)
+    def action_toggle_map(self) -> None:
+        """``t``: the evaluated tracks on the map in place of the table (and back): on a small
+        terminal the two do not fit one above the other."""
         m = self.query_one("#tracks", BrailleMap)
-        m.display = res is not None
-        if res is None:
+        if not self._evaluated:
+            self.notify("evaluate a session first (enter)", severity="warning")
             return
+        m.display = not m.display
+        self.query_one("#result", Static).display = not m.display
+        if m.display:
+            self.call_after_refresh(m.fit, self._fit_to)
+
+    def _show(self, text: str, site, res: dict | None) -> None:
+        """The evaluation's table and CDF; its tracks with the reference (T) on the map (``t``)."""
+        result = self.query_one("#result", Static)
+        m = self.query_one("#tracks", BrailleMap)
+        m.display, result.display = False, True
+        self._evaluated = res is not None
+        if res is None:
+            result.update(text)
+            return
+        result.update(text + "\n\nt: the tracks on the map")
         ref = res["_reference"]
         layers = {name: traj[:, 1:3] for name, traj in res["_tracks"].items() if len(traj)}
         layers["truth"] = np.c_[ref.e, ref.n]
         m.show_site(site)
         m.set_layers(layers, {name: tuple(v[-1]) for name, v in layers.items()})
-        self.call_after_refresh(m.fit, layers["truth"])  # once the map has its size on screen
+        self._fit_to = layers["truth"]  # fitted when shown, once the map has its size on screen
 
     def on_data_table_row_selected(self, event: DataTable.RowSelected) -> None:
         self.action_evaluate()  # enter on a row

@@ -202,10 +202,18 @@ def test_record_label_marker_stop_then_browse_and_evaluate(rig):
             from screens.braille import BrailleMap
 
             tracks = rig.app.screen.query_one("#tracks", BrailleMap)
-            assert tracks.display and {"eskf", "fgo", "pf", "truth"} <= set(tracks.live_layers)
+            assert not tracks.display and "t: the tracks on the map" in text  # the table first ...
+            await pilot.press("t")  # ... the map in its place: at 80x24 the two do not fit together
+            await pilot.pause()
+            assert tracks.display and not rig.app.screen.query_one("#result").display
+            assert {"eskf", "fgo", "pf", "truth"} <= set(tracks.live_layers)
+            assert any("T" in row for row in tracks.text_rows())
+            await pilot.press("t")
+            await pilot.pause()
+            assert not tracks.display and rig.app.screen.query_one("#result").display
             await pilot.press("g", "enter")  # the batch smoother as the reference
-            text = await rig.until(pilot, lambda t: "against batch" in t)
-            assert "rmse" in text
+            text = await rig.until(pilot, lambda t: "against batch" in t and "rmse" in t)
+            assert "evaluating" not in text
     run_app(go())
 
 
