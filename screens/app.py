@@ -39,7 +39,7 @@ Devices:  ctrl+f rescan ports   a  assign the selected port   ctrl+w  write stag
 Site:     ctrl+o load the site file   enter on footprints: import   enter on a building: allowed
           ctrl+s validate and save
 Record:   ctrl+r start   ctrl+x stop   ctrl+m marker
-Sessions: enter evaluate   R recover a damaged one   ctrl+l reload
+Sessions: enter evaluate   g reference   t table / map   R recover   ctrl+l reload
 Calibrate: ctrl+b begin walk  ctrl+e end walk  ctrl+s save to profile  ctrl+d discard
 Survey:   ctrl+b at point  ctrl+e done  ctrl+o solve  ctrl+s save anchors  ctrl+g geometry
           ctrl+t import anchors (site metres, lat/lon, or a local grid with a tie file)
