@@ -181,8 +181,11 @@ def test_recording_survives_its_client(tmp_path):
     eng = subprocess.Popen([sys.executable, "-m", "fieldnav", "engine", "--foreground", "--demo"], cwd=tmp_path,
                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        line = eng.stdout.readline()
-        assert "engine (demo)" in line, line
+        lines = [eng.stdout.readline()]
+        while lines[-1].startswith("fieldnav: "):  # the stages a waiting `fieldnav` shows
+            lines.append(eng.stdout.readline())
+        assert "engine (demo)" in lines[-1], lines
+        assert lines[:-1] == ["fieldnav: emulating the devices\n", "fieldnav: starting the estimators\n"], lines
         path = tmp_path / "rt" / "engine.sock"
         deadline = time.monotonic() + 60
         while not engine_alive(path):
