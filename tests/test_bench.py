@@ -49,12 +49,21 @@ def test_cli_bench_writes_json(tmp_path):
         assert set(doc["ablation"]["indoor"][name]) == ABL
     best = min(("eskf", "fgo", "pf"), key=lambda n: table[n]["rmse"])  # the online-vs-batch ratio
     assert f"best online ({best}) / batch RMSE: {table[best]['rmse'] / table['batch']['rmse']:.2f}×" in r.stdout
-    held = tmp_path / "h.json"
-    r = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--seeds", "1", "--first-seed", "7", "--scenarios",
-                        "indoor", "--realtime-seconds", "0", "-q", "--json", str(held)], capture_output=True, text=True)
-    assert r.returncode == 0 and "1 seed (7)" in r.stdout
-    other = json.loads(held.read_text())
-    assert other["first_seed"] == 7 and other["scenarios"]["indoor"]["eskf"]["rmse"] != table["eskf"]["rmse"]
+    # --first-seed: the table says which seeds, and seed 7 is another walk (the ESKF alone, in
+    # this process: a second whole bench would cost half a minute for one number).
+    from fieldnav.bench import format_table, run_walk
+    from fieldnav.cli import build_parser
+    from fieldnav.settings import PipelineSettings
+    from fieldnav.site import DEMO_SITE, load_site
+
+    assert build_parser().parse_args(["bench", "--first-seed", "7"]).first_seed == 7
+    assert "1 seed (7)" in format_table({**doc, "first_seed": 7})
+    eskf_only = PipelineSettings(estimators=["eskf"])
+    demo = load_site(DEMO_SITE)
+    seed0, seed7 = (run_walk("indoor", k, demo, make=eskf_only.build_estimators, ablation=False, baselines=False,
+                             offline=False) for k in (0, 7))
+    assert math.sqrt(np.mean(seed0.errors["eskf"] ** 2)) == pytest.approx(table["eskf"]["rmse"], abs=1e-3)
+    assert math.sqrt(np.mean(seed7.errors["eskf"] ** 2)) != table["eskf"]["rmse"]
     bad = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--scenarios", "mars"], capture_output=True, text=True)
     assert bad.returncode == 2 and "unknown scenario" in bad.stderr and "Traceback" not in bad.stderr
     bad = subprocess.run([sys.executable, "-m", "fieldnav", "bench", "--site", str(tmp_path / "none.toml")],

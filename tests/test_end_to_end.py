@@ -5,7 +5,10 @@ from fieldnav.bench import run_walk
 
 def test_short_seamless_walk_end_to_end(demo_site, demo_map):
     """Street → doorway → indoor loops → plaza: the ESKF stays close, never inside a forbidden building."""
-    r = run_walk("seamless", 7, demo_site)
+    from fieldnav.settings import PipelineSettings
+
+    r = run_walk("seamless", 7, demo_site, make=PipelineSettings(estimators=["eskf"]).build_estimators,
+                 ablation=False, offline=False)
     eskf = r.errors["eskf"]
     assert len(eskf) > 1000
     assert np.sqrt(np.mean(eskf**2)) < np.sqrt(np.mean(r.errors["gnss_raw"] ** 2))

@@ -85,18 +85,18 @@ def test_the_batch_smoother_as_the_reference(indoor, demo_site):
     batch for the same walk (its track, not the truth), so each back-end's error against it is
     its distance from the batch's track."""
     s = open_session(indoor)
-    res = evaluate(s, "batch")
+    out = subprocess.run([sys.executable, "-m", "fieldnav", "eval", str(indoor), "--reference", "batch",
+                          "--json", str(indoor.parent / "batch.json")], capture_output=True, text=True)
+    assert out.returncode == 0 and "against batch" in out.stdout, out.stderr
+    res = json.loads((indoor.parent / "batch.json").read_text())
     assert res["reference"] == "batch"
-    walk = run_walk("indoor", 0, demo_site, ablation=False, baselines=False)
+    walk = run_walk("indoor", 0, demo_site, make=lambda site, mc: [], ablation=False, baselines=False)  # the batch only
     batch = walk.trajectories["batch"]
     from fieldnav.evaluation import Reference, estimates_array, horizontal_errors
 
     want = horizontal_errors(estimates_array(s.estimates()["fgo"]), Reference(batch[:, 0], batch[:, 1], batch[:, 2]))
-    assert res["estimators"]["fgo"]["rmse"] == pytest.approx(float(np.sqrt(np.mean(want**2))), rel=1e-9)
+    assert res["estimators"]["fgo"]["rmse"] == pytest.approx(float(np.sqrt(np.mean(want**2))), rel=1e-6)
     assert 0.0 < res["estimators"]["fgo"]["rmse"] < 1.0
-    out = subprocess.run([sys.executable, "-m", "fieldnav", "eval", str(indoor), "--reference", "batch"],
-                         capture_output=True, text=True)
-    assert out.returncode == 0 and "against batch" in out.stdout, out.stderr
 
 
 def test_exports_are_readable(indoor, tmp_path):

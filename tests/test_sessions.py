@@ -236,7 +236,10 @@ def test_a_cut_off_copy_is_read_up_to_the_cut(session, tmp_path):
             except SessionError:
                 continue
             assert not s.complete
-            read.append(len(list(s.inputs())))
+            if n == 0:
+                read.append(len(list(s.inputs())))
+            else:  # to the cut, decoding only a small topic: the cut, not the decoding, is the test
+                list(s.messages(topics=["/events"]))
     assert read and max(read) > 1000
     cut.write_bytes(data[: len(data) // 2 + 3])
     res = subprocess.run([sys.executable, "-m", "fieldnav", "replay", str(cut), "-o", str(tmp_path / "o.mcap")],
@@ -399,8 +402,9 @@ def test_long_commands_show_progress_on_a_terminal_and_nothing_in_a_pipe(session
 
     path, _, _ = session
     master, slave = pty.openpty()
-    proc = subprocess.Popen([sys.executable, "-m", "fieldnav", "replay", str(path), "-o", str(tmp_path / "a.mcap")],
-                            stdout=subprocess.PIPE, stderr=slave, env={**os.environ, "COLUMNS": "100"})
+    proc = subprocess.Popen([sys.executable, "-m", "fieldnav", "replay", str(path), "--estimators", "eskf", "-o",
+                             str(tmp_path / "a.mcap")], stdout=subprocess.PIPE, stderr=slave,
+                            env={**os.environ, "COLUMNS": "100"})
     os.close(slave)
     seen = b""
     while True:
@@ -414,5 +418,5 @@ def test_long_commands_show_progress_on_a_terminal_and_nothing_in_a_pipe(session
     proc.wait(timeout=120)
     os.close(master)
     assert proc.returncode == 0 and b"replay" in seen and b"s of walk" in seen, seen[-300:]
-    piped = _cli("replay", path, "-o", tmp_path / "b.mcap")
+    piped = _cli("replay", path, "--estimators", "eskf", "-o", tmp_path / "b.mcap")
     assert piped.returncode == 0 and piped.stderr == ""
