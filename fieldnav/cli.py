@@ -376,10 +376,11 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--sessions", default="sessions", help="where recordings go")
     n.set_defaults(func=_cmd_engine)
 
-    from fieldnav import cli_field, cli_sessions
+    from fieldnav import cli_field, cli_sessions, cli_site
 
     cli_sessions.add_parsers(sub)
     cli_field.add_parsers(sub)
+    cli_site.add_parser(sub)
     return p
 
 

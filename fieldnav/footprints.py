@@ -11,7 +11,7 @@ from __future__ import annotations
 import gzip
 import json
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -114,9 +114,21 @@ def _from_geojson(doc: dict[str, Any], name: str) -> list[Footprint]:
             raise MapFileError(f"{name}: feature {i} has broken geometry ({exc})") from None
         if geom is None:
             continue
-        osm_id = str(feat.get("id") or props.get("@id") or props.get("id") or f"feature/{i}")
-        out.append(Footprint(osm_id, geom, str(tags.get("name", "")), _str_tags(tags)))
-    return out
+        osm_id = feat.get("id") or props.get("@id") or props.get("id")
+        out.append(Footprint(str(osm_id) if osm_id else f"feature/{i}", geom, str(tags.get("name", "")),
+                             _str_tags(tags)))
+    return _named_ids(out)
+
+
+def _named_ids(footprints: list[Footprint]) -> list[Footprint]:
+    """A feature without an id is known by its name when no other building has that name (a
+    site file names its allowed building by id: ``Lab`` survives an edit of the file that moves
+    features about, ``feature/7`` does not), else by its place in the file, ``feature/K``."""
+    count: dict[str, int] = {}
+    for f in footprints:
+        count[f.name] = count.get(f.name, 0) + 1
+    return [replace(f, osm_id=f.name) if f.osm_id.startswith("feature/") and f.name and count[f.name] == 1
+            and not any(g.osm_id == f.name for g in footprints) else f for f in footprints]
 
 
 def _str_tags(tags: dict[str, Any]) -> dict[str, str]:
