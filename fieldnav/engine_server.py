@@ -342,6 +342,8 @@ def spawn_engine(args: list[str], wait: float = 30.0, say: Callable[[str], None]
         if say is not None and time.monotonic() - told >= 0.5:
             told = time.monotonic()
             stage = _last_word(log_path, start, "loading")
+            if stage.startswith("fieldnav engine"):  # its ready line, logged just before the socket answers
+                stage = "opening its socket"
             say(f"starting the engine{' on emulated devices' if '--demo' in args else ''}: {stage} ({told - t0:.0f} s)")
     raise EngineStartError(f"the engine did not start: {_last_word(log_path, start)} (log: {log_path})")
 

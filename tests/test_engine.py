@@ -389,7 +389,7 @@ def test_a_cold_start_says_what_it_is_waiting_for(tmp_path, monkeypatch):
     sock = spawn_engine(["--demo", "--sessions", str(tmp_path / "sessions")], say=lines.append)
     took = time.monotonic() - t0
     EngineClient(sock).request({"cmd": "shutdown"})
-    stages = {"loading", "emulating the devices", "starting the estimators"}
+    stages = {"loading", "emulating the devices", "starting the estimators", "opening its socket"}
     for line in lines:
         head, _, tail = line.partition(": ")
         assert head == "starting the engine on emulated devices" and tail.rsplit(" (", 1)[0] in stages, line
