@@ -189,7 +189,7 @@ class Eskf(FusedEstimator):
         e, n, scale = fix.e, fix.n, 1.0
         self.guard.saw(fix.raw, t, fix.e, fix.n)
         self._advance(t)
-        start = self.relocator.offer(t, e, n, self.integrity_here(t))
+        start = self.relocator.offer(t, e, n, self.integrity_here)
         if start is not None:
             return self._relocate(start)
         if not self.initialised:

@@ -15,6 +15,8 @@
 from __future__ import annotations
 
 import math
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -275,7 +277,7 @@ class FacadeNoise:
         self._num = self._den = m.facade_prior * full
         self.share = 1.0
         self.pdr = np.zeros(2)
-        self._rows: list[tuple[float, float, float, float, float, float]] = []  # t, e, n, pdr e, pdr n, exposure
+        self._rows: deque[tuple[float, float, float, float, float, float]] = deque()  # t, e, n, pdr e, pdr n, exposure
         self._next = -math.inf
 
     def motion(self, m: Motion) -> None:
@@ -287,10 +289,11 @@ class FacadeNoise:
         """Offer a fix (local frame) taken at façade ``exposure`` (< 0: indoors, not used)."""
         m = self.model
         if not (m.facade_learn and math.isfinite(e) and math.isfinite(n)) or exposure < 0:
-            self._rows = []
+            self._rows.clear()
             return
         self._rows.append((t, e, n, float(self.pdr[0]), float(self.pdr[1]), exposure))
-        self._rows = [r for r in self._rows if t - r[0] <= m.facade_window]
+        while t - self._rows[0][0] > m.facade_window:
+            self._rows.popleft()
         if t < self._next or t - self._rows[0][0] < 0.8 * m.facade_window or len(self._rows) < 15:
             return
         self._next = t + m.facade_window / 3.0
@@ -476,10 +479,12 @@ class Relocator:
             self.starter.motion(m)
         self.watch.motion(m)
 
-    def offer(self, t: float, e: float, n: float, here: tuple[float, float, float] | None = None) -> Start | None:
+    def offer(self, t: float, e: float, n: float,
+              here: Callable[[float], tuple[float, float, float] | None] | None = None) -> Start | None:
         """Every raw fix; a new start once a window is long and consistent — while collecting
-        for a lost state, or when the monitor finds the state (``here``: e, n and per-axis
-        variance; None when UWB or the building holds it) far from its windows."""
+        for a lost state, or when the monitor finds the state (``here(t)``: e, n and per-axis
+        variance, None when UWB or the building holds it; asked only when a window is complete,
+        not at every fix) far from its windows."""
         if self.starter is not None:
             st, _ = self.starter.gnss(t, e, n)
             if st is not None:
@@ -489,11 +494,12 @@ class Relocator:
         if self.since is not None:
             self._far = None  # fixes are being refused: whether they or the state are wrong is
             return None  # for the jump detector and the long-rejection rule above
-        if st is None or here is None:
+        state = here(t) if st is not None and here is not None else None
+        if state is None:
             return None
-        d2 = (st.e - here[0]) ** 2 + (st.n - here[1]) ** 2
+        d2 = (st.e - state[0]) ** 2 + (st.n - state[1]) ** 2
         m = self.model
-        if not (d2 > m.integrity_chi2 * (st.sd**2 + here[2]) and d2 > m.integrity_min**2):
+        if not (d2 > m.integrity_chi2 * (st.sd**2 + state[2]) and d2 > m.integrity_min**2):
             self._far = None
             return None
         if self._far is None:
@@ -504,7 +510,7 @@ class Relocator:
         self.agreed()
         self._far = None
         return replace(st, note=f"{math.sqrt(d2):.1f} m from two windows of fixes while claiming "
-                                f"{math.sqrt(here[2]):.1f} m (integrity)")
+                                f"{math.sqrt(state[2]):.1f} m (integrity)")
 
 
 def fit_track(track: np.ndarray, fixes: np.ndarray, scale_m: float, max_angle_sd: float = math.radians(4.0),

@@ -296,7 +296,7 @@ class GraphBackend(FusedEstimator):
                 return [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
             return self._start(st) + self.catch_up(t)
         if self.relocator is not None:
-            st = self.relocator.offer(t, fix.e, fix.n, self.integrity_here(t))
+            st = self.relocator.offer(t, fix.e, fix.n, self.integrity_here)
             if st is not None:
                 return self._relocate(st)
         e, n, scale = fix.e, fix.n, 1.0

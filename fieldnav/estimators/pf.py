@@ -202,7 +202,7 @@ class ParticleFilter(FusedEstimator):
                 self.stats["reseeds"] += 1
                 self._pending_reseed = False
             return self._seed(start) + self.catch_up(t)
-        start = self.relocator.offer(t, fix.e, fix.n, self.integrity_here(t))
+        start = self.relocator.offer(t, fix.e, fix.n, self.integrity_here)
         if start is not None:
             self.stats["reseeds"] += 1
             return self._seed(start)
