@@ -923,3 +923,42 @@ def test_a_particles_gnss_error_is_bounded(demo_map):
     pf._bound_g(0.0, 0.0)
     sd, _ = pf.guard.correlated(0.0, 0.0)
     assert np.allclose(np.hypot(*pf.g.T), pf.cfg.gnss_bias_bound * sd)
+
+
+def test_fgo_step_scale_is_held_within_its_bounds():
+    """Fixes that say the walker stands still while the steps say it walks could shrink the
+    FGO's step scale towards zero; it is held at the lower bound, as the ESKF clamps it."""
+    from fieldnav.estimators import Fgo
+
+    f = Fgo()
+    f._start(Start(0.0, 0.0, 0.0, 0.3))
+    t = 0.0
+    for k in range(150):
+        t += 0.5
+        f.motion(Motion(t, 0.7, math.pi / 2))
+        f.gnss(_fix(t, 0.0, 0.0))
+    lo, hi = f.cfg.scale_bounds
+    assert f.stats.get("scale_held", 0) > 0
+    assert lo - 0.02 <= f.scale <= hi
+
+
+def test_a_restart_after_a_jump_is_not_called_off_by_agreeing_fixes():
+    """A state that followed multipath agrees with the better fixes after the jump too (its
+    GNSS error took the offset): the re-acquisition the jump asked for runs to its window's end.
+    A re-acquisition begun because fixes kept disagreeing is called off when one agrees."""
+    from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel, Relocator
+
+    model = GnssModel()
+    for committed in (True, False):
+        r = Relocator(model, GnssGuard(model, None), has_anchors=False)
+        r.since = -100.0
+        if committed:
+            r.restart(0.0, 0.0, 0.0)
+        else:
+            r.rejected(0.0, 0.0, 0.0, indoors=False, last_uwb=-math.inf)
+        assert r.starter is not None
+        r.agreed()
+        assert (r.starter is not None) == committed
+        starts = [r.offer(0.2 * k, 0.0, 0.0) for k in range(1, 200)]
+        assert any(s is not None for s in starts) == committed
+        assert r.starter is None

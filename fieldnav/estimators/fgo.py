@@ -59,22 +59,41 @@ class Fgo(GraphBackend):
 
     def _commit(self, t: float) -> None:
         t0 = time.perf_counter_ns()
+        for f in self._held:
+            self.factors.add(f)
+        self._held = []
         try:
             self.smoother.update(self.factors, self.values, self.stamps)
             est = self.smoother.calculateEstimate()
             self.pose = est.atPose2(X(self.k))
             self.g = np.asarray(est.atPoint2(G(self.k)), float)
             self.scale = float(est.atDouble(S(self.k)))
+            held = self._bounds()
             if self.k % self.cfg.covariance_every == 0:  # a marginal costs about a fifth of an update
                 self.cov, self.theta_var = self._marginal()
             if self.k - self._last_restart >= self.cfg.refresh_nodes:
                 self._refresh(t)
+            self._held = held
         except (RuntimeError, ValueError, IndexError) as exc:
             self._rebuild(t, exc)
         self.node_cost.append((t, time.perf_counter_ns() - t0))
         self.factors = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
         self.stamps = {}
+
+    def _bounds(self) -> list[gtsam.NonlinearFactor]:
+        """A prior holding the newest node's step scale at its bound when the smoother put it
+        beyond (the ESKF clamps it), added with the next node. Unbounded, a state the map held
+        in the wrong street explained the walk by its GNSS error variable (40 m) and a step
+        scale near zero (a walker standing still), and accepted every fix while claiming 2 m.
+        (Bounding the GNSS error as well, at 5 sigmas as the ESKF does, cost 1 m in three of 23
+        development worlds.)"""
+        lo, hi = self.cfg.scale_bounds
+        if lo <= self.scale <= hi:
+            return []
+        self.scale = min(max(self.scale, lo), hi)
+        self.stats["scale_held"] = self.stats.get("scale_held", 0) + 1
+        return [gtsam.PriorFactorDouble(S(self.k), self.scale, gtsam.noiseModel.Isotropic.Sigma(1, 0.01))]
 
     def _gate_map(self, t: float) -> list[Gating]:
         """The map's say on the newest node, as in the ESKF: a node inside a forbidden building,
@@ -142,20 +161,24 @@ class Fgo(GraphBackend):
 
     def _relocate(self, st: Start) -> list[Gating]:
         """Re-acquire a lost state (see ``Relocator``): a fresh smoother whose newest node sits
-        where the new start puts the walker now, less what was walked since the node; heading
-        and step scale kept, the GNSS error started afresh."""
+        where the new start puts the walker now, less what was walked since the node; heading,
+        step scale and GNSS error started afresh."""
         p = self._position()
         d = math.hypot(st.e - p[0], st.n - p[1])
         walked = self._since + self._delta
-        self.pose = gtsam.Pose2(st.e - walked[0], st.n - walked[1], self.pose.theta())
+        # Heading bias and step scale as the new start's fit finds them: what the state learned
+        # while lost explained the fixes by the wrong street (scale at its bound, bias tens of
+        # degrees) and, kept, drove it off again within a minute of clean fixes.
+        self.pose = gtsam.Pose2(st.e - walked[0], st.n - walked[1], self._theta_prev + st.bias)
+        self.scale = st.scale
         self.g = np.zeros(2)
         self._pending.clear()
         self._prev_node = None
         self.guard.reset_jump()
         self.stats["reacquired"] = self.stats.get("reacquired", 0) + 1
         gsd = self.cfg.gnss.bias_sd
-        self._restart(st.t, np.diag([st.sd**2, st.sd**2, max(self.theta_var, math.radians(5.0) ** 2),
-                                     gsd * gsd, gsd * gsd, 0.03**2]))
+        c = self.cfg
+        self._restart(st.t, np.diag([st.sd**2, st.sd**2, c.init_heading_sd**2, gsd * gsd, gsd * gsd, c.init_scale_sd**2]))
         self.cov = np.eye(2) * st.sd**2
         self._delta[:] = 0.0
         self._bridge_from_node()
@@ -201,6 +224,7 @@ class Fgo(GraphBackend):
         """A new smoother whose only knowledge is the newest node: pose, GNSS error and step
         scale with this joint covariance (6 × 6, in that order; the pose in its tangent space)."""
         c = self.cfg
+        self._held = []
         self.smoother = self._new_smoother()
         self._last_restart = self.k
         values, factors = gtsam.Values(), gtsam.NonlinearFactorGraph()

@@ -445,6 +445,7 @@ class Relocator:
         self.starter: Starter | None = None  # collecting fixes for a new start
         self.watch = Starter(model, guard, has_anchors, uwb)  # the integrity monitor's windows
         self._far: tuple[float, int] | None = None  # since when, and how many windows in a row, far from the state
+        self._committed = False  # the starter runs to its end whatever the fixes say meanwhile
 
     def rejected(self, t: float, e: float, n: float, indoors: bool, last_uwb: float) -> str:
         """A fix (raw e, n) was refused. Returns a note for the gating record when the state is
@@ -464,15 +465,24 @@ class Relocator:
             self.since = t
 
     def restart(self, t: float, e: float, n: float) -> str:
-        """Give the state up now (better fixes after a jump: it followed multipath)."""
+        """Give the state up now (better fixes after a jump: it followed multipath). Fixes that
+        agree with it afterwards do not call this off: a state that followed multipath has
+        taken the offset into its GNSS error and agrees with the better fixes too."""
         if self.starter is None:
             self.starter = Starter(self.model, self.guard, self.has_anchors, self.ucfg)
             self.starter.gnss(t, e, n)
+        self._committed = True
         return "fixes better after a jump (more satellites): re-acquiring from the coming fixes"
 
     def agreed(self) -> None:
         """A fix (or UWB) agreed with the state: it is not lost."""
+        self.since = None
+        if not self._committed:
+            self.starter = None
+
+    def _done(self) -> None:
         self.since = self.starter = None
+        self._committed = False
 
     def motion(self, m: Motion) -> None:
         if self.starter is not None:
@@ -488,7 +498,7 @@ class Relocator:
         if self.starter is not None:
             st, _ = self.starter.gnss(t, e, n)
             if st is not None:
-                self.agreed()
+                self._done()
             return st
         st, _ = self.watch.gnss(t, e, n)
         if self.since is not None:
@@ -507,7 +517,7 @@ class Relocator:
         self._far = (self._far[0], self._far[1] + 1)
         if self._far[1] < 2 or t - self._far[0] < m.jump_timeout:
             return None  # a multipath jump the jump detector is holding off lasts up to that
-        self.agreed()
+        self._done()
         self._far = None
         return replace(st, note=f"{math.sqrt(d2):.1f} m from two windows of fixes while claiming "
                                 f"{math.sqrt(state[2]):.1f} m (integrity)")

@@ -68,6 +68,7 @@ class FgoConfig:
     init_heading_sd: float = math.radians(12.0)
     init_scale_sd: float = 0.12
     scale_rw: float = 0.01  # per sqrt(minute)
+    scale_bounds: tuple[float, float] = (0.7, 1.4)  # step scales a mis-set K or an odd gait can make (as the ESKF's)
     gnss: GnssModel = field(default_factory=lambda: GnssModel(jump_sv_step=3))  # see GnssModel.jump_sv_step
     gnss_huber: float = 1.345
     uwb: UwbConfig | None = None
@@ -160,6 +161,7 @@ class GraphBackend(FusedEstimator):
         self._pending: list[tuple[str, object, np.ndarray]] = []  # measurements waiting for the next node
         self._last_uwb = -math.inf
         self.relocator: Relocator | None = None  # Fgo: re-acquires a state lost for long
+        self._held: list = []  # Fgo: priors holding the newest node within bounds, for the next update
         self._blocked = 0.0  # metres the map has pushed nodes back since one was last free
         self._prev_node: tuple[float, float] | None = None  # the node before, after its map check
         self.factors = gtsam.NonlinearFactorGraph()
