@@ -267,6 +267,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_import(args: argparse.Namespace) -> int:
+    from fieldnav.progress import walk_progress
     from fieldnav.recorder import Labels, Recorder
     from fieldnav.rosbag import read_bag
     from fieldnav.runner import run_into
@@ -274,24 +275,56 @@ def _cmd_import(args: argparse.Namespace) -> int:
     from fieldnav.site import load_site
 
     bag = Path(args.bag)
-    if not bag.is_file():
-        print(f"fieldnav import: {bag}: no such file", file=sys.stderr)
+    if not bag.exists():
+        print(f"fieldnav import: {bag}: no such file or folder", file=sys.stderr)
         return 2
-    msgs, start, mapping = read_bag(bag, args.imu, args.mag, args.gnss)
-    msgs.sort(key=lambda m: m.t)
     settings = PipelineSettings(estimators=args.estimators.split(",")).with_overrides(args.set or [])
     site = load_site(args.site)
+    contents = read_bag(bag, args.imu, args.mag, args.gnss, args.uwb)
+    print(f"{bag.name}: topics")
+    for rep in contents.topics:
+        print(rep.line())
+    site = _bag_anchors(contents, site, args.anchors_from_bag)
+    msgs = contents.messages
     out = Path(args.output) if args.output else SESSIONS_DIR / f"{bag.stem}.mcap"
-    used = ", ".join(f"{k} {v}" for k, v in mapping.items())
+    used = ", ".join(f"{k} {v}" for k, v in contents.mapping.items())
     labels = Labels(args.name or bag.stem, args.scenario, args.operator, f"imported from {bag.name} ({used})",
                     settings.pdr.k, settings.pdr.k_unit)
-    rec = Recorder(out, site, settings, labels, epoch_offset=start, start_t=0.0, overwrite=args.force)
-    from fieldnav.progress import walk_progress
-
+    rec = Recorder(out, site, settings, labels, epoch_offset=contents.start, start_t=0.0, overwrite=args.force)
     with walk_progress("import", msgs[0].t if msgs else 0.0, msgs[-1].t if msgs else 0.0) as on_input:
         res = run_into(msgs, settings.build(site), rec, on_input=on_input)
     print(f"{out}: {res.inputs} messages from {bag.name} ({used}), {res.seconds:.1f} s, {res.outputs} outputs")
     return 0
+
+
+def _bag_anchors(contents, site, write: bool):
+    """Match the bag's anchor ids to the site's; list those it lacks (with the positions the
+    bag gives) and, with ``--anchors-from-bag``, write those into the site file first."""
+    from fieldnav.rosbag import AnchorIds
+    from fieldnav.site import edit_anchors
+
+    if not contents.anchor_counts:
+        return site
+    ids = AnchorIds(a.id for a in site.anchors)
+    lacking = {raw: pos for raw, pos in contents.anchor_positions.items() if ids.match(raw) is None}
+    if write and lacking:
+        site, changes = edit_anchors(site.path, lacking)
+        print(f"  wrote {len(changes)} anchors from the bag into {site.path} (the old file: {site.path.name}.bak)")
+        for line in changes:
+            print(f"    {line}")
+    elif write:
+        print("  --anchors-from-bag: the bag gives no position for an anchor the site lacks")
+    table = contents.assign_anchors(a.id for a in site.anchors)
+    matched = sorted(raw if raw == sid else f"{raw}→{sid}" for raw, sid in table.items() if sid)
+    missing = sorted(raw for raw, sid in table.items() if sid is None)
+    print(f"  UWB anchors: {len(matched)} of {len(table)} in the site" + (f" ({', '.join(matched)})" if matched else ""))
+    for raw in missing:
+        pos = contents.anchor_positions.get(raw)
+        where = f" at e {pos[0]:.2f} n {pos[1]:.2f} u {pos[2]:.2f}" if pos else " (the bag gives no position)"
+        print(f"    {raw}: not in the site{where}, {contents.anchor_counts[raw]} ranges dropped")
+    if any(r in contents.anchor_positions for r in missing):
+        print("  (--anchors-from-bag writes the positions the bag gives into the site)")
+    return site
 
 
 def add_parsers(sub) -> None:
@@ -346,11 +379,15 @@ def add_parsers(sub) -> None:
     x.add_argument("-o", "--output-dir", help="default: beside the session")
     x.set_defaults(func=_cmd_export)
 
-    i = sub.add_parser("import", help="a ROS 2 MCAP bag (sensor_msgs Imu, MagneticField, NavSatFix) as a session")
-    i.add_argument("bag")
+    i = sub.add_parser("import", help="a ROS 1 or ROS 2 bag (Imu, MagneticField, NavSatFix, UWB ranges) as a session")
+    i.add_argument("bag", help="a ROS 1 .bag, a ROS 2 .mcap or .db3, or a ROS 2 bag folder")
     i.add_argument("--imu", metavar="TOPIC", help="default: the first sensor_msgs/msg/Imu topic")
     i.add_argument("--mag", metavar="TOPIC", help="default: the first sensor_msgs/msg/MagneticField topic")
     i.add_argument("--gnss", metavar="TOPIC", help="default: the first sensor_msgs/msg/NavSatFix topic")
+    i.add_argument("--uwb", metavar="TOPIC[:ID_FIELD,RANGE_FIELD]",
+                   help="default: the first topic whose message holds anchor ids and ranges")
+    i.add_argument("--anchors-from-bag", action="store_true",
+                   help="write the anchors the bag gives positions for, and the site lacks, into the site file")
     i.add_argument("--site", default=argparse.SUPPRESS, help=SITE_HELP)
     i.add_argument("--name")
     i.add_argument("--scenario", default="other", choices=("indoor", "outdoor", "seamless", "other"))

@@ -7,8 +7,6 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
 
 from fieldnav.bench import online_estimators, run_walk
 from fieldnav.evaluation import metrics
@@ -120,19 +118,22 @@ def test_exports_are_readable(indoor, tmp_path):
                 trk = ET.fromstring(text)
                 assert len(trk.findall(".//{http://www.topografix.com/GPX/1/1}trkpt")) == n[name]
     (ros,) = export(s, "ros2", tmp_path)
-    with open(ros, "rb") as f:
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([ros]) as reader:
         topics = {}
-        for _s, ch, _m, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
-            topics[ch.topic] = topics.get(ch.topic, 0) + 1
-            if ch.topic == "/fieldnav/eskf/fix":
-                assert 50 < msg.latitude < 70
+        for conn, _stamp, raw in reader.messages():
+            topics[conn.topic] = topics.get(conn.topic, 0) + 1
+            if conn.topic == "/fieldnav/eskf/fix":
+                assert 50 < reader.deserialize(raw, conn.msgtype).latitude < 70
     assert topics["/imu"] > 10000 and topics["/fieldnav/eskf/fix"] == n["eskf"] and "/gnss/fix" in topics
 
 
 @pytest.mark.parametrize("bag", ["sparkfun_razor", "ardrone_imu"])
 def test_ros2_bags_import_and_replay(realdata, tmp_path, bag):
     path = realdata / "ros2_mcap" / bag / f"{bag}.mcap"
-    msgs, start, mapping = read_bag(path)
+    bag = read_bag(path)
+    msgs, start, mapping = bag.messages, bag.start, bag.mapping
     assert set(mapping) == {"imu", "mag"} and start > 1e9
     assert len(msgs) in (2144, 4308) and any(m.mag is not None for m in msgs)
     res = subprocess.run([sys.executable, "-m", "fieldnav", "import", str(path), "-o", str(tmp_path / "imp.mcap")],
@@ -155,7 +156,8 @@ def test_ros2_import_with_navsatfix_round_trip(tmp_path):
     rec = Recorder(tmp_path / "a.mcap", run.site, settings, Labels("a"), epoch_offset=1.8e9, start_t=0.0)
     run_into(msgs, settings.build(run.site), rec)
     (ros,) = export(open_session(tmp_path / "a.mcap"), "ros2", tmp_path)
-    back, _, mapping = read_bag(ros, gnss="/gnss/fix")
+    got = read_bag(ros, gnss="/gnss/fix")
+    back, mapping = got.messages, got.mapping
     assert mapping["gnss"] == "/gnss/fix"
     fixes = [m for m in back if type(m).__name__ == "GnssFix"]
     orig = [m for m in open_session(tmp_path / "a.mcap").inputs() if type(m).__name__ == "GnssFix"]
