@@ -239,3 +239,13 @@ class DwmDriver:
 
 
 DRIVERS: dict[str, Callable[[], Driver]] = {"ublox": UbloxDriver, "xsens": XsensDriver, "dwm1001": DwmDriver}
+
+
+def convert(driver: Driver, rec, t: float) -> list[SensorMessage]:
+    """A decoded record as fieldnav messages at time ``t``; a record the converter cannot take
+    is counted as a parse error (the live link and the decoding of recorded bytes alike)."""
+    try:
+        return driver.messages(rec, t)
+    except (ValueError, TypeError, ArithmeticError):
+        driver.stats.parse_errors += 1
+        return []

@@ -459,31 +459,58 @@ class Emulators:
             if "ublox" in self.devices and self.devices["ublox"].nmea:
                 self._send("ublox", NO_FIX_NMEA)
         start = time.monotonic()
-        last_gnss = last_uwb = None
-        for kind, msg, t in device_epochs(self._messages):
+        for kind, t, data, epoch in device_bytes(self._messages, self.devices):
             if self._stop.is_set():
                 return
-            if kind not in self.devices:
-                continue
             delay = start + t / self.speed - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            if "ublox" in self.devices:  # indoors the receiver has no fix but still talks, once a second
-                last_gnss = t if last_gnss is None or kind == "ublox" else last_gnss
-                if t - last_gnss >= 1.0 and self.devices["ublox"].nmea:
-                    self._send("ublox", NO_FIX_NMEA)
-                    last_gnss = t
-            if "dwm1001" in self.devices:  # out of range the tag still prints empty epochs
-                last_uwb = t if last_uwb is None or kind == "dwm1001" else last_uwb
-                dwm = self.devices["dwm1001"]
-                if t - last_uwb >= 0.1 and dwm.shell and dwm.lec:
-                    self._send("dwm1001", b"DIST,0\r\n")
-                    last_uwb = t
-            data = self.devices[kind].encode(msg)
-            if data:
+            if data and epoch:
                 self.sent[kind] += 1
             self._send(kind, data)
         self.finished.set()
+
+
+def device_bytes(messages: Iterable, devices: dict) -> Iterator[tuple[str, float, bytes, bool]]:
+    """(device, host time, bytes, whether it is a measurement epoch) as the emulated ``devices``
+    send them during a walk: each epoch encoded as configured, and what the devices say between
+    — a receiver without a fix indoors talks once a second, a tag out of range prints empty
+    epochs at its update rate."""
+    last_gnss = last_uwb = None
+    for kind, msg, t in device_epochs(messages):
+        if kind not in devices:
+            continue
+        if "ublox" in devices:
+            last_gnss = t if last_gnss is None or kind == "ublox" else last_gnss
+            if t - last_gnss >= 1.0 and devices["ublox"].nmea:
+                yield "ublox", t, NO_FIX_NMEA, False
+                last_gnss = t
+        if "dwm1001" in devices:
+            last_uwb = t if last_uwb is None or kind == "dwm1001" else last_uwb
+            dwm = devices["dwm1001"]
+            while t - last_uwb >= 0.15 and dwm.shell and dwm.lec:  # an epoch overdue: none came
+                last_uwb += 0.1
+                yield "dwm1001", last_uwb, b"DIST,0\r\n", False
+        yield kind, t, devices[kind].encode(msg), True
+
+
+def write_captures(messages: Iterable, folder: Path, utc0: dt.datetime) -> dict[str, Path]:
+    """A walk as the three devices' byte streams, one capture file each (``ublox.bin``,
+    ``xsens.bin``, ``dwm1001.txt``), the devices set up as fieldnav's drivers leave them:
+    NAV-PVT and NMEA at 5 Hz, MTData2 at 100 Hz, the tag's shell printing ``lec``."""
+    ublox, dwm = EmulatedUblox(utc0), EmulatedDwm()
+    ublox.nav_pvt, dwm.shell, dwm.lec = True, True, True
+    devices = {"ublox": ublox, "xsens": EmulatedXsens(), "dwm1001": dwm}
+    names = {"ublox": "ublox.bin", "xsens": "xsens.bin", "dwm1001": "dwm1001.txt"}
+    folder.mkdir(parents=True, exist_ok=True)
+    files = {k: open(folder / names[k], "wb") for k in devices}
+    try:
+        for kind, _t, data, _epoch in device_bytes(messages, devices):
+            files[kind].write(data)
+    finally:
+        for f in files.values():
+            f.close()
+    return {k: folder / n for k, n in names.items()}
 
 
 def device_epochs(messages: Iterable) -> Iterator[tuple[str, object, float]]:

@@ -25,7 +25,7 @@ import serial
 from serial.tools import list_ports
 
 from drivers import dwm1001, xsens
-from drivers.devices import DRIVERS, Driver, Setup
+from drivers.devices import DRIVERS, Driver, Setup, convert
 from drivers.dwm1001 import LecDecoder, TlvDecoder
 from drivers.ublox import GnssDecoder
 from drivers.xsens import XsensDecoder
@@ -314,11 +314,7 @@ class DeviceLink:
         if stats.frames != frames:  # the device is talking (a receiver without a fix, too)
             self._last = now
         for rec in records:
-            try:
-                msgs = self.driver.messages(rec, now)
-            except (ValueError, TypeError, ArithmeticError):  # a record the converter cannot take
-                stats.parse_errors += 1
-                continue
+            msgs = convert(self.driver, rec, now)
             if msgs:  # the rate counts what reaches the estimators, not repeats
                 with self._lock:
                     self._times.append(now)

@@ -181,7 +181,13 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
     s = open_recorded(args.session)
     est = args.estimators.split(",") if args.estimators else None
-    res = replay(s, Path(args.output), est, args.set or [], overwrite=args.force, quiet=False)
+    inputs = None
+    if args.from_raw:
+        from drivers.capture import inputs_from_raw
+
+        inputs, counts = inputs_from_raw(s)
+        print(f"{s.path.name}: decoded again from its raw bytes: " + ", ".join(f"{k} {n} messages" for k, n in counts.items()))
+    res = replay(s, Path(args.output), est, args.set or [], overwrite=args.force, quiet=False, inputs=inputs)
     print(f"{args.output}: replayed {res.inputs} inputs, {res.outputs} outputs over {res.seconds:.1f} s")
     if res.stop_reason:
         print(f"fieldnav replay: {res.stop_reason}", file=sys.stderr)
@@ -274,27 +280,80 @@ def _cmd_import(args: argparse.Namespace) -> int:
     from fieldnav.settings import PipelineSettings
     from fieldnav.site import load_site
 
-    bag = Path(args.bag)
-    if not bag.exists():
-        print(f"fieldnav import: {bag}: no such file or folder", file=sys.stderr)
+    captures = {k: getattr(args, k) for k in CAPTURE_KINDS if getattr(args, k)}
+    if bool(args.bag) == bool(captures):
+        print("fieldnav import: give a bag, or raw captures (--ublox F --xsens F --dwm1001 F), not both",
+              file=sys.stderr)
+        return 2
+    paths = [Path(p) for p in ([args.bag] if args.bag else captures.values())]
+    missing = next((p for p in paths if not p.exists()), None)
+    if missing is not None:
+        print(f"fieldnav import: {missing}: no such file or folder", file=sys.stderr)
         return 2
     settings = PipelineSettings(estimators=args.estimators.split(",")).with_overrides(args.set or [])
     site = load_site(args.site)
-    contents = read_bag(bag, args.imu, args.mag, args.gnss, args.uwb)
-    print(f"{bag.name}: topics")
-    for rep in contents.topics:
-        print(rep.line())
-    site = _bag_anchors(contents, site, args.anchors_from_bag)
-    msgs = contents.messages
-    out = Path(args.output) if args.output else SESSIONS_DIR / f"{bag.stem}.mcap"
-    used = ", ".join(f"{k} {v}" for k, v in contents.mapping.items())
-    labels = Labels(args.name or bag.stem, args.scenario, args.operator, f"imported from {bag.name} ({used})",
+    if args.bag:
+        bag = paths[0]
+        contents = read_bag(bag, args.imu, args.mag, args.gnss, args.uwb)
+        print(f"{bag.name}: topics")
+        for rep in contents.topics:
+            print(rep.line())
+        site = _bag_anchors(contents, site, args.anchors_from_bag)
+        msgs, start, stem = contents.messages, contents.start, bag.stem
+        source = f"{bag.name} ({', '.join(f'{k} {v}' for k, v in contents.mapping.items())})"
+    else:
+        msgs, start = _captures(captures, _offsets(args.offset or [])), 0.0
+        stem = Path(next(iter(captures.values()))).stem
+        source = "raw captures (" + ", ".join(f"{k} {Path(v).name}" for k, v in captures.items()) + ")"
+    out = Path(args.output) if args.output else SESSIONS_DIR / f"{stem}.mcap"
+    labels = Labels(args.name or stem, args.scenario, args.operator, f"imported from {source}",
                     settings.pdr.k, settings.pdr.k_unit)
-    rec = Recorder(out, site, settings, labels, epoch_offset=contents.start, start_t=0.0, overwrite=args.force)
+    rec = Recorder(out, site, settings, labels, epoch_offset=start, start_t=0.0, overwrite=args.force)
     with walk_progress("import", msgs[0].t if msgs else 0.0, msgs[-1].t if msgs else 0.0) as on_input:
         res = run_into(msgs, settings.build(site), rec, on_input=on_input)
-    print(f"{out}: {res.inputs} messages from {bag.name} ({used}), {res.seconds:.1f} s, {res.outputs} outputs")
+    print(f"{out}: {res.inputs} messages from {source}, {res.seconds:.1f} s, {res.outputs} outputs")
     return 0
+
+
+CAPTURE_KINDS = ("ublox", "xsens", "dwm1001")
+
+
+def _offsets(items: list[str]) -> dict[str, float]:
+    from fieldnav.sessions import SessionError
+
+    out = {}
+    for item in items:
+        kind, _, value = item.partition("=")
+        try:
+            if kind not in CAPTURE_KINDS:
+                raise ValueError
+            out[kind] = float(value)
+        except ValueError:
+            raise SessionError(f"--offset {item}: give DEVICE=SECONDS, DEVICE one of {', '.join(CAPTURE_KINDS)}") from None
+    return out
+
+
+def _captures(files: dict[str, str], offsets: dict[str, float]) -> list:
+    """Raw device captures through fieldnav's drivers, each timed from its device's clock and
+    aligned with the others at their first records (``--offset`` moves one)."""
+    from drivers.capture import decode_capture
+    from fieldnav.sessions import SessionError
+
+    msgs: list = []
+    for kind, name in files.items():
+        path = Path(name)
+        try:
+            got, stats = decode_capture(kind, path.read_bytes(), offset=offsets.get(kind, 0.0))
+        except OSError as exc:
+            raise SessionError(f"{path}: {exc.strerror or exc}") from None
+        span = f"{got[0].t:.1f}–{got[-1].t:.1f} s" if got else "no messages"
+        print(f"  {kind:<8} {path.name}: {stats.frames} frames, {len(got)} messages, {span}; {stats.checksum_errors} "
+              f"checksum errors, {stats.parse_errors} parse errors, {stats.dropped_bytes} bytes skipped")
+        if not got:
+            raise SessionError(f"{path}: no {kind} messages in it (is it a {kind} capture?)")
+        msgs += got
+    msgs.sort(key=lambda m: m.t)
+    return msgs
 
 
 def _bag_anchors(contents, site, write: bool):
@@ -355,6 +414,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--estimators", help="comma-separated subset of eskf,fgo,pf (default: as recorded)")
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="change a setting, e.g. pf.n=500")
     p.add_argument("-o", "--output", required=True)
+    p.add_argument("--from-raw", action="store_true",
+                   help="decode the sensor messages again from the session's raw device bytes (recorded with --raw)")
     p.add_argument("--force", action="store_true", help="replace an existing output file (once the new one is complete)")
     p.set_defaults(func=_cmd_replay)
 
@@ -380,7 +441,11 @@ def add_parsers(sub) -> None:
     x.set_defaults(func=_cmd_export)
 
     i = sub.add_parser("import", help="a ROS 1 or ROS 2 bag (Imu, MagneticField, NavSatFix, UWB ranges) as a session")
-    i.add_argument("bag", help="a ROS 1 .bag, a ROS 2 .mcap or .db3, or a ROS 2 bag folder")
+    i.add_argument("bag", nargs="?", help="a ROS 1 .bag, a ROS 2 .mcap or .db3, or a ROS 2 bag folder")
+    for kind in CAPTURE_KINDS:
+        i.add_argument(f"--{kind}", metavar="FILE", help=f"instead of a bag: a raw {kind} capture")
+    i.add_argument("--offset", action="append", metavar="DEVICE=SECONDS",
+                   help="raw captures are aligned at their first records: move one by this much")
     i.add_argument("--imu", metavar="TOPIC", help="default: the first sensor_msgs/msg/Imu topic")
     i.add_argument("--mag", metavar="TOPIC", help="default: the first sensor_msgs/msg/MagneticField topic")
     i.add_argument("--gnss", metavar="TOPIC", help="default: the first sensor_msgs/msg/NavSatFix topic")

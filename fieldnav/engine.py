@@ -411,7 +411,7 @@ class Engine:
             return {"ok": False, "message": "no devices answered when the engine started: plug them in and "
                                             "restart fieldnav (`fieldnav devices` lists what answers), or run --demo"}
         lab = cmd.get("labels", {})
-        devices = {s.kind: {k: s.health().get(k) for k in ("port", "setup")} for s in self.sources}
+        devices = {s.kind: {k: s.health().get(k) for k in ("port", "setup", "settings")} for s in self.sources}
         labels = Labels(lab.get("name", "session"), lab.get("scenario", "other"), lab.get("operator", ""),
                         lab.get("notes", ""), self.settings.pdr.k, self.settings.pdr.k_unit, devices)
         safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in labels.name)

@@ -113,9 +113,10 @@ def paced(messages: Iterable, speed: float = 1.0, clock: Callable[[], float] = t
 
 def replay(session: Session, out: Path, estimators: list[str] | None = None,
            overrides: list[str] | None = None, name: str | None = None, overwrite: bool = False,
-           quiet: bool = True) -> RunResult:
-    """Re-run the pipeline on a session's recorded inputs into a new session file (never the
-    session itself; an existing one only with ``overwrite``)."""
+           quiet: bool = True, inputs: list | None = None) -> RunResult:
+    """Re-run the pipeline on a session's recorded inputs (or ``inputs``: the same decoded
+    again from its raw bytes) into a new session file (never the session itself; an existing
+    one only with ``overwrite``)."""
     if out.exists() and out.resolve() == session.path.resolve():
         raise RecorderError(f"{out} is the session being replayed: give another output")
     settings = session.settings.with_overrides(overrides or [])
@@ -127,7 +128,7 @@ def replay(session: Session, out: Path, estimators: list[str] | None = None,
              (f" with {' '.join(overrides)}" if overrides else "")).strip()
     labels = Labels(name or f"{lab.get('name', session.path.stem)} (replay)", lab.get("scenario", "other"),
                     lab.get("operator", ""), notes, settings.pdr.k, settings.pdr.k_unit)
-    inputs = list(session.inputs())
+    inputs = list(session.inputs()) if inputs is None else inputs
     start = inputs[0].t if inputs else 0.0
     rec = Recorder(out, site, settings, labels, epoch_offset=session.epoch_offset, start_t=start, overwrite=overwrite)
     with walk_progress("replay", start, inputs[-1].t if inputs else start, quiet) as on_input:
