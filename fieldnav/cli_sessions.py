@@ -238,7 +238,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         print(f"fieldnav eval: --json {args.json} is a folder: give a file name", file=sys.stderr)
         return 2
     s = open_recorded(args.session)
-    res = evaluate(s, args.reference, quiet=False)
+    origin = _ref_origin(args.ref_origin) if args.ref_origin else None
+    res = evaluate(s, args.reference, quiet=False, origin=origin, rotation=args.ref_rotation, align=args.align_time)
+    if "time_offset" in res:
+        print(f"clock offset found: the reference's times {res['time_offset']:+.3f} s (searched ±{args.align_time:g} s)")
     errors, tracks, ref = res.pop("_errors"), res.pop("_tracks"), res.pop("_reference")
     print(format_eval(res))
     print()
@@ -316,6 +319,18 @@ def _cmd_import(args: argparse.Namespace) -> int:
 
 
 CAPTURE_KINDS = ("ublox", "xsens", "dwm1001")
+
+
+def _ref_origin(text: str) -> tuple[float, ...]:
+    from fieldnav.sessions import SessionError
+
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+        if len(vals) not in (2, 3) or not (-90 <= vals[0] <= 90 and -180 <= vals[1] <= 180):
+            raise ValueError
+    except ValueError:
+        raise SessionError(f"--ref-origin {text}: give LAT,LON or LAT,LON,H in degrees (and metres)") from None
+    return vals
 
 
 def _offsets(items: list[str]) -> dict[str, float]:
@@ -426,9 +441,15 @@ def add_parsers(sub) -> None:
 
     e = sub.add_parser("eval", help="the paper's table per estimator against a reference, with CDF plots")
     e.add_argument("session")
-    e.add_argument("--reference", metavar="truth|batch|FILE|TOPIC",
+    e.add_argument("--reference", metavar="truth|batch|FILE|BAG[:TOPIC]|TOPIC",
                    help="truth (the session's /truth, the default), batch (the batch smoother over the session's "
-                        "inputs), a t,lat,lon or t,e,n CSV, a TUM file, or another topic of the session")
+                        "inputs), a t,lat,lon / t,e,n / t,x,y CSV, a TUM file, a NavSatFix topic of a ROS bag "
+                        "(an RTK receiver's), or another topic of the session")
+    e.add_argument("--ref-origin", metavar="LAT,LON[,H]", help="a t,x,y reference's own origin")
+    e.add_argument("--ref-rotation", type=float, default=0.0, metavar="DEG",
+                   help="a t,x,y reference's x axis, degrees counter-clockwise from east (default 0)")
+    e.add_argument("--align-time", type=float, nargs="?", const=10.0, metavar="SECONDS",
+                   help="search the reference's clock offset within ±SECONDS (default 10) first")
     e.add_argument("--json", metavar="PATH", help="also write the numbers (same per-estimator keys as bench)")
     e.add_argument("--plots", metavar="DIR", help="where the PNGs go — error CDF, tracks on the site map, error over "
                                                   "time (default: beside the session)")

@@ -6,6 +6,7 @@ reference's time span are not scored). Metrics are in metres.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Iterable
 
@@ -99,9 +100,12 @@ def _clock(t: np.ndarray, epoch_offset: float) -> np.ndarray:
     return t - epoch_offset if len(t) and np.median(t) > 1e8 else t
 
 
-def load_reference(path, frame, epoch_offset: float) -> Reference:
-    """A CSV with a ``t,lat,lon`` or ``t,e,n`` header, or a TUM file (``t x y z qx qy qz qw``,
-    x = east, y = north). Times are session host seconds, or UNIX seconds."""
+def load_reference(path, frame, epoch_offset: float, origin: tuple[float, ...] | None = None,
+                   rotation: float = 0.0) -> Reference:
+    """A CSV with a ``t,lat,lon``, ``t,e,n`` (the site's frame) or ``t,x,y`` header (a local
+    frame of its own: ``origin`` LAT,LON[,H] and its x axis ``rotation`` degrees counter-clockwise
+    from east), or a TUM file (``t x y z qx qy qz qw``, x = east, y = north). Times are session
+    host seconds, or UNIX seconds."""
     from pathlib import Path
 
     path = Path(path)
@@ -114,25 +118,71 @@ def load_reference(path, frame, epoch_offset: float) -> Reference:
         raise ReferenceFileError(f"{path.name}: empty reference")
     head = [h.strip().lower() for h in lines[0].split(",")]
     try:
-        if {"t", "lat", "lon"} <= set(head) or {"t", "e", "n"} <= set(head):
+        if {"t", "lat", "lon"} <= set(head) or {"t", "e", "n"} <= set(head) or {"t", "x", "y"} <= set(head):
             rows = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]], dtype=float).reshape(-1, len(head))
             col = {h: i for i, h in enumerate(head)}
             t = rows[:, col["t"]]
             if "e" in col:
                 e, n = rows[:, col["e"]], rows[:, col["n"]]
-            else:
+            elif "lat" in col:
                 e, n, _ = frame.to_enu(rows[:, col["lat"]], rows[:, col["lon"]])
+            else:
+                e, n = _local_to_site(rows[:, col["x"]], rows[:, col["y"]], origin, rotation, frame, path.name)
         else:
             rows = np.array([[float(v) for v in ln.split()] for ln in lines], dtype=float)
             if rows.ndim != 2 or rows.shape[1] != 8:
                 raise ValueError("not 8 columns")
             t, e, n = rows[:, 0], rows[:, 1], rows[:, 2]
     except ValueError as exc:
-        raise ReferenceFileError(f"{path.name}: not a t,lat,lon / t,e,n CSV or a TUM file ({exc})") from None
-    order = np.argsort(t)
+        if isinstance(exc, ReferenceFileError):
+            raise
+        raise ReferenceFileError(f"{path.name}: not a t,lat,lon / t,e,n / t,x,y CSV or a TUM file ({exc})") from None
+    return reference_from(t, e, n, epoch_offset, path.name)
+
+
+def reference_from(t, e, n, epoch_offset: float, what: str) -> Reference:
+    """A Reference from unsorted rows (times session or UNIX seconds)."""
+    t, e, n = (np.asarray(v, dtype=float) for v in (t, e, n))
     if len(t) < 2:
-        raise ReferenceFileError(f"{path.name}: a reference needs at least two rows")
-    return Reference(_clock(t[order], epoch_offset), np.asarray(e)[order], np.asarray(n)[order])
+        raise ReferenceFileError(f"{what}: a reference needs at least two rows")
+    order = np.argsort(t)
+    return Reference(_clock(t[order], epoch_offset), e[order], n[order])
+
+
+def _local_to_site(x, y, origin, rotation: float, frame, name: str):
+    """A reference frame's own x, y (its origin, its x axis ``rotation``° counter-clockwise from
+    east) into the site's ENU."""
+    from fieldnav.frame import LocalFrame
+
+    if origin is None:
+        raise ReferenceFileError(f"{name}: t,x,y is in a frame of its own: give --ref-origin LAT,LON "
+                                 "(and --ref-rotation DEG)")
+    th = np.radians(rotation)
+    de, dn = x * np.cos(th) - y * np.sin(th), x * np.sin(th) + y * np.cos(th)
+    own = LocalFrame(*origin) if len(origin) == 3 else LocalFrame(origin[0], origin[1], frame.h0)
+    lat, lon, _ = own.to_geodetic(de, dn)
+    e, n, _ = frame.to_enu(lat, lon)
+    return e, n
+
+
+def align_time(tracks: dict[str, np.ndarray], ref: Reference, span: float = 10.0) -> float:
+    """The clock offset (s, added to the reference's times) that makes the estimates agree best
+    with the reference — the median over estimators of their RMSE, searched over ±``span`` s
+    (0.1 s grid, then 5 ms around the best). For a reference on another clock (a receiver's,
+    a motion-capture system's)."""
+    def cost(dt: float) -> float:
+        shifted = Reference(ref.t + dt, ref.e, ref.n)
+        out = []
+        for traj in tracks.values():
+            err = horizontal_errors(traj, shifted)
+            if len(err) > 10:
+                out.append(float(np.sqrt(np.mean(err * err))))
+        return float(np.median(out)) if out else math.inf
+
+    grid = np.arange(-span, span + 1e-9, 0.1)
+    best = float(grid[np.argmin([cost(d) for d in grid])])
+    fine = np.arange(best - 0.1, best + 0.1 + 1e-9, 0.005)
+    return float(fine[np.argmin([cost(d) for d in fine])])
 
 
 def ascii_cdf(errors: dict[str, np.ndarray], width: int = 60, height: int = 12) -> str:

@@ -18,11 +18,13 @@ import numpy as np
 
 from fieldnav.evaluation import (
     Reference,
+    align_time,
     estimates_array,
     horizontal_errors,
     load_reference,
     metrics,
     nees_values,
+    reference_from,
 )
 from fieldnav.progress import walk_progress
 from fieldnav.sessions import Session, SessionError
@@ -33,20 +35,32 @@ EXPORT_FORMATS = ("tum", "csv", "geojson", "gpx", "ros2")
 REFERENCES = ("truth", "batch")  # the named references; anything else is a file or a topic
 
 
-def session_reference(session: Session, reference: str | None, quiet: bool = True) -> tuple[Reference, str]:
+def session_reference(session: Session, reference: str | None, quiet: bool = True,
+                      origin: tuple[float, ...] | None = None, rotation: float = 0.0) -> tuple[Reference, str]:
     """The reference: ``truth`` (the session's ``/truth`` topic, the default), ``batch`` (the
     batch smoother over the session's own inputs: the best these measurements allow, but not
-    independent of them), a file (CSV or TUM), or another topic of the session."""
+    independent of them), a file (CSV or TUM; a CSV in a frame of its own with ``origin`` and
+    ``rotation``), a NavSatFix topic of a ROS bag (``BAG[:TOPIC]``: an RTK receiver's), or
+    another topic of the session."""
     if reference == "batch":
         return batch_reference(session, quiet), "batch"
+    bag, _, topic = (reference or "").partition(":/")
+    if reference and Path(bag).exists() and (Path(bag).suffix in (".bag", ".mcap", ".db3") or
+                                             (Path(bag) / "metadata.yaml").exists()):
+        from fieldnav.rosbag import navsat_track
+
+        t, lat, lon, status = navsat_track(Path(bag), "/" + topic if topic else None)
+        e, n, _ = session.site().frame.to_enu(lat, lon)
+        counts = ", ".join(f"{k} {v}" for k, v in status.items())
+        return reference_from(t, e, n, session.epoch_offset, Path(bag).name), f"{reference} ({counts})"
     if reference and reference != "truth" and (Path(reference).is_file() or not reference.startswith("/")):
-        return load_reference(reference, session.site().frame, session.epoch_offset), reference
+        return load_reference(reference, session.site().frame, session.epoch_offset, origin, rotation), reference
     topic = "/truth" if reference in (None, "", "truth") else reference
     rows = [(d["t"], d["e"], d["n"]) for _, d, _ in session.messages(topics=[topic])]
     if len(rows) < 2:
         what = f"topic {topic} is empty" if topic == "/truth" else f"{topic} is neither a file nor a topic of the session"
         raise SessionError(f"{session.path.name}: no reference: {what} "
-                           "(a reference is truth, batch, a t,lat,lon / t,e,n CSV or a TUM file)")
+                           "(a reference is truth, batch, a t,lat,lon / t,e,n / t,x,y CSV, a TUM file or BAG[:TOPIC])")
     arr = np.array(rows, dtype=float)
     return Reference(arr[:, 0], arr[:, 1], arr[:, 2]), topic
 
@@ -76,14 +90,22 @@ def batch_reference(session: Session, quiet: bool = True) -> Reference:
     return Reference(arr[:, 0], arr[:, 1], arr[:, 2])
 
 
-def evaluate(session: Session, reference: str | None = None, quiet: bool = True) -> dict:
-    """Per estimator the paper's metrics (same keys as ``fieldnav bench``) and the errors."""
-    ref, name = session_reference(session, reference, quiet)
+def evaluate(session: Session, reference: str | None = None, quiet: bool = True,
+             origin: tuple[float, ...] | None = None, rotation: float = 0.0, align: float | None = None) -> dict:
+    """Per estimator the paper's metrics (same keys as ``fieldnav bench``) and the errors;
+    with ``align`` (s), the reference's clock offset is searched within ±align first and
+    stored as ``time_offset``."""
+    ref, name = session_reference(session, reference, quiet, origin, rotation)
     out: dict = {"session": str(session.path), "reference": name, "estimators": {}}
     errors: dict[str, np.ndarray] = {}
-    tracks: dict[str, np.ndarray] = {}
-    for est, lst in session.estimates().items():
-        tracks[est] = traj = estimates_array(lst)
+    estimates = session.estimates()
+    tracks: dict[str, np.ndarray] = {est: estimates_array(lst) for est, lst in estimates.items()}
+    if align:
+        offset = align_time(tracks, ref, align)
+        ref = Reference(ref.t + offset, ref.e, ref.n)
+        out["time_offset"] = offset
+    for est, lst in estimates.items():
+        traj = tracks[est]
         err = horizontal_errors(traj, ref)
         m = metrics(err)
         m["nees"] = float(np.mean(nees_values(lst, ref))) if lst else float("nan")

@@ -474,3 +474,32 @@ def export_ros2(session: Session, out: Path) -> Path:
                         int(when * 1e9))
         w.finish()
     return out
+
+
+# -- a reference from a bag ----------------------------------------------------------------------
+def navsat_track(path: Path, topic: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
+    """A NavSatFix topic (an RTK receiver's, say; the first one when not named) as UNIX times
+    (the header's stamp, else the log time), latitudes and longitudes of the fixes with a
+    solution, and how many fixes had each status (no fix, fix, SBAS, GBAS/RTK)."""
+    names = {-1: "no fix", 0: "fix", 1: "SBAS", 2: "GBAS/RTK"}
+    rows, status = [], {}
+    try:
+        with _open(path) as reader:
+            conns = [c for c in reader.connections if c.msgtype == FIX_TYPE and (topic is None or c.topic == topic)]
+            if not conns:
+                have = ", ".join(f"{c.topic} ({c.msgtype})" for c in reader.connections)
+                raise SessionError(f"{path.name}: no NavSatFix topic {topic or ''} (it has {have})".replace("  ", " "))
+            conns = conns[:1]
+            for conn, stamp, raw in reader.messages(connections=conns):
+                ros = reader.deserialize(raw, conn.msgtype)
+                kind = names.get(int(ros.status.status), str(ros.status.status))
+                status[kind] = status.get(kind, 0) + 1
+                t = _stamp(ros.header)
+                if ros.status.status >= 0 and math.isfinite(ros.latitude) and math.isfinite(ros.longitude):
+                    rows.append((t if t > 0 else stamp / 1e9, ros.latitude, ros.longitude))
+    except SessionError:
+        raise
+    except BAG_ERRORS as exc:
+        raise SessionError(f"{path.name}: not a readable ROS bag ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
+    arr = np.array(rows, dtype=float).reshape(-1, 3)
+    return arr[:, 0], arr[:, 1], arr[:, 2], status

@@ -162,3 +162,56 @@ def test_ros2_import_with_navsatfix_round_trip(tmp_path):
     fixes = [m for m in back if type(m).__name__ == "GnssFix"]
     orig = [m for m in open_session(tmp_path / "a.mcap").inputs() if type(m).__name__ == "GnssFix"]
     assert len(fixes) == len(orig) and abs(fixes[5].lat - orig[5].lat) < 1e-12
+
+
+def test_references_from_elsewhere_a_local_frame_an_rtk_bag_and_another_clock(indoor, tmp_path):
+    """A CSV in a frame of its own (origin, rotation), an RTK receiver's NavSatFix in a ROS bag,
+    and a reference on a clock 0.7 s off, found by --align-time, all give truth's numbers."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from fieldnav.frame import LocalFrame
+    from fieldnav.rosbag import FIX_TYPE, navsat_msg
+
+    s = open_session(indoor)
+    truth = np.array([(d["t"], d["e"], d["n"]) for _, d, _ in s.messages(topics=["/truth"])])
+    base = evaluate(s)["estimators"]["eskf"]["rmse"]
+    frame = s.site().frame
+    lat, lon, _ = frame.to_geodetic(truth[:, 1], truth[:, 2])
+    # A surveyor's frame 40 m away, its x axis 30° counter-clockwise from east.
+    own = LocalFrame(*frame.to_geodetic(40.0, -25.0)[:2], frame.h0)
+    de, dn, _ = own.to_enu(lat, lon)
+    th = np.radians(30.0)
+    x, y = de * np.cos(th) + dn * np.sin(th), -de * np.sin(th) + dn * np.cos(th)
+    local = tmp_path / "local.csv"
+    local.write_text("t,x,y\n" + "\n".join(f"{float(t)!r},{float(a)!r},{float(b)!r}" for t, a, b in zip(truth[:, 0], x, y)))
+    origin = f"{own.lat0!r},{own.lon0!r}"
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "eval", str(indoor), "--reference", str(local),
+                          "--ref-origin", origin, "--ref-rotation", "30", "--json", str(tmp_path / "l.json"),
+                          "--plots", str(tmp_path)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "l.json").read_text())["estimators"]["eskf"]["rmse"] == pytest.approx(base, abs=1e-4)
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "eval", str(indoor), "--reference", str(local)],
+                         capture_output=True, text=True)
+    assert res.returncode == 2 and "--ref-origin" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    # An RTK receiver's NavSatFix, stamped in UNIX time, in a ROS 2 bag beside other topics.
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    bag = tmp_path / "rtk"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conn = w.add_connection("/rtk/fix", FIX_TYPE, typestore=store)
+        for t, a, b in zip(truth[:, 0], lat, lon):
+            when = s.epoch_offset + t
+            msg = navsat_msg(store, when, "rtk", a, b, 0.0, (1e-4, 0.0, 1e-4), True)
+            msg.status.status = 2
+            w.write(conn, int(when * 1e9), store.serialize_cdr(msg, FIX_TYPE))
+    got = evaluate(s, f"{bag}:/rtk/fix")
+    assert got["estimators"]["eskf"]["rmse"] == pytest.approx(base, abs=1e-4) and "GBAS/RTK" in got["reference"]
+    # Another clock: the reference's times 0.7 s late.
+    late = tmp_path / "late.csv"
+    late.write_text("t,e,n\n" + "\n".join(f"{float(t) + 0.7!r},{float(e)!r},{float(n)!r}" for t, e, n in truth))
+    assert evaluate(s, str(late))["estimators"]["eskf"]["rmse"] > base + 0.05
+    aligned, own = evaluate(s, str(late), align=5.0), evaluate(s, align=5.0)
+    # The best offset against truth itself is the estimates' own lag (a few hundredths of a second).
+    assert abs(own["time_offset"]) < 0.15
+    assert aligned["time_offset"] == pytest.approx(own["time_offset"] - 0.7, abs=0.011)
+    assert aligned["estimators"]["eskf"]["rmse"] == pytest.approx(own["estimators"]["eskf"]["rmse"], abs=0.005)
