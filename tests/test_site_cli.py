@@ -78,3 +78,19 @@ def test_geojson_features_without_an_id_are_known_by_a_unique_name():
              for n in ("Lab", "Hall", "Hall", "")]
     fps = parse_footprints(('{"type": "FeatureCollection", "features": [' + ",".join(feats) + "]}").encode())
     assert [f.osm_id for f in fps] == ["Lab", "feature/1", "feature/2", "feature/3"]
+
+
+def test_an_import_on_a_site_made_from_real_osm_buildings(realdata, tmp_path):
+    """The third path a newcomer takes: a site from their OSM file, then their bag on it."""
+    fp = realdata / "osm_buildings" / "helsinki_centre_buildings.geojson"
+    allowed = _largest(_cli("site", "show", fp).stdout)
+    site = tmp_path / "helsinki.toml"
+    assert _cli("site", "new", site, "--footprints", fp, "--allowed", allowed).returncode == 0
+    bag = realdata / "ros2_mcap" / "sparkfun_razor" / "sparkfun_razor.mcap"
+    r = _cli("import", bag, "--site", site, "-o", tmp_path / "walk.mcap")
+    assert r.returncode == 0, r.stderr
+    assert "used as imu" in r.stdout and "used as mag" in r.stdout
+    from fieldnav.sessions import open_session
+
+    s = open_session(tmp_path / "walk.mcap")
+    assert s.site().allowed_id == allowed and len(list(s.inputs())) > 2000
