@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -287,7 +286,11 @@ def _cmd_app(args: argparse.Namespace) -> int:
     """`fieldnav` with no sub-command: attach to the engine (starting one if none runs) and open the app."""
     from fieldnav.engine_server import EngineClient, engine_alive, spawn_engine
 
-    if not engine_alive():
+    from screens.app import FieldnavApp
+
+    if engine_alive():
+        app = FieldnavApp(EngineClient())
+    else:
         demo = args.demo
         if not demo:
             from drivers.serialio import discover
@@ -295,22 +298,19 @@ def _cmd_app(args: argparse.Namespace) -> int:
             if not discover() and sys.stdin.isatty():
                 answer = input("No devices found. Run the demo on emulated devices? [Y/n] ").strip().lower()
                 demo = answer in ("", "y", "yes")
-        say = None
-        if sys.stdout.isatty():
-            def say(line: str) -> None:
-                print(f"\r{line[:shutil.get_terminal_size().columns - 1]}\033[K", end="", flush=True)
-            say("starting the engine")
-        spawn_engine((["--demo"] if demo else []) + ["--site", args.site], say=say)
-        if say is not None:
-            print("\r\033[Kopening the app", end="", flush=True)
-    from screens.app import FieldnavApp
+        engine_args = (["--demo"] if demo else []) + ["--site", args.site]
 
-    client = EngineClient()
+        def connect(say):
+            spawn_engine(engine_args, say=say)
+            return EngineClient()
+
+        app = FieldnavApp(connect=connect)  # up at once, saying what the engine is doing
     try:
-        FieldnavApp(client).run()
+        app.run()
     finally:
-        client.close()
-    return 0
+        if app.client is not None:
+            app.client.close()
+    return app.return_code or 0
 
 
 # A command's own --site (or --demo) leaves the one given before the command alone: with a

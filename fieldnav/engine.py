@@ -282,6 +282,8 @@ class Engine:
             h = src.health()
             state = h.get("state", "?")
             before = self._device_states.get(src.kind)
+            if state == "lost" and h.get("last_age") is None and src.kind not in self._lost_at:
+                continue  # never talked yet (a cold start): waiting for it, not lost
             if before is not None and before != state:
                 if state == "lost":
                     self._lost_at[src.kind] = (self.clock(), h.get("reconnects", 0))

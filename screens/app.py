@@ -9,13 +9,14 @@ from __future__ import annotations
 import gc
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Vertical
-from textual.screen import ModalScreen
-from textual.widgets import Static
+from textual.screen import ModalScreen, Screen
+from textual.widgets import Footer, Header, Static
 
 from screens.calibrate import CalibrateScreen
 from screens.devices import DevicesScreen
@@ -74,6 +75,19 @@ class QuitScreen(ModalScreen[str]):
         self.dismiss(what)
 
 
+class StartingScreen(Screen):
+    """A cold start: the app is up at once and says what the engine it started is doing
+    (emulating or finding the devices, starting the estimators: seconds on a Pi)."""
+
+    def compose(self) -> ComposeResult:
+        yield Header()
+        yield Static("starting the engine", id="stage")
+        yield Footer()
+
+    def say(self, text: str) -> None:
+        self.query_one("#stage", Static).update(text)
+
+
 class FieldnavApp(App):
     CSS_PATH = "app.tcss"
     TITLE = "fieldnav"
@@ -102,9 +116,13 @@ class FieldnavApp(App):
         Binding("escape", "blur", "leave field", show=False),
     ]
 
-    def __init__(self, client, sessions_dir: Path = Path("sessions")) -> None:
+    def __init__(self, client=None, sessions_dir: Path = Path("sessions"),
+                 connect: Callable[[Callable[[str], None]], object] | None = None) -> None:
+        """``client``: an engine's; or ``connect(say)``, run in a worker thread, starts one
+        (telling ``say`` its stages) and returns its client, while a starting screen shows."""
         super().__init__()
         self.client = client
+        self._connect = connect
         self.sessions_dir = sessions_dir
         self.last_events: list[dict] = []
         self._engine_gone = False  # told once, not at every poll
@@ -112,6 +130,26 @@ class FieldnavApp(App):
         self.ready = False
 
     async def on_mount(self) -> None:
+        if self.client is None and self._connect is not None:
+            await self.push_screen(StartingScreen())
+            self.run_worker(self._start_engine, thread=True, exclusive=True)
+            return
+        await self._attach()
+
+    def _start_engine(self) -> None:
+        """Worker thread: start the engine, then attach the screens to it (or leave, saying why)."""
+        screen = self.screen
+        try:
+            client = self._connect(lambda text: self.call_from_thread(screen.say, text))
+        except Exception as exc:  # noqa: BLE001 - EngineStartError and whatever a broken start raises: one line
+            self.call_from_thread(self.exit, None, 2, f"fieldnav: {exc}")
+            return
+        self.call_from_thread(self._attach, client)
+
+    async def _attach(self, client=None) -> None:
+        if client is not None:
+            self.client = client
+            await self.pop_screen()
         self.install_screen(LiveScreen(), "live")
         self.install_screen(DevicesScreen(), "devices")
         self.install_screen(SiteScreen(), "site")
@@ -177,6 +215,9 @@ class FieldnavApp(App):
         self.command({"cmd": "marker", "text": "marker"})
 
     def action_quit_app(self) -> None:
+        if self.client is None:  # still starting: the engine goes on starting, detached
+            self.exit()
+            return
         snap, _ = self.client.snapshot()
         if snap and snap.get("recording", {}).get("active"):
             def done(choice: str | None) -> None:

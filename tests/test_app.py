@@ -463,3 +463,47 @@ def test_no_devices_is_a_banner_and_an_empty_rescan_says_what_to_do():
     assert "dialout" in scan_summary([]) and "fieldnav --demo" in scan_summary([])
     assert scan_summary([{"port": "/dev/ttyS0", "found": None}]) == \
         "1 serial port, none answering as a u-blox, an Xsens or a DWM1001"
+
+
+def test_a_cold_start_shows_the_app_at_once_with_the_engines_stages(tmp_path, monkeypatch):
+    """With no engine running, the app is up before the engine: a starting screen says what the
+    engine is doing; once it answers, the screens attach. A start that fails ends the app with
+    its one-line reason and rc 2."""
+    import threading
+
+    from screens.app import StartingScreen
+
+    monkeypatch.chdir(tmp_path)
+    rig = Rig(tmp_path)
+    go_on = threading.Event()
+
+    def connect(say):
+        say("starting the engine on emulated devices: starting the estimators (3 s)")
+        go_on.wait(30)
+        return LocalClient(rig.engine)
+
+    app = FieldnavApp(connect=connect, sessions_dir=tmp_path / "sessions")
+    rig.app = app
+
+    async def go():
+        async with app.run_test(size=(100, 30)) as pilot:
+            await rig.until(pilot, lambda text: "starting the estimators" in text, deadline=30)
+            assert isinstance(app.screen, StartingScreen) and not app.ready
+            go_on.set()
+            await rig.settled(pilot)
+            await rig.tick(pilot, 1)
+            assert app.screen.name == "live" and "ESKF" in rig.text()
+    run_app(go())
+
+    def broken(say):
+        raise RuntimeError("the engine did not start: bad.toml: not valid TOML")
+
+    bad = FieldnavApp(connect=broken, sessions_dir=tmp_path / "sessions")
+
+    async def fail():
+        async with bad.run_test(size=(100, 30)) as pilot:
+            end = time.monotonic() + 30
+            while bad.is_running and time.monotonic() < end:
+                await pilot.pause(0.05)
+    run_app(fail())
+    assert bad.return_code == 2
