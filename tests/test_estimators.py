@@ -944,16 +944,17 @@ def test_fgo_step_scale_is_held_within_its_bounds():
 
 def test_a_restart_after_a_jump_is_not_called_off_by_agreeing_fixes():
     """A state that followed multipath agrees with the better fixes after the jump too (its
-    GNSS error took the offset): the re-acquisition the jump asked for runs to its window's end.
-    A re-acquisition begun because fixes kept disagreeing is called off when one agrees."""
+    GNSS error took the offset): the re-acquisition the jump asked for runs to its window's end —
+    not indoors or while UWB holds the state. A re-acquisition begun because fixes kept
+    disagreeing is called off when one agrees."""
     from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel, Relocator
 
     model = GnssModel()
-    for committed in (True, False):
+    for committed, how in ((True, "jump"), (False, "jump, held indoors"), (False, "rejections")):
         r = Relocator(model, GnssGuard(model, None), has_anchors=False)
         r.since = -100.0
-        if committed:
-            r.restart(0.0, 0.0, 0.0)
+        if how.startswith("jump"):
+            r.restart(0.0, 0.0, 0.0, held=how.endswith("indoors"))
         else:
             r.rejected(0.0, 0.0, 0.0, indoors=False, last_uwb=-math.inf)
         assert r.starter is not None

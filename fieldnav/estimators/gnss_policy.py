@@ -464,14 +464,17 @@ class Relocator:
         if self.since is None:
             self.since = t
 
-    def restart(self, t: float, e: float, n: float) -> str:
+    def restart(self, t: float, e: float, n: float, held: bool = False) -> str:
         """Give the state up now (better fixes after a jump: it followed multipath). Fixes that
-        agree with it afterwards do not call this off: a state that followed multipath has
-        taken the offset into its GNSS error and agrees with the better fixes too."""
+        agree with it afterwards do not call this off — a state that followed multipath has
+        taken the offset into its GNSS error and agrees with the better fixes too — unless
+        ``held``: indoors, or UWB holding the state, where a jump says little about the state
+        (committed there, development indoor worlds 1, 6, 9: FGO 0.49 → 0.72, 0.52 → 0.62,
+        0.50 → 0.56 m)."""
         if self.starter is None:
             self.starter = Starter(self.model, self.guard, self.has_anchors, self.ucfg)
             self.starter.gnss(t, e, n)
-        self._committed = True
+        self._committed = not held
         return "fixes better after a jump (more satellites): re-acquiring from the coming fixes"
 
     def agreed(self) -> None:

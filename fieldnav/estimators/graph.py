@@ -308,10 +308,11 @@ class GraphBackend(FusedEstimator):
             return out
         nu = np.array([e, n]) - here - self.g
         reason = self.guard.jump(t, nu, here[0], here[1], scale)
-        if self.guard.take_recovered() and self.relocator is not None:
-            reason = self.relocator.restart(t, fix.e, fix.n)
         m = self.cfg.gnss
         indoors = self.guard.indoors(here[0], here[1], t)
+        if self.guard.take_recovered() and self.relocator is not None:
+            held = indoors or t - self._last_uwb < m.uwb_recent
+            reason = self.relocator.restart(t, fix.e, fix.n, held)
         sigma = m.indoor_sigma if indoors else self.fix_noise.sigma(fix.raw.h_acc) * scale
         # Whether the fix fits the position, its correlated error at the prior's sigma (not at
         # the estimated one: the smoother's error variable absorbs a lost position).
