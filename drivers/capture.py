@@ -6,8 +6,10 @@ comment lines in front, which are skipped.
 
 from __future__ import annotations
 
+import datetime as dt
 import math
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 from drivers.devices import DRIVERS, convert
@@ -55,24 +57,45 @@ def decode_timed(kind: str, chunks: Iterable[tuple[float, bytes]], settings: dic
             yield from convert(driver, rec, t)
 
 
-def decode_capture(kind: str, data: bytes, settings: dict | None = None,
-                   offset: float = 0.0) -> tuple[list, ParseStats]:
+@dataclass
+class Capture:
+    """A capture as fieldnav messages: their decoder's counts, the UNIX time of session time 0
+    where the device knows the date (a receiver's UTC), and why there are none, when so."""
+
+    messages: list
+    stats: ParseStats
+    utc0: float | None = None
+    why_empty: str = ""
+
+
+WHY_EMPTY = {"ublox": "no position fix in its {n} frames", "dwm1001": "no ranges or positions in its {n} lines",
+             "xsens": "its {n} frames carry no acceleration and rate of turn (MTData2 with those outputs)"}
+
+
+def decode_capture(kind: str, data: bytes, settings: dict | None = None, offset: float = 0.0) -> Capture:
     """A capture file without host times as fieldnav messages, each record timed from the
     device's own clock — u-blox UTC (NAV-PVT or NMEA), Xsens SampleTimeFine (unwrapped; the
     packet counter when it is absent), DWM1001 ``lec`` lines at the configured update interval
-    — from 0 at its first record, plus ``offset`` seconds; and the decoder's counts. Streams
-    captured together are thus aligned at their first records (to within a device's first
-    interval: 0.2 s u-blox, 10 ms Xsens, 0.1 s DWM1001)."""
+    — from 0 at its first record, plus ``offset`` seconds. Streams captured together are thus
+    aligned at their first records (to within a device's first interval: 0.2 s u-blox, 10 ms
+    Xsens, 0.1 s DWM1001)."""
     driver = _driver(kind, settings)
     clock = DeviceClock(kind, driver)
     data = strip_comment_header(data)
     out: list = []
+    utc0 = None
     for i in range(0, len(data), CHUNK):
         for rec in driver.decoder.feed(data[i:i + CHUNK]):
             t = clock.time(rec)
-            if t is not None:
-                out += convert(driver, rec, t + offset)
-    return out, driver.stats
+            if t is None:
+                continue
+            if utc0 is None and kind == "ublox" and rec.date is not None:
+                midnight = dt.datetime.combine(rec.date, dt.time(), tzinfo=dt.UTC).timestamp()
+                utc0 = midnight + rec.tod - t
+            out += convert(driver, rec, t + offset)
+    frames = driver.stats.frames
+    why = WHY_EMPTY[kind].format(n=frames) if frames and not out else ""
+    return Capture(out, driver.stats, utc0, why)
 
 
 def _driver(kind: str, settings: dict | None):

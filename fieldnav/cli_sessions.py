@@ -285,90 +285,42 @@ def _cmd_import(args: argparse.Namespace) -> int:
 
     captures = {k: getattr(args, k) for k in CAPTURE_KINDS if getattr(args, k)}
     if bool(args.bag) == bool(captures):
-        print("fieldnav import: give a bag, or raw captures (--ublox F --xsens F --dwm1001 F), not both",
-              file=sys.stderr)
+        what = "not both" if args.bag else "nothing given"
+        print(f"fieldnav import: give a bag, or raw captures (--ublox F --xsens F --dwm1001 F) — {what}", file=sys.stderr)
         return 2
     paths = [Path(p) for p in ([args.bag] if args.bag else captures.values())]
     missing = next((p for p in paths if not p.exists()), None)
     if missing is not None:
         print(f"fieldnav import: {missing}: no such file or folder", file=sys.stderr)
         return 2
+    stem = paths[0].stem
+    out = Path(args.output) if args.output else SESSIONS_DIR / f"{stem}.mcap"
+    if out.exists() and not args.force:
+        print(f"fieldnav import: {out} exists: choose another output, or --force to replace it", file=sys.stderr)
+        return 2
+    offsets = _offsets(args.offset or [], captures)
     settings = PipelineSettings(estimators=args.estimators.split(",")).with_overrides(args.set or [])
     site = load_site(args.site)
+    print(f"site: {site.name} ({site.path})")
     if args.bag:
-        bag = paths[0]
-        contents = read_bag(bag, args.imu, args.mag, args.gnss, args.uwb)
-        print(f"{bag.name}: topics")
+        contents = read_bag(paths[0], args.imu, args.mag, args.gnss, args.uwb)
+        print(f"{paths[0].name}: topics")
         for rep in contents.topics:
             print(rep.line())
         site = _bag_anchors(contents, site, args.anchors_from_bag)
-        msgs, start, stem = contents.messages, contents.start, bag.stem
-        source = f"{bag.name} ({', '.join(f'{k} {v}' for k, v in contents.mapping.items())})"
+        msgs, start = contents.messages, contents.start
+        source = f"{paths[0].name} ({', '.join(f'{k} {v}' for k, v in contents.mapping.items())})"
     else:
-        msgs, start = _captures(captures, _offsets(args.offset or [])), 0.0
-        stem = Path(next(iter(captures.values()))).stem
+        msgs, start = _captures(captures, offsets)
         source = "raw captures (" + ", ".join(f"{k} {Path(v).name}" for k, v in captures.items()) + ")"
-    out = Path(args.output) if args.output else SESSIONS_DIR / f"{stem}.mcap"
+    _near_site(msgs, site)
     labels = Labels(args.name or stem, args.scenario, args.operator, f"imported from {source}",
                     settings.pdr.k, settings.pdr.k_unit)
     rec = Recorder(out, site, settings, labels, epoch_offset=start, start_t=0.0, overwrite=args.force)
     with walk_progress("import", msgs[0].t if msgs else 0.0, msgs[-1].t if msgs else 0.0) as on_input:
         res = run_into(msgs, settings.build(site), rec, on_input=on_input)
-    print(f"{out}: {res.inputs} messages from {source}, {res.seconds:.1f} s, {res.outputs} outputs")
+    print(f"{out}: {res.inputs} messages from {source}, {res.seconds:.1f} s; {res.estimates_text()}")
     return 0
-
-
-CAPTURE_KINDS = ("ublox", "xsens", "dwm1001")
-
-
-def _ref_origin(text: str) -> tuple[float, ...]:
-    from fieldnav.sessions import SessionError
-
-    try:
-        vals = tuple(float(v) for v in text.split(","))
-        if len(vals) not in (2, 3) or not (-90 <= vals[0] <= 90 and -180 <= vals[1] <= 180):
-            raise ValueError
-    except ValueError:
-        raise SessionError(f"--ref-origin {text}: give LAT,LON or LAT,LON,H in degrees (and metres)") from None
-    return vals
-
-
-def _offsets(items: list[str]) -> dict[str, float]:
-    from fieldnav.sessions import SessionError
-
-    out = {}
-    for item in items:
-        kind, _, value = item.partition("=")
-        try:
-            if kind not in CAPTURE_KINDS:
-                raise ValueError
-            out[kind] = float(value)
-        except ValueError:
-            raise SessionError(f"--offset {item}: give DEVICE=SECONDS, DEVICE one of {', '.join(CAPTURE_KINDS)}") from None
-    return out
-
-
-def _captures(files: dict[str, str], offsets: dict[str, float]) -> list:
-    """Raw device captures through fieldnav's drivers, each timed from its device's clock and
-    aligned with the others at their first records (``--offset`` moves one)."""
-    from drivers.capture import decode_capture
-    from fieldnav.sessions import SessionError
-
-    msgs: list = []
-    for kind, name in files.items():
-        path = Path(name)
-        try:
-            got, stats = decode_capture(kind, path.read_bytes(), offset=offsets.get(kind, 0.0))
-        except OSError as exc:
-            raise SessionError(f"{path}: {exc.strerror or exc}") from None
-        span = f"{got[0].t:.1f}–{got[-1].t:.1f} s" if got else "no messages"
-        print(f"  {kind:<8} {path.name}: {stats.frames} frames, {len(got)} messages, {span}; {stats.checksum_errors} "
-              f"checksum errors, {stats.parse_errors} parse errors, {stats.dropped_bytes} bytes skipped")
-        if not got:
-            raise SessionError(f"{path}: no {kind} messages in it (is it a {kind} capture?)")
-        msgs += got
-    msgs.sort(key=lambda m: m.t)
-    return msgs
 
 
 def _bag_anchors(contents, site, write: bool):
@@ -399,6 +351,94 @@ def _bag_anchors(contents, site, write: bool):
     if any(r in contents.anchor_positions for r in missing):
         print("  (--anchors-from-bag writes the positions the bag gives into the site)")
     return site
+
+
+FAR_FROM_SITE = 10_000.0  # m: fixes further from the site's origin belong to another site
+
+
+def _near_site(msgs: list, site) -> None:
+    """Refuse a walk whose GNSS fixes lie far from the site: its estimates would be made in
+    another place's frame (and every map and anchor would be wrong)."""
+    import numpy as np
+
+    from fieldnav.messages import GnssFix
+    from fieldnav.sessions import SessionError
+
+    fixes = [(m.lat, m.lon) for m in msgs if isinstance(m, GnssFix)]
+    if not fixes:
+        return
+    lat, lon = np.median(np.array(fixes), axis=0)
+    e, n, _ = site.frame.to_enu(float(lat), float(lon))
+    d = float(np.hypot(e, n))
+    if d > FAR_FROM_SITE:
+        raise SessionError(f"the walk's GNSS fixes are {d / 1000:.0f} km from the site's origin ({site.name}): "
+                           f"give this walk's site with --site (fieldnav site new makes one)")
+
+
+CAPTURE_KINDS = ("ublox", "xsens", "dwm1001")
+
+
+def _ref_origin(text: str) -> tuple[float, ...]:
+    from fieldnav.sessions import SessionError
+
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+        if len(vals) not in (2, 3) or not (-90 <= vals[0] <= 90 and -180 <= vals[1] <= 180):
+            raise ValueError
+    except ValueError:
+        raise SessionError(f"--ref-origin {text}: give LAT,LON or LAT,LON,H in degrees (and metres)") from None
+    return vals
+
+
+def _offsets(items: list[str], captures: dict) -> dict[str, float]:
+    import math
+
+    from fieldnav.sessions import SessionError
+
+    out = {}
+    for item in items:
+        kind, _, value = item.partition("=")
+        try:
+            if kind not in CAPTURE_KINDS:
+                raise ValueError
+            out[kind] = float(value)
+            if not (math.isfinite(out[kind]) and abs(out[kind]) <= 3600.0):
+                raise ValueError
+        except ValueError:
+            raise SessionError(f"--offset {item}: give DEVICE=SECONDS (DEVICE one of {', '.join(CAPTURE_KINDS)}, "
+                               "at most an hour either way)") from None
+        if kind not in captures:
+            raise SessionError(f"--offset {item}: no --{kind} capture given")
+    return out
+
+
+def _captures(files: dict[str, str], offsets: dict[str, float]) -> tuple[list, float]:
+    """Raw device captures through fieldnav's drivers, each timed from its device's clock and
+    aligned with the others at their first records (``--offset`` moves one); and the UNIX time
+    of session time 0, from the receiver's UTC when there is a u-blox capture (else 0)."""
+    from drivers.capture import decode_capture
+    from fieldnav.sessions import SessionError
+
+    msgs: list = []
+    epoch = 0.0
+    for kind, name in files.items():
+        path = Path(name)
+        try:
+            cap = decode_capture(kind, path.read_bytes(), offset=offsets.get(kind, 0.0))
+        except OSError as exc:
+            raise SessionError(f"{path}: {exc.strerror or exc}") from None
+        got, stats = cap.messages, cap.stats
+        span = f"{got[0].t:.1f}–{got[-1].t:.1f} s" if got else "no messages"
+        print(f"  {kind:<8} {path.name}: {stats.frames} frames, {len(got)} messages, {span}; {stats.checksum_errors} "
+              f"checksum errors, {stats.parse_errors} parse errors, {stats.dropped_bytes} bytes skipped")
+        if not got:
+            why = cap.why_empty or ("the file is empty" if path.stat().st_size == 0 else f"is it a {kind} capture?")
+            raise SessionError(f"{path}: no {kind} messages in it ({why})")
+        if cap.utc0 is not None:
+            epoch = cap.utc0 - offsets.get(kind, 0.0)
+        msgs += got
+    msgs.sort(key=lambda m: m.t)
+    return msgs, epoch
 
 
 def add_parsers(sub) -> None:

@@ -214,7 +214,7 @@ def show_text(site, width: int = 64, height: int = 18) -> str:
         mark = "●" if b.osm_id == site.allowed_id else " "
         lines.append(f"{mark} {b.osm_id:<22} {(b.name or '–')[:26]:<26} {x1 - x0:6.1f} × {y1 - y0:<6.1f} "
                      f"{b.polygon.area:9.0f}")
-    lines += ["", f"anchors ({len(site.anchors)}):" if site.anchors else "anchors: none (fieldnav anchors SITE CSV adds them)"]
+    lines += ["", f"anchors ({len(site.anchors)}):" if site.anchors else "anchors: none (fieldnav anchors ANCHORS.csv --site SITE adds them)"]
     lines += [f"  {a.id:<10} e {a.e:8.2f}  n {a.n:8.2f}  u {a.u:5.2f}" for a in site.anchors]
     for what, segs in (("walls", site.walls), ("doorways", site.doorways)):
         lines.append(f"{what} ({len(segs)}):" if segs else f"{what}: none")

@@ -180,9 +180,13 @@ def align_time(tracks: dict[str, np.ndarray], ref: Reference, span: float = 10.0
         return float(np.median(out)) if out else math.inf
 
     grid = np.arange(-span, span + 1e-9, 0.1)
-    best = float(grid[np.argmin([cost(d) for d in grid])])
-    fine = np.arange(best - 0.1, best + 0.1 + 1e-9, 0.005)
-    return float(fine[np.argmin([cost(d) for d in fine])])
+    costs = [cost(d) for d in grid]
+    if not np.isfinite(costs).any():
+        raise ReferenceFileError(f"the reference ({ref.t[0]:.1f}–{ref.t[-1]:.1f} s) overlaps no estimates within "
+                                 f"±{span:g} s: is it on the session's clock (session or UNIX seconds)?")
+    best = float(grid[int(np.argmin(costs))])
+    fine = np.clip(np.arange(best - 0.1, best + 0.1 + 1e-9, 0.005), -span, span)
+    return float(fine[int(np.argmin([cost(d) for d in fine]))])
 
 
 def ascii_cdf(errors: dict[str, np.ndarray], width: int = 60, height: int = 12) -> str:

@@ -95,15 +95,23 @@ def evaluate(session: Session, reference: str | None = None, quiet: bool = True,
     """Per estimator the paper's metrics (same keys as ``fieldnav bench``) and the errors;
     with ``align`` (s), the reference's clock offset is searched within ±align first and
     stored as ``time_offset``."""
+    estimates = session.estimates()
+    if not any(estimates.values()):
+        raise SessionError(f"{session.path.name}: no estimates to evaluate (no back-end started: they start from "
+                           "GNSS fixes or UWB ranges to the site's anchors)")
     ref, name = session_reference(session, reference, quiet, origin, rotation)
     out: dict = {"session": str(session.path), "reference": name, "estimators": {}}
     errors: dict[str, np.ndarray] = {}
-    estimates = session.estimates()
     tracks: dict[str, np.ndarray] = {est: estimates_array(lst) for est, lst in estimates.items()}
     if align:
         offset = align_time(tracks, ref, align)
         ref = Reference(ref.t + offset, ref.e, ref.n)
         out["time_offset"] = offset
+    if not any(len(horizontal_errors(tr, ref)) for tr in tracks.values()):
+        raise SessionError(f"{session.path.name}: the reference ({ref.t[0]:.1f}–{ref.t[-1]:.1f} s) covers none of "
+                           f"the estimates ({min(tr[0, 0] for tr in tracks.values() if len(tr)):.1f}–"
+                           f"{max(tr[-1, 0] for tr in tracks.values() if len(tr)):.1f} s): another clock? "
+                           "(--align-time searches an offset)")
     for est, lst in estimates.items():
         traj = tracks[est]
         err = horizontal_errors(traj, ref)
@@ -122,7 +130,8 @@ def format_eval(res: dict) -> str:
     lines = [f"{Path(res['session']).name} against {res['reference']} (horizontal error, m)",
              f"{'estimator':<10}" + "".join(f"{c:>8}" for c in cols) + f"{'n':>8}"]
     for name, m in res["estimators"].items():
-        lines.append(f"{name:<10}" + "".join(f"{m[c]:>8.3f}" for c in cols) + f"{m['count']:>8d}")
+        lines.append(f"{name:<10}" + "".join(f" {m[c]:>7.3f}" if abs(m[c]) < 1000 else f" {m[c]:>7.0f}" for c in cols)
+                     + f"{m['count']:>8d}")
     return "\n".join(lines)
 
 
@@ -139,6 +148,8 @@ def export(session: Session, fmt: str, out_dir: Path) -> list[Path]:
     frame, epoch = session.site().frame, session.epoch_offset
     paths = []
     estimates = session.estimates()
+    if not any(estimates.values()):
+        raise SessionError(f"{session.path.name}: no estimates to export (no back-end started)")
     tracks = {name: (np.array([(x.t, x.e, x.n, *x.cov, x.psi) for x in lst], dtype=float).reshape(-1, 7),
                      [x.status for x in lst]) for name, lst in estimates.items()}
     if fmt == "tum":  # the reference beside the tracks, so `evo_ape tum S.truth.tum S.eskf.tum` runs at once

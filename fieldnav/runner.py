@@ -12,11 +12,11 @@ import heapq
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
-from fieldnav.messages import GroundTruth, RawBytes
+from fieldnav.messages import Estimate, GroundTruth, RawBytes
 from fieldnav.pipeline import Pipeline
 from fieldnav.progress import walk_progress
 from fieldnav.recorder import Labels, Recorder, RecorderError
@@ -30,6 +30,13 @@ class RunResult:
     outputs: int
     seconds: float  # of recorded time
     stop_reason: str | None
+    estimates: dict[str, int] = field(default_factory=dict)  # per back-end
+
+    def estimates_text(self) -> str:
+        """How many estimates each back-end gave — or that none started, and what they start from."""
+        if not any(self.estimates.values()):
+            return "no estimates: no back-end started (they start from GNSS fixes or UWB ranges to the site's anchors)"
+        return "estimates: " + ", ".join(f"{k} {v}" for k, v in self.estimates.items())
 
 
 def run_into(messages: Iterable, pipe: Pipeline, rec: Recorder, stop: threading.Event | None = None,
@@ -37,6 +44,7 @@ def run_into(messages: Iterable, pipe: Pipeline, rec: Recorder, stop: threading.
     """Push every message through ``pipe``, recording inputs and outputs; ends at the end of the
     messages, on ``stop``, or when the recorder stops (disk full)."""
     n_in = n_out = 0
+    estimates: dict[str, int] = {}
     t_first = t_last = None
     try:
         for msg in messages:
@@ -53,14 +61,18 @@ def run_into(messages: Iterable, pipe: Pipeline, rec: Recorder, stop: threading.
             for out in pipe.push(msg):
                 rec.write(out)
                 n_out += 1
+                if isinstance(out, Estimate):
+                    estimates[out.estimator] = estimates.get(out.estimator, 0) + 1
         for out in pipe.flush():
             rec.write(out)
             n_out += 1
+            if isinstance(out, Estimate):
+                estimates[out.estimator] = estimates.get(out.estimator, 0) + 1
     except BaseException:
         rec.abandon()  # a half-made derived session is not kept (nor does it replace an old one)
         raise
     rec.close()  # the file gets its summary and footer (and replaces the old one, with --force)
-    return RunResult(n_in, n_out, (t_last - t_first) if t_first is not None else 0.0, rec.stop_reason)
+    return RunResult(n_in, n_out, (t_last - t_first) if t_first is not None else 0.0, rec.stop_reason, estimates)
 
 
 CALIBRATION_DISTANCE = 30.0  # m: the taped line an operator walks to calibrate K

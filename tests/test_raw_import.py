@@ -79,6 +79,9 @@ def test_raw_capture_refusals_are_one_line(walk, tmp_path):
     for args, words in ((["--xsens", str(files["ublox"])], "no xsens messages"),
                         (["--ublox", str(tmp_path / "nope.bin")], "no such file"),
                         (["--ublox", str(files["ublox"]), "--offset", "imu=0.1"], "--offset imu=0.1"),
+                        (["--ublox", str(files["ublox"]), "--offset", "ublox=nan"], "--offset ublox=nan"),
+                        (["--ublox", str(files["ublox"]), "--offset", "xsens=0.1"], "no --xsens capture"),
+                        ([], "nothing given"),
                         ([str(tmp_path), "--ublox", str(files["ublox"])], "not both")):
         res = subprocess.run([sys.executable, "-m", "fieldnav", "import", *args, "-o", str(tmp_path / "x.mcap")],
                              capture_output=True, text=True)
@@ -107,3 +110,17 @@ def test_a_raw_recording_decoded_again_reproduces_it(tmp_path):
     plain = subprocess.run([sys.executable, "-m", "fieldnav", "replay", str(tmp_path / "r.mcap"), "--from-raw",
                             "-o", str(tmp_path / "rr.mcap")], capture_output=True, text=True)
     assert plain.returncode == 2 and "no raw device bytes" in plain.stderr
+
+
+def test_a_real_receivers_capture_far_from_the_site_is_refused_and_its_utc_kept(realdata, tmp_path):
+    """A real ZED-F9P log (Austria) on the demo site (Finland): refused in one line, not
+    estimated in another country's frame; its UTC dates the capture."""
+    from drivers.capture import decode_capture
+
+    log = realdata / "gnss" / "gpsd" / "ublox-zed-f9p-rtk.log"
+    res = subprocess.run([sys.executable, "-m", "fieldnav", "import", "--ublox", str(log), "-o", str(tmp_path / "x.mcap")],
+                         capture_output=True, text=True)
+    assert res.returncode == 2 and "km from the site's origin" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "x.mcap").exists()
+    cap = decode_capture("ublox", log.read_bytes())
+    assert len(cap.messages) == 10 and dt.datetime.fromtimestamp(cap.utc0, dt.UTC).date() == dt.date(2022, 10, 11)

@@ -171,6 +171,7 @@ def test_references_from_elsewhere_a_local_frame_an_rtk_bag_and_another_clock(in
     from rosbags.typesys import Stores, get_typestore
 
     from fieldnav.frame import LocalFrame
+    from fieldnav.sessions import SessionError
     from fieldnav.rosbag import FIX_TYPE, navsat_msg
 
     s = open_session(indoor)
@@ -210,6 +211,14 @@ def test_references_from_elsewhere_a_local_frame_an_rtk_bag_and_another_clock(in
     late = tmp_path / "late.csv"
     late.write_text("t,e,n\n" + "\n".join(f"{float(t) + 0.7!r},{float(e)!r},{float(n)!r}" for t, e, n in truth))
     assert evaluate(s, str(late))["estimators"]["eskf"]["rmse"] > base + 0.05
+    from fieldnav.evaluation import ReferenceFileError
+
+    far = tmp_path / "far.csv"
+    far.write_text("t,e,n\n" + "\n".join(f"{float(t) + 1000.0!r},{float(e)!r},{float(n)!r}" for t, e, n in truth))
+    with pytest.raises(ReferenceFileError, match="overlaps no estimates"):
+        evaluate(s, str(far), align=5.0)
+    with pytest.raises(SessionError, match="covers none of the estimates"):
+        evaluate(s, str(far))
     aligned, own = evaluate(s, str(late), align=5.0), evaluate(s, align=5.0)
     # The best offset against truth itself is the estimates' own lag (a few hundredths of a second).
     assert abs(own["time_offset"]) < 0.15
