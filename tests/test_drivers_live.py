@@ -56,19 +56,25 @@ def _fused(frame, msgs, run, site, mc):
 
 def test_emulated_devices_through_drivers_fuse_like_the_simulator(runtime, walk, demo_site, demo_map):
     run, msgs = walk
-    with Emulators(msgs, speed=8.0) as emu:
+    # 4 × real time: the ptys drop what a reader that falls behind does not take (a serial line
+    # overruns); at 8 × a machine under heavy load lost 6 % of the IMU packets.
+    with Emulators(msgs, speed=4.0) as emu:
         links = _connect(emu)
         for lk in links.values():
             assert lk.health().setup, lk.kind
         assert links["ublox"].health().setup == ["CFG-VALSET 5 Hz, NAV-PVT, pedestrian: ACK"]
         assert all(s.endswith("ack") for s in links["xsens"].health().setup)
         emu.start_streaming()
-        assert emu.finished.wait(20)
-        time.sleep(0.5)
-        got = []
+        assert emu.finished.wait(60)
+        got, quiet_since = [], time.monotonic()
+        while time.monotonic() - quiet_since < 1.0:  # until the readers have taken everything
+            new = [m for lk in links.values() for m in lk.drain()]
+            got += new
+            quiet_since = time.monotonic() if new else quiet_since
+            time.sleep(0.1)
         for lk in links.values():
-            got += lk.drain()
             lk.stop()
+        assert not any(p.dropped for p in emu.ptys.values() if p is not None), "a reader fell behind"
     sim, dec = _by_kind(msgs), _by_kind(got)
     for kind in KINDS:
         assert len(dec[kind]) == len(sim[kind]), kind.__name__
