@@ -166,15 +166,15 @@ def inputs_from_raw(session) -> tuple[list, dict[str, int]]:
     except ValueError:
         devices = {}
     settings = {k: v.get("settings") for k, v in devices.items() if isinstance(v, dict)}
-    first = {k: c[0][0] + RAW_WARMUP for k, c in chunks.items()}
+    recorded_until = {k: c[0][0] + RAW_WARMUP for k, c in chunks.items()}
     owner = {name: k for k, names in RAW_KINDS.items() for name in names}
     out, counts = [], {}
     for msg in session.inputs():
         kind = owner.get(type(msg).__name__)
-        if kind not in first or msg.t <= first[kind]:
+        if kind not in recorded_until or msg.t <= recorded_until[kind]:
             out.append(msg)
     for kind, cs in chunks.items():
-        got = [m for m in decode_timed(kind, cs, settings.get(kind)) if m.t > first[kind]]
+        got = [m for m in decode_timed(kind, cs, settings.get(kind)) if m.t > recorded_until[kind]]
         counts[kind] = len(got)
         out += got
     out.sort(key=lambda m: m.t)
