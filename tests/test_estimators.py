@@ -561,6 +561,28 @@ def test_fgo_lost_state_reacquires_from_a_window_of_fixes(demo_map):
     assert f.stats.get("reacquired") == 1 and math.hypot(est.e - 15.0, est.n + 22.0) < 1.5
 
 
+def test_ranges_from_the_street_do_not_hold_a_lost_state(demo_map):
+    """Ranges hold a state only from inside the allowed building: from the street they pass its
+    envelope and are used one-sided, so a state lost in the plaza while the tag hears the
+    anchors is re-acquired all the same (as test_fgo_lost_state_reacquires_from_a_window_of_fixes)."""
+    from fieldnav.estimators import Fgo
+    from fieldnav.estimators.gnss_policy import Start
+
+    f = Fgo(map_constraint=demo_map)
+    f._ranges_at = 5.0
+    assert f.ranges_hold(5.5, 10.0, 0.8)  # inside the Lab
+    assert not f.ranges_hold(5.5, 0.0, -22.0)  # in the plaza
+    assert not f.ranges_hold(5.0 + 2 * f.guard.model.uwb_recent, 10.0, 0.8)  # not recently
+    f._start(Start(0.0, 0.0, -22.0, 0.3))
+    rng = np.random.default_rng(3)
+    for k in range(int(60 / 0.2)):
+        t = 0.2 * (k + 1)
+        f._ranges_at = f._last_uwb = t  # the tag hears the Lab's anchors through its walls
+        f.gnss(_fix(t, 15.0 + rng.normal(0, 0.5), -22.0 + rng.normal(0, 0.5)))
+    est = f.estimate(60.0)
+    assert f.stats.get("reacquired") == 1 and math.hypot(est.e - 15.0, est.n + 22.0) < 1.5
+
+
 def test_eskf_fix_projected_across_a_building_barely_pulls(demo_map):
     """A vague state in the street south of the West hall (façade n = 0, north side n = 25): a
     fix 6 m inside the hall's north side is projected onto the far façade, across the building
@@ -956,7 +978,7 @@ def test_a_restart_after_a_jump_is_not_called_off_by_agreeing_fixes():
         if how.startswith("jump"):
             r.restart(0.0, 0.0, 0.0, held=how.endswith("indoors"))
         else:
-            r.rejected(0.0, 0.0, 0.0, indoors=False, last_uwb=-math.inf)
+            r.rejected(0.0, 0.0, 0.0, held=False)
         assert r.starter is not None
         r.agreed()
         assert (r.starter is not None) == committed

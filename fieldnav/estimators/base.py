@@ -207,9 +207,16 @@ class FusedEstimator(Estimator):
         est = self.estimate(t) if self.initialised else None
         if est is None or self.guard.indoors(est.e, est.n, t):
             return None
-        if t - self._ranges_at < self.guard.model.uwb_recent and not self.outside(est.e, est.n):
+        if self.ranges_hold(t, est.e, est.n):
             return None
         return est.e, est.n, 0.5 * (est.cov[0] + est.cov[2])
+
+    def ranges_hold(self, t: float, e: float, n: float) -> bool:
+        """Whether ranges hold a state at (e, n) now: a set was used within ``uwb_recent`` and
+        the state is not outside the allowed building. Ranges from the street pass the envelope
+        and are used one-sided (:meth:`outside`), so they hold nothing there: a state they were
+        taken to hold kept its multipath error after the fixes recovered."""
+        return t - self._ranges_at < self.guard.model.uwb_recent and not self.outside(e, n)
 
     def outside(self, e: float, n: float) -> bool:
         """Whether the map puts (e, n) outside the allowed building (False without a map). Its

@@ -222,7 +222,7 @@ class Eskf(FusedEstimator):
         if not reason and nis > c.gnss_gate * c.gnss_soft:
             reason = f"χ² gate (NIS {nis:.1f})"
         if reason:
-            reason += self.relocator.rejected(t, fix.e, fix.n, indoors, self._last_uwb)
+            reason += self.relocator.rejected(t, fix.e, fix.n, indoors or self.ranges_hold(t, self.x[E], self.x[N]))
             self.stats["gnss_rejected"] += 1
             out.append(Gating(t, self.name, "gnss", Decision.REJECTED, reason, nis))
             return out

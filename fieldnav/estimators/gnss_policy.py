@@ -447,12 +447,11 @@ class Relocator:
         self._far: tuple[float, int] | None = None  # since when, and how many windows in a row, far from the state
         self._committed = False  # the starter runs to its end whatever the fixes say meanwhile
 
-    def rejected(self, t: float, e: float, n: float, indoors: bool, last_uwb: float) -> str:
+    def rejected(self, t: float, e: float, n: float, held: bool) -> str:
         """A fix (raw e, n) was refused. Returns a note for the gating record when the state is
-        given up now."""
+        given up now — never while ``held`` (indoors, or ranges from inside hold the state)."""
         self.refused(t)
-        if self.starter is not None or indoors or t - last_uwb < self.model.uwb_recent \
-                or t - self.since <= self.model.reacquire_after:
+        if self.starter is not None or held or t - self.since <= self.model.reacquire_after:
             return ""
         self.starter = Starter(self.model, self.guard, self.has_anchors, self.ucfg)
         self.starter.gnss(t, e, n)
@@ -468,9 +467,9 @@ class Relocator:
         """Give the state up now (better fixes after a jump: it followed multipath). Fixes that
         agree with it afterwards do not call this off — a state that followed multipath has
         taken the offset into its GNSS error and agrees with the better fixes too — unless
-        ``held``: indoors, or UWB holding the state, where a jump says little about the state
-        (committed there, development indoor worlds 1, 6, 9: FGO 0.49 → 0.72, 0.52 → 0.62,
-        0.50 → 0.56 m)."""
+        ``held``: indoors, or ranges from inside holding the state
+        (:meth:`FusedEstimator.ranges_hold`), where a jump says little about the state
+        (docs/RESULTS.md, sessions 16 and 17)."""
         if self.starter is None:
             self.starter = Starter(self.model, self.guard, self.has_anchors, self.ucfg)
             self.starter.gnss(t, e, n)

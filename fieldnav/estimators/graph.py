@@ -310,8 +310,8 @@ class GraphBackend(FusedEstimator):
         reason = self.guard.jump(t, nu, here[0], here[1], scale)
         m = self.cfg.gnss
         indoors = self.guard.indoors(here[0], here[1], t)
+        held = indoors or self.ranges_hold(t, here[0], here[1])
         if self.guard.take_recovered() and self.relocator is not None:
-            held = indoors or t - self._last_uwb < m.uwb_recent
             reason = self.relocator.restart(t, fix.e, fix.n, held)
         sigma = m.indoor_sigma if indoors else self.fix_noise.sigma(fix.raw.h_acc) * scale
         # Whether the fix fits the position, its correlated error at the prior's sigma (not at
@@ -324,7 +324,7 @@ class GraphBackend(FusedEstimator):
             self.fix_noise.learn(fix.raw.h_acc, nu, 0.5 * float(self._bP[0, 0] + self._bP[1, 1]))
         if self.relocator is not None:
             if reason or nis > self.cfg.gnss_agree:
-                note = self.relocator.rejected(t, fix.e, fix.n, indoors, self._last_uwb)
+                note = self.relocator.rejected(t, fix.e, fix.n, held)
                 reason = reason + note if reason else ""
             else:
                 self.relocator.agreed()
