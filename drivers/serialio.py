@@ -27,6 +27,7 @@ from serial.tools import list_ports
 from drivers import dwm1001, xsens
 from drivers.devices import DRIVERS, Driver, Setup, convert
 from drivers.dwm1001 import LecDecoder, TlvDecoder
+from drivers.udev import STABLE, stable_kinds
 from drivers.ublox import GnssDecoder
 from drivers.xsens import XsensDecoder
 from fieldnav.messages import SensorMessage
@@ -47,9 +48,13 @@ class PortInfo:
     vid: int | None = None
     pid: int | None = None
     emulated: bool = False
+    link: str | None = None  # the stable name udev gave it (drivers.udev), e.g. /dev/fieldnav-gnss
 
     @property
     def hint(self) -> str | None:
+        """The kind this port probably holds: its stable link's, else its USB vendor's."""
+        if self.link:
+            return next(k for k, name in STABLE.items() if self.link.endswith(name))
         return VID_HINTS.get(self.vid) if self.vid is not None else None
 
     @property
@@ -70,7 +75,9 @@ def _registry_ports() -> list[PortInfo]:
 
 def discover(include_emulated: bool = True) -> list[PortInfo]:
     """Serial ports with a device behind them (USB and on-board UARTs), emulated ones included."""
-    ports = [PortInfo(p.device, p.serial_number, p.description or "", p.vid, p.pid)
+    links = {path: f"/dev/{STABLE[kind]}" for path, kind in stable_kinds().items()}
+    ports = [PortInfo(p.device, p.serial_number, p.description or "", p.vid, p.pid,
+                      link=links.get(os.path.realpath(p.device)))
              for p in list_ports.comports() if p.vid is not None or "AMA" in p.device or "serial" in p.device]
     return ports + (_registry_ports() if include_emulated else [])
 

@@ -10,13 +10,13 @@ Profiles — K, its unit, body misalignment, notes — live in one TOML file per
 from __future__ import annotations
 
 import math
-import os
 import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from fieldnav.paths import config_dir
 from fieldnav.pdr import _ACC_UNITS, PdrConfig, StepDetector
 
 OUTLIER = 0.04  # relative distance from the others' median that flags a walk
@@ -156,9 +156,7 @@ class Profile:
 
 
 def profiles_path() -> Path:
-    base = Path(os.environ.get("FIELDNAV_CONFIG_DIR") or Path(os.environ.get("XDG_CONFIG_HOME", Path.home() / ".config"))
-                / "fieldnav")
-    return base / "profiles.toml"
+    return config_dir() / "profiles.toml"
 
 
 def load_profiles(path: Path | None = None) -> tuple[dict[str, Profile], str | None]:

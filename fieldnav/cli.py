@@ -150,7 +150,8 @@ def _cmd_devices(args: argparse.Namespace) -> int:
         vidpid = f"{p.vid:04x}:{p.pid:04x}" if p.vid is not None and p.pid is not None else "-"
         d = found.get(p.device)
         what, baud, detail = (d.kind, str(d.baud), d.detail) if d else ("nothing", "-", "no recognisable answer")
-        print(f"{p.device:<22} {vidpid:<10} {(p.serial_number or '-'):<16} {what:<9} {baud:>7}  {detail}; {p.description}")
+        link = f" (as {p.link})" if p.link else ""
+        print(f"{p.device:<22} {vidpid:<10} {(p.serial_number or '-'):<16} {what:<9} {baud:>7}  {detail}; {p.description}{link}")
     if args.watch and found:
         return _watch(list(found.values()))
     return 0
@@ -376,11 +377,12 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--sessions", default="sessions", help="where recordings go")
     n.set_defaults(func=_cmd_engine)
 
-    from fieldnav import cli_field, cli_sessions, cli_site
+    from fieldnav import cli_field, cli_service, cli_sessions, cli_site
 
     cli_sessions.add_parsers(sub)
     cli_field.add_parsers(sub)
     cli_site.add_parser(sub)
+    cli_service.add_parsers(sub, SITE_HELP)
     return p
 
 

@@ -23,3 +23,14 @@ def runtime_dir() -> Path:
         path = Path(tempfile.gettempdir()) / f"fieldnav-{os.getuid()}"
     path.mkdir(mode=0o700, parents=True, exist_ok=True)
     return path
+
+
+def config_home() -> Path:
+    """``$XDG_CONFIG_HOME``, else ``~/.config``: where the user's systemd units live too."""
+    return Path(os.environ.get("XDG_CONFIG_HOME") or Path.home() / ".config")
+
+
+def config_dir() -> Path:
+    """fieldnav's own settings (profiles, the udev rules it wrote): ``$FIELDNAV_CONFIG_DIR``, else
+    ``fieldnav`` under :func:`config_home`."""
+    return Path(os.environ.get("FIELDNAV_CONFIG_DIR") or config_home() / "fieldnav")
