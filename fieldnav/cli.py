@@ -65,6 +65,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         r = bench_drivers()
         return _report(r, format_drivers(r), args)
+    if args.known_start:
+        from fieldnav.startbench import bench_known_start, format_known_start
+
+        r = bench_known_start(args.worlds, args.first_world, args.seeds, args.first_seed)
+        return _report(r, format_known_start(r), args)
     if args.soak_hours:
         from fieldnav.bench import soak
 
@@ -348,6 +353,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--recording", action="store_true", help="instead: CPU cost of recording a session at full rates")
     b.add_argument("--drivers", action="store_true", help="instead: parse throughput of each device protocol, one core")
     b.add_argument("--cli", action="store_true", help="instead: how long --help, sessions and engine --status take")
+    b.add_argument("--known-start", action="store_true",
+                   help="instead: seamless walks from the site's first survey point against from the fixes "
+                        "(demo world --seeds, random --worlds)")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_cmd_bench)
 

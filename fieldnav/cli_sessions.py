@@ -66,6 +66,14 @@ def _record_simulated(args: argparse.Namespace) -> int:
         print(f"fieldnav record: --simulate walks the demo world's routes and cannot walk {args.site}; "
               "record it with its devices, or drop --site", file=sys.stderr)
         return 2
+    if args.start:
+        from fieldnav.settings import start_point
+
+        try:
+            settings.start = start_point(site, args.start, args.start_sd)
+        except SettingsError as exc:
+            print(f"fieldnav record: {exc}", file=sys.stderr)
+            return 2
     stop = threading.Event()
     _stop_on_signals(stop)
     run, msgs = simulated_inputs(args.simulate, args.seed, args.duration)
@@ -124,6 +132,8 @@ def _record_with_engine(args: argparse.Namespace) -> int:
     _stop_on_signals(stop)
     labels = {"name": args.name, "scenario": args.scenario or "other", "operator": args.operator, "notes": args.notes}
     cmd = {"cmd": "start_recording", "labels": labels, "raw": args.raw, "force": args.force}
+    if args.start:
+        cmd.update(start=args.start, start_sd=args.start_sd)
     if args.output:
         cmd["path"] = str(Path(args.output).resolve())
     reply = client.request(cmd)
@@ -458,6 +468,9 @@ def add_parsers(sub) -> None:
     r.add_argument("--notes", default="")
     r.add_argument("--site", default=argparse.SUPPRESS, help=SITE_HELP)
     r.add_argument("--raw", action="store_true", help="also keep the devices' raw bytes (/raw/<device>)")
+    r.add_argument("--start", metavar="NAME|E,N", help="the walk starts here: a survey point of the site "
+                   "([[points]]) or E,N in metres; every back-end starts there instead of waiting for fixes")
+    r.add_argument("--start-sd", type=float, default=0.5, help="its 1-sigma per axis, m (default 0.5)")
     r.add_argument("--estimators", default="eskf,fgo,pf")
     r.add_argument("--set", action="append", metavar="NAME=VALUE", help="a pipeline setting, e.g. pdr.k=0.47")
     r.add_argument("-o", "--output", help="file (default sessions/DATE-TIME-NAME.mcap)")

@@ -20,7 +20,7 @@ import shutil
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -39,7 +39,7 @@ from fieldnav.messages import (
 )
 from fieldnav.health import back_text, lost_text
 from fieldnav.recorder import Labels, Recorder, RecorderError
-from fieldnav.settings import ONLINE, PipelineSettings, SettingsError
+from fieldnav.settings import ONLINE, PipelineSettings, SettingsError, start_point
 from fieldnav.site import Site, SiteError, load_site
 from fieldnav.uwb import Trilateration
 
@@ -412,6 +412,12 @@ class Engine:
             # the walk (the engine takes the devices that answer when it starts).
             return {"ok": False, "message": "no devices answered when the engine started: plug them in and "
                                             "restart fieldnav (`fieldnav devices` lists what answers), or run --demo"}
+        if cmd.get("start"):
+            try:  # the walker stands there now: the back-ends start there once the pre-roll is in
+                self.settings.start = replace(start_point(self.site, str(cmd["start"]), float(cmd.get("start_sd", 0.5))),
+                                              t=self.clock())
+            except (SettingsError, ValueError) as exc:
+                return {"ok": False, "message": str(exc)}
         lab = cmd.get("labels", {})
         devices = {s.kind: {k: s.health().get(k) for k in ("port", "setup", "settings")} for s in self.sources}
         labels = Labels(lab.get("name", "session"), lab.get("scenario", "other"), lab.get("operator", ""),
@@ -426,11 +432,13 @@ class Engine:
             self.recorder = Recorder(path, self.site, self.settings, labels, start_t=start,
                                      overwrite=bool(cmd.get("force")), **cmd.get("options", {}))
         except RecorderError as exc:
+            self.settings.start = None
             return {"ok": False, "message": str(exc)}
         self.history.clear()
         self._rebuild()
+        self.settings.start = None  # in this pipeline and the recording's settings; not in the next
         self.rec_info = {"path": str(path), "name": labels.name, "scenario": labels.scenario, "operator": labels.operator,
-                         "notes": labels.notes, "started": self.clock(),
+                         "notes": labels.notes, "start": labels.start, "started": self.clock(),
                          "stop_reason": None, "preroll_s": round(self.clock() - start, 1), "raw": bool(cmd.get("raw"))}
         if cmd.get("raw") and self.devices is not None and hasattr(self.devices, "keep_raw"):
             self.devices.keep_raw(True)

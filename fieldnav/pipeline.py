@@ -62,8 +62,10 @@ class Pipeline:
         lag: float = 0.5,
         standing_gap: float = 1.2,
         timing: bool = False,
+        start=None,
     ) -> None:
         self.frame = frame
+        self.start = start  # a known start point (settings.StartPoint), applied once
         self.estimators = estimators
         self.pdr = StepDetector(pdr)
         self.lag = lag  # longest delay between a heel strike and its step's confirmation
@@ -88,6 +90,8 @@ class Pipeline:
         t = getattr(msg, "t", float("nan"))
         if not isinstance(t, (int, float)) or not math.isfinite(t):
             return self._refuse(out, msg, "non-finite timestamp")
+        if self.start is not None and (self.start.t is None or t >= self.start.t):
+            self._begin(t, out)
         if isinstance(msg, ImuSample):
             self.stats.imu += 1
             before = self.pdr.rejected
@@ -157,6 +161,15 @@ class Pipeline:
         return True
 
     # ------------------------------------------------------------------------ internals
+    def _begin(self, t: float, out: list[Output]) -> None:
+        """Every back-end starts at the known point, at the first input from its time on
+        (the first input at all without one)."""
+        sp, self.start = self.start, None
+        self._release(out, final=True)  # what came before the start is theirs to use first
+        for est in self.estimators:
+            out.extend(est.begin(t, sp.east, sp.north, sp.sd, f"started at {sp.describe()} (the operator's)"))
+            self._emit(est, t, out)
+
     def _refuse(self, out: list[Output], msg: object, why: str) -> list[Output]:
         kind = type(msg).__name__
         self.stats.reject(f"{kind}: {why}")

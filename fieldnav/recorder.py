@@ -76,6 +76,7 @@ class Labels:
     k: float = 0.45
     k_unit: str = "m/s2"
     devices: dict = field(default_factory=dict)  # device configuration as set up
+    start: str = ""  # where the walk started, as the operator said (settings.StartPoint), or "" (from the fixes)
     software_version: str = __version__
 
     def __post_init__(self) -> None:
@@ -182,6 +183,8 @@ class Recorder:
         self._last_truth_map = -math.inf
         self._closed = False
         self.start_t = time.monotonic() if start_t is None else start_t
+        if settings.start is not None and not labels.start:
+            labels.start = settings.start.describe()
         self._guard(lambda: self._start(settings, labels))
 
     # -- public ---------------------------------------------------------------------------

@@ -32,6 +32,45 @@ class SettingsError(ValueError):
 
 
 @dataclass
+class StartPoint:
+    """Where the walk starts, as the operator said (a survey point of the site, or a typed
+    point): every back-end starts there, with this 1-sigma per axis, instead of waiting for
+    fixes — a start in a street canyon otherwise fits its first 20 s of multipath."""
+
+    east: float
+    north: float
+    sd: float = 0.5  # m: standing on a surveyed mark, the chest plate within half a metre of it
+    name: str = ""  # the survey point's name, or "" for a typed point
+    t: float | None = None  # session time the walker stood there; None: the first input
+
+    def describe(self) -> str:
+        where = f"{self.name} " if self.name else ""
+        return f"{where}({self.east:.2f}, {self.north:.2f}) ± {self.sd:g} m"
+
+
+def start_point(site: Site, text: str, sd: float = 0.5) -> StartPoint:
+    """``NAME`` (a survey point of the site) or ``E,N`` (metres in the site frame)."""
+    text = text.strip()
+    if text in site.points:
+        e, n = site.points[text]
+        return StartPoint(e, n, sd, text)
+    parts = text.split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError(text)
+        e, n = float(parts[0]), float(parts[1])
+        if not (math.isfinite(e) and math.isfinite(n)):
+            raise ValueError(text)
+    except ValueError:
+        known = ", ".join(site.points) or "none in this site file ([[points]] name, e, n)"
+        raise SettingsError(f"--start {text!r}: neither a survey point of {site.name} (known: {known}) "
+                            "nor E,N in metres") from None
+    if not (math.isfinite(sd) and sd > 0):
+        raise SettingsError(f"--start-sd must be more than 0, not {sd}")
+    return StartPoint(e, n, sd)
+
+
+@dataclass
 class PipelineSettings:
     estimators: list[str] = field(default_factory=lambda: list(ONLINE))
     primary: str = "eskf"
@@ -41,6 +80,7 @@ class PipelineSettings:
     pf: PfConfig = field(default_factory=PfConfig)
     lag: float = 0.5
     standing_gap: float = 1.2
+    start: StartPoint | None = None  # a known start point, or None: start from the fixes
 
     def __post_init__(self) -> None:
         bad = [e for e in self.estimators if e not in _CLASSES]
@@ -75,7 +115,7 @@ class PipelineSettings:
         if pipe is None:
             mc = mc or MapConstraint(site)
             pipe = Pipeline(site.frame, self.build_estimators(site, mc), self.pdr, lag=self.lag,
-                            standing_gap=self.standing_gap, timing=timing)
+                            standing_gap=self.standing_gap, timing=timing, start=self.start)
         if replacing is not None:
             replacing.close()
         return pipe
@@ -110,10 +150,10 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "adapt": (0.0, 1.0), "gnss_outlier": (0.0, 1.0), "uwb_outlier": (0.0, 1.0), "uwb_nlos": (0.0, 1.0),
     "ess_threshold": (0.0, 1.0), "forbidden_weight": (0.0, 1.0), "wall_weight": (0.0, 1.0),
     "uwb_temper": (1e-3, 1.0), "k": (0.05, 2.0), "fs": (10.0, 2000.0),
-    "heading_offset": (None, None), "lost_loglik": (None, None), "lost_loglik_uwb": (None, None),
+    "heading_offset": (None, None), "east": (None, None), "north": (None, None), "lost_loglik": (None, None), "lost_loglik_uwb": (None, None),
 }
 # Used as divisors or as the width of a distribution: zero is as wrong as negative.
-POSITIVE = {"white_sigma", "bias_tau", "facade_tau", "indoor_sigma", "hacc_prior_ratio", "hacc_prior_count",
+POSITIVE = {"sd", "white_sigma", "bias_tau", "facade_tau", "indoor_sigma", "hacc_prior_ratio", "hacc_prior_count",
             "hacc_memory", "lowpass", "min_interval", "max_interval", "max_length", "uwb_nlos_mean", "lag",
             "gnss_gate", "gnss_soft", "uwb_gate", "gnss_huber", "uwb_cauchy", "anchor_sd", "map_sd",
             "step_min_sd", "init_spread", "jump_timeout", "facade_far", "standing_gap"}

@@ -63,6 +63,7 @@ class Site:
     doorways: list[LineString] = field(default_factory=list)  # gaps in the allowed building's walls
     footprints: list[Footprint] = field(default_factory=list)  # lon/lat originals, for recording
     path: Path | None = None
+    points: dict[str, tuple[float, float]] = field(default_factory=dict)  # named survey points, ENU
 
     @property
     def allowed(self) -> Building:
@@ -127,6 +128,7 @@ def load_site(path: str | Path) -> Site:
         doorways=_parse_lines(doc.get("doorways", []), path.name, "doorways"),
     )
     site.path = path
+    site.points = _parse_points(doc.get("points", []), path.name)
     return site
 
 
@@ -174,6 +176,23 @@ def _parse_anchors(items: list[dict], fname: str) -> list[Anchor]:
     return anchors
 
 
+def _parse_points(items: list[dict], fname: str) -> dict[str, tuple[float, float]]:
+    """Named survey points (``[[points]] name, e, n``): marks on the ground whose site
+    coordinates are known, where a walk may start (``record --start NAME``)."""
+    points: dict[str, tuple[float, float]] = {}
+    for i, p in enumerate(items):
+        try:
+            name, e, n = str(p["name"]).strip(), float(p["e"]), float(p["n"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SiteError(f"{fname}: survey point {i + 1} needs name, e and n ({exc})") from None
+        if not name or not (math.isfinite(e) and math.isfinite(n)):
+            raise SiteError(f"{fname}: survey point {i + 1} needs a name and finite e, n")
+        if name in points:
+            raise SiteError(f"{fname}: two survey points named {name!r}")
+        points[name] = (e, n)
+    return points
+
+
 def _parse_lines(items: list[dict], fname: str, what: str) -> list[LineString]:
     lines = []
     for i, w in enumerate(items):
@@ -193,7 +212,8 @@ def polygons_of(geom: BaseGeometry) -> list[Polygon]:
 
 
 def site_toml(name: str, lat: float, lon: float, height: float, footprints_file: str, allowed: str,
-              anchors: list[Anchor] = (), walls: list[LineString] = (), doorways: list[LineString] = ()) -> str:
+              anchors: list[Anchor] = (), walls: list[LineString] = (), doorways: list[LineString] = (),
+              points: dict[str, tuple[float, float]] | None = None) -> str:
     """A site file's text (the keys of maps/demo_site.toml)."""
     def q(s: str) -> str:
         return '"' + str(s).replace("\\", "\\\\").replace('"', '\\"') + '"'
@@ -206,6 +226,8 @@ def site_toml(name: str, lat: float, lon: float, height: float, footprints_file:
             out.append(f"[[{what}]]\nfrom = [{a[0]!r}, {a[1]!r}]\nto = [{b[0]!r}, {b[1]!r}]\n")
     for a in anchors:
         out.append(f"[[anchors]]\nid = {q(a.id)}\ne = {a.e!r}\nn = {a.n!r}\nu = {a.u!r}\n")
+    for pname, (e, n) in (points or {}).items():
+        out.append(f"[[points]]\nname = {q(pname)}\ne = {e!r}\nn = {n!r}\n")
     return "\n".join(out)
 
 

@@ -38,6 +38,9 @@ class RecordScreen(EngineScreen):
             with Horizontal():
                 yield Label("notes     ")
                 yield Input(id="notes")
+            with Horizontal():
+                yield Label("start at  ")
+                yield Input(placeholder="a survey point of the site, or E,N in metres (blank: from the fixes)", id="start")
         yield Static(id="rec_state", markup=False)
         yield Static("ctrl+r starts · ctrl+x stops · m (on Live) or ctrl+m here adds an event marker", classes="hint")
         yield KeyHints(markup=False)
@@ -67,7 +70,7 @@ class RecordScreen(EngineScreen):
             return
         self._locked = active
         fields = {"name": self.query_one("#name", Input), "operator": self.query_one("#operator", Input),
-                  "notes": self.query_one("#notes", Input)}
+                  "notes": self.query_one("#notes", Input), "start": self.query_one("#start", Input)}
         if active:
             for key, box in fields.items():
                 box.value = str(rec.get(key, box.value))
@@ -84,7 +87,11 @@ class RecordScreen(EngineScreen):
                 "notes": self.query_one("#notes", Input).value.strip()}
 
     def action_start(self) -> None:
-        self.app.command({"cmd": "start_recording", "labels": self.labels()})
+        cmd = {"cmd": "start_recording", "labels": self.labels()}
+        start = self.query_one("#start", Input).value.strip()
+        if start:
+            cmd["start"] = start  # the engine says so when it is neither a survey point nor E,N
+        self.app.command(cmd)
         self.refresh_state()
 
     def action_stop(self) -> None:

@@ -167,6 +167,7 @@ def test_record_label_marker_stop_then_browse_and_evaluate(rig):
             assert rig.app.screen.name == "record"
             await pilot.click("#name")
             await pilot.press(*"lab-loop", "tab")
+            rig.app.screen.query_one("#start").value = "seamless-start"  # where the walker stands
             await pilot.press("ctrl+r")
             await rig.tick(pilot, 5)
             assert rig.engine.recorder is not None and rig.engine.rec_info["name"] == "lab-loop"
@@ -188,7 +189,8 @@ def test_record_label_marker_stop_then_browse_and_evaluate(rig):
             assert not name.disabled
             path = Path(rig.engine.rec_info["last_path"])
             s = open_session(path)
-            assert s.labels["name"] == "lab-loop"
+            assert s.labels["name"] == "lab-loop" and s.labels["start"].startswith("seamless-start (-45.00, -2.50)")
+            assert s.settings.start.name == "seamless-start" and rig.engine.settings.start is None
             assert [d["message"] for _, d, _ in s.messages(topics=["/events"])] == ["marker"]
             (path.parent / "empty.mcap").write_bytes(b"")
             (path.parent / "junk.mcap").write_bytes(b"junk")

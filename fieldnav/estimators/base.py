@@ -68,6 +68,11 @@ class Estimator(ABC):
         """End of the stream: an offline back-end returns its whole answer here."""
         return []
 
+    def begin(self, t: float, e: float, n: float, sd: float, note: str) -> list[Gating]:
+        """Start at a known point (the operator's, :class:`fieldnav.settings.StartPoint`);
+        a baseline has no state to start."""
+        return []
+
 
 _last_set: tuple[object, np.ndarray | None] = (None, None)
 
@@ -200,6 +205,17 @@ class FusedEstimator(Estimator):
         if msg is None or not self.initialised or not 0.0 <= t - msg.t <= HOLD_UWB:
             return []
         return self.uwb_ranges(msg)
+
+    def begin(self, t: float, e: float, n: float, sd: float, note: str) -> list[Gating]:
+        """Start at the operator's known point now, without waiting for fixes; a back-end
+        already running is moved there (re-acquired), keeping the step scale and heading bias
+        it has learned."""
+        from fieldnav.estimators.gnss_policy import Start
+
+        if not self.initialised:
+            return self._start(Start(t, e, n, sd, source="start", note=note))
+        scale, bias = self.calibration()
+        return self._relocate(Start(t, e, n, sd, bias, scale, source="start", note=note))
 
     def integrity_here(self, t: float) -> tuple[float, float, float] | None:
         """The state for the integrity monitor (:class:`Relocator`): east, north and per-axis

@@ -111,6 +111,13 @@ class ParticleFilter(FusedEstimator):
         self._apply_map()
         return [Gating(st.t, self.name, st.source, Decision.ACCEPTED, st.note)]
 
+    def _start(self, st: Start) -> list[Gating]:
+        return self._seed(st)
+
+    def _relocate(self, st: Start) -> list[Gating]:
+        self.stats["reseeds"] += 1
+        return self._seed(st)
+
     def _advance(self, t: float) -> None:
         if not self.initialised:
             self.t = t

@@ -165,8 +165,14 @@ def _write_map(world: World, folder: Path) -> Site:
     world.survey_error = err
     anchors = [Anchor(a.id, float(a.e + d[0]), float(a.n + d[1]), float(a.u + d[2])) for a, d in zip(world.anchors, err)]
     walls = [w for (w, _m), keep in zip(world.walls, world.in_map) if keep and len(w.coords) == 2]
+    # Survey points where the walks start, measured with the anchors (the same survey error).
+    starts = [s for s in ("seamless", "outdoor", "indoor") if world.routes.get(s)]
+    perr = rng.normal(0, p.anchor_survey_sd, (len(starts), 2))
+    points = {f"{s}-start": (float(world.routes[s][0][0] + d[0]), float(world.routes[s][0][1] + d[1]))
+              for s, d in zip(starts, perr)}
     lat, lon, h = world.frame.lat0, world.frame.lon0, world.frame.h0
-    text = site_toml(world.name, lat, lon, h, "buildings.geojson", world.allowed, anchors, walls, world.doorways)
+    text = site_toml(world.name, lat, lon, h, "buildings.geojson", world.allowed, anchors, walls, world.doorways,
+                     points)
     path = folder / "site.toml"
     path.write_text(text)
     return load_site(path)
