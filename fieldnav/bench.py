@@ -322,28 +322,37 @@ def _table(rs: list[WalkResult], names: list[str]) -> dict:
     return table
 
 
+def world_walk(scenario: str, seed: int, world: int, gnss_only: bool) -> WalkResult:
+    """One walk of the worlds' bench (a task: :mod:`fieldnav.tasks`)."""
+    r = run_walk(scenario, seed, world, ablation=False, baselines=not gnss_only, offline=not gnss_only,
+                 gnss_only=gnss_only)
+    if gnss_only:
+        r.scenario = scenario + GNSS_ONLY_SUFFIX
+    return r
+
+
+def world_selfcal(world: int, seed: int) -> dict:
+    return {"world": world, **run_selfcal(world, seed)}
+
+
 def bench_worlds(worlds: int = 5, first_world: int = 0, scenarios: tuple[str, ...] = SCENARIOS,
-                 progress: bool = True, seed: int = 0) -> dict:
+                 progress: bool = True, seed: int = 0, scheduler: str | None = None, serial: bool = False) -> dict:
     """Random worlds first_world … first_world + worlds − 1, one walker (``seed``) each, every
-    scenario plus the outdoor walk GNSS+PDR only. Worlds from 1000 on are held out."""
-    results: list[WalkResult] = []
-    jobs = [(w, sc, False) for w in range(first_world, first_world + worlds) for sc in scenarios]
-    jobs += [(w, sc, True) for w in range(first_world, first_world + worlds) for sc in GNSS_ONLY if sc in scenarios]
-    calib = "outdoor" in scenarios
-    selfcal: list[dict] = []
-    with _progress(progress, len(jobs) + (worlds if calib else 0)) as advance:
-        for w, sc, gnss_only in jobs:
-            r = run_walk(sc, seed, w, ablation=False, baselines=not gnss_only, offline=not gnss_only,
-                         gnss_only=gnss_only)
-            if gnss_only:
-                r.scenario = sc + GNSS_ONLY_SUFFIX
-            results.append(r)
-            advance(f"world {w} {sc}" + (" GNSS only" if gnss_only else ""))
-        for w in range(first_world, first_world + worlds) if calib else ():
-            selfcal.append({"world": w, **run_selfcal(w, seed)})
-            advance(f"world {w} self-calibration")
+    scenario plus the outdoor walk GNSS+PDR only. Worlds from 1000 on are held out. The walks
+    are tasks on Dask (a LocalCluster over the cores, ``scheduler``, or ``serial``): the same
+    numbers however they run; a walk that fails is listed under ``failed``."""
+    from fieldnav.tasks import Task, failures, run_tasks
+
+    ws = range(first_world, first_world + worlds)
+    tasks = [Task(f"world {w} {sc}", world_walk, (sc, seed, w, False)) for w in ws for sc in scenarios]
+    tasks += [Task(f"world {w} {sc} GNSS only", world_walk, (sc, seed, w, True))
+              for w in ws for sc in GNSS_ONLY if sc in scenarios]
+    tasks += [Task(f"world {w} self-calibration", world_selfcal, (w, seed)) for w in ws if "outdoor" in scenarios]
+    done = run_tasks(tasks, scheduler, serial, progress, "bench")
+    results: list[WalkResult] = [o.value for o in done if o.error is None and isinstance(o.value, WalkResult)]
+    selfcal: list[dict] = [o.value for o in done if o.error is None and isinstance(o.value, dict)]
     out: dict = {"worlds": worlds, "first_world": first_world, "seed": seed, "scenarios": {}, "gnss_only": {},
-                 "per_world": []}
+                 "per_world": [], "failed": failures(done)}
     for sc in dict.fromkeys(r.scenario for r in results):
         rs = [r for r in results if r.scenario == sc]
         table = _table(rs, list(rs[0].errors))

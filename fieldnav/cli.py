@@ -88,14 +88,18 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from fieldnav.bench import bench_worlds, format_worlds
 
         t0 = time.perf_counter()
-        wres = bench_worlds(args.worlds, args.first_world, scenarios, progress=not args.quiet)
+        wres = bench_worlds(args.worlds, args.first_world, scenarios, progress=not args.quiet,
+                            scheduler=args.scheduler, serial=args.serial)
         wres["wall_s"] = time.perf_counter() - t0
         print(format_worlds(wres))
-        print(f"\n{args.worlds} worlds in {wres['wall_s']:.0f} s")
+        where = "in this process" if args.serial else f"on {args.scheduler}" if args.scheduler else "on a local Dask cluster"
+        print(f"\n{args.worlds} worlds in {wres['wall_s']:.0f} s ({where})")
+        for line in wres["failed"]:
+            print(f"fieldnav bench: failed: {line}", file=sys.stderr)
         if args.seeds == 0:
             if args.json:
                 write_json({"worlds": wres}, Path(args.json))
-            return 0
+            return 1 if wres["failed"] else 0
         print(f"\ndemo world, seeds {args.first_seed}–{args.first_seed + args.seeds - 1}:")
     t0 = time.perf_counter()
     res = bench(seeds=args.seeds, scenarios=scenarios, site_path=Path(args.site), progress=not args.quiet,
@@ -353,6 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--recording", action="store_true", help="instead: CPU cost of recording a session at full rates")
     b.add_argument("--drivers", action="store_true", help="instead: parse throughput of each device protocol, one core")
     b.add_argument("--cli", action="store_true", help="instead: how long --help, sessions and engine --status take")
+    b.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run --worlds' walks on this Dask cluster "
+                   "(default: a local one over every core)")
+    b.add_argument("--serial", action="store_true", help="run --worlds' walks one after another in this process")
     b.add_argument("--known-start", action="store_true",
                    help="instead: seamless walks from the site's first survey point against from the fixes "
                         "(demo world --seeds, random --worlds)")

@@ -272,6 +272,27 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from fieldnav.settings import SettingsError
+    from fieldnav.sweep import combinations, format_sweep, sweep
+
+    try:
+        combinations(args.set)
+    except SettingsError as exc:
+        print(f"fieldnav sweep: {exc}", file=sys.stderr)
+        return 2
+    for p in args.sessions:
+        open_recorded(p)  # a missing or unreadable file is one line now, not a failed task later
+    res = sweep(args.sessions, args.set, args.reference, args.scheduler, args.serial)
+    print(format_sweep(res))
+    if args.json:
+        from fieldnav.bench import write_json
+
+        write_json(res, Path(args.json))
+        print(f"wrote {args.json}")
+    return 1 if res["failed"] else 0
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
     from fieldnav.review import export
 
@@ -486,6 +507,17 @@ def add_parsers(sub) -> None:
                    help="decode the sensor messages again from the session's raw device bytes (recorded with --raw)")
     p.add_argument("--force", action="store_true", help="replace an existing output file (once the new one is complete)")
     p.set_defaults(func=_cmd_replay)
+
+    w = sub.add_parser("sweep", help="re-run the estimators over sessions for each value of a setting: one table per value")
+    w.add_argument("sessions", nargs="+", help="recorded sessions (.mcap)")
+    w.add_argument("--set", action="append", required=True, metavar="NAME=V1,V2,…",
+                   help="a setting and its values (several --set: every combination), e.g. pf.n=500,2000")
+    w.add_argument("--reference", help="as for eval: truth (default), batch, a file or BAG[:TOPIC]")
+    w.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing Dask cluster (default: a local one "
+                   "over every core; its workers need the sessions at the same paths)")
+    w.add_argument("--serial", action="store_true", help="one after another in this process")
+    w.add_argument("--json", help="also write the tables as JSON")
+    w.set_defaults(func=_cmd_sweep)
 
     s = sub.add_parser("sessions", help="list sessions (labels, duration, sensors, size, health), or recover one",
                        usage="fieldnav sessions [list] [DIR] | fieldnav sessions recover FILE")

@@ -112,16 +112,23 @@ def evaluate(session: Session, reference: str | None = None, quiet: bool = True,
                            f"the estimates ({min(tr[0, 0] for tr in tracks.values() if len(tr)):.1f}–"
                            f"{max(tr[-1, 0] for tr in tracks.values() if len(tr)):.1f} s): another clock? "
                            "(--align-time searches an offset)")
+    out["estimators"], errors = score(estimates, ref, tracks)
+    # Underscored: for the plots, not the JSON.
+    return {**out, "_errors": errors, "_tracks": tracks, "_reference": ref}
+
+
+def score(estimates: dict[str, list], ref: Reference, tracks: dict[str, np.ndarray] | None = None
+          ) -> tuple[dict[str, dict], dict[str, np.ndarray]]:
+    """Per estimator the paper's metrics, NEES and count against ``ref``; and the errors."""
+    table, errors = {}, {}
     for est, lst in estimates.items():
-        traj = tracks[est]
+        traj = tracks[est] if tracks is not None else estimates_array(lst)
         err = horizontal_errors(traj, ref)
         m = metrics(err)
         m["nees"] = float(np.mean(nees_values(lst, ref))) if lst else float("nan")
         m["count"] = int(len(err))
-        out["estimators"][est] = m
-        errors[est] = err
-    # Underscored: for the plots, not the JSON.
-    return {**out, "_errors": errors, "_tracks": tracks, "_reference": ref}
+        table[est], errors[est] = m, err
+    return table, errors
 
 
 def format_eval(res: dict) -> str:
