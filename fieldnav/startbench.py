@@ -30,6 +30,7 @@ def start_walk(world: int | None, seed: int) -> dict:
     site = run.site
     ref = Reference(run.truth.t, run.truth.e, run.truth.n)
     out: dict = {"world": world, "seed": seed}
+    errs: dict = {}
     for mode in ("fixes", "known"):
         st = PipelineSettings(pdr=PdrConfig(k=calibrated_k(seed, world)))
         if mode == "known":
@@ -42,10 +43,16 @@ def start_walk(world: int | None, seed: int) -> dict:
         out[mode] = {}
         for name, lst in per.items():
             t, err = timed_errors(estimates_array(lst), ref)
+            errs[mode, name] = (t, err)
             first = err[t < FIRST]
             out[mode][name] = {"first_t": float(t[0]) if len(t) else float("nan"),
                                "max_first_minute": float(first.max()) if len(first) else float("nan"),
                                "rmse": float(np.sqrt(np.mean(err**2))) if len(err) else float("nan")}
+    for name, cell in out["known"].items():
+        # Over the seconds the start from the fixes has estimates too (its first 15-20 s have none).
+        t, err = errs["known", name]
+        both = (t >= out["fixes"][name]["first_t"]) & (t < FIRST)
+        cell["max_same_seconds"] = float(err[both].max()) if both.any() else float("nan")
     return out
 
 
@@ -77,4 +84,7 @@ def format_known_start(res: dict) -> str:
             ft = np.median([w[mode][n]["first_t"] for w in res["walks"]])
             cells += f" | {ft:5.1f} {mx:11.2f} {rm:9.2f}"
         lines.append(f"{'median':<11} {mode:>5}" + cells)
+    same = "".join(f" | {'':5} {np.median([w['known'][n]['max_same_seconds'] for w in res['walks']]):11.2f} {'':9}"
+                   for n in ONLINE)
+    lines.append(f"{'median':<11} {'known':>5}" + same + "   (max over the seconds the fixes' start has estimates)")
     return "\n".join(lines)

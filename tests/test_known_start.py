@@ -119,9 +119,11 @@ def test_the_known_start_table_reads_per_walk_and_median():
 
     cell = lambda f, m, r: {"first_t": f, "max_first_minute": m, "rmse": r}  # noqa: E731
     walk = lambda w, s, k: {"world": w, "seed": s, "fixes": {n: cell(20.0, 9.0 + k, 2.0) for n in ("eskf", "fgo", "pf")},  # noqa: E731
-                            "known": {n: cell(0.0, 3.0 + k, 1.0) for n in ("eskf", "fgo", "pf")}}
+                            "known": {n: {**cell(0.0, 3.0 + k, 1.0), "max_same_seconds": 2.0 + k}
+                                      for n in ("eskf", "fgo", "pf")}}
     text = format_known_start({"point": "seamless-start", "first_s": 60.0, "walks": [walk(None, 0, 0), walk(1000, 0, 2)]})
     rows = text.splitlines()
     assert any(r.startswith("demo s0     fixes |  20.0        9.00      2.00 |") for r in rows), text
     assert any(r.startswith("world 1000  fixes |  20.0       11.00      2.00 |") for r in rows), text
-    assert rows[-1].startswith("median      known |   0.0        4.00      1.00 |"), text
+    assert rows[-2].startswith("median      known |   0.0        4.00      1.00 |"), text
+    assert rows[-1].startswith("median      known |              3.00           |"), text
