@@ -357,9 +357,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--recording", action="store_true", help="instead: CPU cost of recording a session at full rates")
     b.add_argument("--drivers", action="store_true", help="instead: parse throughput of each device protocol, one core")
     b.add_argument("--cli", action="store_true", help="instead: how long --help, sessions and engine --status take")
-    b.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run --worlds' walks on this Dask cluster "
-                   "(default: a local one over every core)")
-    b.add_argument("--serial", action="store_true", help="run --worlds' walks one after another in this process")
+    where = b.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run --worlds' walks on this Dask cluster "
+                       "(default: a local one over every core)")
+    where.add_argument("--serial", action="store_true", help="run --worlds' walks one after another in this process")
     b.add_argument("--known-start", action="store_true",
                    help="instead: seamless walks from the site's first survey point against from the fixes "
                         "(demo world --seeds, random --worlds)")
@@ -412,6 +413,21 @@ def _one_line_errors() -> tuple[type[Exception], ...]:
     return (SiteError, MapFileError, EngineStartError, *cli_sessions.errors(), *cli_field.errors())
 
 
+def _json_problem(path: str | None) -> str | None:
+    """Why ``--json PATH`` cannot be written, checked before any work: a folder, a missing
+    folder, or an existing file that is not JSON (a session given by mistake must not be lost)."""
+    if not path:
+        return None
+    p = Path(path)
+    if p.is_dir():
+        return "is a folder: give a file name"
+    if not p.resolve().parent.is_dir():
+        return f"no folder {p.resolve().parent}"
+    if p.exists() and p.suffix.lower() != ".json":
+        return "exists and is not a .json file: give another name (nothing written over)"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -426,6 +442,10 @@ def main(argv: list[str] | None = None) -> int:
         except BrokenPipeError:  # `… --set help | head`
             sys.stdout = open(os.devnull, "w")
         return 0
+    problem = _json_problem(getattr(args, "json", None))
+    if problem:
+        print(f"fieldnav {args.command}: --json {args.json}: {problem}", file=sys.stderr)
+        return 2
     try:
         return args.func(args)
     except KeyboardInterrupt:

@@ -29,6 +29,15 @@ RECORDING_MIB_PER_HOUR = 130.0
 KIND_LABEL = {"ublox": "GNSS (u-blox)", "xsens": "IMU (Xsens)", "dwm1001": "UWB (DWM1001)"}
 
 
+def _arg(value) -> str:
+    """One ExecStart argument: ``%`` is a unit specifier (doubled), and a path with a space or
+    a quote is quoted (systemd splits on spaces)."""
+    text = str(value).replace("%", "%%")
+    if any(c in text for c in " \t\"'\\"):
+        text = '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return text
+
+
 def unit_text(site: Path, sessions: Path, python: str = sys.executable) -> str:
     """The engine's systemd user unit. Under the user's manager the engine gets the same
     ``XDG_RUNTIME_DIR`` as the operator's SSH session, so `fieldnav` finds its socket."""
@@ -38,8 +47,8 @@ After=default.target
 
 [Service]
 Type=simple
-ExecStart={python} -m fieldnav engine --foreground --site {site} --sessions {sessions}
-WorkingDirectory={sessions.parent}
+ExecStart={_arg(python)} -m fieldnav engine --foreground --site {_arg(site)} --sessions {_arg(sessions)}
+WorkingDirectory={str(sessions.parent).replace("%", "%%")}
 Restart=on-failure
 RestartSec=3
 Environment=PYTHONUNBUFFERED=1
@@ -72,9 +81,13 @@ def _cmd_install(args: argparse.Namespace) -> int:
     rules = config_dir() / RULES_NAME
     if args.remove:
         return _remove(unit, rules)
+    from fieldnav.site import SiteError, load_site
+
     site = Path(args.site).resolve()
-    if not site.exists():
-        print(f"fieldnav install: no site file {site}", file=sys.stderr)
+    try:
+        load_site(site)  # a service on a broken site file would fail every 3 s
+    except SiteError as exc:
+        print(f"fieldnav install: {exc}", file=sys.stderr)
         return 1
     sessions = Path(args.sessions).resolve()
     found = _found_devices(args.listen)
@@ -132,17 +145,20 @@ class Check:
 
 def check_serial_access(ports) -> Check:
     """Opening a serial port needs the dialout group (or a udev rule that grants it)."""
+    user = os.environ.get("USER", "$USER")
+    if os.geteuid() == 0:
+        return Check("serial", True, f"root: every port opens; {len(ports)} port(s) with a device")
     denied = [p.device for p in ports if not os.access(p.device, os.R_OK | os.W_OK)]
     try:
         member = grp.getgrnam("dialout").gr_gid in os.getgroups()
     except KeyError:
         member = None
     if denied:
-        return Check("serial", False, f"cannot open {', '.join(denied)}: sudo usermod -aG dialout "
-                                      f"{os.environ.get('USER', '$USER')}, then log in again")
+        return Check("serial", False, f"cannot open {', '.join(denied)}: sudo usermod -aG dialout {user}, "
+                                      "then log in again")
     if member is False and not ports:
-        return Check("serial", False, "not in the dialout group (the devices' ports will be refused): "
-                                      "sudo usermod -aG dialout $USER, then log in again")
+        return Check("serial", False, f"not in the dialout group (the devices' ports will be refused): "
+                                      f"sudo usermod -aG dialout {user}, then log in again")
     how = "in the dialout group" if member else "ports readable and writable"
     return Check("serial", True, f"{how}; {len(ports)} port(s) with a device")
 
@@ -240,7 +256,7 @@ def check_profile_and_site(site_path: Path) -> list[Check]:
     try:
         site = load_site(site_path)
     except (SiteError, OSError) as exc:
-        out.append(Check("site", False, f"{site_path}: {exc}"))
+        out.append(Check("site", False, str(exc)))
         return out
     demo = " — the demo site: `fieldnav site new` makes yours" if Path(site_path).resolve() == DEMO_SITE.resolve() else ""
     out.append(Check("site", True if not demo else None,

@@ -244,9 +244,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from fieldnav.evaluation import ascii_cdf, plot_cdf_png, plot_errors_png, plot_tracks_png
     from fieldnav.review import evaluate, format_eval
 
-    if args.json and Path(args.json).is_dir():
-        print(f"fieldnav eval: --json {args.json} is a folder: give a file name", file=sys.stderr)
-        return 2
     s = open_recorded(args.session)
     origin = _ref_origin(args.ref_origin) if args.ref_origin else None
     res = evaluate(s, args.reference, quiet=False, origin=origin, rotation=args.ref_rotation, align=args.align_time)
@@ -490,7 +487,8 @@ def add_parsers(sub) -> None:
     r.add_argument("--site", default=argparse.SUPPRESS, help=SITE_HELP)
     r.add_argument("--raw", action="store_true", help="also keep the devices' raw bytes (/raw/<device>)")
     r.add_argument("--start", metavar="NAME|E,N", help="the walk starts here: a survey point of the site "
-                   "([[points]]) or E,N in metres; every back-end starts there instead of waiting for fixes")
+                   "([[points]]) or E,N in metres (a negative E as --start=-45,-2.5); every back-end starts "
+                   "there instead of waiting for fixes")
     r.add_argument("--start-sd", type=float, default=0.5, help="its 1-sigma per axis, m (default 0.5)")
     r.add_argument("--estimators", default="eskf,fgo,pf")
     r.add_argument("--set", action="append", metavar="NAME=VALUE", help="a pipeline setting, e.g. pdr.k=0.47")
@@ -513,9 +511,10 @@ def add_parsers(sub) -> None:
     w.add_argument("--set", action="append", required=True, metavar="NAME=V1,V2,…",
                    help="a setting and its values (several --set: every combination), e.g. pf.n=500,2000")
     w.add_argument("--reference", help="as for eval: truth (default), batch, a file or BAG[:TOPIC]")
-    w.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing Dask cluster (default: a local one "
-                   "over every core; its workers need the sessions at the same paths)")
-    w.add_argument("--serial", action="store_true", help="one after another in this process")
+    where = w.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing Dask cluster (default: a local "
+                       "one over every core; its workers need the sessions at the same paths)")
+    where.add_argument("--serial", action="store_true", help="one after another in this process")
     w.add_argument("--json", help="also write the tables as JSON")
     w.set_defaults(func=_cmd_sweep)
 

@@ -51,6 +51,8 @@ class StartPoint:
 def start_point(site: Site, text: str, sd: float = 0.5) -> StartPoint:
     """``NAME`` (a survey point of the site) or ``E,N`` (metres in the site frame)."""
     text = text.strip()
+    if not (math.isfinite(sd) and sd > 0):
+        raise SettingsError(f"--start-sd must be a number of metres above 0, not {sd}")
     if text in site.points:
         e, n = site.points[text]
         return StartPoint(e, n, sd, text)
@@ -65,9 +67,27 @@ def start_point(site: Site, text: str, sd: float = 0.5) -> StartPoint:
         known = ", ".join(site.points) or "none in this site file ([[points]] name, e, n)"
         raise SettingsError(f"--start {text!r}: neither a survey point of {site.name} (known: {known}) "
                             "nor E,N in metres") from None
-    if not (math.isfinite(sd) and sd > 0):
-        raise SettingsError(f"--start-sd must be more than 0, not {sd}")
+    far = _beyond_site(site, e, n)
+    if far:
+        raise SettingsError(f"--start {text}: {far}")
     return StartPoint(e, n, sd)
+
+
+START_MARGIN = 300.0  # m beyond the site's buildings: a start farther out is a typo, not a walk
+
+
+def _beyond_site(site: Site, e: float, n: float) -> str:
+    """Why (e, n) cannot be where a walk on this site starts ("" if it can)."""
+    import shapely
+
+    bounds = shapely.union_all([b.polygon for b in site.buildings]).bounds if site.buildings else None
+    if bounds is None:
+        return ""
+    x0, y0, x1, y1 = bounds
+    if x0 - START_MARGIN <= e <= x1 + START_MARGIN and y0 - START_MARGIN <= n <= y1 + START_MARGIN:
+        return ""
+    return (f"({e:g}, {n:g}) is more than {START_MARGIN:.0f} m beyond {site.name}'s buildings "
+            f"(east {x0:.0f} … {x1:.0f}, north {y0:.0f} … {y1:.0f} m)")
 
 
 @dataclass

@@ -22,13 +22,19 @@ from fieldnav.settings import PipelineSettings, SettingsError
 def combinations(sets: list[str]) -> list[list[str]]:
     """``NAME=V1,V2`` items → every combination of their values as ``--set`` overrides, each
     checked on the default settings first (a bad name or value is one line, before any work)."""
-    axes = []
+    axes, names = [], set()
     for item in sets:
         name, sep, values = item.partition("=")
+        name = name.strip()
         vals = [v.strip() for v in values.split(",") if v.strip()]
-        if not sep or not name.strip() or not vals:
+        if not sep or not name or not vals:
             raise SettingsError(f"--set needs NAME=V1,V2,…, not {item!r}")
-        axes.append([f"{name.strip()}={v}" for v in vals])
+        if name in names:
+            raise SettingsError(f"--set {name} given twice: give all its values in one --set {name}=V1,V2,…")
+        if name.split(".")[-1] == "estimators":
+            raise SettingsError("--set estimators cannot be swept (a list): sweep sessions recorded with the back-ends wanted")
+        names.add(name)
+        axes.append([f"{name}={v}" for v in vals])
     combos = [list(c) for c in itertools.product(*axes)]
     for c in combos:
         PipelineSettings().with_overrides(c)

@@ -46,7 +46,7 @@ def run_tasks(tasks: Sequence[Task], scheduler: str | None = None, serial: bool 
               show: bool = True, label: str = "tasks", workers: int | None = None) -> list[Outcome]:
     """Every task's outcome, in the order given."""
     with progress(label, len(tasks), "tasks", quiet=not show) as update:
-        if serial or len(tasks) <= 1:
+        if serial or (len(tasks) <= 1 and scheduler is None):  # one task: not worth a cluster
             out = []
             for i, t in enumerate(tasks):
                 out.append(Outcome(t.name, *_guarded(t.fn, *t.args)))

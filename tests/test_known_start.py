@@ -35,8 +35,11 @@ def test_start_point_by_name_or_coordinates(demo_site):
     for bad in ("nowhere", "1,2,3", "1,nan", ""):
         with pytest.raises(SettingsError, match="neither a survey point"):
             start_point(demo_site, bad)
-    with pytest.raises(SettingsError, match="start-sd"):
-        start_point(demo_site, "1,2", 0.0)
+    for sd in (0.0, -1.0, math.nan):
+        with pytest.raises(SettingsError, match="start-sd"):
+            start_point(demo_site, "indoor-start", sd)
+    with pytest.raises(SettingsError, match="more than 300 m beyond"):
+        start_point(demo_site, "1e6,1e6")
 
 
 def _first(settings, run):

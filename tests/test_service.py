@@ -49,6 +49,26 @@ def test_install_writes_a_valid_unit_and_rules_and_removes_them(home):
     assert r.returncode == 0 and not unit.exists() and not rules.exists()
 
 
+def test_the_unit_quotes_paths_with_spaces_and_percent_signs(tmp_path):
+    from fieldnav.cli_service import unit_text
+
+    unit = tmp_path / "fieldnav-engine.service"
+    unit.write_text(unit_text(tmp_path / "my site" / "s%1.toml", tmp_path / "x y%" / "sessions"))
+    cfg = configparser.ConfigParser(interpolation=None)
+    cfg.read_string(unit.read_text())
+    assert f'--site "{tmp_path}/my site/s%%1.toml"' in cfg["Service"]["ExecStart"]
+    if shutil.which("systemd-analyze"):
+        v = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True)
+        assert v.returncode == 0, v.stdout + v.stderr
+
+
+def test_install_refuses_a_broken_site_file(home):
+    (home / "broken.toml").write_text("[site\n")
+    r = _fieldnav("install", "--service", "--listen", "0.2", "--site", str(home / "broken.toml"), cwd=home)
+    assert r.returncode == 1 and "not valid TOML" in r.stderr
+    assert not (home / "config" / "systemd" / "user" / "fieldnav-engine.service").exists()
+
+
 def test_rules_match_a_found_device_by_its_serial_and_reject_garbage():
     text = rules_text({"ublox": (0x1546, 0x01A9, "F9P-42")})
     parsed = {p["SYMLINK"]: p for p in parse_rules(text)}

@@ -70,5 +70,12 @@ def test_sweep_command_refuses_a_bad_setting_and_reports_a_broken_session_by_nam
     assert r.returncode == 2 and "no setting 'eskf.nope'" in r.stderr and "Traceback" not in r.stderr
     r = run(*paths, "--set", "pdr.k=0.4,oops")
     assert r.returncode == 2 and "pdr.k wants a number, not 'oops'" in r.stderr
+    r = run(*paths, "--set", "pdr.k=0.4", "--set", "pdr.k=0.5")
+    assert r.returncode == 2 and "pdr.k given twice" in r.stderr
+    r = run(*paths, "--set", "estimators=eskf,pf")
+    assert r.returncode == 2 and "cannot be swept" in r.stderr
+    size = (folder / "s2.mcap").stat().st_size
+    r = run(paths[0], "--set", "pdr.k=0.4", "--json", "s2.mcap")  # a session given by mistake
+    assert r.returncode == 2 and "not a .json file" in r.stderr and (folder / "s2.mcap").stat().st_size == size
     r = run(paths[0], "--set", "eskf.uwb_temper=0.5", "--reference", "nowhere.csv", "--serial")
     assert r.returncode == 1 and "failed: s1.mcap eskf.uwb_temper=0.5:" in r.stdout and "Traceback" not in r.stderr
