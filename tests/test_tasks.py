@@ -28,11 +28,23 @@ def _untimed(obj):
     return obj
 
 
+def _same(a, b) -> bool:
+    """Equal, numbers to 1e-9 relative (NaN equal to NaN): gtsam's smoother gives the same walk
+    last-bit differences depending on what the process ran before it."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return isinstance(b, list) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float):
+        return (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12)
+    return a == b
+
+
 def test_bench_worlds_on_a_local_cluster_gives_the_serial_numbers():
     kw = dict(worlds=2, first_world=5, scenarios=("indoor",), progress=False)
     serial, local = bench_worlds(serial=True, **kw), bench_worlds(**kw)
     assert local["failed"] == [] and len(local["per_world"]) == 2
-    assert _untimed(serial) == _untimed(local)
+    assert _same(_untimed(serial), _untimed(local))
 
 
 @pytest.fixture(scope="module")
