@@ -279,6 +279,16 @@ def _cmd_engine(args: argparse.Namespace) -> int:
         active = None
     if active:
         print("  " + engine.command({"cmd": "use_profile", "name": active})["message"], flush=True)
+    if args.foxglove is not None:
+        from fieldnav.live import LiveError, LiveServer
+
+        try:
+            engine.live = LiveServer(site, args.foxglove, args.foxglove_host, args.foxglove_remote)
+        except LiveError as exc:
+            print(f"fieldnav engine: {exc}", file=sys.stderr)
+            engine.close()
+            return 2
+        print(f"fieldnav: live Foxglove on ws://{args.foxglove_host}:{engine.live.port}", flush=True)
     server = Server(engine)
     # Device threads wait for the interpreter lock while the loop runs the estimators; a 1 ms
     # switch interval (default 5 ms) bounds how late a sample's host stamp can get.
@@ -391,6 +401,10 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--scenario", default="seamless", choices=("indoor", "outdoor", "seamless"), help="the demo's walk")
     n.add_argument("--site", default=argparse.SUPPRESS, help=SITE_HELP)
     n.add_argument("--sessions", default="sessions", help="where recordings go")
+    n.add_argument("--foxglove", nargs="?", type=int, const=8765, metavar="PORT",
+                   help="serve live Foxglove on ws://127.0.0.1:PORT (default 8765; over SSH: ssh -L 8765:localhost:8765)")
+    n.add_argument("--foxglove-host", default="127.0.0.1", help="address to serve on (loopback unless --foxglove-remote)")
+    n.add_argument("--foxglove-remote", action="store_true", help="allow a non-loopback --foxglove-host (open to the network)")
     n.set_defaults(func=_cmd_engine)
 
     from fieldnav import cli_field, cli_service, cli_sessions, cli_site

@@ -135,6 +135,7 @@ class Engine:
         self.events: deque[dict] = deque(maxlen=500)
         self.event_seq = 0
         self.recorder: Recorder | None = None
+        self.live = None  # a fieldnav.live.LiveServer when `engine --foxglove` serves Foxglove
         self.rec_info: dict = {}
         self.running = True
         self._device_states: dict[str, str] = {}
@@ -176,6 +177,8 @@ class Engine:
             # In the file too: reviewing a walk, "the IMU was gone from 12 s to 20 s" explains
             # a drift that the inputs alone only show as a gap.
             self.recorder.event(t, text, kind, RECORDED_EVENTS[kind])
+        if kind in RECORDED_EVENTS and self.live is not None:
+            self.live.event(t, text, kind, RECORDED_EVENTS[kind])
 
     def report_error(self, what: str) -> None:
         """A pump that raised (the server logs the traceback): the operator hears of it."""
@@ -206,6 +209,8 @@ class Engine:
         rec = self.recorder
         if rec is not None:
             rec.write(msg)
+        if self.live is not None and not isinstance(msg, RawBytes):
+            self.live.offer(msg)
         elif not isinstance(msg, RawBytes):
             self.history.append(msg)
             while self.history and self.history[0].t < msg.t - PREROLL_S:
@@ -239,6 +244,8 @@ class Engine:
         for out in outs:
             if rec is not None:
                 rec.write(out)
+            if self.live is not None:
+                self.live.offer(out)
             self._output(out)
         if rec is not None and not rec.active and rec.stop_reason:
             self._stop_recording(rec.stop_reason)
@@ -352,6 +359,25 @@ class Engine:
 
     def _cmd_status(self, cmd: dict) -> dict:
         return {"ok": True, "message": "running", "mode": self.mode, "recording": self.recording_status()}
+
+    def _cmd_foxglove(self, cmd: dict) -> dict:
+        """Live Foxglove on or off (``on``: true, false, or absent to toggle), on 127.0.0.1."""
+        on = cmd.get("on", self.live is None)
+        if not on:
+            if self.live is not None:
+                self.live.close()
+                self.live = None
+            return {"ok": True, "message": "live Foxglove off", "foxglove": None}
+        if self.live is None:
+            from fieldnav.live import LiveError, LiveServer
+
+            try:
+                self.live = LiveServer(self.site, int(cmd.get("port", 8765)))
+            except LiveError as exc:
+                return {"ok": False, "message": str(exc)}
+        port = self.live.port
+        return {"ok": True, "foxglove": port, "message": f"live Foxglove on ws://127.0.0.1:{port} "
+                f"(over SSH: ssh -L {port}:localhost:{port} THIS-HOST, then open ws://localhost:{port})"}
 
     def _cmd_select_estimators(self, cmd: dict) -> dict:
         names = [n for n in cmd["estimators"] if n]
@@ -633,5 +659,8 @@ class Engine:
             self._stop_recording("engine shut down")
         self.running = False
         self.pipe.close()
+        if self.live is not None:
+            self.live.close()
+            self.live = None
         if self.devices is not None:
             self.devices.close()

@@ -36,6 +36,7 @@ if TYPE_CHECKING:  # the engine (estimators, scipy) is imported by whoever makes
 
 SNAPSHOT_HZ = 10.0
 PUMP_S = 0.01
+LIVE_S = 0.1  # live Foxglove publishing period
 
 
 def socket_path() -> Path:
@@ -77,6 +78,7 @@ class Server:
         self._clients: set[asyncio.StreamWriter] = set()
         self.loop: asyncio.AbstractEventLoop | None = None
         self.cpu_pump_s = 0.0  # engine work, for the benchmark
+        self.cpu_live_s = 0.0  # publishing to live Foxglove clients
 
     def run(self) -> None:
         asyncio.run(self._main())
@@ -99,10 +101,12 @@ class Server:
             os.umask(old)
         os.chmod(self.path, 0o600)
         pump = asyncio.create_task(self._pump())
+        live = asyncio.create_task(self._live())
         try:
             await self._stop.wait()
         finally:
             pump.cancel()
+            live.cancel()
             server.close()
             for w in list(self._clients):
                 w.close()
@@ -130,6 +134,21 @@ class Server:
             self.cpu_pump_s += time.process_time() - t0
             await asyncio.sleep(PUMP_S)
         self._stop.set()
+
+    async def _live(self) -> None:
+        """Publish what the engine offered the live Foxglove server, ten times a second, between
+        pumps (the SDK's own threads send it; a slow client loses its oldest messages)."""
+        while self.engine.running:
+            if self.engine.live is None:  # off (`engine --foxglove` or the app's key turns it on)
+                await asyncio.sleep(LIVE_S)
+                continue
+            t0 = time.process_time()
+            try:
+                self.engine.live.publish()
+            except Exception:  # noqa: BLE001 - a live view must never stop the engine
+                traceback.print_exc(file=sys.stderr)
+            self.cpu_live_s += time.process_time() - t0
+            await asyncio.sleep(LIVE_S)
 
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         sock = writer.get_extra_info("socket")

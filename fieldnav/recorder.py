@@ -17,15 +17,12 @@ complete flush and closed with a valid footer.
 
 from __future__ import annotations
 
-import base64
 import errno
 import json
-import math
 import os
 import shutil
 import time
 import tomllib
-from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -34,19 +31,8 @@ from mcap.records import DataEnd, Footer
 from mcap.writer import CompressionType, Writer
 
 from fieldnav import __version__
-from fieldnav.codec import encode
-from fieldnav.messages import (
-    Estimate,
-    Gating,
-    GnssFix,
-    GroundTruth,
-    ImuSample,
-    RawBytes,
-    Step,
-    UwbPosition,
-    UwbRanges,
-)
 from fieldnav.schemas import SCHEMAS
+from fieldnav.topics import SENSOR_TOPICS, TopicMap, ns, stamp  # noqa: F401 (SENSOR_TOPICS: sessions reads it here)
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # the settings import every estimator; a recorder only stores them
@@ -56,9 +42,6 @@ if TYPE_CHECKING:  # the settings import every estimator; a recorder only stores
 MAGIC = bytes((137, 77, 67, 65, 80, 48, 13, 10))
 SCENARIOS = ("indoor", "outdoor", "seamless", "other")
 PROFILE = "fieldnav"
-SENSOR_TOPICS = {ImuSample: "/imu", GnssFix: "/gnss", UwbRanges: "/uwb/ranges", UwbPosition: "/uwb/position"}
-COLORS = {"eskf": (0.12, 0.47, 0.71), "fgo": (1.0, 0.5, 0.05), "pf": (0.17, 0.63, 0.17), "truth": (0.1, 0.1, 0.1),
-          "gnss": (0.84, 0.15, 0.16), "uwb": (0.58, 0.4, 0.74)}
 
 
 class RecorderError(Exception):
@@ -87,15 +70,6 @@ class Labels:
 
     def as_metadata(self) -> dict[str, str]:
         return {k: v if isinstance(v, str) else json.dumps(v) for k, v in asdict(self).items()}
-
-
-def ns(seconds: float) -> int:
-    return max(0, int(round(seconds * 1e9)))
-
-
-def stamp(seconds: float) -> dict:
-    n = ns(seconds)
-    return {"sec": n // 1_000_000_000, "nsec": n % 1_000_000_000}
 
 
 class DurableFile:
@@ -141,7 +115,7 @@ class DurableFile:
         os.close(self.fd)
 
 
-class Recorder:
+class Recorder(TopicMap):
     """Writes one session. ``write()`` takes any sensor message, Step, Estimate, Gating,
     GroundTruth or RawBytes; after a stop (disk full) it ignores them and ``stop_reason`` says why."""
 
@@ -166,8 +140,8 @@ class Recorder:
             raise RecorderError(f"only {free / 2**20:.0f} MiB free on {self.path.parent}: "
                                 f"need at least {2 * self.reserve / 2**20:.0f} MiB to start a recording")
         self.site = site
-        self.frame = site.frame
-        self.epoch_offset = time.time() - time.monotonic() if epoch_offset is None else epoch_offset
+        self._init_topics(site.frame, time.time() - time.monotonic() if epoch_offset is None else epoch_offset,
+                          truth_map_hz)
         self.flush_every = flush_every
         self.stop_reason: str | None = None
         self.counts: dict[str, int] = {}
@@ -178,9 +152,6 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._seq = 0
         self._last_flush = time.monotonic()
-        self._truth: deque[tuple[float, float, float]] = deque(maxlen=6000)
-        self._truth_map_dt = 1.0 / truth_map_hz
-        self._last_truth_map = -math.inf
         self._closed = False
         self.start_t = time.monotonic() if start_t is None else start_t
         if settings.start is not None and not labels.start:
@@ -310,75 +281,6 @@ class Recorder:
         t0 = self.start_t
         self._msg("/site/footprints", "foxglove.GeoJSON", t0, {"geojson": json.dumps(footprints_geojson(self.site))})
         self._msg("/3d/site", "foxglove.SceneUpdate", t0, site_scene(self.site, stamp(self.epoch_offset + t0)))
-
-    def _write(self, item) -> None:
-        topic = SENSOR_TOPICS.get(type(item))
-        if topic is not None:
-            self._msg(topic, f"fieldnav.{type(item).__name__}", item.t, encode(item))
-            if isinstance(item, GnssFix):
-                self._fix("/map/gnss", item.t, item.lat, item.lon, item.height, item.h_acc ** 2, 0.0, item.h_acc ** 2,
-                          "gnss")
-            elif isinstance(item, UwbPosition):
-                self._enu_fix("/map/uwb", item.t, item.e, item.n, (0.09, 0.0, 0.09), "uwb")
-        elif isinstance(item, Estimate):
-            self._estimate(item)
-        elif isinstance(item, Gating):
-            self._msg("/gating", "fieldnav.Gating", item.t, encode(item))
-        elif isinstance(item, Step):
-            self._msg("/pdr/steps", "fieldnav.Step", item.t, encode(item))
-        elif isinstance(item, RawBytes):
-            self._msg(f"/raw/{item.device}", "fieldnav.RawBytes", item.t, {
-                "t": item.t, "device": item.device, "data_base64": base64.b64encode(item.data).decode("ascii")})
-        elif isinstance(item, GroundTruth):
-            self._msg("/truth", "fieldnav.GroundTruth", item.t, encode(item))
-            self._truth.append((item.t, item.e, item.n))
-            if item.t - self._last_truth_map >= self._truth_map_dt:
-                self._last_truth_map = item.t
-                self._enu_fix("/map/truth", item.t, item.e, item.n, (0.0, 0.0, 0.0), "truth")
-
-    def _estimate(self, est: Estimate) -> None:
-        self._msg(f"/estimates/{est.estimator}", "fieldnav.Estimate", est.t, encode(est))
-        self._enu_fix(f"/map/{est.estimator}", est.t, est.e, est.n, est.cov, est.estimator)
-        psi = est.psi if math.isfinite(est.psi) else 0.0
-        yaw = math.pi / 2 - psi  # ENU yaw, counter-clockwise from east
-        self._msg(f"/3d/{est.estimator}", "foxglove.PoseInFrame", est.t, {
-            "timestamp": stamp(self.epoch_offset + est.t), "frame_id": "enu",
-            "pose": {"position": {"x": est.e, "y": est.n, "z": 0.0},
-                     "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}}})
-        err = self._error(est)
-        if err is not None:
-            self._msg("/errors", "fieldnav.Error", est.t, {"timestamp": stamp(self.epoch_offset + est.t), "t": est.t,
-                                                           "estimator": est.estimator, "error": err})
-
-    def _error(self, est: Estimate) -> float | None:
-        tr = self._truth
-        if len(tr) < 2 or not tr[0][0] <= est.t <= tr[-1][0]:
-            return None
-        lo, hi = 0, len(tr) - 1
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            lo, hi = (mid, hi) if tr[mid][0] <= est.t else (lo, mid)
-        (t0, e0, n0), (t1, e1, n1) = tr[lo], tr[hi]
-        w = (est.t - t0) / (t1 - t0) if t1 > t0 else 0.0
-        return math.hypot(est.e - (e0 + w * (e1 - e0)), est.n - (n0 + w * (n1 - n0)))
-
-    def _enu_fix(self, topic: str, t: float, e: float, n: float, cov, source: str) -> None:
-        lat, lon, h = self.frame.to_geodetic(e, n, 0.0)
-        self._fix(topic, t, float(lat), float(lon), float(h), cov[0], cov[1], cov[2], source)
-
-    def _fix(self, topic, t, lat, lon, h, var_e, cov_en, var_n, source) -> None:
-        finite = all(math.isfinite(v) for v in (var_e, cov_en, var_n))
-        cov = [var_e, cov_en, 0.0, cov_en, var_n, 0.0, 0.0, 0.0, 0.0] if finite else [0.0] * 9
-        r, g, b = COLORS.get(source, (0.5, 0.5, 0.5))
-        self._msg(topic, "foxglove.LocationFix", t, {
-            "timestamp": stamp(self.epoch_offset + t), "frame_id": source, "latitude": lat, "longitude": lon,
-            "altitude": h, "position_covariance": cov, "position_covariance_type": 3 if finite else 0,
-            "color": {"r": r, "g": g, "b": b, "a": 1.0}})
-
-    def _log(self, t: float, text: str, name: str, level: int = 2) -> None:
-        self._msg("/events", "foxglove.Log", t, {"timestamp": stamp(self.epoch_offset + t), "level": level,
-                                                 "message": text, "name": name, "file": "", "line": 0})
-
 
 # -- the site, as files and as pictures --------------------------------------------------------
 def site_files(site: Site) -> dict[str, bytes]:

@@ -27,6 +27,7 @@ class LiveScreen(EngineScreen):
         Binding("3", "toggle('pf')", "PF", show=False),
         Binding("p", "primary", "primary"),
         Binding("m", "app.marker", "marker"),
+        Binding("w", "foxglove", "live Foxglove"),
     ]
 
     def __init__(self) -> None:
@@ -129,6 +130,10 @@ class LiveScreen(EngineScreen):
         sel = list(snap["estimators"]["selected"])
         sel = [n for n in sel if n != name] if name in sel else [n for n in ONLINE if n in sel or n == name]
         self.app.command({"cmd": "select_estimators", "estimators": sel})
+
+    def action_foxglove(self) -> None:
+        """Live Foxglove on or off in the engine; the toast says where to connect."""
+        self.app.command({"cmd": "foxglove"})
 
     def action_primary(self) -> None:
         snap, _ = self.app.client.snapshot()

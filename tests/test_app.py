@@ -155,6 +155,12 @@ def test_live_screen_shows_estimators_map_and_gating(rig):
             assert rig.app.screen.query_one(BrailleMap).mpc < before
             await pilot.press("left")
             assert rig.app.screen.query_one(BrailleMap).follow is None
+            # Live Foxglove: on (a free port here; the key uses 8765), then `w` turns it off.
+            reply = rig.engine.command({"cmd": "foxglove", "on": True, "port": 0})
+            assert reply["ok"] and "ssh -L" in reply["message"] and rig.engine.live is not None
+            await pilot.press("w")
+            await rig.tick(pilot, 0.2)
+            assert rig.engine.live is None
     run_app(go())
 
 
