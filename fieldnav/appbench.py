@@ -141,6 +141,7 @@ def bench_app(seconds: float = 30.0) -> dict:
                 with_app = _stamp_delays(tmp / rec["path"], rec["started"])
             finally:
                 app.close()
+            out.update(_with_live_client(client, eng.pid, seconds))
             lat_ms = np.array(lat) * 1000
             out.update(key_ms_median=float(np.median(lat_ms)), key_ms_max=float(lat_ms.max()), keys=len(lat),
                        key_ms_all=[round(float(v)) for v in lat_ms],
@@ -156,6 +157,64 @@ def bench_app(seconds: float = 30.0) -> dict:
                 eng.kill()
 
 
+def _with_live_client(client: EngineClient, pid: int, seconds: float) -> dict:
+    """3. The engine recording again, now serving live Foxglove to a WebSocket client (in this
+    process) subscribed to every channel: the engine's CPU against phase 1's."""
+    try:
+        from websockets.sync.client import connect
+    except ImportError:
+        return {"live_note": "websockets is not installed (pip install websockets): phase 3 skipped"}
+    import json
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    client.request({"cmd": "foxglove", "on": True, "port": port})
+    stop, got = threading.Event(), {"messages": 0, "bytes": 0, "channels": 0}
+
+    def read() -> None:
+        with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]) as ws:
+            sub = 0
+            while not stop.is_set():
+                try:
+                    msg = ws.recv(timeout=0.5)
+                except TimeoutError:
+                    continue
+                if isinstance(msg, str) and json.loads(msg).get("op") == "advertise":
+                    chans = json.loads(msg)["channels"]
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                        {"id": sub + i + 1, "channelId": ch["id"]} for i, ch in enumerate(chans)]}))
+                    sub += len(chans)
+                    got["channels"] = sub
+                elif isinstance(msg, bytes):
+                    got["messages"] += 1
+                    got["bytes"] += len(msg)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    time.sleep(2.0)
+    client.request({"cmd": "start_recording", "labels": {"name": "bench-live"}})
+    c0, w0, m0 = _cpu_s(pid), time.monotonic(), got["messages"]
+    time.sleep(seconds)
+    wall = time.monotonic() - w0
+    out = {"engine_live_core_pct": 100 * (_cpu_s(pid) - c0) / wall,
+           "live_messages_per_s": (got["messages"] - m0) / wall, "live_channels": got["channels"]}
+    client.request({"cmd": "stop_recording"})
+    stop.set()
+    reader.join(5)
+    client.request({"cmd": "foxglove", "on": False})
+    # 4. alone again: the engine's cost drifts over a session (the demo walk goes on), so the
+    # live phase is compared with the phases on either side of it.
+    time.sleep(1.0)
+    client.request({"cmd": "start_recording", "labels": {"name": "bench-after"}})
+    c0, w0 = _cpu_s(pid), time.monotonic()
+    time.sleep(seconds)
+    out["engine_after_core_pct"] = 100 * (_cpu_s(pid) - c0) / (time.monotonic() - w0)
+    client.request({"cmd": "stop_recording"})
+    return out
+
+
 def format_app(r: dict) -> str:
     return "\n".join([
         f"App and engine on the demo at full rates ({r['seconds']:.0f} s each phase, this machine)",
@@ -167,6 +226,11 @@ def format_app(r: dict) -> str:
         f"  IMU stamp lateness: alone p99 {r['stamp_ms_alone_p99']:.1f} ms, max {r['stamp_ms_alone_max']:.1f} ms; "
         f"with the app p99 {r['stamp_ms_app_p99']:.1f} ms, max {r['stamp_ms_app_max']:.1f} ms "
         f"({r['imu_samples']} samples; target: the app adds ≤ 20 ms)",
+        (f"  engine serving live Foxglove to a client on {r['live_channels']} channels ({r['live_messages_per_s']:.0f} "
+         f"messages/s): {r['engine_live_core_pct']:5.1f} % of one core; alone again after it "
+         f"{r['engine_after_core_pct']:5.1f} %: {r['engine_live_core_pct'] - r['engine_after_core_pct']:+.1f} "
+         "(target within 3 %)")
+        if "engine_live_core_pct" in r else "  " + r.get("live_note", ""),
     ])
 
 

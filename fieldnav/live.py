@@ -13,15 +13,18 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import math
 import time
 from collections import deque
 
+from fieldnav.messages import Estimate, ImuSample
 from fieldnav.recorder import footprints_geojson, site_scene
 from fieldnav.schemas import SCHEMAS
 from fieldnav.site import Site
 from fieldnav.topics import TopicMap, ns, stamp
 
 SITE_EVERY_S = 5.0  # the site's footprints and scene again, for a client that joined since
+LIVE_HZ = 10.0  # IMU samples and each back-end's estimates served at most this often
 
 
 class LiveError(ValueError):
@@ -57,13 +60,23 @@ class LiveServer(TopicMap):
         self.port = self.server.port
         self._channels: dict[str, object] = {}
         self._pending: deque = deque(maxlen=queue)
-        self.dropped = 0
+        self.dropped = 0  # offered but pushed out of a full queue
+        self.thinned = 0  # above LIVE_HZ, not published
         self.published = 0
+        self._last: dict[str, float] = {}
         self._site_at = -float("inf")
 
     def offer(self, item) -> None:
         """An input or output of the pipeline (any thread; cheap): published at the next
-        :meth:`publish`."""
+        :meth:`publish`. The IMU's samples and each back-end's estimates are thinned to
+        ``LIVE_HZ`` (a recording keeps them all): a screen needs no more, and at full rate the
+        JSON cost the engine 8 % of a core."""
+        key = "imu" if isinstance(item, ImuSample) else item.estimator if isinstance(item, Estimate) else None
+        if key is not None:
+            if item.t - self._last.get(key, -math.inf) < 1.0 / LIVE_HZ:
+                self.thinned += 1
+                return
+            self._last[key] = item.t
         if len(self._pending) == self._pending.maxlen:
             self.dropped += 1
         self._pending.append(item)

@@ -91,7 +91,7 @@ def test_a_client_subscribes_during_a_walk_and_gets_each_topic_with_the_recordin
         ch = next(c for c in channels.values() if c["topic"] == topic)
         assert ch["schemaName"] == recorded[topic] and ch["encoding"] == "json", topic
     assert {"latitude", "longitude", "position_covariance"} <= set(got["/map/eskf"])
-    assert live.dropped == 0 and live.published == len(items)
+    assert live.dropped == 0 and live.published + live.thinned == len(items) and live.thinned > len(items) // 2
 
 
 def test_the_live_server_refuses_a_network_address_unless_asked(demo_site):
@@ -104,9 +104,10 @@ def test_the_live_server_refuses_a_network_address_unless_asked(demo_site):
 def test_a_full_queue_drops_the_oldest_and_counts_them(demo_site):
     live = LiveServer(demo_site, port=0, queue=10)
     try:
-        run, items = _walk(2.0)
-        for it in items[:25]:
+        run, items = _walk(10.0)
+        kept = [it for it in items if type(it).__name__ not in ("ImuSample", "Estimate")][:25]
+        for it in kept:
             live.offer(it)
-        assert live.dropped == 15 and live.publish() == 10
+        assert len(kept) == 25 and live.dropped == 15 and live.publish() == 10
     finally:
         live.close()
