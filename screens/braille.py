@@ -192,6 +192,8 @@ class BrailleMap(Widget, can_focus=True):
         if h >= 3 and w >= 16:
             rows[-1] = _overlay(rows[-1], 0, scale_bar(self.mpc))
             rows[0] = _overlay(rows[0], w - 2, "N↑")
+            if self.follow is None:  # a free map: its centre is where `x` on Live puts the walk's start
+                rows[h // 2] = _overlay(rows[h // 2], w // 2, "+")
         self._strips = [Strip([Segment(text, style) for text, style in runs]) for runs in rows]
         self._size = Size(w, h)
         self.refresh()

@@ -28,6 +28,7 @@ class LiveScreen(EngineScreen):
         Binding("p", "primary", "primary"),
         Binding("m", "app.marker", "marker"),
         Binding("w", "foxglove", "live Foxglove"),
+        Binding("x", "start_here", "start here"),
     ]
 
     def __init__(self) -> None:
@@ -130,6 +131,17 @@ class LiveScreen(EngineScreen):
         sel = list(snap["estimators"]["selected"])
         sel = [n for n in sel if n != name] if name in sel else [n for n in ONLINE if n in sel or n == name]
         self.app.command({"cmd": "select_estimators", "estimators": sel})
+
+    def action_start_here(self) -> None:
+        """The walk starts at the centre of the map (the ``+`` of a free map: pan it onto the
+        spot with the arrows): the Record screen's "start at" field gets its E,N."""
+        m = self.query_one(BrailleMap)
+        if m.follow is not None:
+            self.notify("pan the map first (arrows): the start goes where its + is", severity="warning")
+            return
+        e, n = m.center
+        self.app.get_screen("record").query_one("#start").value = f"{e:.1f},{n:.1f}"
+        self.notify(f"the walk starts at {e:.1f}, {n:.1f} (the map's +): ctrl+r on Record records from there")
 
     def action_foxglove(self) -> None:
         """Live Foxglove on or off in the engine; the toast says where to connect."""

@@ -155,6 +155,11 @@ def test_live_screen_shows_estimators_map_and_gating(rig):
             assert rig.app.screen.query_one(BrailleMap).mpc < before
             await pilot.press("left")
             assert rig.app.screen.query_one(BrailleMap).follow is None
+            rows = rig.app.screen.query_one(BrailleMap).text_rows()
+            assert rows[len(rows) // 2][len(rows[0]) // 2] == "+"  # the free map's centre
+            await pilot.press("x")  # the walk starts there
+            ce, cn = rig.app.screen.query_one(BrailleMap).center
+            assert rig.app.get_screen("record").query_one("#start").value == f"{ce:.1f},{cn:.1f}"
             # Live Foxglove: on (a free port here; the key uses 8765), then `w` turns it off.
             reply = rig.engine.command({"cmd": "foxglove", "on": True, "port": 0})
             assert reply["ok"] and "ssh -L" in reply["message"] and rig.engine.live is not None
