@@ -17,14 +17,14 @@ import math
 import time
 from collections import deque
 
-from fieldnav.messages import Estimate, ImuSample
+from fieldnav.messages import Decision, Estimate, Gating, ImuSample
 from fieldnav.recorder import footprints_geojson, site_scene
 from fieldnav.schemas import SCHEMAS
 from fieldnav.site import Site
 from fieldnav.topics import TopicMap, ns, stamp
 
 SITE_EVERY_S = 5.0  # the site's footprints and scene again, for a client that joined since
-LIVE_HZ = 10.0  # IMU samples and each back-end's estimates served at most this often
+LIVE_HZ = 10.0  # IMU samples, each back-end's estimates and accepted gatings served at most this often
 
 
 class LiveError(ValueError):
@@ -68,10 +68,11 @@ class LiveServer(TopicMap):
 
     def offer(self, item) -> None:
         """An input or output of the pipeline (any thread; cheap): published at the next
-        :meth:`publish`. The IMU's samples and each back-end's estimates are thinned to
-        ``LIVE_HZ`` (a recording keeps them all): a screen needs no more, and at full rate the
-        JSON cost the engine 8 % of a core."""
-        key = "imu" if isinstance(item, ImuSample) else item.estimator if isinstance(item, Estimate) else None
+        :meth:`publish`. The IMU's samples, each back-end's estimates and its accepted gating
+        decisions per source are thinned to ``LIVE_HZ`` (rejections all go; a recording keeps
+        everything): a screen needs no more, and at full rate serving cost the engine 8 % of a core."""
+        key = "imu" if isinstance(item, ImuSample) else item.estimator if isinstance(item, Estimate) else \
+            f"{item.estimator}/{item.source}" if isinstance(item, Gating) and item.decision is Decision.ACCEPTED else None
         if key is not None:
             if item.t - self._last.get(key, -math.inf) < 1.0 / LIVE_HZ:
                 self.thinned += 1
