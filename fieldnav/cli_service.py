@@ -71,7 +71,7 @@ def _found_devices(listen: float) -> dict[str, tuple[int | None, int | None, str
 
 
 def _cmd_install(args: argparse.Namespace) -> int:
-    from drivers.udev import RULES_NAME, rules_text
+    from drivers.udev import RULES_NAME, STABLE, rules_text
 
     if not args.service:
         print("fieldnav install: say what to install: --service (the engine as a systemd user unit, "
@@ -100,7 +100,7 @@ def _cmd_install(args: argparse.Namespace) -> int:
     for kind, label in KIND_LABEL.items():
         if kind in found:
             vid, pid, serial = found[kind]
-            print(f"  {label}: {vid:04x}:{pid or 0:04x} serial {serial or '-'} → /dev/{_stable(kind)}")
+            print(f"  {label}: {vid:04x}:{pid or 0:04x} serial {serial or '-'} → /dev/{STABLE[kind]}")
         else:
             print(f"  {label}: not plugged in — matched by its vendor only (run this again with it plugged in)")
     print(f"""next:
@@ -110,12 +110,6 @@ def _cmd_install(args: argparse.Namespace) -> int:
   journalctl --user -u {UNIT_NAME} -f   # the engine's log; `fieldnav` attaches to it as before
 undo: fieldnav install --service --remove, then sudo rm /etc/udev/rules.d/{RULES_NAME}""")
     return 0
-
-
-def _stable(kind: str) -> str:
-    from drivers.udev import STABLE
-
-    return STABLE[kind]
 
 
 def _remove(unit: Path, rules: Path) -> int:

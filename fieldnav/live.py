@@ -19,9 +19,8 @@ from collections import deque
 
 from fieldnav.messages import Decision, Estimate, Gating, ImuSample
 from fieldnav.recorder import footprints_geojson, site_scene
-from fieldnav.schemas import SCHEMAS
 from fieldnav.site import Site
-from fieldnav.topics import TopicMap, ns, stamp
+from fieldnav.topics import TopicMap, ns, payload, schema_bytes, stamp
 
 SITE_EVERY_S = 5.0  # the site's footprints and scene again, for a client that joined since
 LIVE_HZ = 10.0  # IMU samples, each back-end's estimates and accepted gatings served at most this often
@@ -105,7 +104,7 @@ class LiveServer(TopicMap):
     def _msg(self, topic: str, schema: str, t: float, data: dict) -> None:
         ch = self._channels.get(topic)
         if ch is None:
-            sch = self._fg.Schema(name=schema, encoding="jsonschema", data=json.dumps(SCHEMAS[schema]).encode())
+            sch = self._fg.Schema(name=schema, encoding="jsonschema", data=schema_bytes(schema))
             ch = self._fg.Channel(topic, schema=sch, message_encoding="json", context=self._ctx)
             self._channels[topic] = ch
-        ch.log(json.dumps(data, separators=(",", ":")).encode(), log_time=ns(self.epoch_offset + t))
+        ch.log(payload(data), log_time=ns(self.epoch_offset + t))

@@ -31,8 +31,7 @@ from mcap.records import DataEnd, Footer
 from mcap.writer import CompressionType, Writer
 
 from fieldnav import __version__
-from fieldnav.schemas import SCHEMAS
-from fieldnav.topics import SENSOR_TOPICS, TopicMap, ns, stamp  # noqa: F401 (SENSOR_TOPICS: sessions reads it here)
+from fieldnav.topics import SENSOR_TOPICS, TopicMap, ns, payload, schema_bytes, stamp  # noqa: F401 (SENSOR_TOPICS: sessions reads it here)
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # the settings import every estimator; a recorder only stores them
@@ -255,7 +254,7 @@ class Recorder(TopicMap):
         if cid is None:
             sid = self._schemas.get(schema)
             if sid is None:
-                sid = self._writer.register_schema(schema, "jsonschema", json.dumps(SCHEMAS[schema]).encode())
+                sid = self._writer.register_schema(schema, "jsonschema", schema_bytes(schema))
                 self._schemas[schema] = sid
             cid = self._writer.register_channel(topic, "json", sid)
             self._channels[topic] = cid
@@ -264,7 +263,7 @@ class Recorder(TopicMap):
     def _msg(self, topic: str, schema: str, t: float, data: dict) -> None:
         cid = self._channel(topic, schema)
         when = ns(self.epoch_offset + t)
-        self._writer.add_message(cid, when, json.dumps(data, separators=(",", ":")).encode(), when, self._seq)
+        self._writer.add_message(cid, when, payload(data), when, self._seq)
         self._seq += 1
         self.counts[topic] = self.counts.get(topic, 0) + 1
 

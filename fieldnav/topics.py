@@ -10,7 +10,9 @@ monotonic → UTC) and the truth kept for the live error.
 from __future__ import annotations
 
 import base64
+import json
 import math
+from abc import ABC, abstractmethod
 from collections import deque
 
 from fieldnav.codec import encode
@@ -25,6 +27,7 @@ from fieldnav.messages import (
     UwbPosition,
     UwbRanges,
 )
+from fieldnav.schemas import SCHEMAS
 
 SENSOR_TOPICS = {ImuSample: "/imu", GnssFix: "/gnss", UwbRanges: "/uwb/ranges", UwbPosition: "/uwb/position"}
 COLORS = {"eskf": (0.12, 0.47, 0.71), "fgo": (1.0, 0.5, 0.05), "pf": (0.17, 0.63, 0.17), "truth": (0.1, 0.1, 0.1),
@@ -40,7 +43,17 @@ def stamp(seconds: float) -> dict:
     return {"sec": n // 1_000_000_000, "nsec": n % 1_000_000_000}
 
 
-class TopicMap:
+def schema_bytes(schema: str) -> bytes:
+    """A schema's JSON Schema document, as a channel registers it."""
+    return json.dumps(SCHEMAS[schema]).encode()
+
+
+def payload(data: dict) -> bytes:
+    """One message's JSON, compact."""
+    return json.dumps(data, separators=(",", ":")).encode()
+
+
+class TopicMap(ABC):
     """Items → (topic, schema, time, JSON data) through ``_msg``."""
 
     def _init_topics(self, frame, epoch_offset: float, truth_map_hz: float = 5.0) -> None:
@@ -50,8 +63,9 @@ class TopicMap:
         self._truth_map_dt = 1.0 / truth_map_hz
         self._last_truth_map = -math.inf
 
+    @abstractmethod
     def _msg(self, topic: str, schema: str, t: float, data: dict) -> None:
-        raise NotImplementedError
+        """Send one message of ``topic`` (``schema``, host time ``t``) where this map writes."""
 
     def _write(self, item) -> None:
         topic = SENSOR_TOPICS.get(type(item))
