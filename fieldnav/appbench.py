@@ -10,6 +10,7 @@ its own SampleTimeFine, from a recording made meanwhile — first without the ap
 from __future__ import annotations
 
 import fcntl
+import math
 import os
 import struct
 import subprocess
@@ -157,25 +158,55 @@ def bench_app(seconds: float = 30.0) -> dict:
                 eng.kill()
 
 
-def _with_live_client(client: EngineClient, pid: int, seconds: float) -> dict:
-    """3. The engine recording again, now serving live Foxglove to a WebSocket client (in this
-    process) subscribed to every channel: the engine's CPU against phase 1's."""
+LIVE_PAIRS = 3  # live phases, each between two phases without a client
+
+
+def _with_live_client(client: EngineClient, pid: int, seconds: float, pairs: int = LIVE_PAIRS) -> dict:
+    """3. The engine recording while serving live Foxglove to a WebSocket client (in this
+    process) subscribed to every channel, in ``pairs`` phases, each between two phases of the
+    engine alone: its cost drifts over a session (the demo walk goes on, as large as the effect
+    measured), so each live phase is compared with the mean of the phases on either side of it."""
     try:
-        from websockets.sync.client import connect
+        import websockets.sync.client  # noqa: F401
     except ImportError:
         return {"live_note": "websockets is not installed (pip install websockets): phase 3 skipped"}
+    client.request({"cmd": "start_recording", "labels": {"name": "bench-live"}})
+    alone, live, rates, chans = [_engine_pct(pid, seconds)], [], [], 0
+    for _ in range(pairs):
+        pct, rate, chans = _live_phase(client, pid, seconds)
+        live.append(pct)
+        rates.append(rate)
+        alone.append(_engine_pct(pid, seconds))
+    client.request({"cmd": "stop_recording"})
+    extra = [x - 0.5 * (a + b) for x, a, b in zip(live, alone, alone[1:])]
+    return {"engine_live_core_pct": live, "engine_between_core_pct": alone, "live_extra_core_pct": extra,
+            "live_messages_per_s": float(np.mean(rates)), "live_channels": chans}
+
+
+def _engine_pct(pid: int, seconds: float) -> float:
+    """The engine's CPU over ``seconds``, % of one core."""
+    time.sleep(1.0)  # the previous phase's server stopping
+    c0, w0 = _cpu_s(pid), time.monotonic()
+    time.sleep(seconds)
+    return 100 * (_cpu_s(pid) - c0) / (time.monotonic() - w0)
+
+
+def _live_phase(client: EngineClient, pid: int, seconds: float) -> tuple[float, float, int]:
+    """One phase serving a subscribed client: the engine's CPU (% of a core), the messages per
+    second the client received, the channels it subscribed to."""
     import json
     import socket
+
+    from websockets.sync.client import connect
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     client.request({"cmd": "foxglove", "on": True, "port": port})
-    stop, got = threading.Event(), {"messages": 0, "bytes": 0, "channels": 0}
+    stop, got = threading.Event(), {"messages": 0, "channels": 0}
 
     def read() -> None:
         with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]) as ws:
-            sub = 0
             while not stop.is_set():
                 try:
                     msg = ws.recv(timeout=0.5)
@@ -183,36 +214,24 @@ def _with_live_client(client: EngineClient, pid: int, seconds: float) -> dict:
                     continue
                 if isinstance(msg, str) and json.loads(msg).get("op") == "advertise":
                     chans = json.loads(msg)["channels"]
+                    first = got["channels"] + 1
                     ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                        {"id": sub + i + 1, "channelId": ch["id"]} for i, ch in enumerate(chans)]}))
-                    sub += len(chans)
-                    got["channels"] = sub
+                        {"id": first + i, "channelId": ch["id"]} for i, ch in enumerate(chans)]}))
+                    got["channels"] += len(chans)
                 elif isinstance(msg, bytes):
                     got["messages"] += 1
-                    got["bytes"] += len(msg)
 
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
-    time.sleep(2.0)
-    client.request({"cmd": "start_recording", "labels": {"name": "bench-live"}})
+    time.sleep(2.0)  # connected and subscribed
     c0, w0, m0 = _cpu_s(pid), time.monotonic(), got["messages"]
     time.sleep(seconds)
     wall = time.monotonic() - w0
-    out = {"engine_live_core_pct": 100 * (_cpu_s(pid) - c0) / wall,
-           "live_messages_per_s": (got["messages"] - m0) / wall, "live_channels": got["channels"]}
-    client.request({"cmd": "stop_recording"})
+    pct, rate = 100 * (_cpu_s(pid) - c0) / wall, (got["messages"] - m0) / wall
     stop.set()
     reader.join(5)
     client.request({"cmd": "foxglove", "on": False})
-    # 4. alone again: the engine's cost drifts over a session (the demo walk goes on), so the
-    # live phase is compared with the phases on either side of it.
-    time.sleep(1.0)
-    client.request({"cmd": "start_recording", "labels": {"name": "bench-after"}})
-    c0, w0 = _cpu_s(pid), time.monotonic()
-    time.sleep(seconds)
-    out["engine_after_core_pct"] = 100 * (_cpu_s(pid) - c0) / (time.monotonic() - w0)
-    client.request({"cmd": "stop_recording"})
-    return out
+    return pct, rate, got["channels"]
 
 
 def format_app(r: dict) -> str:
@@ -226,12 +245,19 @@ def format_app(r: dict) -> str:
         f"  IMU stamp lateness: alone p99 {r['stamp_ms_alone_p99']:.1f} ms, max {r['stamp_ms_alone_max']:.1f} ms; "
         f"with the app p99 {r['stamp_ms_app_p99']:.1f} ms, max {r['stamp_ms_app_max']:.1f} ms "
         f"({r['imu_samples']} samples; target: the app adds ≤ 20 ms)",
-        (f"  engine serving live Foxglove to a client on {r['live_channels']} channels ({r['live_messages_per_s']:.0f} "
-         f"messages/s): {r['engine_live_core_pct']:5.1f} % of one core; alone again after it "
-         f"{r['engine_after_core_pct']:5.1f} %: {r['engine_live_core_pct'] - r['engine_after_core_pct']:+.1f} "
-         "(target within 3 %)")
+        _format_live(r)
         if "engine_live_core_pct" in r else "  " + r.get("live_note", ""),
     ])
+
+
+def _format_live(r: dict) -> str:
+    extra = np.array(r["live_extra_core_pct"])
+    return (f"  engine serving live Foxglove to a client on {r['live_channels']} channels "
+            f"({r['live_messages_per_s']:.0f} messages/s), {len(extra)} phases: "
+            + ", ".join(f"{v:.1f}" for v in r["engine_live_core_pct"]) + " % of one core; alone between them "
+            + ", ".join(f"{v:.1f}" for v in r["engine_between_core_pct"])
+            + f" %: each against its neighbours {', '.join(f'{v:+.1f}' for v in extra)}, mean {extra.mean():+.1f} "
+            f"± {extra.std(ddof=1) / math.sqrt(len(extra)) if len(extra) > 1 else math.nan:.1f} (target within 3 %)")
 
 
 CLI_COMMANDS = (["--help"], ["sessions"], ["engine", "--status"])

@@ -442,9 +442,24 @@ def _json_problem(path: str | None) -> str | None:
     return None
 
 
+POINT_OPTIONS = ("--start",)  # an E,N value may begin with a minus sign
+
+
+def _join_points(argv: list[str]) -> list[str]:
+    """``--start -3,10`` as ``--start=-3,10``: argparse takes a value that begins with ``-``
+    and is not a plain number for an option, and a west or south start is as common as any."""
+    out: list[str] = []
+    for a in argv:
+        if out and out[-1] in POINT_OPTIONS and a[:1] == "-" and a[1:2].isdigit():
+            out[-1] = f"{out[-1]}={a}"
+        else:
+            out.append(a)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_join_points(sys.argv[1:] if argv is None else list(argv)))
     if not getattr(args, "func", None):
         args.func = _cmd_app
     if "help" in (getattr(args, "set", None) or []):

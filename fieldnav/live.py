@@ -23,7 +23,7 @@ from fieldnav.site import Site
 from fieldnav.topics import TopicMap, ns, payload, schema_bytes, stamp
 
 SITE_EVERY_S = 5.0  # the site's footprints and scene again, for a client that joined since
-LIVE_HZ = 10.0  # IMU samples, each back-end's estimates and accepted gatings served at most this often
+LIVE_HZ = 5.0  # IMU samples, each back-end's estimates and accepted gatings served at most this often
 
 
 class LiveError(ValueError):
@@ -69,7 +69,8 @@ class LiveServer(TopicMap):
         """An input or output of the pipeline (any thread; cheap): published at the next
         :meth:`publish`. The IMU's samples, each back-end's estimates and its accepted gating
         decisions per source are thinned to ``LIVE_HZ`` (rejections all go; a recording keeps
-        everything): a screen needs no more, and at full rate serving cost the engine 8 % of a core."""
+        everything): a screen needs no more (a walker moves 0.3 m between two), and at full rate serving cost
+        the engine 8 % of a core, at 10 Hz 3.1 %."""
         key = "imu" if isinstance(item, ImuSample) else item.estimator if isinstance(item, Estimate) else \
             f"{item.estimator}/{item.source}" if isinstance(item, Gating) and item.decision is Decision.ACCEPTED else None
         if key is not None:

@@ -130,3 +130,11 @@ def test_the_known_start_table_reads_per_walk_and_median():
     assert any(r.startswith("world 1000  fixes |  20.0       11.00      2.00 |") for r in rows), text
     assert rows[-2].startswith("median      known |   0.0        4.00      1.00 |"), text
     assert rows[-1].startswith("median      known |              3.00           |"), text
+
+
+def test_a_start_west_or_south_of_the_origin_needs_no_equals_sign():
+    from fieldnav.cli import _join_points, build_parser
+
+    args = build_parser().parse_args(_join_points(["record", "--headless", "--start", "-3,10", "--start-sd", "1"]))
+    assert args.start == "-3,10" and args.start_sd == 1.0
+    assert _join_points(["record", "--start", "indoor-start", "-o", "x.mcap"])[-2:] == ["-o", "x.mcap"]
