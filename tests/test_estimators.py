@@ -985,3 +985,48 @@ def test_a_restart_after_a_jump_is_not_called_off_by_agreeing_fixes():
         starts = [r.offer(0.2 * k, 0.0, 0.0) for k in range(1, 200)]
         assert any(s is not None for s in starts) == committed
         assert r.starter is None
+
+
+def test_a_state_far_from_its_windows_of_fixes_reports_the_variance_they_show():
+    """Before the monitor moves it, a state 10 m off that claims 0.3 m reports at least the
+    variance the distance to a window of fixes shows (the monitor judges on its own claim); the
+    same walk without the offset reports its own covariance."""
+    for offset in (10.0, 0.0):
+        f = Eskf(config=EskfConfig(gnss_bias_bound=10.0))
+        f._init(0.0, -offset, 0.0, 0.3)
+        f.x[4] = offset
+        f.P[4, 4] = f.P[5, 5] = 0.3**2
+        rng = np.random.default_rng(2)
+        t, e, seen = 0.0, 0.0, []
+        while t < 10.0:  # before the re-acquisition (jump_timeout)
+            t += 0.5
+            e += 0.7
+            f.motion(Motion(t, 0.7, math.pi / 2))
+            f.gnss(_fix(t, e + rng.normal(0, 0.5), rng.normal(0, 0.5)))
+            est = f.estimate(t)
+            seen.append((0.5 * (est.cov[0] + est.cov[2]), f.claimed_var))
+        reported, claimed = seen[-1]
+        assert claimed < 1.0
+        if offset:
+            assert reported > 25.0  # about 10²/2 less the window's own variance
+        else:
+            assert reported == claimed
+
+
+def test_the_pf_jitters_its_cloud_along_what_the_fixes_cannot_see():
+    """Resampled with only GNSS placing it, each particle's position and GNSS error move by
+    opposite amounts: the sum the fixes see is kept, the cloud keeps its spread."""
+    from fieldnav.estimators import ParticleFilter
+    from fieldnav.estimators.pf import PfConfig
+
+    pf = ParticleFilter(config=PfConfig(roughen=0.0, roughen_gnss=0.5))
+    pf._seed(Start(0.0, 0.0, 0.0, 0.01))
+    pf.g = pf.rng.normal(0, 1.0, pf.g.shape)
+    before = {tuple(np.round(v, 9)) for v in pf.p + pf.g}
+    pf.logw[:] = -50.0
+    pf.logw[:10] = 0.0
+    pf._normalise()
+    pf._maybe_resample()
+    assert pf.stats["resamples"] == 1
+    assert all(tuple(np.round(v, 9)) in before for v in pf.p + pf.g)
+    assert np.std(pf.p[:, 0]) > 0.3

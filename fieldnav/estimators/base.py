@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,6 +25,9 @@ from fieldnav.messages import (
     UwbRanges,
 )
 from fieldnav.uwb import predict_ranges
+
+if TYPE_CHECKING:
+    from fieldnav.estimators.gnss_policy import Relocator
 
 HOLD_UWB = 0.3  # s: how old a range set may be to join a GNSS start (tags range at ≥ 4 Hz)
 FLOOR_HOLD = 1.0  # s a range set's covariance floor holds (tags range at ≥ 4 Hz; see note_ranges)
@@ -119,6 +123,8 @@ class FusedEstimator(Estimator):
         self._ranges_at = -math.inf  # the last range set this back-end used
         self._uwb_inside = -math.inf  # the last range set whose own fix agreed inside the allowed building
         self._floor: tuple[float, np.ndarray] | None = None  # (t, covariance) see note_ranges
+        self.claimed_var = math.nan  # per-axis, of the last estimate before any widening (floored)
+        self.relocator: Relocator | None = None  # set by a back-end that re-acquires a lost state
 
     def range_inflation(self, msg: UwbRanges, idx: list[int], r: np.ndarray, a: np.ndarray,
                         sigma: np.ndarray, at: tuple[float, float]) -> np.ndarray:
@@ -159,8 +165,18 @@ class FusedEstimator(Estimator):
             self._floor = (t, np.array([[c, -b], [-b, a]]) / det)
 
     def floored(self, t: float, cov: np.ndarray) -> tuple[float, float, float]:
+        """A 2×2 position covariance as reported: raised to the last range set's one-epoch floor
+        (:meth:`range_floor`), then to the variance the integrity monitor's last window of fixes
+        shows the state to have (:meth:`Relocator.widening`), as an Estimate's (var_e, cov_en,
+        var_n). The monitor itself judges the state on its claim before the widening."""
+        a, b, c = self.range_floor(t, cov)
+        self.claimed_var = 0.5 * (a + c)
+        more = (self.relocator.widening(t) if self.relocator is not None else 0.0) - self.claimed_var
+        return (a + more, b, c + more) if more > 0.0 else (a, b, c)
+
+    def range_floor(self, t: float, cov: np.ndarray) -> tuple[float, float, float]:
         """A 2×2 position covariance raised to the last range set's one-epoch floor (while that
-        set is recent, ``FLOOR_HOLD`` s), as an Estimate's (var_e, cov_en, var_n)."""
+        set is recent, ``FLOOR_HOLD`` s)."""
         a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
         if self._floor is None or not 0.0 <= t - self._floor[0] <= FLOOR_HOLD:
             return a, b, c
@@ -225,7 +241,7 @@ class FusedEstimator(Estimator):
             return None
         if self.ranges_hold(t, est.e, est.n):
             return None
-        return est.e, est.n, 0.5 * (est.cov[0] + est.cov[2])
+        return est.e, est.n, self.claimed_var
 
     def ranges_hold(self, t: float, e: float, n: float) -> bool:
         """Whether ranges hold a state at (e, n) now: a set was used within ``uwb_recent`` and

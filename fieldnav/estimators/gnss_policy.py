@@ -67,6 +67,10 @@ class GnssModel:
     # 0.999 on both sigmas, and at least integrity_min), two in a row for jump_timeout, is re-acquired.
     integrity_chi2: float = 13.8
     integrity_min: float = 3.0  # m
+    # ... and a state further from a window than χ² in 2 dof at 0.99 allows reports at least the
+    # variance that distance shows (Relocator.widening), for up to widen_hold s.
+    widen_chi2: float = 9.21
+    widen_hold: float = 40.0
 
     # Fix noise learned per hAcc level (FixNoise)
     hacc_prior_ratio: float = 2.0  # prior: a fix is off by twice the hAcc it claims ...
@@ -446,6 +450,7 @@ class Relocator:
         self.watch = Starter(model, guard, has_anchors, uwb)  # the integrity monitor's windows
         self._far: tuple[float, int] | None = None  # since when, and how many windows in a row, far from the state
         self._committed = False  # the starter runs to its end whatever the fixes say meanwhile
+        self.widen: tuple[float, float] | None = None  # (t, per-axis variance) see widening
 
     def rejected(self, t: float, e: float, n: float, held: bool) -> str:
         """A fix (raw e, n) was refused. Returns a note for the gating record when the state is
@@ -483,7 +488,7 @@ class Relocator:
             self.starter = None
 
     def _done(self) -> None:
-        self.since = self.starter = None
+        self.since = self.starter = self.widen = None
         self._committed = False
 
     def motion(self, m: Motion) -> None:
@@ -503,13 +508,13 @@ class Relocator:
                 self._done()
             return st
         st, _ = self.watch.gnss(t, e, n)
+        state = here(t) if st is not None and here is not None else None
+        d2 = self._judge(t, st, state)
         if self.since is not None:
             self._far = None  # fixes are being refused: whether they or the state are wrong is
             return None  # for the jump detector and the long-rejection rule above
-        state = here(t) if st is not None and here is not None else None
         if state is None:
             return None
-        d2 = (st.e - state[0]) ** 2 + (st.n - state[1]) ** 2
         m = self.model
         if not (d2 > m.integrity_chi2 * (st.sd**2 + state[2]) and d2 > m.integrity_min**2):
             self._far = None
@@ -523,6 +528,29 @@ class Relocator:
         self._far = None
         return replace(st, note=f"{math.sqrt(d2):.1f} m from two windows of fixes while claiming "
                                 f"{math.sqrt(state[2]):.1f} m (integrity)")
+
+    def _judge(self, t: float, st: Start | None, state: tuple[float, float, float] | None) -> float:
+        """A completed window against the state: the squared distance between them, and the
+        widening it shows. Both honest, the distance is Gaussian with the sum of their variances;
+        beyond χ² at 0.99 the state's own per-axis variance is at least what the distance leaves
+        once the window's is taken off — the state claims less than the fixes show it to have, and
+        reports that much until the next window says otherwise (the monitor above, which may move
+        it, judges on the state's own claim). Judged while fixes are being refused too: the
+        window cannot tell which is wrong, and the larger sigma is the honest one then."""
+        if st is None or state is None:
+            if st is not None:
+                self.widen = None
+            return math.nan
+        d2 = (st.e - state[0]) ** 2 + (st.n - state[1]) ** 2
+        m = self.model
+        self.widen = (t, 0.5 * d2 - st.sd**2) if d2 > m.widen_chi2 * (st.sd**2 + state[2]) else None
+        return d2
+
+    def widening(self, t: float) -> float:
+        """The per-axis variance a recent window shows the state to have at least (0: none)."""
+        if self.widen is None or not 0.0 <= t - self.widen[0] <= self.model.widen_hold:
+            return 0.0
+        return self.widen[1]
 
 
 def fit_track(track: np.ndarray, fixes: np.ndarray, scale_m: float, max_angle_sd: float = math.radians(4.0),

@@ -160,7 +160,6 @@ class GraphBackend(FusedEstimator):
         self.theta_var = c.init_heading_sd**2  # heading variance of the newest node (for the bridge)
         self._pending: list[tuple[str, object, np.ndarray]] = []  # measurements waiting for the next node
         self._last_uwb = -math.inf
-        self.relocator: Relocator | None = None  # Fgo: re-acquires a state lost for long
         self._held: list = []  # Fgo: priors holding the newest node within bounds, for the next update
         self._blocked = 0.0  # metres the map has pushed nodes back since one was last free
         self._prev_node: tuple[float, float] | None = None  # the node before, after its map check

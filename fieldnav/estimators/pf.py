@@ -52,6 +52,8 @@ class PfConfig:
     roughen: float = 0.1  # m of jitter after resampling (keeps duplicates apart) ...
     roughen_bias: float = math.radians(0.5)  # ... and of heading bias ...
     roughen_scale: float = 0.005  # ... and of step scale
+    roughen_gnss: float = 0.5  # m of jitter moved from the GNSS error into the position (their sum kept) ...
+    # ... when only the fixes place the cloud (_gnss_alone): see _maybe_resample
     uwb_temper: float = 0.3  # 10 Hz ranges whose NLOS errors last ~1 s are not independent: count them less ...
     uwb_every: int = 2  # ... so weigh only every 2nd range set (counted double): the same information, half the cost
     uwb_learn: bool = True  # range noise learned per anchor from its residuals (uwb.RangeNoise)
@@ -362,6 +364,11 @@ class ParticleFilter(FusedEstimator):
         self.w = w / total
 
     def _maybe_resample(self) -> None:
+        """Systematic resampling below ``ess_threshold``, then roughening. With only GNSS placing
+        the cloud, a position and its particle's GNSS error are seen only as their sum: moving
+        one by ``roughen_gnss`` and the other back keeps what the fixes see and the cloud's
+        spread along what they cannot, which resampling alone collapsed (a cloud claiming 0.2 m
+        while 10 m off, its GNSS errors holding the offset)."""
         w = self.w
         ess = 1.0 / float(w @ w)
         n = self.cfg.n
@@ -375,9 +382,19 @@ class ParticleFilter(FusedEstimator):
         self.b = self.b[idx] + self.rng.normal(0, c.roughen_bias, n)
         self.s = self.s[idx] + self.rng.normal(0, c.roughen_scale, n)
         self.g = self.g[idx]
+        if c.roughen_gnss > 0 and self._gnss_alone():
+            d = self.rng.normal(0, c.roughen_gnss, (n, 2))
+            self.p += d
+            self.g -= d
         self._p_step = self._p_step[idx]
         self._uniform()
         self.stats["resamples"] += 1
+
+    def _gnss_alone(self) -> bool:
+        """Whether only the fixes place the cloud now: outdoors, no range set used lately (one
+        from the street bounds the distance to an anchor, and the cloud's shape keeps that)."""
+        e, n = self._mean()
+        return not self.guard.indoors(e, n, self.t) and self.t - self._ranges_at >= self.guard.model.uwb_recent
 
     # ------------------------------------------------------------------------ output
     def _mean(self) -> tuple[float, float]:
