@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pynmeagps import NMEAMessage
+from pynmeagps import calc_checksum as calc_nmea_checksum
 from pyubx2 import GET, UBXMessage, UBXReader
 
 from drivers import dwm1001, xsens
@@ -71,10 +72,7 @@ def encode_nmea(fix: GnssFix, utc: dt.datetime) -> bytes:
 
 
 def _with_checksum(body: str) -> bytes:
-    cs = 0
-    for c in body.encode():
-        cs ^= c
-    return f"${body}*{cs:02X}\r\n".encode()
+    return f"${body}*{calc_nmea_checksum(body)}\r\n".encode()
 
 
 NO_FIX_NMEA = _with_checksum("GNGGA,,,,,,0,00,99.99,,,,,,") + _with_checksum("GNRMC,,V,,,,,,,,,,N,V")

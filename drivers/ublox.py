@@ -21,8 +21,10 @@ import re
 from dataclasses import dataclass
 
 from pynmeagps import NMEAReader
-from pyrtcm import RTCMReader
+from pynmeagps import calc_checksum as calc_nmea_checksum
+from pyrtcm import RTCMReader, calc_crc24q
 from pyubx2 import SET, UBXMessage, UBXReader
+from pyubx2 import calc_checksum as calc_ubx_checksum
 
 from drivers.framing import Framer, ParseStats
 from fieldnav.messages import GnssFix
@@ -100,25 +102,13 @@ class Ack:
     ok: bool
 
 
-def _fletcher(data: bytes) -> bytes:
-    a = b = 0
-    for byte in data:
-        a = (a + byte) & 0xFF
-        b = (b + a) & 0xFF
-    return bytes((a, b))
-
-
 def _nmea_checksum_ok(line: bytes) -> bool:
+    """A sentence's ``*HH`` against the XOR of what lies between ``$`` and ``*`` (pynmeagps's);
+    the line is printable ASCII already (see ``GnssFramer._frame_at_start``)."""
     star = line.rfind(b"*")
     if star < 0 or len(line) < star + 3:
         return False
-    want = 0
-    for byte in line[1:star]:
-        want ^= byte
-    try:
-        return int(line[star + 1:star + 3], 16) == want
-    except ValueError:
-        return False
+    return line[star + 1:star + 3].upper() == calc_nmea_checksum(line[1:star].decode("ascii")).encode()
 
 
 _PRINTABLE = bytes(range(32, 127))
@@ -126,17 +116,6 @@ _PRINTABLE = bytes(range(32, 127))
 
 def _printable(b: bytes) -> bool:
     return not b.translate(None, _PRINTABLE)
-
-
-def _crc24q(data: bytes) -> int:
-    crc = 0
-    for byte in data:
-        crc ^= byte << 16
-        for _ in range(8):
-            crc <<= 1
-            if crc & 0x1000000:
-                crc ^= 0x1864CFB
-    return crc & 0xFFFFFF
 
 
 class GnssFramer(Framer[tuple[str, bytes]]):
@@ -174,7 +153,7 @@ class GnssFramer(Framer[tuple[str, bytes]]):
             size = 8 + length
             if len(data) < size:
                 return None, 0
-            if _fletcher(data[2:size - 2]) != data[size - 2:size]:
+            if calc_ubx_checksum(bytes(data[2:size - 2])) != data[size - 2:size]:
                 self.stats.checksum_errors += 1
                 return None, 1
             return "ubx", size
@@ -186,7 +165,7 @@ class GnssFramer(Framer[tuple[str, bytes]]):
             size = 6 + ((data[1] & 0x03) << 8 | data[2])
             if len(data) < size:
                 return None, 0
-            if _crc24q(bytes(data[:size - 3])) != int.from_bytes(data[size - 3:size], "big"):
+            if calc_crc24q(bytes(data[:size])) != 0:  # over the frame with its CRC: 0 when intact
                 self.stats.checksum_errors += 1
                 return None, 1
             return "rtcm3", size

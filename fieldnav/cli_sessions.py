@@ -241,7 +241,7 @@ def _cmd_sessions(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     import json
 
-    from fieldnav.evaluation import ascii_cdf, plot_cdf_png, plot_errors_png, plot_tracks_png
+    from fieldnav.evaluation import ascii_cdf, plot_cdf_png, plot_errors_png, plot_tracks_png, plots_available
     from fieldnav.review import evaluate, format_eval
 
     s = open_recorded(args.session)
@@ -253,14 +253,17 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     print(format_eval(res))
     print()
     print(ascii_cdf(errors))
-    folder = Path(args.plots or s.path.parent)
-    folder.mkdir(parents=True, exist_ok=True)
-    name, against = s.labels.get("name", s.path.stem), res["reference"]
-    pngs = [folder / f"{s.path.stem}.{kind}.png" for kind in ("cdf", "tracks", "errors")]
-    plot_cdf_png(errors, pngs[0], f"{name}: error CDF against {against}")
-    plot_tracks_png(s.site(), tracks, ref, pngs[1], f"{name}: tracks and {against}")
-    plot_errors_png(tracks, ref, pngs[2], f"{name}: error against {against}")
-    print("\nplots: " + ", ".join(str(p) for p in pngs))
+    if plots_available():
+        folder = Path(args.plots or s.path.parent)
+        folder.mkdir(parents=True, exist_ok=True)
+        name, against = s.labels.get("name", s.path.stem), res["reference"]
+        pngs = [folder / f"{s.path.stem}.{kind}.png" for kind in ("cdf", "tracks", "errors")]
+        plot_cdf_png(errors, pngs[0], f"{name}: error CDF against {against}")
+        plot_tracks_png(s.site(), tracks, ref, pngs[1], f"{name}: tracks and {against}")
+        plot_errors_png(tracks, ref, pngs[2], f"{name}: error against {against}")
+        print("\nplots: " + ", ".join(str(p) for p in pngs))
+    else:
+        print("\nplots: none — matplotlib is not installed (pip install 'fieldnav[plots]')")
     if args.json:
         from fieldnav.codec import encode
 

@@ -209,6 +209,17 @@ def ascii_cdf(errors: dict[str, np.ndarray], width: int = 60, height: int = 12) 
     return "\n".join(lines + ["     " + legend + "   (* = overlap)"])
 
 
+def plots_available() -> bool:
+    """Whether the PNG plots can be drawn: matplotlib is an optional extra (``fieldnav[plots]``);
+    the text tables and the ASCII CDF need nothing."""
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec("matplotlib") is not None
+    except ValueError:  # a module set to None in sys.modules (tests block it so)
+        return False
+
+
 def _figure(size: tuple[float, float]):
     """A matplotlib figure and axes for a PNG (the Agg backend: no display needed)."""
     import matplotlib

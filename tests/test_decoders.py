@@ -130,10 +130,9 @@ def test_a_position_without_status_waits_for_the_end_of_its_epoch():
 
 
 def _nmea(body: str) -> bytes:
-    cs = 0
-    for c in body.encode():
-        cs ^= c
-    return f"${body}*{cs:02X}\r\n".encode()
+    from pynmeagps import calc_checksum
+
+    return f"${body}*{calc_checksum(body)}\r\n".encode()
 
 
 def test_gnss_record_schema_and_date(realdata):

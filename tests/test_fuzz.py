@@ -8,6 +8,7 @@ checksum failures are counted, never fatal.
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from pynmeagps import calc_checksum
 
 from drivers.dwm1001 import (
     DwmDecoder,
@@ -30,9 +31,7 @@ def _samples() -> dict[str, bytes]:
     rep = DwmReport((UwbRange("0A01", 3.5, 100, (0.5, 0.5, 2.3)), UwbRange("0A02", 9.25, 100, (29.5, 0.5, 2.3))),
                     (1.0, 2.0, 0.0, 50))
     gga = b"$GPGGA,123519.00,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*"
-    cs = 0
-    for c in gga[1:-1]:
-        cs ^= c
+    cs = int(calc_checksum(gga[1:-1].decode()), 16)
     out = {
         "ublox": gga + f"{cs:02X}\r\n".encode() + config_message(5, "USB").serialize(),
         "xsens": frame(0x36, bytes.fromhex("102002ab16106004031559b5")) * 3,

@@ -53,6 +53,15 @@ def test_eval_command_json_and_plots(indoor, tmp_path):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000, kind
 
 
+def test_eval_without_matplotlib_gives_its_tables_and_a_one_line_hint(indoor, tmp_path):
+    code = ("import sys; sys.modules['matplotlib'] = None; from fieldnav.cli import main; "
+            f"sys.exit(main(['eval', {str(indoor)!r}, '--plots', {str(tmp_path)!r}]))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "rmse" in res.stdout and "pip install 'fieldnav[plots]'" in res.stdout
+    assert not list(tmp_path.glob("*.png"))
+
+
 def test_file_references_give_the_same_numbers(indoor, tmp_path):
     s = open_session(indoor)
     truth = [(d["t"], d["e"], d["n"]) for _, d, _ in s.messages(topics=["/truth"])]
