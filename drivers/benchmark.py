@@ -15,7 +15,7 @@ from drivers import dwm1001
 from drivers.devices import DRIVERS
 from drivers.emulator import device_epochs, encode_mtdata2, encode_nav_pvt, encode_nmea
 from drivers.xsens import REAL_TYPES, XDI_OUTPUTS
-from fieldnav.messages import GnssFix, ImuSample
+from fieldnav.core.messages import GnssFix, ImuSample
 from fieldnav.simulator import simulate
 
 REAL_RATES = {"ublox": 10.0, "xsens": 100.0, "dwm1001": 10.0}  # the fastest each is run at on the plate

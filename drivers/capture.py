@@ -154,7 +154,7 @@ def inputs_from_raw(session) -> tuple[list, dict[str, int]]:
     import base64
     import json
 
-    from fieldnav.sessions import SessionError
+    from fieldnav.io.sessions import SessionError
 
     chunks: dict[str, list[tuple[float, bytes]]] = {}
     for _topic, data, _ in session.messages(topics=[f"/raw/{k}" for k in RAW_KINDS]):

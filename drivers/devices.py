@@ -14,7 +14,7 @@ from typing import Protocol
 
 from drivers import dwm1001, ublox, xsens
 from drivers.framing import ParseStats
-from fieldnav.messages import SensorMessage
+from fieldnav.core.messages import SensorMessage
 
 
 class Port(Protocol):

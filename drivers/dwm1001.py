@@ -15,7 +15,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from drivers.framing import Framer, ParseStats
-from fieldnav.messages import UwbPosition, UwbRange, UwbRanges
+from fieldnav.core.messages import UwbPosition, UwbRange, UwbRanges
 
 MAX_ANCHORS = 15  # a tag reports at most 4 in practice; the TLV format allows up to 15
 _MAX_LINE = 512

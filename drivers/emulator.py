@@ -30,9 +30,9 @@ from pyubx2 import GET, UBXMessage, UBXReader
 
 from drivers import dwm1001, xsens
 from drivers.dwm1001 import DwmReport
-from fieldnav.messages import GnssFix, ImuSample, UwbPosition, UwbRanges
-from fieldnav.orientation import quat_to_enu
-from fieldnav.paths import runtime_dir
+from fieldnav.core.messages import GnssFix, ImuSample, UwbPosition, UwbRanges
+from fieldnav.core.orientation import quat_to_enu
+from fieldnav.core.paths import runtime_dir
 
 GPS_EPOCH = dt.datetime(1980, 1, 6)
 LEAP_SECONDS = 18
@@ -81,7 +81,7 @@ _ENU_TO = {"ENU": 0x0, "NED": 0x4, "NWU": 0x8}
 
 
 def quat_from_enu(q: tuple[float, float, float, float], frame: str) -> tuple[float, float, float, float]:
-    """Inverse of :func:`fieldnav.orientation.quat_to_enu` (what an MTi set to NED/NWU reports)."""
+    """Inverse of :func:`fieldnav.core.orientation.quat_to_enu` (what an MTi set to NED/NWU reports)."""
     r = quat_to_enu((1.0, 0.0, 0.0, 0.0), frame)  # the frame→ENU rotation itself
     a0, a1, a2, a3 = r[0], -r[1], -r[2], -r[3]
     b0, b1, b2, b3 = q

@@ -12,8 +12,8 @@ import queue
 
 from drivers.devices import DRIVERS
 from drivers.serialio import Detection, DeviceLink, PortInfo, detect_all, discover
-from fieldnav.codec import encode
-from fieldnav.messages import RawBytes
+from fieldnav.core.codec import encode
+from fieldnav.core.messages import RawBytes
 
 
 class LinkSource:

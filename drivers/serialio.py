@@ -27,11 +27,11 @@ from serial.tools import list_ports
 from drivers import dwm1001, xsens
 from drivers.devices import DRIVERS, Driver, Setup, convert
 from drivers.dwm1001 import LecDecoder, TlvDecoder
-from drivers.udev import STABLE, stable_kinds
 from drivers.ublox import GnssDecoder
+from drivers.udev import STABLE, stable_kinds
 from drivers.xsens import XsensDecoder
-from fieldnav.messages import SensorMessage
-from fieldnav.paths import runtime_dir
+from fieldnav.core.messages import SensorMessage
+from fieldnav.core.paths import runtime_dir
 
 VID_HINTS = {0x1546: "ublox", 0x2639: "xsens", 0x1366: "dwm1001"}  # u-blox, Xsens, SEGGER J-Link (DWM1001-DEV)
 BAUDS = {"ublox": (38400, 9600, 115200, 230400, 460800, 921600), "xsens": (115200, 921600, 460800, 230400),

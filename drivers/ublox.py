@@ -27,7 +27,7 @@ from pyubx2 import SET, UBXMessage, UBXReader
 from pyubx2 import calc_checksum as calc_ubx_checksum
 
 from drivers.framing import Framer, ParseStats
-from fieldnav.messages import GnssFix
+from fieldnav.core.messages import GnssFix
 
 _START = re.compile(rb"\xb5b|[$!]|\xd3")
 _MAX_UBX = 8192  # longest UBX payload we accept (MON-VER / RXM-RAWX fit easily)

@@ -17,8 +17,8 @@ import struct
 from dataclasses import dataclass, field
 
 from drivers.framing import Framer, ParseStats
-from fieldnav.messages import ImuSample
-from fieldnav.orientation import quat_to_enu
+from fieldnav.core.messages import ImuSample
+from fieldnav.core.orientation import quat_to_enu
 
 PREAMBLE = 0xFA
 BID = 0xFF

@@ -127,7 +127,7 @@ class BrailleMap(Widget, can_focus=True):
         self.redraw()
 
     def show_site(self, site) -> None:
-        """A :class:`fieldnav.site.Site`'s footprints (the allowed building apart), walls and
+        """A :class:`fieldnav.core.site.Site`'s footprints (the allowed building apart), walls and
         anchors as the map's base layers; centred on the allowed building."""
         buildings, allowed = [], []
         for b in site.buildings:

@@ -7,7 +7,7 @@ from textual.binding import Binding
 from textual.containers import Horizontal
 from textual.widgets import Input, Label, Static
 
-from fieldnav.calibration import CalibrationError, combine_ks
+from fieldnav.sensing.calibration import CalibrationError, combine_ks
 from screens.common import EngineScreen, KeyHints
 
 GUIDE = """Walk a line of known length at your normal pace: a taped straight line (enter its length);

@@ -7,7 +7,7 @@ from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.widgets import DataTable, Input, Label, Select, Static
 
-from fieldnav.health import status_text
+from fieldnav.engine.health import status_text
 from screens.common import STATE_MARK, EngineScreen, KeyHints
 
 KINDS = ("ublox", "xsens", "dwm1001")

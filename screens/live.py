@@ -10,8 +10,8 @@ from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.widgets import Sparkline, Static
 
-from fieldnav.settings import ONLINE
-from fieldnav.site import SiteError, load_site
+from fieldnav.core.site import SiteError, load_site
+from fieldnav.engine.settings import ONLINE
 from screens.braille import BrailleMap
 from screens.common import LETTERS, NAMES, EngineScreen, KeyHints, fmt_num, sigma
 

@@ -1,23 +1,22 @@
 """Sessions: browse recordings, evaluate one against a chosen reference (table and ASCII CDF),
-recover a damaged one. Evaluation runs in a worker thread: a long session, or the batch smoother
-as the reference, takes seconds, and the app must keep answering keys meanwhile."""
+recover a damaged one. Listing, evaluating and recovering run in worker threads: a long session,
+or the batch smoother as the reference, takes seconds, and the app must keep answering keys
+meanwhile."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 from textual import work
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import VerticalScroll
 from textual.widgets import DataTable, Input, Static
 
-import numpy as np
-
-from fieldnav.evaluation import ascii_cdf
-from fieldnav.evaluation import ReferenceFileError
-from fieldnav.review import REFERENCES, evaluate, format_eval
-from fieldnav.sessions import SessionError, list_sessions, open_session, recover
+from fieldnav.bench.evaluation import ReferenceFileError, ascii_cdf
+from fieldnav.bench.review import REFERENCES, evaluate_apart, format_eval
+from fieldnav.io.sessions import SessionError, list_sessions, open_session, recover
 from screens.braille import BrailleMap
 from screens.common import EngineScreen, KeyHints
 
@@ -60,9 +59,18 @@ class SessionsScreen(EngineScreen):
         self.action_reload()  # recordings may have landed since the last visit
 
     def action_reload(self) -> None:
+        self._list(self.folder)
+
+    @work(thread=True, exclusive=True, group="list")
+    def _list(self, folder: Path) -> None:
+        """Reading every session's header is file work: off the UI thread."""
+        infos = list_sessions(folder) if folder.is_dir() else []
+        self.app.call_from_thread(self._fill, infos)
+
+    def _fill(self, infos: list) -> None:
         t = self.query_one("#list", DataTable)
         t.clear()
-        self.infos = list_sessions(self.folder) if self.folder.is_dir() else []
+        self.infos = infos
         for i in self.infos:
             t.add_row(i.path.name[:28], i.name[:16], i.scenario, i.operator[:10], f"{i.duration:.0f}s",
                       f"{i.size / 2**20:.1f}", _health(i.health))
@@ -98,11 +106,11 @@ class SessionsScreen(EngineScreen):
 
     @work(thread=True, exclusive=True, group="evaluate")
     def _evaluate(self, path: Path, ref: str) -> None:
+        """In a process of its own (:func:`evaluate_apart`), which this worker thread waits for."""
         try:
-            session = open_session(path)
-            res = evaluate(session, ref)
-            site = session.site()
-        except (SessionError, ReferenceFileError) as exc:
+            site = open_session(path).site()
+            res = evaluate_apart(path, ref)
+        except (SessionError, ReferenceFileError, RuntimeError) as exc:
             self.app.call_from_thread(self._show, f"cannot evaluate: {exc}", None, None)
             return
         text = format_eval(res) + "\n\n" + ascii_cdf(res["_errors"], width=50, height=8)
@@ -142,15 +150,20 @@ class SessionsScreen(EngineScreen):
 
     def action_recover(self) -> None:
         info = self._current()
-        if info is None:
-            return
+        if info is not None:
+            self._recover(info.path)
+
+    @work(thread=True, exclusive=True, group="recover")
+    def _recover(self, path: Path) -> None:
+        """Stream-reading a damaged session back is file work: off the UI thread."""
         try:
-            r = recover(info.path)
+            r = recover(path)
         except SessionError as exc:
-            self.notify(str(exc), severity="warning")
+            self.app.call_from_thread(self.notify, str(exc), severity="warning")
             return
-        self.notify(f"recovered {r.messages} messages ({r.seconds:.0f} s); original kept as {r.backup.name}")
-        self.action_reload()
+        self.app.call_from_thread(
+            self.notify, f"recovered {r.messages} messages ({r.seconds:.0f} s); original kept as {r.backup.name}")
+        self.app.call_from_thread(self._list, self.folder)
 
 
 def _health(health: str) -> str:

@@ -11,9 +11,9 @@ from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.widgets import Input, Label, OptionList, Static
 
-from fieldnav.footprints import MapFileError, load_footprints
-from fieldnav.frame import LocalFrame
-from fieldnav.site import SiteError, load_site, save_site, site_toml
+from fieldnav.core.footprints import MapFileError, load_footprints
+from fieldnav.core.frame import LocalFrame
+from fieldnav.core.site import SiteError, load_site, save_site, site_toml
 from screens.braille import BrailleMap
 from screens.common import EngineScreen, KeyHints
 
@@ -87,7 +87,7 @@ class SiteScreen(EngineScreen):
             frame = self._frame()
         except ValueError:
             return
-        from fieldnav.site import to_enu_geometry
+        from fieldnav.core.site import to_enu_geometry
 
         rings, chosen = [], []
         for fp in self.footprints:

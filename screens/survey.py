@@ -9,13 +9,13 @@ from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.widgets import Input, Label, Static, TextArea
 
-from fieldnav.site import SiteError, load_site
-from fieldnav.survey import SurveyError, hdop_map, live_check
+from fieldnav.core.site import SiteError, load_site
+from fieldnav.sensing.survey import SurveyError, hdop_map, live_check
 from screens.common import EngineScreen, KeyHints
 
-GUIDE = ("ctrl+t imports anchors from a file. Marked points (name,e,n[,u] a line, site metres; put some near the corner anchors). Stand the tag on a "
-         "point, type its name, ctrl+b; after ~10 s ctrl+e. Then ctrl+o solves, ctrl+s saves the anchors "
-         "into the site.")
+GUIDE = ("ctrl+t imports anchors from a file. Marked points (name,e,n[,u] a line, site metres; put some near "
+         "the corner anchors). Stand the tag on a point, type its name, ctrl+b; after ~10 s ctrl+e. "
+         "Then ctrl+o solves, ctrl+s saves the anchors into the site.")
 
 
 def hdop_text(site, width: int = 40) -> str:

@@ -16,13 +16,13 @@ def realdata() -> Path:
 
 @pytest.fixture(scope="session")
 def demo_site():
-    from fieldnav.site import DEMO_SITE, load_site
+    from fieldnav.core.site import DEMO_SITE, load_site
 
     return load_site(DEMO_SITE)
 
 
 @pytest.fixture(scope="session")
 def demo_map(demo_site):
-    from fieldnav.mapconstraint import MapConstraint
+    from fieldnav.core.mapconstraint import MapConstraint
 
     return MapConstraint(demo_site)

@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 from textual.widgets import Sparkline
 
-from fieldnav.engine import CannedSource, Engine
-from fieldnav.engine_server import LocalClient
-from fieldnav.runner import simulated_inputs
-from fieldnav.sessions import open_session
+from fieldnav.engine.engine import CannedSource, Engine
+from fieldnav.engine.runner import simulated_inputs
+from fieldnav.engine.server import LocalClient
+from fieldnav.io.sessions import open_session
 from screens.app import FieldnavApp, HelpScreen, QuitScreen
 from screens.braille import BrailleMap
 
@@ -201,13 +201,14 @@ def test_record_label_marker_stop_then_browse_and_evaluate(rig):
             path = Path(rig.engine.rec_info["last_path"])
             s = open_session(path)
             assert s.labels["name"] == "lab-loop" and s.labels["start"].startswith("seamless-start (-45.00, -2.50)")
-            assert s.settings.start.name == "seamless-start" and rig.engine.settings.start is None
+            assert s.settings["start"]["name"] == "seamless-start" and rig.engine.settings.start is None
             assert [d["message"] for _, d, _ in s.messages(topics=["/events"])] == ["marker"]
             (path.parent / "empty.mcap").write_bytes(b"")
             (path.parent / "junk.mcap").write_bytes(b"junk")
             await pilot.press("escape", "b")
             await rig.tick(pilot)
-            assert rig.app.screen.name == "sessions" and "lab-loop" in rig.text()
+            assert rig.app.screen.name == "sessions"
+            await rig.until(pilot, lambda t: "lab-loop" in t)  # listed in a worker thread
             assert "empty" in rig.text() and "unreadable" in rig.text()  # what is wrong, not "?"
             await pilot.press("enter")
             text = await rig.until(pilot, lambda t: "rmse" in t)  # evaluated in a worker thread
@@ -405,7 +406,7 @@ def test_real_terminal_smoke(tmp_path):
             time.sleep(0.2)
     finally:
         subprocess.run(["tmux", "kill-session", "-t", name], capture_output=True)
-        subprocess.run([sys.executable, "-c", "from fieldnav.engine_server import EngineClient as C;"
+        subprocess.run([sys.executable, "-c", "from fieldnav.engine.server import EngineClient as C;"
                         "C(subscribe=False).request({'cmd': 'shutdown'})"], env={**__import__("os").environ,
                        "FIELDNAV_RUNTIME_DIR": str(env_rt)}, capture_output=True, timeout=20)
 
@@ -520,3 +521,44 @@ def test_a_cold_start_shows_the_app_at_once_with_the_engines_stages(tmp_path, mo
                 await pilot.pause(0.05)
     run_app(fail())
     assert bad.return_code == 2
+
+
+@pytest.fixture(scope="module")
+def long_session(tmp_path_factory) -> Path:
+    """A four-minute seamless walk with every back-end: evaluating it against the batch smoother
+    takes seconds."""
+    folder = tmp_path_factory.mktemp("long") / "sessions"
+    folder.mkdir()
+    r = subprocess.run([sys.executable, "-m", "fieldnav", "record", "--headless", "--simulate", "seamless", "--fast",
+                        "--duration", "240", "-o", str(folder / "long.mcap")], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    return folder
+
+
+def test_the_sessions_screen_answers_keys_while_a_long_session_is_evaluated(long_session, tmp_path, monkeypatch):
+    """Evaluating against the batch smoother takes seconds; meanwhile keys are answered."""
+    monkeypatch.chdir(tmp_path)
+    rig = Rig(tmp_path)
+    rig.engine.sessions_dir = long_session  # the Sessions screen lists the engine's folder
+
+    async def go():
+        async with rig.app.run_test(size=(100, 30)) as pilot:
+            await rig.settled(pilot)
+            await pilot.press("b")
+            await rig.tick(pilot)
+            await rig.until(pilot, lambda t: "long.mcap" in t)
+            await pilot.press("g", "enter")  # the batch smoother as the reference: seconds of work
+            lat = []
+            while not lat or any(w.is_running for w in rig.app.workers if w.group == "evaluate"):
+                t0 = time.perf_counter()
+                await pilot.press("t" if len(lat) % 2 else "down")  # the map (not yet: a notice) / the list
+                lat.append(time.perf_counter() - t0)
+                await pilot.pause(0.05)
+            assert len(lat) >= 5, f"the evaluation ended after {len(lat)} keys: not long enough to tell"
+            ms = sorted(round(x * 1000) for x in lat)
+            # Pressed through the Pilot, a key costs this app 40-70 ms of its own (a render); in a
+            # thread of the app's process the evaluation held each one up 2 s. Nine in ten under
+            # 100 ms, none over half a second: what a loaded test machine cannot hide.
+            assert ms[int(0.9 * (len(ms) - 1))] < 100 and ms[-1] < 500, ms
+    run_app(go())

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from fieldnav.evaluation import Reference, ecdf, horizontal_errors, metrics
+from fieldnav.bench.evaluation import Reference, ecdf, horizontal_errors, metrics
 
 KEYS = {"mean", "median", "rmse", "std", "max", "p95", "update_us_median", "update_us_p99"}
 ABL = {"rmse_map", "rmse_nomap", "p95_map", "p95_nomap", "inside_forbidden", "through_walls"}
@@ -51,10 +51,10 @@ def test_cli_bench_writes_json(tmp_path):
     assert f"best online ({best}) / batch RMSE: {table[best]['rmse'] / table['batch']['rmse']:.2f}×" in r.stdout
     # --first-seed: the table says which seeds, and seed 7 is another walk (the ESKF alone, in
     # this process: a second whole bench would cost half a minute for one number).
-    from fieldnav.bench import format_table, run_walk
-    from fieldnav.cli import build_parser
-    from fieldnav.settings import PipelineSettings
-    from fieldnav.site import DEMO_SITE, load_site
+    from fieldnav.bench.walks import format_table, run_walk
+    from fieldnav.cli.main import build_parser
+    from fieldnav.core.site import DEMO_SITE, load_site
+    from fieldnav.engine.settings import PipelineSettings
 
     assert build_parser().parse_args(["bench", "--first-seed", "7"]).first_seed == 7
     assert "1 seed (7)" in format_table({**doc, "first_seed": 7})
@@ -73,7 +73,7 @@ def test_cli_bench_writes_json(tmp_path):
 
 def test_gnss_only_walks_withhold_every_uwb_message(demo_site, demo_map):
     """The paper's outdoor column is GNSS+PDR: the bench's GNSS-only run hears no UWB at all."""
-    from fieldnav.bench import format_table, run_walk, summarise
+    from fieldnav.bench.walks import format_table, run_walk, summarise
     from fieldnav.estimators.baselines import GnssRaw, UwbLs
 
     ids, anchors = [a.id for a in demo_site.anchors], demo_site.anchor_array()
@@ -123,7 +123,7 @@ def test_cli_bench_on_random_worlds(tmp_path):
 def test_true_calibration_recovers_a_known_scale_and_bias():
     """The truth the self-calibration is scored against: a walk whose PDR steps are 8 % short
     and whose PDR heading is 6° clockwise of the true direction."""
-    from fieldnav.selfcal import true_calibration
+    from fieldnav.bench.selfcal import true_calibration
     from fieldnav.simulator import Truth
 
     t = np.arange(0.0, 60.0, 0.5)
@@ -152,9 +152,10 @@ def test_cli_latency_bench_reports_each_command(tmp_path):
 def test_the_command_line_does_not_import_the_estimators_to_parse():
     """`fieldnav --help` took 2.5 s: main() imported the engine, scipy.signal and the estimators
     before argparse ran."""
-    code = ("import sys; from fieldnav import cli\n"
+    code = ("import sys; from fieldnav.cli import main as cli\n"
             "try:\n    cli.main(['--help'])\nexcept SystemExit:\n    pass\n"
-            "heavy = [m for m in ('fieldnav.engine', 'fieldnav.settings', 'scipy.signal', 'gtsam') if m in sys.modules]\n"
+            "heavy = [m for m in ('fieldnav.engine.engine', 'fieldnav.engine.settings', 'fieldnav.estimators', "
+            "'scipy.signal', 'gtsam') if m in sys.modules]\n"
             "print(heavy)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from fieldnav.calibration import (
+from fieldnav.core.messages import ImuSample
+from fieldnav.sensing.calibration import (
     CalibrationError,
     Profile,
     Walk,
@@ -15,15 +16,15 @@ from fieldnav.calibration import (
     load_profiles,
     save_profiles,
 )
-from fieldnav.messages import ImuSample
-from fieldnav.simulator import simulate
-from fieldnav.survey import (
+from fieldnav.sensing.survey import (
     SurveyError,
     fit_similarity,
     hdop_map,
     live_check,
     solve_survey,
 )
+from fieldnav.simulator import simulate
+
 
 def calibration_walks(n=3, first=0):
     """30 m walks of one walker on one day (the simulator's gait is not Weinberg: no true K)."""
@@ -48,7 +49,8 @@ def test_three_30m_walks_recover_k_within_2_percent():
     res = combine(walks)
     k_ref = _k_ref()
     err = abs(res.k / k_ref - 1)
-    print(f"K {res.k:.4f} vs {k_ref:.4f} on other walks ({100 * err:.2f} %), walks {[round(k, 4) for k in res.ks]}, spread {res.spread:.4f}")
+    print(f"K {res.k:.4f} vs {k_ref:.4f} on other walks ({100 * err:.2f} %), walks {[round(k, 4) for k in res.ks]}, "
+          f"spread {res.spread:.4f}")
     assert err < 0.02
     assert res.spread < 0.02
 
@@ -181,11 +183,11 @@ def test_calibrate_and_survey_commands_on_recorded_sessions(tmp_path, monkeypatc
     import subprocess
     import sys
 
-    from fieldnav.recorder import Labels, Recorder
-    from fieldnav.runner import run_into
-    from fieldnav.settings import PipelineSettings
+    from fieldnav.core.site import DEMO_SITE, load_site
+    from fieldnav.engine.runner import run_into
+    from fieldnav.engine.settings import PipelineSettings
+    from fieldnav.io.recorder import Labels, Recorder
     from fieldnav.simulator import truth_messages
-    from fieldnav.site import DEMO_SITE, load_site
 
     monkeypatch.setenv("FIELDNAV_CONFIG_DIR", str(tmp_path / "cfg"))
     files = []
@@ -245,7 +247,7 @@ def test_anchor_import_tied_by_similarity(tmp_path):
     import subprocess
     import sys
 
-    from fieldnav.site import DEMO_SITE, load_site
+    from fieldnav.core.site import DEMO_SITE, load_site
 
     for fn in ("demo_site.toml", "demo_buildings.geojson"):
         shutil.copy(DEMO_SITE.parent / fn, tmp_path / fn)
@@ -283,7 +285,7 @@ def test_anchor_import_edits_the_site_in_place_and_says_what_changed(tmp_path):
     import subprocess
     import sys
 
-    from fieldnav.site import DEMO_SITE, load_site
+    from fieldnav.core.site import DEMO_SITE, load_site
 
     for fn in ("demo_site.toml", "demo_buildings.geojson"):
         shutil.copy(DEMO_SITE.parent / fn, tmp_path / fn)
@@ -316,7 +318,7 @@ def test_anchor_import_edits_the_site_in_place_and_says_what_changed(tmp_path):
 
 def test_calibration_walk_doubts():
     """K outside walkers' range, a cadence that is not walking, a walk that was not straight."""
-    from fieldnav.calibration import Walk
+    from fieldnav.sensing.calibration import Walk
 
     amps = (3.0,) * 40
     good = Walk(30.0, amps, cadence=1.8, heading_spread_deg=6.0)

@@ -22,7 +22,7 @@ from drivers.dwm1001 import (
 from drivers.framing import ParseStats
 from drivers.ublox import GnssDecoder, config_message, is_ack_for
 from drivers.xsens import XsensDecoder, decode_mtdata2, frame
-from fieldnav.messages import UwbRange
+from fieldnav.core.messages import UwbRange
 
 
 def _gpsd_logs(realdata):
@@ -355,8 +355,8 @@ def test_decode_command(realdata, tmp_path):
 def test_xsens_orientation_frames_come_out_as_enu(frame_name):
     """An MTi set to NED or NWU: the driver's ImuSample quaternion is still sensor→ENU."""
     from drivers.emulator import encode_mtdata2
-    from fieldnav.messages import ImuSample
-    from fieldnav.orientation import quat_from_euler_enu, quat_to_matrix
+    from fieldnav.core.messages import ImuSample
+    from fieldnav.core.orientation import quat_from_euler_enu, quat_to_matrix
 
     bits = {"ENU": 0, "NED": 4, "NWU": 8}[frame_name]
     q = tuple(float(v) for v in quat_from_euler_enu(0.1, -0.2, 2.0))

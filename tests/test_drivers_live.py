@@ -8,10 +8,10 @@ import pytest
 
 from drivers.emulator import Emulators
 from drivers.serialio import DeviceLink, detect_all, discover
-from fieldnav.bench import online_estimators
-from fieldnav.messages import Estimate, GnssFix, ImuSample, UwbPosition, UwbRanges
-from fieldnav.pdr import PdrConfig
-from fieldnav.pipeline import Pipeline
+from fieldnav.bench.walks import online_estimators
+from fieldnav.core.messages import Estimate, GnssFix, ImuSample, UwbPosition, UwbRanges
+from fieldnav.engine.pipeline import Pipeline
+from fieldnav.sensing.pdr import PdrConfig
 from fieldnav.simulator import simulate
 
 KINDS = (ImuSample, GnssFix, UwbRanges, UwbPosition)

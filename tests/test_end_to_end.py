@@ -1,11 +1,11 @@
 import numpy as np
 
-from fieldnav.bench import run_walk
+from fieldnav.bench.walks import run_walk
 
 
 def test_short_seamless_walk_end_to_end(demo_site, demo_map):
     """Street → doorway → indoor loops → plaza: the ESKF stays close, never inside a forbidden building."""
-    from fieldnav.settings import PipelineSettings
+    from fieldnav.engine.settings import PipelineSettings
 
     r = run_walk("seamless", 7, demo_site, make=PipelineSettings(estimators=["eskf"]).build_estimators,
                  ablation=False, offline=False)

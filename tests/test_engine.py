@@ -9,16 +9,16 @@ import time
 
 import pytest
 
-from fieldnav.engine import CannedSource, Engine
-from fieldnav.engine_server import (
+from fieldnav.engine.engine import CannedSource, Engine
+from fieldnav.engine.runner import replay, simulated_inputs
+from fieldnav.engine.server import (
     EngineClient,
     LocalClient,
     Server,
     engine_alive,
     peer_uid,
 )
-from fieldnav.runner import replay, simulated_inputs
-from fieldnav.sessions import open_session
+from fieldnav.io.sessions import open_session
 
 
 class Clock:
@@ -124,7 +124,7 @@ def test_server_socket_is_private_and_serves_clients(canned, tmp_path, monkeypat
     assert client.request({"cmd": "status"})["ok"]
     # A command that raises what Engine.command does not expect (a bug) answers, and the
     # client stays connected: the exception used to end the connection's handler.
-    monkeypatch.setattr(eng, "_cmd_marker", lambda cmd: 1 / 0)
+    monkeypatch.setitem(eng.commands, "marker", lambda cmd: 1 / 0)
     bad = client.request({"cmd": "marker", "text": "x"})
     assert not bad["ok"] and "ZeroDivisionError" in bad["message"]
     assert client.request({"cmd": "status"})["ok"] and client.connected
@@ -240,8 +240,8 @@ def test_a_broken_site_stops_the_engine_start_with_its_reason(tmp_path):
 def test_options_before_the_command_reach_it():
     """`fieldnav --site S record` records on S: a command's own --site / --demo default must not
     overwrite what was given before the command (argparse's sub-parser defaults do)."""
-    from fieldnav.cli import build_parser
-    from fieldnav.site import DEMO_SITE
+    from fieldnav.cli.main import build_parser
+    from fieldnav.core.site import DEMO_SITE
 
     p = build_parser()
     assert p.parse_args(["--site", "campus.toml", "record", "--headless"]).site == "campus.toml"
@@ -352,8 +352,8 @@ def test_recording_without_devices_is_refused(tmp_path):
 def test_no_devices_no_recording(tmp_path):
     """The app used to record with no devices answering (a 0-s session listed as ok), where
     `record --headless` refuses."""
-    from fieldnav.engine import Engine
-    from fieldnav.site import DEMO_SITE, load_site
+    from fieldnav.core.site import DEMO_SITE, load_site
+    from fieldnav.engine.engine import Engine
 
     eng = Engine(load_site(DEMO_SITE), sources=[], sessions_dir=tmp_path)
     reply = eng.command({"cmd": "start_recording", "labels": {"name": "x"}})
@@ -363,12 +363,12 @@ def test_no_devices_no_recording(tmp_path):
 
 def test_an_implausible_calibration_walk_is_questioned_before_it_is_saved(tmp_path, monkeypatch):
     """A 60-s loop saved as 30 m gave K 0.17, saved and made active without a word."""
-    from fieldnav.engine import Engine
-    from fieldnav.site import DEMO_SITE, load_site
+    from fieldnav.core.site import DEMO_SITE, load_site
+    from fieldnav.engine.engine import Engine
 
     monkeypatch.setenv("FIELDNAV_CONFIG_DIR", str(tmp_path / "cfg"))
     eng = Engine(load_site(DEMO_SITE), sources=[], sessions_dir=tmp_path)
-    eng.calib = [3.0] * 40  # 40 steps of 3 m/s²: 30 m gives K 0.57, 12 m an implausible 0.23
+    eng.calibration.amplitudes = [3.0] * 40  # 40 steps of 3 m/s²: 30 m gives K 0.57, 12 m an implausible 0.23
     reply = eng.command({"cmd": "calib_stop", "distance": 12.0})
     assert reply["ok"] and "warning" in reply["message"] and "outside" in reply["message"]
     first = eng.command({"cmd": "calib_save", "profile": "ann"})
@@ -380,7 +380,7 @@ def test_an_implausible_calibration_walk_is_questioned_before_it_is_saved(tmp_pa
 
 def test_a_cold_start_says_what_it_is_waiting_for(tmp_path, monkeypatch):
     """`fieldnav --demo` waits seconds for a cold engine: the terminal hears each stage."""
-    from fieldnav.engine_server import spawn_engine
+    from fieldnav.engine.server import spawn_engine
 
     monkeypatch.setenv("FIELDNAV_RUNTIME_DIR", str(tmp_path / "rt"))
     monkeypatch.chdir(tmp_path)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import shapely
 
+from fieldnav.core.messages import Decision, GnssFix, Motion, UwbRange, UwbRanges
 from fieldnav.estimators import EnuFix, Eskf, EskfConfig
-from fieldnav.messages import Decision, GnssFix, Motion, UwbRange, UwbRanges
 from fieldnav.estimators.gnss_policy import Start
 
 
@@ -20,7 +20,7 @@ def test_eskf_converges_on_gnss_with_biased_pdr():
     psi_true, bias, step = math.radians(45), math.radians(8), 0.7
     pos = np.zeros(2)
     t = 0.0
-    for k in range(8):  # standing still: a second of consistent fixes starts the filter
+    for _k in range(8):  # standing still: a second of consistent fixes starts the filter
         f.gnss(_fix(t, *(pos + rng.normal(0, 0.3, 2))))
         t += 0.2
     assert f.initialised
@@ -73,7 +73,7 @@ def test_map_constraint_keeps_eskf_out_of_buildings(demo_site, demo_map):
         f.gnss(_fix(k * 0.2, -30.0, -2.0))
     assert f.initialised
     t = 24.0
-    for k in range(10):  # PDR walks straight north, into the hall
+    for _k in range(10):  # PDR walks straight north, into the hall
         t += 0.5
         f.motion(Motion(t, 0.7, 0.0))
         est = f.estimate(t)
@@ -100,11 +100,11 @@ def test_fit_track_recovers_rotation_scale_and_offset():
 def test_multipath_jump_is_rejected_then_released():
     f = Eskf()
     t = 0.0
-    for k in range(8):
+    for _k in range(8):
         f.gnss(_fix(t, 0.0, 0.0))
         t += 0.2
     outs = []
-    for k in range(20):  # a 20 m jump for 4 s while standing
+    for _k in range(20):  # a 20 m jump for 4 s while standing
         outs += f.gnss(_fix(t, 20.0, 0.0))
         t += 0.2
     assert all(o.decision is Decision.REJECTED and "jump" in o.reason for o in outs if o.source == "gnss")
@@ -119,7 +119,7 @@ def _open_sky_walk(est_list, seed=5, steps=240):
     rng = np.random.default_rng(seed)
     t, pos, psi = 0.0, np.zeros(2), math.radians(30)
     truth = []
-    for k in range(8):  # standing: a second of fixes starts every back-end
+    for _k in range(8):  # standing: a second of fixes starts every back-end
         for f in est_list:
             f.gnss(_fix(t, *(pos + rng.normal(0, 0.5, 2))))
         t += 0.2
@@ -186,7 +186,7 @@ def test_pf_survives_total_weight_collapse():
     pf = ParticleFilter()
     _open_sky_walk([pf], steps=40)
     t = 100.0
-    for k in range(40):  # the walker is suddenly 300 m away: no particle explains it
+    for _k in range(40):  # the walker is suddenly 300 m away: no particle explains it
         pf.gnss(_fix(t, 300.0, 300.0))
         t += 0.2
     assert pf.stats["reseeds"] >= 1
@@ -309,7 +309,7 @@ def test_start_at_a_facade_is_moved_out_of_the_building_the_multipath_threw_it_i
     f = Eskf(map_constraint=demo_map)
     rng = np.random.default_rng(2)
     t, e, out = 0.0, -45.0, []
-    for k in range(60):
+    for _k in range(60):
         t += 0.5
         e += 0.7
         f.motion(Motion(t, 0.7, math.pi / 2))
@@ -348,7 +348,7 @@ def test_fgo_map_factor_pushes_across_the_facade_only(demo_map):
     matches finite differences, it is silent outside, and it says nothing along the façade."""
     import gtsam
 
-    from fieldnav.estimators.graph import map_factor
+    from fieldnav.estimators.factors import map_factor
 
     poly = demo_map.forbidden.geoms[0] if hasattr(demo_map.forbidden, "geoms") else demo_map.forbidden
     c = poly.representative_point()
@@ -461,7 +461,7 @@ def test_fgo_step_heading_is_gaussian_outdoors_and_robust_indoors():
     import gtsam
 
     from fieldnav.estimators import Fgo
-    from fieldnav.estimators.graph import S, X, pdr_factor
+    from fieldnav.estimators.factors import S, X, pdr_factor
 
     v = gtsam.Values()
     v.insert(X(0), gtsam.Pose2(1.0, 2.0, 0.3))
@@ -526,7 +526,7 @@ def test_fgo_conditioning_factor_gives_the_node_the_moments():
     the map's truncation, as a factor the smoother can keep."""
     import gtsam
 
-    from fieldnav.estimators.graph import conditioning_factor
+    from fieldnav.estimators.factors import conditioning_factor
 
     mu, P = np.array([1.0, 2.0]), np.array([[4.0, 1.0], [1.0, 3.0]])
     m, C = np.array([2.5, 1.2]), np.array([[1.5, 0.2], [0.2, 1.0]])
@@ -659,8 +659,8 @@ def test_fgo_restart_keeps_the_joint_distribution_of_position_error_and_scale():
     import gtsam
 
     from fieldnav.estimators import Fgo
+    from fieldnav.estimators.factors import G, S, X
     from fieldnav.estimators.gnss_policy import Start
-    from fieldnav.estimators.graph import G, S, X
 
     f = Fgo()
     f._start(Start(0.0, 0.0, 0.0, 2.0))
@@ -707,7 +707,7 @@ def test_fgo_bound_range_factor_error_and_jacobians():
     excess distance otherwise, with Jacobians that match finite differences on Pose2's chart."""
     import gtsam
 
-    from fieldnav.estimators.graph import range_bound_error
+    from fieldnav.estimators.factors import range_bound_error
 
     noise = gtsam.noiseModel.Isotropic.Sigma(1, 1.0)
     f = gtsam.CustomFactor(noise, [gtsam.symbol("x", 0), gtsam.symbol("l", 0)], range_bound_error(5.0))
@@ -742,11 +742,11 @@ def test_ranges_through_the_envelope_do_not_hold_a_walker_outside_off(demo_site,
                 ParticleFilter(ids, anchors, demo_map, walls=walls)):
         rng = np.random.default_rng(0)
         t, pos, errs = 0.0, np.array([-5.0, -8.0]), []
-        for k in range(8):  # standing: a second of fixes starts every back-end
+        for _k in range(8):  # standing: a second of fixes starts every back-end
             est.gnss(_fix(t, *(pos + rng.normal(0, 0.5, 2))))
             t += 0.2
         for k in range(80):  # eastwards, a step every 0.5 s, ranges at 10 Hz, a fix per step
-            for j in range(5):
+            for _j in range(5):
                 t += 0.1
                 d = np.sqrt(((anchors[:, :2] - pos) ** 2).sum(1) + (1.3 - anchors[:, 2]) ** 2) + 3.0
                 est.uwb_ranges(UwbRanges(t, tuple(UwbRange(i, float(r)) for i, r in zip(ids, d))))
@@ -765,7 +765,7 @@ def test_ranges_never_let_a_back_end_claim_more_than_one_set_knows():
     once the ranges stop for longer than FLOOR_HOLD the floor goes with them."""
     from fieldnav.estimators import Fgo, ParticleFilter
     from fieldnav.estimators.base import FLOOR_HOLD
-    from fieldnav.uwb import UwbConfig, predict_ranges
+    from fieldnav.sensing.uwb import UwbConfig, predict_ranges
 
     anchors = np.array([[0, 0, 2.6], [30, 0, 2.6], [30, 20, 2.6], [0, 20, 2.6]], float)
     ids, p, cfg = ["A", "B", "C", "D"], np.array([12.0, 7.0]), UwbConfig()
@@ -922,7 +922,7 @@ def test_a_state_whose_gnss_error_absorbed_an_offset_is_re_acquired():
         f.P[4, 4] = f.P[5, 5] = 0.3**2
         rng = np.random.default_rng(2)
         t, e, out = 0.0, 0.0, []
-        for k in range(120):
+        for _k in range(120):
             t += 0.5
             e += 0.7
             f.motion(Motion(t, 0.7, math.pi / 2))
@@ -955,7 +955,7 @@ def test_fgo_step_scale_is_held_within_its_bounds():
     f = Fgo()
     f._start(Start(0.0, 0.0, 0.0, 0.3))
     t = 0.0
-    for k in range(150):
+    for _k in range(150):
         t += 0.5
         f.motion(Motion(t, 0.7, math.pi / 2))
         f.gnss(_fix(t, 0.0, 0.0))

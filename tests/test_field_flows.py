@@ -7,12 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fieldnav.calibration import amplitudes_from_imu, k_from_walk, load_profiles
-from fieldnav.engine import CannedSource, Engine
-from fieldnav.engine_server import LocalClient
-from fieldnav.messages import ImuSample, UwbRange, UwbRanges
+from fieldnav.core.messages import ImuSample, UwbRange, UwbRanges
+from fieldnav.core.site import DEMO_SITE, load_site
+from fieldnav.engine.engine import CannedSource, Engine
+from fieldnav.engine.server import LocalClient
+from fieldnav.sensing.calibration import amplitudes_from_imu, k_from_walk, load_profiles
 from fieldnav.simulator import simulate
-from fieldnav.site import DEMO_SITE, load_site
 from screens.app import FieldnavApp
 
 
@@ -69,12 +69,12 @@ def test_calibration_walk_flow_saves_a_profile_that_persists(config, tmp_path):
             dist.value = "0"
             await pilot.press("ctrl+e")  # a zero distance: refused, the walk goes on
             await rig.tick(pilot)
-            assert rig.engine.calib is not None and not rig.engine.calib_walks
+            assert rig.engine.calibration.amplitudes is not None and not rig.engine.calibration.walks
             dist.value = "30"
             await pilot.press("ctrl+e")
             await rig.tick(pilot)
-            assert len(rig.engine.calib_walks) == 1
-            k = rig.engine.calib_walks[0].k
+            assert len(rig.engine.calibration.walks) == 1
+            k = rig.engine.calibration.walks[0].k
             assert abs(k / library_k(imu) - 1) < 0.01 and "walk 1" in rig.text()
             rig.app.screen.query_one("#profile").value = "anna"
             await pilot.press("ctrl+s")
@@ -131,12 +131,12 @@ def test_survey_flow_solves_flags_and_saves_into_the_site(config, tmp_path):
             assert "P8:" in rig.text()
             await pilot.press("ctrl+o")  # only two (coinciding) points typed: refused, nothing changes
             await rig.tick(pilot)
-            assert not rig.engine.survey_results
+            assert not rig.engine.survey.results
             scr.query_one("#points").text = "\n".join(f"{n},{e},{no}" for n, e, no in SURVEY)
             scr.query_one("#tapes").value = "0A01,0A02,29.0"
             await pilot.press("ctrl+o")
             await rig.tick(pilot)
-            res = {r.id: r for r in rig.engine.survey_results}
+            res = {r.id: r for r in rig.engine.survey.results}
             assert len(res) == 6 and "mis-entered" in res["0A06"].flag
             assert all(np.hypot(r.e - true[r.id][0], r.n - true[r.id][1]) < 0.05 for r in res.values())
             await pilot.press("ctrl+g")
@@ -159,7 +159,7 @@ def test_survey_refuses_too_few_points_and_changes_nothing(config, tmp_path):
     eng.pump()
     eng.command({"cmd": "survey_stop"})
     reply = eng.command({"cmd": "survey_solve", "points": {"P1": [1.5, 1.5, 1.2]}})
-    assert not reply["ok"] and "at least 3" in reply["message"] and not eng.survey_results
+    assert not reply["ok"] and "at least 3" in reply["message"] and not eng.survey.results
     assert not eng.command({"cmd": "survey_save"})["ok"]
     assert not eng.command({"cmd": "survey_start", "point": ""})["ok"]
     assert not eng.command({"cmd": "calib_stop", "distance": 30})["ok"]
@@ -219,7 +219,7 @@ def test_calibration_distance_from_fixes(config, tmp_path):
             eng.tracks["uwb"].add(t_now[0], end[0], end[1], 0.0)
             eng.tracks["gnss"].add(t_now[0], end[0], end[1], 0.0)
     reply = eng.command({"cmd": "calib_stop", "distance": "gnss"})
-    assert not reply["ok"] and "50 m" in reply["message"] and eng.calib is not None
+    assert not reply["ok"] and "50 m" in reply["message"] and eng.calibration.amplitudes is not None
     reply = eng.command({"cmd": "calib_stop", "distance": "uwb"})
     assert reply["ok"], reply
-    assert eng.calib_walks[0].distance == pytest.approx(30.0) and abs(reply["k"] / library_k(imu) - 1) < 0.01
+    assert eng.calibration.walks[0].distance == pytest.approx(30.0) and abs(reply["k"] / library_k(imu) - 1) < 0.01

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from fieldnav.frame import LocalFrame
-from fieldnav.orientation import (
+from fieldnav.core.frame import LocalFrame
+from fieldnav.core.orientation import (
     heading_from_quat,
     psi_to_enu_yaw,
     quat_from_euler_enu,

@@ -20,7 +20,7 @@ from drivers.dwm1001 import (
 )
 from drivers.ublox import GnssDecoder, config_message
 from drivers.xsens import XsensDecoder, frame
-from fieldnav.messages import UwbRange
+from fieldnav.core.messages import UwbRange
 from tests.conftest import REALDATA
 
 DECODERS = {"ublox": GnssDecoder, "xsens": XsensDecoder, "lec": LecDecoder, "tlv": TlvDecoder, "dwm": DwmDecoder}

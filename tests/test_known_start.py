@@ -7,12 +7,12 @@ import sys
 import numpy as np
 import pytest
 
-from fieldnav.mapconstraint import MapConstraint
-from fieldnav.messages import Decision, Estimate, Gating
-from fieldnav.pdr import PdrConfig
-from fieldnav.settings import PipelineSettings, SettingsError, StartPoint, start_point
+from fieldnav.core.mapconstraint import MapConstraint
+from fieldnav.core.messages import Decision, Estimate, Gating
+from fieldnav.core.site import SiteError, load_site
+from fieldnav.engine.settings import PipelineSettings, SettingsError, StartPoint, start_point
+from fieldnav.sensing.pdr import PdrConfig
 from fieldnav.simulator import simulate
-from fieldnav.site import SiteError, load_site
 
 
 def test_site_survey_points_are_read_and_checked(demo_site, tmp_path):
@@ -109,7 +109,7 @@ def test_record_with_a_known_start_labels_it_and_replays_it(tmp_path):
     fieldnav("record", "--headless", "--simulate", "indoor", "--fast", "--duration", "40", "--estimators", "eskf",
              "--start", "indoor-start", "-o", "a.mcap")
     fieldnav("replay", "a.mcap", "-o", "b.mcap")
-    from fieldnav.sessions import open_session
+    from fieldnav.io.sessions import open_session
 
     a, b = open_session(tmp_path / "a.mcap"), open_session(tmp_path / "b.mcap")
     assert a.labels["start"] == "indoor-start (4.00, 4.00) ± 0.5 m" == b.labels["start"]
@@ -118,7 +118,7 @@ def test_record_with_a_known_start_labels_it_and_replays_it(tmp_path):
 
 
 def test_the_known_start_table_reads_per_walk_and_median():
-    from fieldnav.startbench import format_known_start
+    from fieldnav.bench.start import format_known_start
 
     cell = lambda f, m, r: {"first_t": f, "max_first_minute": m, "rmse": r}  # noqa: E731
     walk = lambda w, s, k: {"world": w, "seed": s, "fixes": {n: cell(20.0, 9.0 + k, 2.0) for n in ("eskf", "fgo", "pf")},  # noqa: E731
@@ -133,7 +133,7 @@ def test_the_known_start_table_reads_per_walk_and_median():
 
 
 def test_a_start_west_or_south_of_the_origin_needs_no_equals_sign():
-    from fieldnav.cli import _join_points, build_parser
+    from fieldnav.cli.main import _join_points, build_parser
 
     args = build_parser().parse_args(_join_points(["record", "--headless", "--start", "-3,10", "--start-sd", "1"]))
     assert args.start == "-3,10" and args.start_sd == 1.0

@@ -5,11 +5,11 @@ import struct
 
 import pytest
 
-from fieldnav.live import LiveError, LiveServer
-from fieldnav.mapconstraint import MapConstraint
-from fieldnav.messages import GroundTruth
-from fieldnav.pdr import PdrConfig
-from fieldnav.settings import PipelineSettings
+from fieldnav.core.mapconstraint import MapConstraint
+from fieldnav.core.messages import GroundTruth
+from fieldnav.engine.live import LiveError, LiveServer
+from fieldnav.engine.settings import PipelineSettings
+from fieldnav.sensing.pdr import PdrConfig
 from fieldnav.simulator import simulate
 
 websockets = pytest.importorskip("websockets.sync.client")
@@ -30,8 +30,8 @@ def _walk(seconds):
 
 
 def _recorded_schemas(tmp_path, run, items):
-    from fieldnav.recorder import Labels, Recorder
-    from fieldnav.sessions import open_session
+    from fieldnav.io.recorder import Labels, Recorder
+    from fieldnav.io.sessions import open_session
 
     rec = Recorder(tmp_path / "s.mcap", run.site, PipelineSettings(), Labels("s"), epoch_offset=1.8e9, start_t=0.0)
     for it in items:

@@ -1,6 +1,6 @@
 import numpy as np
 
-from fieldnav.messages import Decision
+from fieldnav.core.messages import Decision
 
 
 def test_point_tests_match_shapely(demo_map):
@@ -32,7 +32,7 @@ def test_fix_decisions(demo_map):
     assert not demo_map.is_forbidden(prj.e, prj.n) and "projected" in prj.gating.reason
     deep = demo_map.check_fix(1.0, -30.0, 12.0)
     assert deep.gating.decision is Decision.REJECTED
-    from fieldnav.mapconstraint import MapConstraint
+    from fieldnav.core.mapconstraint import MapConstraint
 
     rej = MapConstraint.__new__(MapConstraint)
     rej.__dict__.update(demo_map.__dict__, mode="reject")
@@ -53,7 +53,7 @@ def test_steps_through_walls_are_found_and_doorways_let_them_pass(demo_site, dem
     wall) however the steps lie, and a step through the doorway is not through a wall."""
     import numpy as np
 
-    from fieldnav.uwb import count_crossings
+    from fieldnav.core.geometry import count_crossings
 
     rng = np.random.default_rng(4)
     walls = demo_site.wall_segments()

@@ -6,9 +6,9 @@ import os
 import signal
 import time
 
-from fieldnav.messages import Decision, Estimate, Gating, Step
-from fieldnav.parallel import ParallelPipeline, plan
-from fieldnav.settings import PipelineSettings
+from fieldnav.core.messages import Decision, Estimate, Gating, Step
+from fieldnav.engine.parallel import ParallelPipeline, plan
+from fieldnav.engine.settings import PipelineSettings
 from fieldnav.simulator import simulate
 
 
@@ -42,7 +42,7 @@ def test_workers_compute_exactly_what_one_process_does(demo_site):
 
 
 def test_a_worker_that_dies_is_restarted_and_its_back_end_starts_again(demo_site, monkeypatch):
-    monkeypatch.setattr("fieldnav.parallel.MAX_RESTARTS", 1)
+    monkeypatch.setattr("fieldnav.engine.parallel.MAX_RESTARTS", 1)
     run = simulate("outdoor", 1, demo_site, distance=260.0)
     msgs = [m for m in run.messages() if m.t <= 170.0]
     pipe = ParallelPipeline(PipelineSettings(estimators=["eskf", "fgo"]), demo_site, [["eskf"], ["fgo"]])
@@ -72,12 +72,12 @@ def test_a_worker_that_dies_is_restarted_and_its_back_end_starts_again(demo_site
 
 
 def test_engine_records_with_workers_and_the_replay_reproduces_it(tmp_path, monkeypatch):
-    from fieldnav.engine import CannedSource, Engine
-    from fieldnav.engine_server import LocalClient
-    from fieldnav.runner import replay, simulated_inputs
-    from fieldnav.sessions import open_session
+    from fieldnav.engine.engine import CannedSource, Engine
+    from fieldnav.engine.runner import replay, simulated_inputs
+    from fieldnav.engine.server import LocalClient
+    from fieldnav.io.sessions import open_session
 
-    monkeypatch.setattr("fieldnav.parallel.os.cpu_count", lambda: 2)  # the FGO apart, on any machine
+    monkeypatch.setattr("fieldnav.engine.parallel.os.cpu_count", lambda: 2)  # the FGO apart, on any machine
     run, msgs = simulated_inputs("indoor", 0, 60.0)
     clock = type("Clock", (), {"t": 0.0, "__call__": lambda self: self.t})()
     eng = Engine(run.site, sources=[CannedSource("sim", list(msgs), clock)], clock=clock, mode="canned",

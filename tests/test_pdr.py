@@ -3,12 +3,14 @@ import math
 import numpy as np
 import pytest
 
-from fieldnav.messages import ImuSample
-from fieldnav.orientation import psi_to_enu_yaw, quat_from_euler_enu
-from fieldnav.pdr import G, PdrConfig, StepDetector, count_steps
+from fieldnav.core.messages import ImuSample
+from fieldnav.core.orientation import psi_to_enu_yaw, quat_from_euler_enu
+from fieldnav.sensing.pdr import G, PdrConfig, StepDetector, count_steps
+
+PSI_60 = math.radians(60)
 
 
-def _synthetic_walk(n_steps=60, f=1.9, amp=5.0, psi=math.radians(60), fs=100.0, noise=0.1, seed=0):
+def _synthetic_walk(n_steps=60, f=1.9, amp=5.0, psi=PSI_60, fs=100.0, noise=0.1, seed=0):
     rng = np.random.default_rng(seed)
     t = np.arange(0, 2 + n_steps / f + 2, 1 / fs)
     walking = (t > 2) & (t < 2 + n_steps / f)

@@ -2,8 +2,7 @@ import math
 
 import numpy as np
 
-from fieldnav.estimators import EnuFix, Eskf, GnssRaw
-from fieldnav.messages import (
+from fieldnav.core.messages import (
     Decision,
     Estimate,
     Gating,
@@ -13,8 +12,9 @@ from fieldnav.messages import (
     UwbRange,
     UwbRanges,
 )
-from fieldnav.pdr import G
-from fieldnav.pipeline import Pipeline
+from fieldnav.engine.pipeline import Pipeline
+from fieldnav.estimators import EnuFix, Eskf, GnssRaw
+from fieldnav.sensing.pdr import G
 
 
 def test_bad_messages_are_logged_rejections(demo_site):
@@ -84,7 +84,7 @@ def test_estimates_carry_their_own_time(demo_site):
 
 
 def test_push_and_pull_are_identical_and_deterministic(demo_site, demo_map):
-    from fieldnav.bench import online_estimators
+    from fieldnav.bench.walks import online_estimators
     from fieldnav.simulator import simulate
 
     run = simulate("seamless", 2, demo_site)
@@ -112,7 +112,7 @@ def test_push_and_pull_are_identical_and_deterministic(demo_site, demo_map):
 def test_settings_overrides_parse_types_and_refuse_unknown_names():
     import pytest
 
-    from fieldnav.settings import PipelineSettings, SettingsError
+    from fieldnav.engine.settings import PipelineSettings, SettingsError
 
     s = PipelineSettings().with_overrides(["fgo.window_steps=20", "pdr.k=0.48", "fgo.bridge=false", "pf.n=500"])
     assert s.fgo.window_steps == 20 and s.pdr.k == 0.48 and s.fgo.bridge is False and s.pf.n == 500

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from drivers.emulator import write_captures
-from fieldnav.messages import GnssFix, ImuSample, UwbPosition, UwbRanges
-from fieldnav.recorder import Labels, Recorder
-from fieldnav.runner import replay, run_into, simulated_inputs
-from fieldnav.sessions import open_session
-from fieldnav.settings import PipelineSettings
+from fieldnav.core.messages import GnssFix, ImuSample, UwbPosition, UwbRanges
+from fieldnav.engine.runner import replay, run_into, simulated_inputs
+from fieldnav.engine.settings import PipelineSettings
+from fieldnav.io.recorder import Labels, Recorder
+from fieldnav.io.sessions import open_session
 
 KINDS = (ImuSample, GnssFix, UwbRanges, UwbPosition)
 

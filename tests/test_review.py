@@ -8,14 +8,14 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from fieldnav.bench import online_estimators, run_walk
-from fieldnav.evaluation import metrics
-from fieldnav.recorder import Labels, Recorder
-from fieldnav.review import evaluate, export
-from fieldnav.rosbag import read_bag
-from fieldnav.runner import replay, run_into, simulated_inputs
-from fieldnav.sessions import open_session
-from fieldnav.settings import PipelineSettings
+from fieldnav.bench.evaluation import metrics
+from fieldnav.bench.review import evaluate, export
+from fieldnav.bench.walks import online_estimators, run_walk
+from fieldnav.engine.runner import replay, run_into, simulated_inputs
+from fieldnav.engine.settings import PipelineSettings
+from fieldnav.io.recorder import Labels, Recorder
+from fieldnav.io.rosbag import read_bag
+from fieldnav.io.sessions import open_session
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +54,7 @@ def test_eval_command_json_and_plots(indoor, tmp_path):
 
 
 def test_eval_without_matplotlib_gives_its_tables_and_a_one_line_hint(indoor, tmp_path):
-    code = ("import sys; sys.modules['matplotlib'] = None; from fieldnav.cli import main; "
+    code = ("import sys; sys.modules['matplotlib'] = None; from fieldnav.cli.main import main; "
             f"sys.exit(main(['eval', {str(indoor)!r}, '--plots', {str(tmp_path)!r}]))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
@@ -76,7 +76,7 @@ def test_file_references_give_the_same_numbers(indoor, tmp_path):
     assert evaluate(s, str(enu))["estimators"]["eskf"]["rmse"] == base
     assert evaluate(s, str(ll))["estimators"]["eskf"]["rmse"] == pytest.approx(base, abs=1e-6)
     assert evaluate(s, str(tum))["estimators"]["eskf"]["rmse"] == pytest.approx(base, abs=1e-5)  # UNIX-time rounding
-    from fieldnav.sessions import SessionError
+    from fieldnav.io.sessions import SessionError
 
     with pytest.raises(SessionError, match="neither a file nor a topic"):
         evaluate(s, "/nosuch/ref.csv")  # an absolute path that is not there is not "an empty topic"
@@ -99,7 +99,7 @@ def test_the_batch_smoother_as_the_reference(indoor, demo_site):
     assert res["reference"] == "batch"
     walk = run_walk("indoor", 0, demo_site, make=lambda site, mc: [], ablation=False, baselines=False)  # the batch only
     batch = walk.trajectories["batch"]
-    from fieldnav.evaluation import Reference, estimates_array, horizontal_errors
+    from fieldnav.bench.evaluation import Reference, estimates_array, horizontal_errors
 
     want = horizontal_errors(estimates_array(s.estimates()["fgo"]), Reference(batch[:, 0], batch[:, 1], batch[:, 2]))
     assert res["estimators"]["fgo"]["rmse"] == pytest.approx(float(np.sqrt(np.mean(want**2))), rel=1e-6)
@@ -179,9 +179,9 @@ def test_references_from_elsewhere_a_local_frame_an_rtk_bag_and_another_clock(in
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from fieldnav.frame import LocalFrame
-    from fieldnav.sessions import SessionError
-    from fieldnav.rosbag import FIX_TYPE, navsat_msg
+    from fieldnav.core.frame import LocalFrame
+    from fieldnav.io.rosbag import FIX_TYPE, navsat_msg
+    from fieldnav.io.sessions import SessionError
 
     s = open_session(indoor)
     truth = np.array([(d["t"], d["e"], d["n"]) for _, d, _ in s.messages(topics=["/truth"])])
@@ -220,7 +220,7 @@ def test_references_from_elsewhere_a_local_frame_an_rtk_bag_and_another_clock(in
     late = tmp_path / "late.csv"
     late.write_text("t,e,n\n" + "\n".join(f"{float(t) + 0.7!r},{float(e)!r},{float(n)!r}" for t, e, n in truth))
     assert evaluate(s, str(late))["estimators"]["eskf"]["rmse"] > base + 0.05
-    from fieldnav.evaluation import ReferenceFileError
+    from fieldnav.bench.evaluation import ReferenceFileError
 
     far = tmp_path / "far.csv"
     far.write_text("t,e,n\n" + "\n".join(f"{float(t) + 1000.0!r},{float(e)!r},{float(n)!r}" for t, e, n in truth))

@@ -8,15 +8,16 @@ import sys
 import numpy as np
 import pytest
 from rosbags.rosbag1 import Writer as Writer1
-from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from fieldnav.messages import GnssFix, ImuSample, UwbRange, UwbRanges
-from fieldnav.recorder import Labels, Recorder
-from fieldnav.rosbag import FIX_TYPE, IMU_TYPE, AnchorIds, imu_msg, navsat_msg, read_bag, uwb_layout
-from fieldnav.runner import run_into, simulated_inputs
-from fieldnav.sessions import SessionError, open_session
-from fieldnav.settings import PipelineSettings
+from fieldnav.core.messages import GnssFix, ImuSample, UwbRange, UwbRanges
+from fieldnav.engine.runner import run_into, simulated_inputs
+from fieldnav.engine.settings import PipelineSettings
+from fieldnav.io.recorder import Labels, Recorder
+from fieldnav.io.rosbag import FIX_TYPE, IMU_TYPE, AnchorIds, imu_msg, navsat_msg, read_bag, uwb_layout
+from fieldnav.io.sessions import SessionError, open_session
 
 ARRAYS_TYPE, EACH_TYPE = "field_uwb/msg/RangeArray", "field_uwb/msg/AnchorRange"
 ARRAYS_DEF = "std_msgs/Header header\nstring[] anchor_ids\nfloat64[] ranges\n"
@@ -50,7 +51,7 @@ def _store(ros1: bool = False):
 
 def _uwb_messages(store, when: float, m: UwbRanges, style: str, anchors: dict):
     """The epoch as the bag's UWB message(s), spelling the anchor ids another way."""
-    from fieldnav.rosbag import _header
+    from fieldnav.io.rosbag import _header
 
     hdr = _header(store, EPOCH + m.t_device, "uwb")
     if style == "arrays":

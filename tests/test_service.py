@@ -50,7 +50,7 @@ def test_install_writes_a_valid_unit_and_rules_and_removes_them(home):
 
 
 def test_the_unit_quotes_paths_with_spaces_and_percent_signs(tmp_path):
-    from fieldnav.cli_service import unit_text
+    from fieldnav.cli.service import unit_text
 
     unit = tmp_path / "fieldnav-engine.service"
     unit.write_text(unit_text(tmp_path / "my site" / "s%1.toml", tmp_path / "x y%" / "sessions"))

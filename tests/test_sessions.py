@@ -15,10 +15,10 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
-from fieldnav.recorder import Labels, Recorder, RecorderError
-from fieldnav.runner import replay, run_into, simulated_inputs
-from fieldnav.sessions import SessionError, list_sessions, open_session, recover
-from fieldnav.settings import PipelineSettings
+from fieldnav.engine.runner import replay, run_into, simulated_inputs
+from fieldnav.engine.settings import PipelineSettings
+from fieldnav.io.recorder import Labels, Recorder, RecorderError
+from fieldnav.io.sessions import SessionError, list_sessions, open_session, recover
 
 FOXGLOVE_NAMES = {"foxglove.LocationFix", "foxglove.PoseInFrame", "foxglove.GeoJSON", "foxglove.Log",
                   "foxglove.SceneUpdate"}
@@ -68,7 +68,7 @@ def test_labels_settings_and_site_travel_with_the_session(session):
     s = open_session(path)
     assert s.labels["name"] == "t" and s.labels["scenario"] == "seamless" and s.labels["operator"] == "tester"
     assert float(s.labels["k"]) == 0.43 and s.labels["k_unit"] == "m/s2"
-    assert s.settings.pdr.k == 0.43 and s.settings.estimators == ["eskf", "fgo", "pf"]
+    assert s.settings["pdr"]["k"] == 0.43 and s.settings["estimators"] == ["eskf", "fgo", "pf"]
     site = s.site()
     assert site.allowed_id == run.site.allowed_id and [a.id for a in site.anchors] == [a.id for a in run.site.anchors]
     assert s.complete
@@ -89,7 +89,7 @@ def test_replay_reproduces_the_estimates_bit_for_bit(session, tmp_path):
     changed = tmp_path / "changed.mcap"
     replay(open_session(path), changed, ["eskf"], ["pdr.k=0.40"])
     c = open_session(changed)
-    assert set(c.estimates()) == {"eskf"} and c.settings.pdr.k == 0.40
+    assert set(c.estimates()) == {"eskf"} and c.settings["pdr"]["k"] == 0.40
     assert c.estimates()["eskf"][-1].e != a["eskf"][-1].e
 
 
@@ -256,8 +256,8 @@ def test_a_cut_off_copy_is_read_up_to_the_cut(session, tmp_path):
 
 
 def test_nan_survives_the_round_trip():
-    from fieldnav.codec import decode, encode
-    from fieldnav.messages import GnssFix
+    from fieldnav.core.codec import decode, encode
+    from fieldnav.core.messages import GnssFix
 
     fix = GnssFix(1.0, 60.0, 24.0, 10.0, math.nan)
     back = decode("GnssFix", json.loads(json.dumps(encode(fix))))
@@ -301,7 +301,7 @@ def test_replay_never_overwrites_its_session_or_an_existing_file(session, tmp_pa
     res = _cli("replay", path, "-o", out, "--estimators", "eskf", "--force")
     assert res.returncode == 0, res.stderr
     s = open_session(out)
-    assert s.complete and s.settings.estimators == ["eskf"]
+    assert s.complete and s.settings["estimators"] == ["eskf"]
     assert not list(tmp_path.glob(".*.partial"))
 
 
@@ -350,7 +350,7 @@ def test_recover_refuses_a_file_without_a_session(tmp_path):
 
 def test_settings_out_of_range_are_refused_in_one_line(session, tmp_path):
     """`--set pf.n=0` used to end in `math domain error` and a 0-byte file."""
-    from fieldnav.settings import SettingsError
+    from fieldnav.engine.settings import SettingsError
 
     for bad, words in (("pf.n=0", "pf.n must be at least 10"), ("pf.n=-5", "at least 10"),
                        ("eskf.gnss.white_sigma=-1", "more than 0"), ("pf.gnss_outlier=2", "between 0.0 and 1.0"),

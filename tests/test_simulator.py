@@ -4,7 +4,7 @@ import sys
 import numpy as np
 import shapely
 
-from fieldnav.messages import GnssFix, ImuSample, UwbPosition, UwbRanges
+from fieldnav.core.messages import GnssFix, ImuSample, UwbPosition, UwbRanges
 from fieldnav.simulator import get_world, simulate
 
 
@@ -13,8 +13,8 @@ def test_the_simulator_imports_nothing_of_the_estimators():
     has none of their modules loaded."""
     code = ("import sys; from fieldnav.simulator import simulate; r = simulate('seamless', 0, 3); "
             "list(r.messages()); r.site; "
-            "bad = [m for m in sys.modules if m.startswith(('fieldnav.estimators', 'fieldnav.uwb', "
-            "'fieldnav.mapconstraint', 'fieldnav.pdr', 'fieldnav.evaluation'))]; print(','.join(bad))")
+            "bad = [m for m in sys.modules if m.startswith(('fieldnav.estimators', 'fieldnav.sensing', "
+            "'fieldnav.core.mapconstraint', 'fieldnav.bench'))]; print(','.join(bad))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "", out.stdout

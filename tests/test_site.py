@@ -2,8 +2,8 @@ import json
 
 import pytest
 
-from fieldnav.footprints import MapFileError, load_footprints, parse_footprints
-from fieldnav.site import SiteError, load_site
+from fieldnav.core.footprints import MapFileError, load_footprints, parse_footprints
+from fieldnav.core.site import SiteError, load_site
 
 
 def test_real_osm_files_load(realdata):
@@ -54,7 +54,7 @@ def test_demo_site(demo_site):
     # The doorway is a gap in the Lab's wall: line of sight passes through it.
     import numpy as np
 
-    from fieldnav.uwb import count_crossings
+    from fieldnav.core.geometry import count_crossings
 
     segs = demo_site.wall_segments()
     assert count_crossings(np.array([15.0, -3.0]), np.array([15.0, 3.0]), segs) == 0
@@ -62,7 +62,7 @@ def test_demo_site(demo_site):
 
 
 def _site(tmp_path, allowed='"way/-101"', extra=""):
-    from fieldnav.site import DEMO_SITE
+    from fieldnav.core.site import DEMO_SITE
 
     (tmp_path / "b.geojson").write_bytes((DEMO_SITE.parent / "demo_buildings.geojson").read_bytes())
     p = tmp_path / "s.toml"

@@ -5,8 +5,8 @@ import sys
 
 import pytest
 
-from fieldnav.footprints import parse_footprints
-from fieldnav.site import load_site
+from fieldnav.core.footprints import parse_footprints
+from fieldnav.core.site import load_site
 
 
 def _cli(*args, cwd=None):
@@ -90,7 +90,7 @@ def test_an_import_on_a_site_made_from_real_osm_buildings(realdata, tmp_path):
     r = _cli("import", bag, "--site", site, "-o", tmp_path / "walk.mcap")
     assert r.returncode == 0, r.stderr
     assert "used as imu" in r.stdout and "used as mag" in r.stdout
-    from fieldnav.sessions import open_session
+    from fieldnav.io.sessions import open_session
 
     s = open_session(tmp_path / "walk.mcap")
     assert s.site().allowed_id == allowed and len(list(s.inputs())) > 2000

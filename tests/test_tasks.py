@@ -6,8 +6,8 @@ import sys
 
 import pytest
 
-from fieldnav.bench import bench_worlds
-from fieldnav.tasks import Task, failures, run_tasks
+from fieldnav.bench.tasks import Task, failures, run_tasks
+from fieldnav.bench.walks import bench_worlds
 
 
 def test_tasks_on_a_local_cluster_match_serial_and_a_failure_keeps_the_rest():
@@ -59,9 +59,9 @@ def sessions(tmp_path_factory):
 
 
 def test_sweep_over_sessions_one_table_per_value_and_the_recorded_value_reproduces_eval(sessions):
-    from fieldnav.review import evaluate
-    from fieldnav.sessions import open_session
-    from fieldnav.sweep import sweep
+    from fieldnav.bench.review import evaluate
+    from fieldnav.bench.sweep import sweep
+    from fieldnav.io.sessions import open_session
 
     _, paths = sessions
     res = sweep(paths, ["eskf.uwb_temper=0.3,1.0"], serial=True, progress=False)

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from fieldnav.messages import UwbRange, UwbRanges
-from fieldnav.uwb import (
+from fieldnav.core.messages import UwbRange, UwbRanges
+from fieldnav.sensing.uwb import (
     Trilateration,
     UwbConfig,
     WallCrossings,
@@ -116,9 +116,9 @@ def test_shared_wall_counts_do_not_depend_on_who_asked_first():
 def test_ranges_through_a_wall_count_by_the_time_they_span_not_their_number():
     """An NLOS excess lasts about a second: ten range sets through a wall in it are one
     measurement. Clear ranges still count per set (their noise is white)."""
+    from fieldnav.core.messages import GnssFix
     from fieldnav.estimators import EnuFix, Eskf
-    from fieldnav.messages import GnssFix
-    from fieldnav.uwb import UwbConfig, nlos_temper
+    from fieldnav.sensing.uwb import UwbConfig, nlos_temper
 
     anchors = np.array([[16.0, 0.0, 2.5], [16.0, 12.0, 2.5], [22.0, 6.0, 2.5]])
     truth = np.array([6.0, 5.0])
@@ -142,7 +142,7 @@ def test_ranges_through_a_wall_count_by_the_time_they_span_not_their_number():
 
 
 def test_anchors_behind_the_wearer_are_the_ones_the_torso_shadows():
-    from fieldnav.uwb import behind_wearer
+    from fieldnav.sensing.uwb import behind_wearer
 
     anchors = np.array([[-5.0, 0.0, 2.5], [5.0, 4.0, 2.5], [0.5, -5.0, 2.5], [-3.0, 5.0, 2.5]])
     east = behind_wearer(0.0, 0.0, np.pi / 2, anchors)  # walking east (heading clockwise from north)
@@ -189,7 +189,7 @@ def _nlos(rng: np.random.Generator, m: np.ndarray) -> np.ndarray:
 def _compare(epochs: list[tuple[np.ndarray, np.ndarray, np.ndarray]], cfg: UwbConfig) -> dict[str, float]:
     """RMSE of ours — solve_position chained on its previous fix as the node runs it, and the raw
     trilaterate on every epoch — against the soft-L1 reference."""
-    from fieldnav.uwb import solve_position, trilaterate
+    from fieldnav.sensing.uwb import solve_position, trilaterate
 
     ref, raw, ours, last = [], [], [], None
     for p, r, a in epochs:
@@ -271,7 +271,7 @@ def test_trilateration_with_real_dwm1001_range_errors(realdata, nlos):
 def test_a_bad_previous_fix_does_not_trap_the_trilateration():
     """Tags inside and outside the anchors' hull, the previous fix 30 m off: the same fix as
     without one (the undamped Gauss-Newton from such starts ended metres away)."""
-    from fieldnav.uwb import solve_position, trilaterate
+    from fieldnav.sensing.uwb import solve_position, trilaterate
 
     rng = np.random.default_rng(22)
     cfg = UwbConfig()
@@ -291,7 +291,7 @@ def test_unconfirmed_or_poorly_conditioned_fixes_are_refused():
     """Three ranges, one of them 3 m long: only two agree with any fix, and two always do, so
     nothing confirms it. A tag 200 m from a 30 m square sees the anchors along one direction
     (HDOP far above max_hdop)."""
-    from fieldnav.uwb import solve_position, trilaterate
+    from fieldnav.sensing.uwb import solve_position, trilaterate
 
     cfg = UwbConfig()
     p = (12.0, 7.0)
@@ -310,7 +310,7 @@ def test_unconfirmed_or_poorly_conditioned_fixes_are_refused():
 def test_anchors_near_a_line_keep_the_previous_fix_side():
     """Anchors along a corridor: the mirror image across their line fits the ranges as well, and
     the previous fix decides, not whichever start came first."""
-    from fieldnav.uwb import solve_position
+    from fieldnav.sensing.uwb import solve_position
 
     corridor = np.array([[0.0, 0.1, 2.5], [10.0, -0.1, 2.5], [20.0, 0.15, 2.5], [30.0, 0.0, 2.5]])
     cfg = UwbConfig()

@@ -8,4 +8,5 @@ from fieldnav.estimators.fgo import Fgo
 from fieldnav.estimators.graph import FgoConfig
 from fieldnav.estimators.pf import ParticleFilter, PfConfig
 
-__all__ = ["BatchSmoother", "Fgo", "FgoConfig", "EnuFix", "Estimator", "Eskf", "EskfConfig", "GnssRaw", "ParticleFilter", "PdrOnly", "PfConfig", "UwbLs"]
+__all__ = ["BatchSmoother", "EnuFix", "Eskf", "EskfConfig", "Estimator", "Fgo", "FgoConfig", "GnssRaw", "ParticleFilter",
+           "PdrOnly", "PfConfig", "UwbLs"]

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from fieldnav.messages import (
+from fieldnav.core.messages import (
     Decision,
     Estimate,
     Gating,
@@ -24,7 +24,7 @@ from fieldnav.messages import (
     UwbPosition,
     UwbRanges,
 )
-from fieldnav.uwb import predict_ranges
+from fieldnav.sensing.uwb import predict_ranges
 
 if TYPE_CHECKING:
     from fieldnav.estimators.gnss_policy import Relocator
@@ -73,7 +73,7 @@ class Estimator(ABC):
         return []
 
     def begin(self, t: float, e: float, n: float, sd: float, note: str) -> list[Gating]:
-        """Start at a known point (the operator's, :class:`fieldnav.settings.StartPoint`);
+        """Start at a known point (the operator's, :class:`fieldnav.engine.settings.StartPoint`);
         a baseline has no state to start."""
         return []
 
@@ -88,7 +88,7 @@ def set_fix(msg: UwbRanges, r: np.ndarray, a: np.ndarray, cfg):
     global _last_set
     if _last_set[0] is msg:
         return _last_set[1]
-    from fieldnav.uwb import trilaterate
+    from fieldnav.sensing.uwb import trilaterate
 
     out = None
     if len(r) >= 4:
@@ -104,7 +104,7 @@ class FusedEstimator(Estimator):
 
     def __init__(self, name: str, anchor_ids, anchors, map_constraint, walls, use_map: bool, gnss_model, uwb_cfg) -> None:
         from fieldnav.estimators.gnss_policy import FixNoise, GnssGuard, Starter
-        from fieldnav.uwb import RangeNoise, UwbConfig, WallCrossings
+        from fieldnav.sensing.uwb import RangeNoise, UwbConfig, WallCrossings
 
         self.name = name
         self.ucfg = uwb_cfg or UwbConfig()
@@ -129,7 +129,7 @@ class FusedEstimator(Estimator):
     def range_inflation(self, msg: UwbRanges, idx: list[int], r: np.ndarray, a: np.ndarray,
                         sigma: np.ndarray, at: tuple[float, float]) -> np.ndarray:
         """The factors (≥ 1) on this set's range sigmas from what each anchor's residuals have
-        shown (:class:`fieldnav.uwb.RangeNoise`; ones unless ``uwb_learn``). The residuals are
+        shown (:class:`fieldnav.sensing.uwb.RangeNoise`; ones unless ``uwb_learn``). The residuals are
         taken at the set's own robust trilateration, not at the state: at a wrong state (or one a
         wall holds back) every residual is large, and learning from those would widen every range
         and keep the state where it is; at the set's own fix, what one range disagrees by is that

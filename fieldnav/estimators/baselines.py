@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 
+from fieldnav.core.messages import Estimate, Gating, Motion, UwbRanges
 from fieldnav.estimators.base import EnuFix, Estimator
-from fieldnav.messages import Estimate, Gating, Motion, UwbRanges
-from fieldnav.uwb import Trilateration, UwbConfig
+from fieldnav.sensing.uwb import Trilateration, UwbConfig
 
 
 class GnssRaw(Estimator):

@@ -10,20 +10,12 @@ import math
 import gtsam
 import numpy as np
 
+from fieldnav.core.mapconstraint import MapConstraint
+from fieldnav.core.messages import Estimate, Gating, Motion, UwbRanges
+from fieldnav.core.orientation import wrap
 from fieldnav.estimators.base import EnuFix
-from fieldnav.estimators.graph import (
-    FgoConfig,
-    G,
-    GraphBackend,
-    L,
-    S,
-    X,
-    gauss_newton,
-    map_factor,
-)
-from fieldnav.mapconstraint import MapConstraint
-from fieldnav.messages import Estimate, Gating, Motion, UwbRanges
-from fieldnav.orientation import wrap
+from fieldnav.estimators.factors import G, L, S, X, gauss_newton, map_factor
+from fieldnav.estimators.graph import FgoConfig, GraphBackend
 
 log = logging.getLogger(__name__)
 

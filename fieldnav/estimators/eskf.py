@@ -29,11 +29,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.special import erfcx
 
+from fieldnav.core.mapconstraint import MapConstraint
+from fieldnav.core.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
-from fieldnav.mapconstraint import MapConstraint
-from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import (
+from fieldnav.sensing.uwb import (
     UwbConfig,
     lasting,
     match_anchors,
@@ -66,7 +66,9 @@ class EskfConfig:
     gnss_gate: float = 9.2  # χ²(2) 99 %: beyond it a fix's noise is inflated ...
     gnss_soft: float = 4.0  # ... and beyond gnss_gate × gnss_soft it is rejected
     project_doubt: bool = True  # see gnss(): a fix projected across a wall from the state pulls by 1/depth
-    trap_distance: float = 3.0  # m of blocked walking after which the jump detector lets go; also the most one push after a fix or range set grows the position sigma by
+    # m of blocked walking after which the jump detector lets go; also the most one push after a
+    # fix or range set grows the position sigma by
+    trap_distance: float = 3.0
     # UWB
     uwb: UwbConfig | None = None
     uwb_gate: float = 4.0  # m: farther than this from the prediction a range is an outlier
@@ -183,73 +185,91 @@ class Eskf(FusedEstimator):
 
     # ------------------------------------------------------------------------ GNSS
     def gnss(self, fix: EnuFix) -> list[Gating]:
+        """A fix: start or re-acquire, project it out of forbidden buildings (the map), then
+        predict, gate and update as a textbook Kalman step, then the map constraint."""
         t = fix.t
         if not (math.isfinite(fix.e) and math.isfinite(fix.n)):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
-        e, n, scale = fix.e, fix.n, 1.0
         self.guard.saw(fix.raw, t, fix.e, fix.n)
         self._advance(t)
-        start = self.relocator.offer(t, e, n, self.integrity_here)
+        start = self.relocator.offer(t, fix.e, fix.n, self.integrity_here)
         if start is not None:
             return self._relocate(start)
         if not self.initialised:
-            start, why = self.starter.gnss(t, e, n)
+            start, why = self.starter.gnss(t, fix.e, fix.n)
             if start is None:
                 return [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
             return self._start(start) + self.catch_up(t)
-        out, e, n, scale, usable = self.map_fix(t, e, n)
+        out, e, n, scale, usable = self.map_fix(t, fix.e, fix.n)
         if not usable:
             return out
         self.stats["gnss_projected"] += len(out)
         self._advance(t)
-        c = self.cfg
-        # Indoors (by the map) GNSS is wild; but a receiver that sees many satellites is not
-        # indoors, whatever the state believes.
         indoors = self.guard.indoors(self.x[E], self.x[N], t)
+        z, H, R = self._gnss_model(fix, e, n, scale, indoors)
+        y, S_ = z - H @ self.x, H @ self.P @ H.T + R  # innovation and its covariance (filterpy's y, S)
+        nis = float(y @ np.linalg.solve(S_, y))
+        reason = self._gnss_gate(fix, y, nis, scale, indoors)
+        if reason:
+            self.stats["gnss_rejected"] += 1
+            return out + [Gating(t, self.name, "gnss", Decision.REJECTED, reason, nis)]
+        if not indoors:  # the fixes a lost state refuses would teach it that every fix is wild
+            self.fix_noise.learn(fix.raw.h_acc, y, 0.5 * float(S_[0, 0] + S_[1, 1]) - float(R[0, 0]))
+        self._gnss_update(y, H, R, nis, self._projection_doubt(bool(out), e, n, scale))
+        self.stats["gnss_accepted"] += 1
+        if not out or out[-1].decision is not Decision.ACCEPTED:
+            out.append(Gating(t, self.name, "gnss", Decision.ACCEPTED, "", nis))
+        return out + self._apply_map(t)
+
+    def _gnss_model(self, fix: EnuFix, e: float, n: float, scale: float,
+                    indoors: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The measurement z, its model H (position plus the correlated GNSS error) and noise R.
+        Indoors (by the map) GNSS is wild; but a receiver that sees many satellites is not
+        indoors, whatever the state believes."""
+        c = self.cfg
         sigma = self.fix_noise.sigma(fix.raw.h_acc) * scale if not indoors else c.gnss.indoor_sigma
-        if self.map is None and t - self._last_uwb < c.gnss.uwb_recent:
+        if self.map is None and fix.t - self._last_uwb < c.gnss.uwb_recent:
             sigma = max(sigma, c.gnss.indoor_sigma)  # no map: UWB in range is the best indoor hint
         H = np.zeros((2, 6))
         H[0, E] = H[1, N] = 1.0
         if c.gnss_bias:
             H[0, GE] = H[1, GN] = 1.0
-        nu = np.array([e, n]) - H @ self.x
-        S_ = H @ self.P @ H.T + np.eye(2) * sigma**2
-        nis = float(nu @ np.linalg.solve(S_, nu))
-        reason = self.guard.jump(t, nu, self.x[E], self.x[N], scale)
+        return np.array([e, n]), H, np.eye(2) * sigma**2
+
+    def _gnss_gate(self, fix: EnuFix, y: np.ndarray, nis: float, scale: float, indoors: bool) -> str:
+        """Why the fix is refused ("" to take it): a multipath jump, better fixes after one
+        (the state followed it: re-acquire), or beyond the hard χ² gate."""
+        c, t = self.cfg, fix.t
+        reason = self.guard.jump(t, y, self.x[E], self.x[N], scale)
         if not reason and self.guard.take_recovered():
             reason = self.relocator.restart(t, fix.e, fix.n)
         if not reason and nis > c.gnss_gate * c.gnss_soft:
             reason = f"χ² gate (NIS {nis:.1f})"
         if reason:
             reason += self.relocator.rejected(t, fix.e, fix.n, indoors or self.ranges_hold(t, self.x[E], self.x[N]))
-            self.stats["gnss_rejected"] += 1
-            out.append(Gating(t, self.name, "gnss", Decision.REJECTED, reason, nis))
-            return out
-        if not indoors:  # the fixes a lost state refuses would teach it that every fix is wild
-            self.fix_noise.learn(fix.raw.h_acc, nu, 0.5 * float(S_[0, 0] + S_[1, 1]) - sigma**2)
-        # Between the soft and the hard gate the fix counts, its whole innovation covariance
-        # inflated: the gain shrinks by the same factor, so the pull is bounded (it falls off as
-        # 1/|ν|) even when the state is vaguer than the fix; inflating only the fix's noise
-        # leaves a vague state's gain near one, so a single doubtful fix would move it all the
-        # way. A fix the map projected out of a building onto the far side of a wall from the
-        # state is doubtful by its depth there (metres): from deep inside, its nearest façade
-        # may be the far one, and the walker is as likely to be on the near side.
-        depth = 1.0
-        if out and self.map is not None and c.project_doubt and self.map.crosses_wall(self.x[E], self.x[N], e, n):
-            depth = scale / self.map.project_sigma_scale
-        infl = max(1.0, nis / c.gnss_gate, depth)
-        R = np.eye(2) * sigma**2
+        return reason
+
+    def _projection_doubt(self, projected: bool, e: float, n: float, scale: float) -> float:
+        """A fix the map projected out of a building onto the far side of a wall from the state
+        is doubtful by its depth there (metres): from deep inside, its nearest façade may be the
+        far one, and the walker is as likely to be on the near side."""
+        c = self.cfg
+        if projected and self.map is not None and c.project_doubt and self.map.crosses_wall(self.x[E], self.x[N], e, n):
+            return scale / self.map.project_sigma_scale
+        return 1.0
+
+    def _gnss_update(self, y: np.ndarray, H: np.ndarray, R: np.ndarray, nis: float, doubt: float) -> None:
+        """The Kalman update. Between the soft and the hard gate the fix counts with its whole
+        innovation covariance inflated: the gain shrinks by the same factor, so the pull is
+        bounded (it falls off as 1/|y|) even when the state is vaguer than the fix; inflating
+        only the fix's noise leaves a vague state's gain near one, so a single doubtful fix
+        would move it all the way."""
+        infl = max(1.0, nis / self.cfg.gnss_gate, doubt)
         if infl > 1.0:
             R = infl * R + (infl - 1.0) * (H @ self.P @ H.T)
-        self._update(nu, H, R)
+        self._update(y, H, R)
         if infl == 1.0:
             self.relocator.agreed()
-        self.stats["gnss_accepted"] += 1
-        if not out or out[-1].decision is not Decision.ACCEPTED:
-            out.append(Gating(t, self.name, "gnss", Decision.ACCEPTED, "", nis))
-        out.extend(self._apply_map(t))
-        return out
 
     def _start(self, st: Start) -> list[Gating]:
         self._init(st.t, st.e, st.n, st.sd)
@@ -413,9 +433,23 @@ class Eskf(FusedEstimator):
         if not through and not inside:
             self._prev = (e0, n0)
             return []
-        mom = self.map.admissible_moments(self.x[:2], self.P[:2, :2], prev if through else None)
+        self._into_admissible(t, prev if through else None)
+        self._prev = (float(self.x[E]), float(self.x[N]))
+        d = math.hypot(self.x[E] - e0, self.x[N] - n0)
+        if d < 1e-9:
+            return []  # through a wall, and the evidence that it went through leaves no doubt
+        self._pushed(d, walked)
+        why = "back from a wall it went through" if through else "out of a forbidden building"
+        return [Gating(t, self.name, "state", Decision.PROJECTED, f"state moved {d:.2f} m {why}",
+                       extra={"distance": d})]
+
+    def _into_admissible(self, t: float, prev: tuple[float, float] | None) -> None:
+        """The state moved where the map allows: the moments of its Gaussian there (reachable
+        from ``prev`` without a wall, when it went through one), else truncated at the nearest
+        façade, else projected."""
+        mom = self.map.admissible_moments(self.x[:2], self.P[:2, :2], prev)
         if mom is not None and not self.map.is_forbidden(*mom[0]) and not (
-                through and self.map.crosses_wall(prev[0], prev[1], *mom[0])):
+                prev is not None and self.map.crosses_wall(prev[0], prev[1], *mom[0])):
             self._condition_position(*mom)
         for _ in range(3):
             if not self.map.is_forbidden(self.x[E], self.x[N]):
@@ -427,16 +461,14 @@ class Eskf(FusedEstimator):
         if self.map.is_forbidden(self.x[E], self.x[N]):
             e, n, _ = self.map.project_state(t, float(self.x[E]), float(self.x[N]), self.name)
             self.x[E], self.x[N] = e, n
-        self._prev = (float(self.x[E]), float(self.x[N]))
-        d = math.hypot(self.x[E] - e0, self.x[N] - n0)
-        if d < 1e-9:
-            return []  # through a wall, and the evidence that it went through leaves no doubt
-        # A walker does not keep walking into a wall: when the map keeps pushing the state back,
-        # the state (not the map) is wrong, so its position uncertainty grows by what was blocked.
-        # After a fix or a range set the push is the truncation of that update's own Gaussian:
-        # its length says how far the update pulled, not how wrong the state was, so one such
-        # push adds at most the trap distance. Grown by all of it, a state that one fix pulled
-        # deep into a building gets the sigma to land on the building's far side at the next.
+
+    def _pushed(self, d: float, walked: bool) -> None:
+        """A walker does not keep walking into a wall: when the map keeps pushing the state back,
+        the state (not the map) is wrong, so its position uncertainty grows by what was blocked.
+        After a fix or a range set the push is the truncation of that update's own Gaussian:
+        its length says how far the update pulled, not how wrong the state was, so one such
+        push adds at most the trap distance. Grown by all of it, a state that one fix pulled
+        deep into a building gets the sigma to land on the building's far side at the next."""
         g = d if walked else min(d, self.cfg.trap_distance)
         self.P[E, E] += g * g
         self.P[N, N] += g * g
@@ -445,9 +477,6 @@ class Eskf(FusedEstimator):
             self.guard.reset_jump()
             self._blocked = 0.0
         self.stats["state_projections"] += 1
-        why = "back from a wall it went through" if through else "out of a forbidden building"
-        return [Gating(t, self.name, "state", Decision.PROJECTED, f"state moved {d:.2f} m {why}",
-                       extra={"distance": d})]
 
     def _condition_position(self, m: np.ndarray, C: np.ndarray) -> None:
         """Give the position the moments (m, C) and carry the change to every correlated state

@@ -16,20 +16,11 @@ import time
 import gtsam
 import numpy as np
 
+from fieldnav.core.mapconstraint import MapConstraint
+from fieldnav.core.messages import Decision, Gating
+from fieldnav.estimators.factors import G, L, S, X, conditioning_factor, map_factor, node_prior
 from fieldnav.estimators.gnss_policy import Relocator, Start
-from fieldnav.estimators.graph import (
-    FgoConfig,
-    G,
-    GraphBackend,
-    L,
-    S,
-    X,
-    conditioning_factor,
-    map_factor,
-    node_prior,
-)
-from fieldnav.mapconstraint import MapConstraint
-from fieldnav.messages import Decision, Gating
+from fieldnav.estimators.graph import FgoConfig, GraphBackend
 
 log = logging.getLogger(__name__)
 

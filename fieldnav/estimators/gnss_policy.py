@@ -21,9 +21,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from fieldnav.mapconstraint import MapConstraint
-from fieldnav.messages import GnssFix, Motion
-from fieldnav.uwb import UwbConfig, predict_ranges, solve_position
+from fieldnav.core.mapconstraint import MapConstraint
+from fieldnav.core.messages import GnssFix, Motion
+from fieldnav.sensing.uwb import UwbConfig, predict_ranges, solve_position
 
 
 @dataclass

@@ -18,11 +18,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from fieldnav.core.mapconstraint import MapConstraint
+from fieldnav.core.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.estimators.base import EnuFix, FusedEstimator
 from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
-from fieldnav.mapconstraint import MapConstraint
-from fieldnav.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.uwb import UwbConfig, lasting, match_anchors, nlos_temper
+from fieldnav.sensing.uwb import UwbConfig, lasting, match_anchors, nlos_temper
 
 
 @dataclass
@@ -127,7 +127,6 @@ class ParticleFilter(FusedEstimator):
         dt = t - self.t
         if dt <= 0:
             return
-        c = self.cfg
         self._rw_dt += dt  # bias and scale random walks are drawn at the next step (fewer draws)
         e, nn = self._mean()
         sd, tau = self.guard.correlated(e, nn)
@@ -198,31 +197,25 @@ class ParticleFilter(FusedEstimator):
 
     # ------------------------------------------------------------------------ GNSS
     def gnss(self, fix: EnuFix) -> list[Gating]:
+        """A fix: start, re-seed or re-acquire; project it out of forbidden buildings; refuse a
+        multipath jump; else weigh every particle by it and update its GNSS error."""
         t = fix.t
         if not (math.isfinite(fix.e) and math.isfinite(fix.n)):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
         self.guard.saw(fix.raw, t, fix.e, fix.n)
         self._advance(t)
         if not self.initialised or self._pending_reseed:
-            start, why = self.starter.gnss(t, fix.e, fix.n)
-            if start is None:
-                return [Gating(t, self.name, "gnss", Decision.REJECTED, why)]
-            if self._pending_reseed:
-                self.stats["reseeds"] += 1
-                self._pending_reseed = False
-            return self._seed(start) + self.catch_up(t)
+            return self._gnss_start(fix)
         start = self.relocator.offer(t, fix.e, fix.n, self.integrity_here)
         if start is not None:
             self.stats["reseeds"] += 1
             return self._seed(start)
-        e, n, scale = fix.e, fix.n, 1.0
         me, mn = self._mean()
-        out, e, n, scale, usable = self.map_fix(t, e, n)
+        out, e, n, scale, usable = self.map_fix(t, fix.e, fix.n)
         if not usable:
             return out
-        m = self.cfg.gnss
         indoors = self.guard.indoors(me, mn, t)
-        sigma = m.indoor_sigma if indoors else self.fix_noise.sigma(fix.raw.h_acc) * scale
+        sigma = self.cfg.gnss.indoor_sigma if indoors else self.fix_noise.sigma(fix.raw.h_acc) * scale
         pred = self.w @ (self.p + self.g)
         nu = np.array([e, n]) - pred
         if not indoors:
@@ -236,26 +229,42 @@ class ParticleFilter(FusedEstimator):
             self.stats["gnss_rejected"] += 1
             self.relocator.refused(t)
             return out + [Gating(t, self.name, "gnss", Decision.REJECTED, reason)]
+        out.append(self._weigh_fix(t, e, n, sigma, nu, (me, mn)))
+        self._maybe_resample()
+        return out
+
+    def _gnss_start(self, fix: EnuFix) -> list[Gating]:
+        """Before the start, or re-seeding after the cloud followed multipath: the fixes
+        collected against the walked track start it (:class:`Starter`)."""
+        start, why = self.starter.gnss(fix.t, fix.e, fix.n)
+        if start is None:
+            return [Gating(fix.t, self.name, "gnss", Decision.REJECTED, why)]
+        if self._pending_reseed:
+            self.stats["reseeds"] += 1
+            self._pending_reseed = False
+        return self._seed(start) + self.catch_up(fix.t)
+
+    def _weigh_fix(self, t: float, e: float, n: float, sigma: float, nu: np.ndarray,
+                   mean: tuple[float, float]) -> Gating:
+        """Each particle's likelihood of the fix (a Gaussian on its position plus its GNSS
+        error, with a uniform floor for garbage fixes), then the Rao-Blackwellised Kalman step
+        of each particle's correlated GNSS error."""
         var = self.g_var + sigma * sigma
         res = np.array([e, n]) - self.p - self.g
         d2 = (res * res).sum(1) / var
         core = -0.5 * d2 - math.log(2 * math.pi * var)
         floor = math.log(1.0 / (100.0 * 100.0))  # uniform over a 100 m square
         ll = np.logaddexp(math.log(1 - self.cfg.gnss_outlier) + core, math.log(self.cfg.gnss_outlier) + floor)
-        if self._update_weights(ll, float(core.max()) < self.cfg.lost_loglik):
-            # Rao-Blackwellised Kalman step for each particle's correlated GNSS error.
-            k = self.g_var / var
-            self.g += k * res
-            self.g_var *= 1 - k
-            self._bound_g(me, mn)
-            self.relocator.agreed()
-            self.stats["gnss_accepted"] += 1
-            out.append(Gating(t, self.name, "gnss", Decision.ACCEPTED, "", float(nu @ nu / var)))
-        else:
+        if not self._update_weights(ll, float(core.max()) < self.cfg.lost_loglik):
             self.relocator.refused(t)
-            out.append(Gating(t, self.name, "gnss", Decision.REJECTED, "no particle explains the fix"))
-        self._maybe_resample()
-        return out
+            return Gating(t, self.name, "gnss", Decision.REJECTED, "no particle explains the fix")
+        k = self.g_var / var
+        self.g += k * res
+        self.g_var *= 1 - k
+        self._bound_g(*mean)
+        self.relocator.agreed()
+        self.stats["gnss_accepted"] += 1
+        return Gating(t, self.name, "gnss", Decision.ACCEPTED, "", float(nu @ nu / var))
 
     def _bound_g(self, e: float, n: float) -> None:
         """Clamp each particle's GNSS error at ``gnss_bias_bound`` sigmas of its steady state.
@@ -273,6 +282,8 @@ class ParticleFilter(FusedEstimator):
 
     # ------------------------------------------------------------------------ UWB
     def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:
+        """A range set: start or re-seed inside the UWB building, else weigh every particle by
+        the ranges (every ``uwb_every``-th set)."""
         r, a, ids = match_anchors(msg, self.anchor_index, self.anchors)
         if len(r) == 0:
             return []
@@ -286,34 +297,20 @@ class ParticleFilter(FusedEstimator):
                 self.stats["reseeds"] += 1
                 self._pending_reseed = False
             return self._seed(st)
-        c, uc = self.cfg, self.ucfg
+        c = self.cfg
         self._uwb_seen += 1
         if (self._uwb_seen - 1) % c.uwb_every:
             return []  # see uwb_every (the first set after a start counts)
         dt = self.range_gap(msg.t)
         me, mn = self._mean()
         walls = self.walls_to(me, mn, a)
-        sig = uc.sigma * (1.0 + c.uwb_wall_factor * walls)
+        sig = self.ucfg.sigma * (1.0 + c.uwb_wall_factor * walls)
         sig = sig * self.range_inflation(msg, [self.anchor_index[i] for i in ids], r, a, sig, (me, mn))
-        r = r - c.uwb_wall_bias * walls
-        # One row per anchor, (k, N): along the particles numpy runs two to three times faster
-        # than across a (N, k) layout's short rows.
-        dx = self.p[:, 0] - a[:, 0, None]
-        dy = self.p[:, 1] - a[:, 1, None]
-        res = r[:, None] - np.sqrt(dx * dx + dy * dy + ((uc.tag_height - a[:, 2]) ** 2)[:, None])  # measured − predicted
-        if self.outside(me, mn):
-            res = np.minimum(res, 0.0)  # through the building's envelope: an upper bound only
-        # Mixture in linear space (one exp each, one log): Gaussian core, exponential NLOS tail
-        # on the long side, uniform outlier floor over 30 m.
-        lam = 1.0 / c.uwb_nlos_mean
-        u = res / sig[:, None]
-        mix = np.exp(-0.5 * u * u) * ((1 - c.uwb_nlos - c.uwb_outlier) / (sig * math.sqrt(2 * math.pi)))[:, None]
-        mix += np.exp(-lam * np.maximum(res, 0.0)) * (res > 0) * (c.uwb_nlos * lam)
-        mix += c.uwb_outlier / 30.0
+        mix = self._range_mixture(r - c.uwb_wall_bias * walls, a, sig, self.outside(me, mn))
         # Clear ranges count uwb_temper each (uwb_every sets in one), ranges through a wall or the
         # wearer's torso less (their error lasts: uwb.nlos_temper); one log per kind.
         facing = self.psi - float(self.w @ self.b) if math.isfinite(self.psi) else float("nan")
-        temper = {False: c.uwb_temper * c.uwb_every, True: nlos_temper(dt, uc, c.uwb_temper * c.uwb_every)}
+        temper = {False: c.uwb_temper * c.uwb_every, True: nlos_temper(dt, self.ucfg, c.uwb_temper * c.uwb_every)}
         lik: dict[bool, np.ndarray] = {}
         for row, kind in zip(mix, lasting(me, mn, facing, a, walls)):
             if kind in lik:
@@ -328,6 +325,24 @@ class ParticleFilter(FusedEstimator):
             out = [Gating(msg.t, self.name, "uwb", Decision.REJECTED, "no particle explains the ranges")]
         self._maybe_resample()
         return out
+
+    def _range_mixture(self, r: np.ndarray, a: np.ndarray, sig: np.ndarray, outside: bool) -> np.ndarray:
+        """Each range's likelihood at each particle, (k, N): a Gaussian core, an exponential NLOS
+        tail on the long side, a uniform outlier floor over 30 m. ``outside``: through the
+        building's envelope a range is an upper bound only. One row per anchor: along the
+        particles numpy runs two to three times faster than across a (N, k) layout's short rows."""
+        c = self.cfg
+        dx = self.p[:, 0] - a[:, 0, None]
+        dy = self.p[:, 1] - a[:, 1, None]
+        res = r[:, None] - np.sqrt(dx * dx + dy * dy + ((self.ucfg.tag_height - a[:, 2]) ** 2)[:, None])  # measured − predicted
+        if outside:
+            res = np.minimum(res, 0.0)
+        lam = 1.0 / c.uwb_nlos_mean
+        u = res / sig[:, None]
+        mix = np.exp(-0.5 * u * u) * ((1 - c.uwb_nlos - c.uwb_outlier) / (sig * math.sqrt(2 * math.pi)))[:, None]
+        mix += np.exp(-lam * np.maximum(res, 0.0)) * (res > 0) * (c.uwb_nlos * lam)
+        mix += c.uwb_outlier / 30.0
+        return mix
 
     def uwb_position(self, pos: UwbPosition) -> list[Gating]:
         return []  # ranges are fused directly

@@ -7,20 +7,20 @@ GNSS, UWB range and PANS messages in host-time order exactly as drivers would de
 ``run.truth`` the 100 Hz ground truth, for scoring only. Same world and seed, same bytes.
 
 The simulator shares no code and no constants with the estimators: it imports nothing from
-``fieldnav.estimators``, ``fieldnav.uwb``, ``fieldnav.mapconstraint``, ``fieldnav.pdr`` or the
+``fieldnav.estimators``, ``fieldnav.sensing.uwb``, ``fieldnav.core.mapconstraint``, ``fieldnav.sensing.pdr`` or the
 GNSS policy (a test checks). Every parameter is in :mod:`fieldnav.simulator.params`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Iterator
 
 import numpy as np
 import shapely
 
-from fieldnav.messages import (
+from fieldnav.core.messages import (
     GnssFix,
     GroundTruth,
     ImuSample,
@@ -28,6 +28,7 @@ from fieldnav.messages import (
     UwbRange,
     UwbRanges,
 )
+from fieldnav.core.site import DEMO_SITE, Site, load_site
 from fieldnav.simulator.gnss import GnssStream, draw_sky, synth_gnss
 from fieldnav.simulator.imu import ImuStream, synth_imu
 from fieldnav.simulator.params import SimParams
@@ -35,7 +36,6 @@ from fieldnav.simulator.scenarios import SCENARIOS, waypoints
 from fieldnav.simulator.uwb import UwbStream, synth_uwb
 from fieldnav.simulator.walker import Walk, Walker, make_walk
 from fieldnav.simulator.world import World, random_world, world_from_site
-from fieldnav.site import DEMO_SITE, Site, load_site
 
 __all__ = ["SCENARIOS", "SimParams", "SimRun", "World", "simulate", "get_world", "random_world"]
 DEMO_KEY = 10**6  # the demo world's place in the random streams
@@ -123,7 +123,7 @@ def _demo_world() -> World:
     return world_from_site(load_site(DEMO_SITE))
 
 
-def get_world(world: "World | Site | int | None" = None) -> World:
+def get_world(world: World | Site | int | None = None) -> World:
     """The demo world (None), random world N (an int), a world around a site file, or as given."""
     if world is None:
         return _demo_world()
@@ -137,7 +137,7 @@ def get_world(world: "World | Site | int | None" = None) -> World:
 def simulate(
     scenario: str = "seamless",
     seed: int = 0,
-    world: "World | Site | int | None" = None,
+    world: World | Site | int | None = None,
     params: SimParams | None = None,
     distance: float | None = None,
     repeat: int = 0,

@@ -82,6 +82,21 @@ def synth_gnss(walk: Walk, grid: HeightGrid, indoor_depth, sky: Sky, p: GnssPara
     used = used_in | used_out
     nlos_path = np.where(st == 1, 2.0 * np.nan_to_num(reflect_d[gi], nan=0.0) * np.cos(sky.el)[None, :], 0.0)
     err_rho = atmos + code + np.where(near & (st == 0), mp, 0.0) + np.where(inside[:, None], excess_in, nlos_path)
+    raw, resid_rms, hdop, nsv, nlos_used = _epochs(sky, used, err_rho, st, inside, p.raim_sigma)
+    err = _receiver_filter(raw, dt, u(p.rx_smoothing))
+    ok = np.isfinite(err[:, 0]) & (rng.random(m) >= p.dropout)
+    h_acc = np.maximum(0.3, hdop * np.maximum(np.nan_to_num(resid_rms, nan=1.0), 0.5) * u(p.h_acc_factor))
+    height = p.antenna_height + err[:, 2]
+    return GnssStream(t[ok], e[ok] + err[ok, 0], n[ok] + err[ok, 1], height[ok], h_acc[ok], nsv[ok],
+                      np.full(int(ok.sum()), 3), err[ok, :2], nlos_used[ok])
+
+
+def _epochs(sky: Sky, used: np.ndarray, err_rho: np.ndarray, st: np.ndarray, inside: np.ndarray,
+            raim_sigma: float) -> tuple[np.ndarray, ...]:
+    """Each epoch's least-squares fix from the satellites it uses (with outlier rejection):
+    position error, residual RMS, HDOP, satellites kept, and how many of them were NLOS."""
+    m, ns = used.shape
+    sin_el = np.sin(sky.el)
     los = np.stack([np.cos(sky.el) * np.sin(sky.az), np.cos(sky.el) * np.cos(sky.az), sin_el], -1)
     H = np.concatenate([-los, np.ones((ns, 1))], axis=1)
     raw = np.full((m, 3), np.nan)
@@ -92,18 +107,13 @@ def synth_gnss(walk: Walk, grid: HeightGrid, indoor_depth, sky: Sky, p: GnssPara
     w_all = sin_el ** 2
     for k in range(m):
         idx = np.flatnonzero(used[k])
-        sol = _solve(H, err_rho[k], w_all, idx, p.raim_sigma)
+        sol = _solve(H, err_rho[k], w_all, idx, raim_sigma)
         if sol is None:
             continue
         dx, keep, rms, hd = sol
         raw[k], resid_rms[k], hdop[k], nsv[k] = dx[:3], rms, hd, len(keep)
         nlos_used[k] = int(np.sum((st[k, keep] == 1) | inside[k]))
-    err = _receiver_filter(raw, dt, u(p.rx_smoothing))
-    ok = np.isfinite(err[:, 0]) & (rng.random(m) >= p.dropout)
-    h_acc = np.maximum(0.3, hdop * np.maximum(np.nan_to_num(resid_rms, nan=1.0), 0.5) * u(p.h_acc_factor))
-    height = p.antenna_height + err[:, 2]
-    return GnssStream(t[ok], e[ok] + err[ok, 0], n[ok] + err[ok, 1], height[ok], h_acc[ok], nsv[ok],
-                      np.full(int(ok.sum()), 3), err[ok, :2], nlos_used[ok])
+    return raw, resid_rms, hdop, nsv, nlos_used
 
 
 def _visibility(e: np.ndarray, n: np.ndarray, grid: HeightGrid, sky: Sky, p: GnssParams):

@@ -19,7 +19,7 @@ import numpy as np
 from scipy import signal
 from scipy.ndimage import gaussian_filter1d
 
-from fieldnav.orientation import quat_from_euler_enu, quat_to_matrix
+from fieldnav.core.orientation import quat_from_euler_enu, quat_to_matrix
 from fieldnav.simulator.params import ImuParams, WalkParams
 from fieldnav.simulator.walker import Walk, Walker
 

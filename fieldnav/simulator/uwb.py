@@ -46,13 +46,7 @@ def synth_uwb(walk: Walk, anchors_true: np.ndarray, anchors_site: np.ndarray, id
     tag = np.stack([e, n], -1)
     d2 = np.hypot(e[:, None] - anchors_true[None, :, 0], n[:, None] - anchors_true[None, :, 1])
     true_r = np.sqrt(d2**2 + (tag_h - anchors_true[None, :, 2]) ** 2)
-    segs, loss, hard = walls
-    cross = np.zeros((m, na, len(segs)), bool)
-    for a in range(na):
-        cross[:, a] = crossings(tag, np.broadcast_to(anchors_true[a, :2], (m, 2)), segs)
-    total_loss = cross @ loss
-    n_soft = cross @ (~hard).astype(float)
-    n_hard = cross @ hard.astype(float)
+    total_loss, n_soft, n_hard = _through_walls(tag, anchors_true, walls)
     heard = (true_r < u(p.max_range)) & (total_loss <= p.max_loss)
     order = np.argsort(np.where(heard, true_r, np.inf), axis=1)
     chosen = np.zeros((m, na), bool)
@@ -82,6 +76,18 @@ def synth_uwb(walk: Walk, anchors_true: np.ndarray, anchors_site: np.ndarray, id
     reported = chosen & (rng.random((m, na)) >= u(p.dropout))
     ranges = np.where(reported, meas, np.nan)
     return UwbStream(t, ranges, nlos, _pans(ranges, anchors_site, tag_h), ids, anchors_site)
+
+
+def _through_walls(tag: np.ndarray, anchors: np.ndarray,
+                   walls: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per epoch and anchor: the attenuation of the walls between tag and anchor, and how many
+    soft (drywall) and hard walls they are."""
+    segs, loss, hard = walls
+    m, na = len(tag), len(anchors)
+    cross = np.zeros((m, na, len(segs)), bool)
+    for a in range(na):
+        cross[:, a] = crossings(tag, np.broadcast_to(anchors[a, :2], (m, 2)), segs)
+    return cross @ loss, cross @ (~hard).astype(float), cross @ hard.astype(float)
 
 
 def _passers(t: np.ndarray, na: int, p: UwbParams, rng: np.random.Generator) -> np.ndarray:

@@ -33,7 +33,7 @@ class Walker:
     sway: float  # m/s2
 
     @classmethod
-    def draw(cls, p: WalkParams, rng: np.random.Generator) -> "Walker":
+    def draw(cls, p: WalkParams, rng: np.random.Generator) -> Walker:
         u = lambda r: float(rng.uniform(*r))  # noqa: E731
         return cls(u(p.leg_length), u(p.cadence), u(p.stride_a), u(p.stride_b), u(p.cadence_jitter),
                    u(p.length_jitter), u(p.double_support), u(p.chest_vibration), u(p.sway))
@@ -72,6 +72,20 @@ class Walk:
         return self.psi[k]
 
 
+def _gait_step(walker: Walker, params: WalkParams, rng: np.random.Generator, hard: bool,
+               was_hard: bool) -> tuple[float, float, bool]:
+    """One step's interval (s) and length (m), and whether it is a shuffle: slower through a
+    door or a turn (``hard``), where the first step may be a short shuffle."""
+    f = walker.cadence * (1 + rng.normal(0, walker.cadence_jitter))
+    if hard:
+        f *= params.door_cadence
+    length = walker.step_length(f) * (1 + rng.normal(0, walker.length_jitter))
+    shuffle = hard and not was_hard and rng.random() < params.shuffle_chance
+    if shuffle:
+        length = rng.uniform(0.12, 0.3)
+    return 1.0 / f, length, shuffle
+
+
 def make_walk(wps: list[Waypoint], doors: list[tuple[float, float]], walker: Walker, params: WalkParams,
               rng: np.random.Generator) -> Walk:
     """Lay true steps along the waypoints with the walker's gait."""
@@ -91,20 +105,13 @@ def make_walk(wps: list[Waypoint], doors: list[tuple[float, float]], walker: Wal
     while d < total - 1e-6:
         x, y = np.interp(d, path_d, path[:, 0]), np.interp(d, path_d, path[:, 1])
         near_door = any(math.hypot(x - cx, y - cy) < params.door_radius for cx, cy in doors)
-        f = walker.cadence * (1 + rng.normal(0, walker.cadence_jitter))
         nominal = walker.step_length(walker.cadence)
         psi_now = _path_heading(path, path_d, d + 0.05)
         psi_next = _path_heading(path, path_d, min(d + nominal, total) - 0.05)
         turning = abs(math.remainder(psi_next - psi_now, 2 * math.pi)) > math.radians(params.turn_threshold_deg)
         hard = near_door or turning
-        if hard:
-            f *= params.door_cadence
-        length = walker.step_length(f) * (1 + rng.normal(0, walker.length_jitter))
-        shuffle = hard and not was_hard and rng.random() < params.shuffle_chance
-        if shuffle:
-            length = rng.uniform(0.12, 0.3)
+        interval, length, shuffle = _gait_step(walker, params, rng, hard, was_hard)
         was_hard = hard
-        interval = 1.0 / f
         # Land exactly on a waypoint where the walker pauses, and on the end of the path.
         nxt = next((p for p in pause_ds if d + 1e-6 < p <= d + length), None)
         end = min(d + length, total) if nxt is None else nxt
@@ -121,24 +128,17 @@ def make_walk(wps: list[Waypoint], doors: list[tuple[float, float]], walker: Wal
             t += pause
             knots_t.append(t)
             knots_d.append(d)
-    arr = np.array(rows, dtype=float)
-    duration = t + 2.0
-    knots_t.append(duration)
+    knots_t.append(t + 2.0)
     knots_d.append(d)
-    return Walk(
-        t_start=arr[:, 0],
-        t_end=arr[:, 1],
-        length=arr[:, 2],
-        psi=arr[:, 3],
-        turn=arr[:, 4].astype(bool),
-        door=arr[:, 5].astype(bool),
-        shuffle=arr[:, 6].astype(bool),
-        knots_t=np.array(knots_t),
-        knots_d=np.array(knots_d),
-        path=path,
-        path_d=path_d,
-        duration=duration,
-    )
+    return _walk_of(rows, knots_t, knots_d, path, path_d, t + 2.0)
+
+
+def _walk_of(rows: list, knots_t: list, knots_d: list, path: np.ndarray, path_d: np.ndarray, duration: float) -> Walk:
+    """The laid steps (t_start, t_end, length, psi, turn, door, shuffle rows) as a Walk."""
+    arr = np.array(rows, dtype=float)
+    return Walk(t_start=arr[:, 0], t_end=arr[:, 1], length=arr[:, 2], psi=arr[:, 3], turn=arr[:, 4].astype(bool),
+                door=arr[:, 5].astype(bool), shuffle=arr[:, 6].astype(bool), knots_t=np.array(knots_t),
+                knots_d=np.array(knots_d), path=path, path_d=path_d, duration=duration)
 
 
 def _path_heading(path: np.ndarray, path_d: np.ndarray, d: float) -> float:

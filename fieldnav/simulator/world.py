@@ -22,9 +22,9 @@ import shapely
 from shapely import affinity
 from shapely.geometry import LineString, Polygon, box
 
-from fieldnav.frame import LocalFrame
+from fieldnav.core.frame import LocalFrame
+from fieldnav.core.site import Anchor, Site, load_site, site_toml
 from fieldnav.simulator.params import MATERIALS, SimParams, SiteParams
-from fieldnav.site import Anchor, Site, load_site, site_toml
 
 Waypoint = tuple[float, float, float]  # e, n, pause (s)
 
@@ -96,13 +96,13 @@ class World:
             add(line, material)
         return np.array(segs, float).reshape(-1, 4), np.array(loss), np.array(hard, bool)
 
-    def height_grid(self, cell: float = 1.0) -> "HeightGrid":
+    def height_grid(self, cell: float = 1.0) -> HeightGrid:
         """Building heights on a grid, made once per world."""
         if ("grid", cell) not in self._cache:
             self._cache["grid", cell] = self._height_grid(cell)
         return self._cache["grid", cell]
 
-    def _height_grid(self, cell: float) -> "HeightGrid":
+    def _height_grid(self, cell: float) -> HeightGrid:
         polys = [b.polygon for b in self.buildings]
         x0, y0, x1, y1 = shapely.total_bounds(polys)
         pad = 150.0
@@ -217,7 +217,12 @@ def random_world(seed: int, params: SimParams | None = None) -> World:
     anchors = _anchors(lab, p, rng)
     side = u(p.sidewalk)
     routes = _routes(lab, loop, (dx, s_ew), rows, xs, bw, s_ew, side, plaza, rng)
-    # Rotate the whole block (streets are not north-aligned) and place it on the globe.
+    return _placed(seed, rng, shapes, walls, in_map, doorway, anchors, routes)
+
+
+def _placed(seed: int, rng: np.random.Generator, shapes: list, walls: list, in_map: list, doorway: LineString,
+            anchors: list, routes: dict) -> World:
+    """The block rotated as a whole (streets are not north-aligned) and put on the globe."""
     theta = rng.uniform(-180.0, 180.0)
     tf = lambda g: affinity.rotate(g, theta, origin=(0, 0))  # noqa: E731
     c, s = math.cos(math.radians(theta)), math.sin(math.radians(theta))
@@ -345,7 +350,7 @@ def world_from_site(site: Site, seed: int = 0) -> World:
 
     rng = np.random.default_rng([seed, 2])
     buildings = []
-    for i, b in enumerate(site.buildings):
+    for b in site.buildings:
         poly = b.polygon if isinstance(b.polygon, Polygon) else max(b.polygon.geoms, key=lambda g: g.area)
         shift = rng.uniform(0.2, 0.6)
         ang = rng.uniform(0, 2 * math.pi)
