@@ -1030,3 +1030,16 @@ def test_the_pf_jitters_its_cloud_along_what_the_fixes_cannot_see():
     assert pf.stats["resamples"] == 1
     assert all(tuple(np.round(v, 9)) in before for v in pf.p + pf.g)
     assert np.std(pf.p[:, 0]) > 0.3
+
+
+def test_range_sets_far_from_the_state_widen_what_it_reports():
+    """Three seconds of range sets whose own fixes lie 3 m from the state: it reports at least
+    the variance they show; sets that agree with it change nothing."""
+    from types import SimpleNamespace
+
+    for off, want in ((3.0, 0.5 * 9.0 - 0.01), (0.05, 0.0)):
+        f = Eskf()
+        for k in range(30):
+            fix = SimpleNamespace(e=off, n=0.0, cov=np.eye(2) * 0.01)
+            f._judge_set(0.1 * k, fix, (0.0, 0.0))
+        assert f.set_widening(0.1 * 29, 0.01) == pytest.approx(want)

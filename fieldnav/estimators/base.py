@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -31,6 +32,8 @@ if TYPE_CHECKING:
 
 HOLD_UWB = 0.3  # s: how old a range set may be to join a GNSS start (tags range at ≥ 4 Hz)
 FLOOR_HOLD = 1.0  # s a range set's covariance floor holds (tags range at ≥ 4 Hz; see note_ranges)
+SET_WINDOW = 3.0  # s of range sets' own fixes that judge the state (see set_widening) ...
+SET_WIDEN = 2.8  # ... beyond this mean normalised distance (χ² at 0.99 over ~6 dof: NLOS lasts ~1 s)
 
 
 @dataclass(frozen=True)
@@ -125,6 +128,7 @@ class FusedEstimator(Estimator):
         self._floor: tuple[float, np.ndarray] | None = None  # (t, covariance) see note_ranges
         self.claimed_var = math.nan  # per-axis, of the last estimate before any widening (floored)
         self.relocator: Relocator | None = None  # set by a back-end that re-acquires a lost state
+        self._set_gaps: deque[tuple[float, float, float]] = deque()  # (t, d², fix variance) see set_widening
 
     def range_inflation(self, msg: UwbRanges, idx: list[int], r: np.ndarray, a: np.ndarray,
                         sigma: np.ndarray, at: tuple[float, float]) -> np.ndarray:
@@ -138,6 +142,7 @@ class FusedEstimator(Estimator):
         (:meth:`note_ranges`) at the state's position ``at``."""
         fix = set_fix(msg, r, a, self.ucfg)
         if fix is not None:
+            self._judge_set(msg.t, fix, at)
             res = np.asarray(fix.residuals, float)
             self.range_noise.learn(msg.t, idx, res, np.full(len(r), self.ucfg.max_residual))
             if (self.map is not None and self.guard.exposure(fix.e, fix.n) < 0
@@ -146,6 +151,30 @@ class FusedEstimator(Estimator):
         infl = self.range_noise.inflation(idx, sigma)
         self.note_ranges(msg.t, at, a, sigma * infl)
         return infl if self.cfg.uwb_learn else np.ones(len(r))
+
+    def _judge_set(self, t: float, fix, at: tuple[float, float]) -> None:
+        """Keep how far a range set's own fix lies from the state at ``at`` (inside: from the
+        street a set's fix comes through the envelope and is no fix)."""
+        if self.outside(*at):
+            return
+        q = self._set_gaps
+        q.append((t, (fix.e - at[0]) ** 2 + (fix.n - at[1]) ** 2, 0.5 * float(fix.cov[0, 0] + fix.cov[1, 1])))
+        while q and t - q[0][0] > SET_WINDOW:
+            q.popleft()
+
+    def set_widening(self, t: float, claimed: float) -> float:
+        """The per-axis variance the range sets' own fixes of the last ``SET_WINDOW`` s show the
+        state to have at least (0: none): the UWB building's counterpart of the integrity
+        monitor's windows of fixes. Their mean squared distance from the state, beyond
+        ``SET_WIDEN`` times what both claim, less what the fixes claim. A state a wall or a
+        missing wall holds metres from where every set puts it otherwise claims the few
+        centimetres its ten updates a second gave it."""
+        q = self._set_gaps
+        if len(q) < 10 or not 0.0 <= t - q[-1][0] <= FLOOR_HOLD:
+            return 0.0
+        d2 = sum(x[1] for x in q) / len(q)
+        fv = sum(x[2] for x in q) / len(q)
+        return 0.5 * d2 - fv if d2 > SET_WIDEN * 2.0 * (fv + claimed) else 0.0
 
     def note_ranges(self, t: float, at: tuple[float, float], a: np.ndarray, sigma: np.ndarray) -> None:
         """Keep the covariance of a one-epoch fix from this set at ``at``: the floor of what the
@@ -171,7 +200,10 @@ class FusedEstimator(Estimator):
         var_n). The monitor itself judges the state on its claim before the widening."""
         a, b, c = self.range_floor(t, cov)
         self.claimed_var = 0.5 * (a + c)
-        more = (self.relocator.widening(t) if self.relocator is not None else 0.0) - self.claimed_var
+        shown = self.relocator.widening(t) if self.relocator is not None else 0.0
+        if SET_WIDEN > 0:
+            shown = max(shown, self.set_widening(t, self.claimed_var))
+        more = shown - self.claimed_var
         return (a + more, b, c + more) if more > 0.0 else (a, b, c)
 
     def range_floor(self, t: float, cov: np.ndarray) -> tuple[float, float, float]:
