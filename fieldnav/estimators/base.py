@@ -200,9 +200,8 @@ class FusedEstimator(Estimator):
         var_n). The monitor itself judges the state on its claim before the widening."""
         a, b, c = self.range_floor(t, cov)
         self.claimed_var = 0.5 * (a + c)
-        shown = self.relocator.widening(t) if self.relocator is not None else 0.0
-        if SET_WIDEN > 0:
-            shown = max(shown, self.set_widening(t, self.claimed_var))
+        shown = max(self.relocator.widening(t) if self.relocator is not None else 0.0,
+                    self.set_widening(t, self.claimed_var))
         more = shown - self.claimed_var
         return (a + more, b, c + more) if more > 0.0 else (a, b, c)
 
