@@ -129,3 +129,23 @@ def test_settings_overrides_parse_types_and_refuse_unknown_names():
         PipelineSettings().with_overrides(["estimators=eskf,xyz"])
     with pytest.raises(SettingsError):
         PipelineSettings().with_overrides(["pdr.k=none"])  # not optional
+
+
+def test_the_shared_block_reaches_every_back_end_and_old_sessions_keep_their_values(demo_site, demo_map):
+    """``shared.*`` is one setting for the ESKF, the FGO and the PF; a session recorded when
+    each back-end's block held its own copy replays with the primary back-end's values."""
+    import dataclasses
+
+    from fieldnav.engine.settings import PipelineSettings
+
+    s = PipelineSettings().with_overrides(["shared.uwb_temper=0.5", "shared.uwb.sigma=0.2"])
+    ests = s.build_estimators(demo_site, demo_map)
+    assert [e.shared.uwb_temper for e in ests] == [0.5, 0.5, 0.5]
+    assert [e.ucfg.sigma for e in ests] == [0.2, 0.2, 0.2]
+    old = {k: v for k, v in PipelineSettings().to_dict().items() if k != "shared"}
+    shared = {f.name for f in dataclasses.fields(type(s.shared))}
+    for name in ("eskf", "fgo", "pf"):
+        old[name] = {k: v for k, v in old[name].items() if k not in shared} | {"uwb_temper": 0.7, "uwb": None}
+    old["primary"], old["fgo"]["uwb_temper"], old["eskf"]["bias_rw"] = "fgo", 0.9, 0.1  # the ESKF's old name
+    back = PipelineSettings.from_dict(old)
+    assert back.shared.uwb_temper == 0.9 and back.shared.heading_rw == 0.1 and back.shared.uwb.sigma == 0.12

@@ -64,8 +64,8 @@ def test_sweep_over_sessions_one_table_per_value_and_the_recorded_value_reproduc
     from fieldnav.io.sessions import open_session
 
     _, paths = sessions
-    res = sweep(paths, ["eskf.uwb_temper=0.3,1.0"], serial=True, progress=False)
-    assert [s["set"] for s in res["settings"]] == [["eskf.uwb_temper=0.3"], ["eskf.uwb_temper=1.0"]]
+    res = sweep(paths, ["shared.uwb_temper=0.3,1.0"], serial=True, progress=False)
+    assert [s["set"] for s in res["settings"]] == [["shared.uwb_temper=0.3"], ["shared.uwb_temper=1.0"]]
     recorded = res["settings"][0]  # 0.3 is the default the sessions were recorded with
     for run, path in zip(recorded["per_session"], paths):
         ev = evaluate(open_session(path))
@@ -89,5 +89,5 @@ def test_sweep_command_refuses_a_bad_setting_and_reports_a_broken_session_by_nam
     size = (folder / "s2.mcap").stat().st_size
     r = run(paths[0], "--set", "pdr.k=0.4", "--json", "s2.mcap")  # a session given by mistake
     assert r.returncode == 2 and "not a .json file" in r.stderr and (folder / "s2.mcap").stat().st_size == size
-    r = run(paths[0], "--set", "eskf.uwb_temper=0.5", "--reference", "nowhere.csv", "--serial")
-    assert r.returncode == 1 and "failed: s1.mcap eskf.uwb_temper=0.5:" in r.stdout and "Traceback" not in r.stderr
+    r = run(paths[0], "--set", "shared.uwb_temper=0.5", "--reference", "nowhere.csv", "--serial")
+    assert r.returncode == 1 and "failed: s1.mcap shared.uwb_temper=0.5:" in r.stdout and "Traceback" not in r.stderr

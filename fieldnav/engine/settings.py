@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from fieldnav.core.mapconstraint import MapConstraint
 from fieldnav.core.site import Site
 from fieldnav.engine.pipeline import Pipeline
-from fieldnav.estimators.base import Estimator
+from fieldnav.estimators.base import Estimator, SharedConfig
 from fieldnav.estimators.eskf import Eskf, EskfConfig
 from fieldnav.estimators.fgo import Fgo
 from fieldnav.estimators.graph import FgoConfig
@@ -95,6 +95,7 @@ class PipelineSettings:
     estimators: list[str] = field(default_factory=lambda: list(ONLINE))
     primary: str = "eskf"
     pdr: PdrConfig = field(default_factory=PdrConfig)
+    shared: SharedConfig = field(default_factory=SharedConfig)  # what the back-ends assume alike
     eskf: EskfConfig = field(default_factory=EskfConfig)
     fgo: FgoConfig = field(default_factory=FgoConfig)
     pf: PfConfig = field(default_factory=PfConfig)
@@ -117,7 +118,7 @@ class PipelineSettings:
         out = []
         for name in self.estimators:
             cls, _ = _CLASSES[name]
-            out.append(cls(ids, anchors, mc, getattr(self, name), name=name, walls=walls))
+            out.append(cls(ids, anchors, mc, getattr(self, name), name=name, walls=walls, shared=self.shared))
         return out
 
     def build(self, site: Site, mc: MapConstraint | None = None, timing: bool = False, parallel: bool = False,
@@ -145,7 +146,7 @@ class PipelineSettings:
 
     @classmethod
     def from_dict(cls, data: dict) -> PipelineSettings:
-        return _from_dict(cls, data)
+        return _from_dict(cls, _lift_shared(data))
 
     @classmethod
     def recorded(cls, session) -> PipelineSettings:
@@ -182,7 +183,8 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
 POSITIVE = {"sd", "white_sigma", "bias_tau", "facade_tau", "indoor_sigma", "hacc_prior_ratio", "hacc_prior_count",
             "hacc_memory", "lowpass", "min_interval", "max_interval", "max_length", "uwb_nlos_mean", "lag",
             "gnss_gate", "gnss_soft", "uwb_gate", "gnss_huber", "uwb_cauchy", "anchor_sd", "map_sd",
-            "step_min_sd", "init_spread", "jump_timeout", "facade_far", "standing_gap"}
+            "step_min_sd", "init_spread", "jump_timeout", "facade_far", "standing_gap", "sigma", "huber", "cauchy",
+            "max_hdop", "nlos_tau", "learn_tau"}
 
 
 def describe(obj=None, prefix: str = "") -> list[str]:
@@ -289,6 +291,26 @@ def _parse(text: str, current, name: str):
     except ValueError:
         kind = {"int": "an integer", "float": "a number", "bool": "true or false"}.get(type(current).__name__, "a list of numbers")
         raise SettingsError(f"--set: {name} wants {kind}, not {text!r}") from None
+
+
+# Names the ESKF's and the PF's blocks gave fields of the shared block, in settings recorded before it.
+_OLD_NAMES = {"bias_rw": "heading_rw", "init_bias_sd": "init_heading_sd"}
+
+
+def _lift_shared(data: dict) -> dict:
+    """Settings recorded before the ``shared`` block kept its fields in each back-end's block (all
+    equal unless an operator set one alone): the primary back-end's values, so a replay of an old
+    session computes what its operator saw on the primary."""
+    if "shared" in data:
+        return data
+    fields = {f.name for f in dataclasses.fields(SharedConfig)}
+    lifted: dict = {}
+    for name in reversed([data.get("primary", "eskf"), *ONLINE]):  # the primary's last: it wins
+        for key, value in (data.get(name) or {}).items():
+            key = _OLD_NAMES.get(key, key)
+            if key in fields and value is not None:
+                lifted[key] = value
+    return {**data, "shared": lifted}
 
 
 def _from_dict(cls, data):

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -25,7 +25,7 @@ from fieldnav.core.messages import (
     UwbPosition,
     UwbRanges,
 )
-from fieldnav.sensing.uwb import predict_ranges
+from fieldnav.sensing.uwb import UwbConfig, predict_ranges
 
 if TYPE_CHECKING:
     from fieldnav.estimators.gnss_policy import Relocator
@@ -34,6 +34,26 @@ HOLD_UWB = 0.3  # s: how old a range set may be to join a GNSS start (tags range
 FLOOR_HOLD = 1.0  # s a range set's covariance floor holds (tags range at ≥ 4 Hz; see note_ranges)
 SET_WINDOW = 3.0  # s of range sets' own fixes that judge the state (see set_widening) ...
 SET_WIDEN = 2.8  # ... beyond this mean normalised distance (χ² at 0.99 over ~6 dof: NLOS lasts ~1 s)
+
+
+@dataclass
+class SharedConfig:
+    """What the ESKF, the FGO and the PF assume alike of the walker and of the ranges: one block
+    of the settings (``shared.*``), so a change reaches every back-end at once. Each default's
+    origin is listed in docs/RESULTS.md, "Estimator constants"."""
+
+    step_heading_sd: float = math.radians(3.0)  # cross-track noise per step (gait sway, AHRS jitter)
+    heading_rw: float = math.radians(3.0)  # rad per sqrt(minute): drift of the heading bias
+    init_heading_sd: float = math.radians(12.0)  # the chest plate's misalignment before any fix
+    scale_rw: float = 0.01  # step scale's drift per sqrt(minute)
+    init_scale_sd: float = 0.12  # the default K against this walker's
+    uwb: UwbConfig = field(default_factory=UwbConfig)  # the ranges' model (noise, NLOS, tag height)
+    uwb_wall_factor: float = 6.0  # range sigma grows by this per wall the map puts in the way
+    uwb_wall_bias: float = 0.3  # m a range is expected to be long per wall in its way (NLOS)
+    # 10 Hz ranges are not independent: their errors (NLOS above all) last longer than the 0.1 s
+    # between sets, so each counts this much. A range through a wall or the wearer's torso counts
+    # less still: its error lasts (uwb.nlos_temper).
+    uwb_temper: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -105,12 +125,14 @@ def set_fix(msg: UwbRanges, r: np.ndarray, a: np.ndarray, cfg):
 class FusedEstimator(Estimator):
     """What every fused back-end sets up alike: anchors, walls, the map, the GNSS guard, the start."""
 
-    def __init__(self, name: str, anchor_ids, anchors, map_constraint, walls, use_map: bool, gnss_model, uwb_cfg) -> None:
+    def __init__(self, name: str, anchor_ids, anchors, map_constraint, walls, use_map: bool, gnss_model,
+                 shared: SharedConfig | None) -> None:
         from fieldnav.estimators.gnss_policy import FixNoise, GnssGuard, Starter
-        from fieldnav.sensing.uwb import RangeNoise, UwbConfig, WallCrossings
+        from fieldnav.sensing.uwb import RangeNoise, WallCrossings
 
         self.name = name
-        self.ucfg = uwb_cfg or UwbConfig()
+        self.shared = shared or SharedConfig()
+        self.ucfg = self.shared.uwb
         # The building map serves as geometry (façade exposure, indoors) and as the constraint.
         self.map = map_constraint if use_map else None
         self.anchor_index = {a: i for i, a in enumerate(anchor_ids or [])}

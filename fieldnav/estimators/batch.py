@@ -13,7 +13,7 @@ import numpy as np
 from fieldnav.core.mapconstraint import MapConstraint
 from fieldnav.core.messages import Estimate, Gating, Motion, UwbRanges
 from fieldnav.core.orientation import wrap
-from fieldnav.estimators.base import EnuFix
+from fieldnav.estimators.base import EnuFix, SharedConfig
 from fieldnav.estimators.factors import G, L, S, X, gauss_newton, map_factor
 from fieldnav.estimators.graph import FgoConfig, GraphBackend
 
@@ -29,11 +29,11 @@ class BatchSmoother(GraphBackend):
     """
 
     def __init__(self, anchor_ids=None, anchors=None, map_constraint: MapConstraint | None = None,
-                 config: FgoConfig | None = None, name: str = "batch", walls=None) -> None:
+                 config: FgoConfig | None = None, name: str = "batch", walls=None, shared: SharedConfig | None = None) -> None:
         from fieldnav.estimators.eskf import Eskf
 
-        super().__init__(anchor_ids, anchors, map_constraint, config, name, walls)
-        self.guide = Eskf(anchor_ids, anchors, map_constraint, name=name + ":guide", walls=walls)
+        super().__init__(anchor_ids, anchors, map_constraint, config, name, walls, shared)
+        self.guide = Eskf(anchor_ids, anchors, map_constraint, name=name + ":guide", walls=walls, shared=shared)
         self.all_factors = gtsam.NonlinearFactorGraph()
         self.all_values = gtsam.Values()
         self.node_times: list[float] = []

@@ -31,10 +31,9 @@ from scipy.special import erfcx
 
 from fieldnav.core.mapconstraint import MapConstraint
 from fieldnav.core.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.estimators.base import EnuFix, FusedEstimator
+from fieldnav.estimators.base import EnuFix, FusedEstimator, SharedConfig
 from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
 from fieldnav.sensing.uwb import (
-    UwbConfig,
     lasting,
     match_anchors,
     nlos_temper,
@@ -55,12 +54,7 @@ class EskfConfig:
     tight_uwb: bool = True  # ranges (True) or the trilateration node's positions (False)
     # Motion model
     step_length_sd: float = 0.05  # fraction of each step
-    step_heading_sd: float = math.radians(3.0)  # per-step heading noise (gait sway, AHRS jitter)
     position_rw: float = 0.02  # m²/s, missed steps and shuffles
-    bias_rw: float = math.radians(3.0)  # rad per sqrt(minute)
-    scale_rw: float = 0.01  # per sqrt(minute)
-    init_bias_sd: float = math.radians(12.0)
-    init_scale_sd: float = 0.12
     # GNSS (the shared physical model) and this filter's gates
     gnss: GnssModel = field(default_factory=GnssModel)
     gnss_gate: float = 9.2  # χ²(2) 99 %: beyond it a fix's noise is inflated ...
@@ -70,15 +64,8 @@ class EskfConfig:
     # fix or range set grows the position sigma by
     trap_distance: float = 3.0
     # UWB
-    uwb: UwbConfig | None = None
     uwb_gate: float = 4.0  # m: farther than this from the prediction a range is an outlier
     uwb_iterations: int = 2
-    uwb_wall_factor: float = 6.0  # range sigma grows by this per wall the map puts in the way
-    uwb_wall_bias: float = 0.3  # m a range is expected to be long per wall in its way (NLOS)
-    # 10 Hz ranges are not independent: their errors (NLOS above all) last longer than the 0.1 s
-    # between sets, so each counts this much, as in the FGO and the PF. A range through a wall or
-    # the wearer's torso counts less still: its error lasts (uwb.nlos_temper).
-    uwb_temper: float = 0.3
     # Range noise learned per anchor (RangeNoise). Off here: on worlds 0-4 it halved this
     # filter's indoor NEES but a state the wall rule held outside the building, its ranges
     # widened, diverged in two of five seamless walks (17-25 m); the FGO and PF gain from it.
@@ -101,9 +88,10 @@ class Eskf(FusedEstimator):
         config: EskfConfig | None = None,
         name: str = "eskf",
         walls: np.ndarray | None = None,
+        shared: SharedConfig | None = None,
     ) -> None:
         self.cfg = c = config or EskfConfig()
-        super().__init__(name, anchor_ids, anchors, map_constraint, walls, c.use_map, c.gnss, c.uwb)
+        super().__init__(name, anchor_ids, anchors, map_constraint, walls, c.use_map, c.gnss, shared)
         self._blocked = 0.0  # metres of motion the map has pushed back since the state last moved freely
         self._prev: tuple[float, float] | None = None  # the mean after the last map check (None: no wall rule)
         self.relocator = Relocator(c.gnss, self.guard, len(self.anchors) > 0, self.ucfg)
@@ -132,9 +120,9 @@ class Eskf(FusedEstimator):
         P[E, E] += c.position_rw * dt
         P[N, N] += c.position_rw * dt
         if c.heading_bias:
-            P[B, B] += c.bias_rw**2 * dt / 60.0
+            P[B, B] += self.shared.heading_rw**2 * dt / 60.0
         if c.step_scale:
-            P[S, S] += c.scale_rw**2 * dt / 60.0
+            P[S, S] += self.shared.scale_rw**2 * dt / 60.0
         if c.gnss_bias:
             # Correlated GNSS error: slow (minutes) in the open; near a façade multipath adds a
             # larger, faster-decorrelating part, so the state's sigma and time constant follow
@@ -171,7 +159,7 @@ class Eskf(FusedEstimator):
         F[E, S], F[N, S] = base * sp, base * cp
         P = F @ self.P @ F.T
         # Along- and cross-track step noise, rotated into ENU.
-        sa2, sc2 = (c.step_length_sd * d) ** 2, (c.step_heading_sd * d) ** 2
+        sa2, sc2 = (c.step_length_sd * d) ** 2, (self.shared.step_heading_sd * d) ** 2
         P[E, E] += sa2 * sp * sp + sc2 * cp * cp
         P[N, N] += sa2 * cp * cp + sc2 * sp * sp
         cross = (sa2 - sc2) * sp * cp
@@ -317,12 +305,12 @@ class Eskf(FusedEstimator):
         dt = self.range_gap(msg.t)
         e, n = float(self.x[E]), float(self.x[N])
         walls = self.walls_to(e, n, a)
-        clear, lasts = math.sqrt(c.uwb_temper), math.sqrt(nlos_temper(dt, uc, c.uwb_temper))
-        sig = [uc.sigma * (1.0 + c.uwb_wall_factor * w) / (lasts if long else clear)
+        clear, lasts = math.sqrt(self.shared.uwb_temper), math.sqrt(nlos_temper(dt, uc, self.shared.uwb_temper))
+        sig = [uc.sigma * (1.0 + self.shared.uwb_wall_factor * w) / (lasts if long else clear)
                for w, long in zip(walls.tolist(), lasting(e, n, self.psi, a, walls))]
-        r0, r, gate = r, r - c.uwb_wall_bias * walls, c.uwb_gate * (1.0 + walls)
+        r0, r, gate = r, r - self.shared.uwb_wall_bias * walls, c.uwb_gate * (1.0 + walls)
         idx = [self.anchor_index[i] for i in ids]
-        sig = np.array(sig) * self.range_inflation(msg, idx, r0, a, uc.sigma * (1.0 + c.uwb_wall_factor * walls), (e, n))
+        sig = np.array(sig) * self.range_inflation(msg, idx, r0, a, uc.sigma * (1.0 + self.shared.uwb_wall_factor * walls), (e, n))
         bound = np.full(len(r), self.outside(e, n))
         upd = robust_range_update(self.x, self.P, r, a, sig, uc, gate, c.uwb_iterations, bound)
         if upd is None:
@@ -367,8 +355,8 @@ class Eskf(FusedEstimator):
         c = self.cfg
         self.x[:] = 0.0
         self.x[E], self.x[N], self.x[S] = e, n, 1.0
-        self.P = np.diag([sd**2, sd**2, c.init_bias_sd**2 if c.heading_bias else 0.0,
-                          c.init_scale_sd**2 if c.step_scale else 0.0,
+        self.P = np.diag([sd**2, sd**2, self.shared.init_heading_sd**2 if c.heading_bias else 0.0,
+                          self.shared.init_scale_sd**2 if c.step_scale else 0.0,
                           c.gnss.bias_sd**2 if c.gnss_bias else 0.0, c.gnss.bias_sd**2 if c.gnss_bias else 0.0])
         self.t = t
         self.initialised = True

@@ -18,6 +18,7 @@ import numpy as np
 
 from fieldnav.core.mapconstraint import MapConstraint
 from fieldnav.core.messages import Decision, Gating
+from fieldnav.estimators.base import SharedConfig
 from fieldnav.estimators.factors import G, L, S, X, conditioning_factor, map_factor, node_prior
 from fieldnav.estimators.gnss_policy import Relocator, Start
 from fieldnav.estimators.graph import FgoConfig, GraphBackend
@@ -33,10 +34,10 @@ class Fgo(GraphBackend):
         return self.cfg.bridge
 
     def __init__(self, anchor_ids=None, anchors=None, map_constraint: MapConstraint | None = None,
-                 config: FgoConfig | None = None, name: str = "fgo", walls=None) -> None:
+                 config: FgoConfig | None = None, name: str = "fgo", walls=None, shared: SharedConfig | None = None) -> None:
         self.node_cost: list[tuple[float, int]] = []  # (time, ns) of every smoother update
         self._last_restart = 0
-        super().__init__(anchor_ids, anchors, map_constraint, config, name, walls)
+        super().__init__(anchor_ids, anchors, map_constraint, config, name, walls, shared)
         self.smoother = self._new_smoother()
         if self.cfg.relocate:
             self.relocator = Relocator(self.cfg.gnss, self.guard, len(self.anchors) > 0, self.ucfg)
@@ -168,8 +169,8 @@ class Fgo(GraphBackend):
         self.guard.reset_jump()
         self.stats["reacquired"] = self.stats.get("reacquired", 0) + 1
         gsd = self.cfg.gnss.bias_sd
-        c = self.cfg
-        self._restart(st.t, np.diag([st.sd**2, st.sd**2, c.init_heading_sd**2, gsd * gsd, gsd * gsd, c.init_scale_sd**2]))
+        sh = self.shared
+        self._restart(st.t, np.diag([st.sd**2, st.sd**2, sh.init_heading_sd**2, gsd * gsd, gsd * gsd, sh.init_scale_sd**2]))
         self.cov = np.eye(2) * st.sd**2
         self._delta[:] = 0.0
         self._bridge_from_node()

@@ -36,11 +36,10 @@ import numpy as np
 
 from fieldnav.core.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.core.orientation import wrap
-from fieldnav.estimators.base import EnuFix, FusedEstimator
+from fieldnav.estimators.base import EnuFix, FusedEstimator, SharedConfig
 from fieldnav.estimators.factors import G, L, S, X, gm_factor, gnss_error, pdr_factor, range_bound_error
 from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.sensing.uwb import (
-    UwbConfig,
     lasting,
     match_anchors,
     nlos_temper,
@@ -56,29 +55,18 @@ class FgoConfig:
     window_steps: int | None = None  # ... or, when set, this many step nodes
     step_length_sd: float = 0.06  # fraction of each step
     step_min_sd: float = 0.03  # m
-    step_heading_sd: float = math.radians(3.0)  # cross-track, per step
-    heading_rw: float = math.radians(3.0)  # rad per sqrt(minute): drift of the heading bias
     # Huber threshold (sigmas) on step factors: a missed step or a heading jump breaks one link, not the window
     pdr_huber: float | None = 1.345
     robust_heading_outdoors: bool = False  # the heading link robust outdoors too (see _add_step)
-    init_heading_sd: float = math.radians(12.0)
-    init_scale_sd: float = 0.12
-    scale_rw: float = 0.01  # per sqrt(minute)
     scale_bounds: tuple[float, float] = (0.7, 1.4)  # step scales a mis-set K or an odd gait can make (as the ESKF's)
     gnss: GnssModel = field(default_factory=lambda: GnssModel(jump_sv_step=3))  # see GnssModel.jump_sv_step
     gnss_huber: float = 1.345
-    uwb: UwbConfig | None = None
-    # 10 Hz ranges whose NLOS errors last ~1 s are not independent: each counts this much (as in
-    # the ESKF and the PF). Through a wall or the torso: uwb.nlos_temper.
-    uwb_temper: float = 0.3
     uwb_learn: bool = True  # range noise learned per anchor from its residuals (uwb.RangeNoise)
     uwb_cauchy: float = 1.0  # sigmas: a range a few sigmas long (NLOS the map's walls do not explain) gets little say
     uwb_gate: float = 4.0  # m (per wall in the way, +100 %): the bridge's range gate, as in the ESKF
     uwb_iterations: int = 2
     bridge: bool = True  # between nodes, correct the output with each UWB range set (see above)
     group_ranges: bool = False  # one factor per anchor and step (their median) instead of one per range
-    uwb_wall_factor: float = 6.0
-    uwb_wall_bias: float = 0.3
     anchor_sd: float = 0.02  # m, surveyed anchors
     map_sd: float = 0.3  # m, the gating factor's pull onto the admissible boundary
     # The map as the ESKF uses it (moments of the admissible region, walls, room when trapped)
@@ -102,9 +90,9 @@ class FgoConfig:
 class GraphBackend(FusedEstimator):
     """What the sliding window and the batch share: turning steps and fixes into factors."""
 
-    def __init__(self, anchor_ids, anchors, map_constraint, config, name, walls) -> None:
+    def __init__(self, anchor_ids, anchors, map_constraint, config, name, walls, shared: SharedConfig | None = None) -> None:
         self.cfg = c = config or FgoConfig()
-        super().__init__(name, anchor_ids, anchors, map_constraint, walls, c.use_map, c.gnss, c.uwb)
+        super().__init__(name, anchor_ids, anchors, map_constraint, walls, c.use_map, c.gnss, shared)
         self.k = 0  # index of the newest node
         self.node_t = 0.0
         self.pose = gtsam.Pose2()  # estimate of the newest node
@@ -116,7 +104,7 @@ class GraphBackend(FusedEstimator):
         self._delta = np.zeros(2)  # the bridge's correction to it
         self._bP = np.eye(2)  # the bridge's position covariance (its ranges' gain) ...
         self._rP = np.eye(2)  # ... and the one reported: the node's, grown by the walk (estimate())
-        self.theta_var = c.init_heading_sd**2  # heading variance of the newest node (for the bridge)
+        self.theta_var = self.shared.init_heading_sd**2  # heading variance of the newest node (for the bridge)
         self._pending: list[tuple[str, object, np.ndarray]] = []  # measurements waiting for the next node
         self._last_uwb = -math.inf
         self._held: list = []  # Fgo: priors holding the newest node within bounds, for the next update
@@ -146,10 +134,10 @@ class GraphBackend(FusedEstimator):
         self.pose = gtsam.Pose2(st.e, st.n, theta)
         self.values.insert(X(0), self.pose)
         self.factors.add(gtsam.PriorFactorPose2(X(0), self.pose, gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([st.sd, st.sd, c.init_heading_sd]))))
+            np.array([st.sd, st.sd, self.shared.init_heading_sd]))))
         sd, _ = self.guard.correlated(st.e, st.n)
         self.values.insert(S(0), float(st.scale))
-        self.factors.add(gtsam.PriorFactorDouble(S(0), float(st.scale), gtsam.noiseModel.Isotropic.Sigma(1, c.init_scale_sd)))
+        self.factors.add(gtsam.PriorFactorDouble(S(0), float(st.scale), gtsam.noiseModel.Isotropic.Sigma(1, self.shared.init_scale_sd)))
         self.scale = float(st.scale)
         self.stamps[S(0)] = self._stamp(st.t, 0)
         self.values.insert(G(0), np.zeros(2))
@@ -193,11 +181,11 @@ class GraphBackend(FusedEstimator):
         self._theta_prev = theta_pdr
         length = m.length
         dt = max(m.t - self.node_t, 1e-3)
-        sig = np.array([max(c.step_length_sd * length, c.step_min_sd), max(c.step_heading_sd * length, c.step_min_sd),
-                        c.heading_rw * math.sqrt(dt / 60.0) + 1e-4])
+        sig = np.array([max(c.step_length_sd * length, c.step_min_sd), max(self.shared.step_heading_sd * length, c.step_min_sd),
+                        self.shared.heading_rw * math.sqrt(dt / 60.0) + 1e-4])
         self._add_step(k0, k1, length, dth, sig, self.guard.indoors(self.pose.x(), self.pose.y(), m.t))
         self.factors.add(gtsam.BetweenFactorDouble(S(k0), S(k1), 0.0, gtsam.noiseModel.Isotropic.Sigma(
-            1, c.scale_rw * math.sqrt(dt / 60.0) + 1e-5)))
+            1, self.shared.scale_rw * math.sqrt(dt / 60.0) + 1e-5)))
         sl = self.scale * length
         guess = self.pose.compose(gtsam.Pose2(sl * math.cos(dth), sl * math.sin(dth), dth))
         if self.bridge:
@@ -304,9 +292,9 @@ class GraphBackend(FusedEstimator):
             return self._start(st)
         self._last_uwb, dt = msg.t, self.range_gap(msg.t)
         idx = [self.anchor_index[i] for i in ids]
-        c, p = self.cfg, self._position()
+        p = self._position()
         walls = self.walls_to(float(p[0]), float(p[1]), a)
-        infl = self.range_inflation(msg, idx, r, a, self.ucfg.sigma * (1.0 + c.uwb_wall_factor * walls),
+        infl = self.range_inflation(msg, idx, r, a, self.ucfg.sigma * (1.0 + self.shared.uwb_wall_factor * walls),
                                     (float(p[0]), float(p[1])))
         self._pending.append(("uwb", (r, idx, dt, infl), self._since.copy()))
         if self.bridge:
@@ -385,9 +373,9 @@ class GraphBackend(FusedEstimator):
             grouped = c.group_ranges and len(ranges[j]) > 1
             shrink = 1.25 / math.sqrt(len(ranges[j])) if grouped and w == 0 else 1.0
             for rng, dt in ([(float(np.median(ranges[j])), 1.0)] if grouped else zip(ranges[j], gaps[j])):
-                rr = max(rng - c.uwb_wall_bias * w, 0.1)
-                temper = nlos_temper(dt, uc, c.uwb_temper) if long else c.uwb_temper
-                sigma = (learned[j] * shrink * uc.sigma * (1.0 + c.uwb_wall_factor * w)
+                rr = max(rng - self.shared.uwb_wall_bias * w, 0.1)
+                temper = nlos_temper(dt, uc, self.shared.uwb_temper) if long else self.shared.uwb_temper
+                sigma = (learned[j] * shrink * uc.sigma * (1.0 + self.shared.uwb_wall_factor * w)
                          * max(1.0, math.hypot(rr, dz) / max(rr, 0.5)) / math.sqrt(temper))
                 noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
                                                        gtsam.noiseModel.Isotropic.Sigma(1, sigma))
@@ -425,7 +413,7 @@ class GraphBackend(FusedEstimator):
         u = np.array([math.cos(th), math.sin(th)])
         v = np.array([-u[1], u[0]])
         along = (c.step_length_sd * d) ** 2
-        across = (c.step_heading_sd * d) ** 2 + self.theta_var * ((walked + d) ** 2 - walked**2)
+        across = (self.shared.step_heading_sd * d) ** 2 + self.theta_var * ((walked + d) ** 2 - walked**2)
         grown = along * np.outer(u, u) + across * np.outer(v, v)
         self._bP = self._bP + grown
         self._rP = self._rP + grown
@@ -435,8 +423,8 @@ class GraphBackend(FusedEstimator):
         p = self._position()
         # Untempered (unlike the factors): the bridge lives for one step, and the node that
         # replaces it holds the same ranges as tempered factors.
-        sig = infl * uc.sigma * (1.0 + c.uwb_wall_factor * walls)
-        upd = robust_range_update(p, self._bP, r - c.uwb_wall_bias * walls, a, sig, uc,
+        sig = infl * uc.sigma * (1.0 + self.shared.uwb_wall_factor * walls)
+        upd = robust_range_update(p, self._bP, r - self.shared.uwb_wall_bias * walls, a, sig, uc,
                                   c.uwb_gate * (1.0 + walls), c.uwb_iterations,
                                   np.full(len(r), self.outside(float(p[0]), float(p[1]))))
         if upd is not None:

@@ -20,9 +20,9 @@ import numpy as np
 
 from fieldnav.core.mapconstraint import MapConstraint
 from fieldnav.core.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
-from fieldnav.estimators.base import EnuFix, FusedEstimator
+from fieldnav.estimators.base import EnuFix, FusedEstimator, SharedConfig
 from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
-from fieldnav.sensing.uwb import UwbConfig, lasting, match_anchors, nlos_temper
+from fieldnav.sensing.uwb import lasting, match_anchors, nlos_temper
 
 
 @dataclass
@@ -32,19 +32,11 @@ class PfConfig:
     n: int = 2000
     seed: int = 0
     step_length_sd: float = 0.06  # fraction of each step
-    step_heading_sd: float = math.radians(3.0)
-    bias_rw: float = math.radians(3.0)  # rad per sqrt(minute)
-    scale_rw: float = 0.01
-    init_bias_sd: float = math.radians(12.0)
-    init_scale_sd: float = 0.12
     gnss: GnssModel = field(default_factory=GnssModel)
     gnss_outlier: float = 0.05  # share of fixes that are garbage (the likelihood's floor)
-    uwb: UwbConfig | None = None
     uwb_outlier: float = 0.02
     uwb_nlos: float = 0.25  # share of ranges on a long (NLOS) path ...
     uwb_nlos_mean: float = 0.6  # ... with this mean excess (m)
-    uwb_wall_factor: float = 6.0
-    uwb_wall_bias: float = 0.3
     forbidden_weight: float = 1e-3
     wall_weight: float = 1e-9  # a step through a wall: people do not walk through walls (see motion)
     walls_block: bool = True  # a particle whose step goes through a wall gets wall_weight
@@ -54,7 +46,6 @@ class PfConfig:
     roughen_scale: float = 0.005  # ... and of step scale
     roughen_gnss: float = 0.5  # m of jitter moved from the GNSS error into the position (their sum kept) ...
     # ... when only the fixes place the cloud (_gnss_alone): see _maybe_resample
-    uwb_temper: float = 0.3  # 10 Hz ranges whose NLOS errors last ~1 s are not independent: count them less ...
     uwb_every: int = 2  # ... so weigh only every 2nd range set (counted double): the same information, half the cost
     uwb_learn: bool = True  # range noise learned per anchor from its residuals (uwb.RangeNoise)
     gnss_bias_bound: float = 5.0  # sigmas of its steady state a particle's GNSS error may reach (as the ESKF's)
@@ -73,9 +64,10 @@ class ParticleFilter(FusedEstimator):
         config: PfConfig | None = None,
         name: str = "pf",
         walls: np.ndarray | None = None,
+        shared: SharedConfig | None = None,
     ) -> None:
         self.cfg = c = config or PfConfig()
-        super().__init__(name, anchor_ids, anchors, map_constraint, walls, c.use_map, c.gnss, c.uwb)
+        super().__init__(name, anchor_ids, anchors, map_constraint, walls, c.use_map, c.gnss, shared)
         self.rng = np.random.default_rng(c.seed)
         self.t = -math.inf
         self.psi = float("nan")
@@ -101,8 +93,8 @@ class ParticleFilter(FusedEstimator):
     def _seed(self, st: Start) -> list[Gating]:
         c, n = self.cfg, self.cfg.n
         self.p = np.array([st.e, st.n]) + self.rng.normal(0, st.sd, (n, 2))
-        self.b = st.bias + self.rng.normal(0, c.init_bias_sd, n)
-        self.s = st.scale + self.rng.normal(0, c.init_scale_sd, n)
+        self.b = st.bias + self.rng.normal(0, self.shared.init_heading_sd, n)
+        self.s = st.scale + self.rng.normal(0, self.shared.init_scale_sd, n)
         self.g = np.zeros((n, 2))
         self.g_var = c.gnss.bias_sd**2
         self._p_step = self.p.copy()  # where each particle's current step began
@@ -157,15 +149,15 @@ class ParticleFilter(FusedEstimator):
             self.p[:, 1] += d * self._dir[2]
             return []
         if self._rw_dt > 0:
-            self.b += self.rng.normal(0, c.bias_rw * math.sqrt(self._rw_dt / 60.0), n)
-            self.s += self.rng.normal(0, c.scale_rw * math.sqrt(self._rw_dt / 60.0), n)
+            self.b += self.rng.normal(0, self.shared.heading_rw * math.sqrt(self._rw_dt / 60.0), n)
+            self.s += self.rng.normal(0, self.shared.scale_rw * math.sqrt(self._rw_dt / 60.0), n)
             self._rw_dt = 0.0
         psi = m.psi - self.b
         sp, cp = np.sin(psi), np.cos(psi)
         # This part of the step, plus the whole step's noise along and across it.
         whole = m.length * self.s
         along = whole * (m.fraction + self.rng.normal(0, c.step_length_sd, n))
-        across = whole * self.rng.normal(0, c.step_heading_sd, n)
+        across = whole * self.rng.normal(0, self.shared.step_heading_sd, n)
         self.p[:, 0] += along * sp + across * cp
         self.p[:, 1] += along * cp - across * sp
         self._dir = None
@@ -304,13 +296,13 @@ class ParticleFilter(FusedEstimator):
         dt = self.range_gap(msg.t)
         me, mn = self._mean()
         walls = self.walls_to(me, mn, a)
-        sig = self.ucfg.sigma * (1.0 + c.uwb_wall_factor * walls)
+        sig = self.ucfg.sigma * (1.0 + self.shared.uwb_wall_factor * walls)
         sig = sig * self.range_inflation(msg, [self.anchor_index[i] for i in ids], r, a, sig, (me, mn))
-        mix = self._range_mixture(r - c.uwb_wall_bias * walls, a, sig, self.outside(me, mn))
+        mix = self._range_mixture(r - self.shared.uwb_wall_bias * walls, a, sig, self.outside(me, mn))
         # Clear ranges count uwb_temper each (uwb_every sets in one), ranges through a wall or the
         # wearer's torso less (their error lasts: uwb.nlos_temper); one log per kind.
         facing = self.psi - float(self.w @ self.b) if math.isfinite(self.psi) else float("nan")
-        temper = {False: c.uwb_temper * c.uwb_every, True: nlos_temper(dt, self.ucfg, c.uwb_temper * c.uwb_every)}
+        temper = {False: self.shared.uwb_temper * c.uwb_every, True: nlos_temper(dt, self.ucfg, self.shared.uwb_temper * c.uwb_every)}
         lik: dict[bool, np.ndarray] = {}
         for row, kind in zip(mix, lasting(me, mn, facing, a, walls)):
             if kind in lik:
