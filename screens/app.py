@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import gc
 import math
+import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
@@ -128,6 +130,8 @@ class FieldnavApp(App):
         self._engine_gone = False  # told once, not at every poll
         self._toasts: dict[str, tuple[float, int]] = {}  # text: (when last shown, repeats since)
         self.ready = False
+        self._asked: deque[tuple[dict, Callable[[dict], None] | None]] = deque()  # commands not yet sent
+        self._asking = threading.Lock()  # one command at a time, oldest first
 
     async def on_mount(self) -> None:
         if self.client is None and self._connect is not None:
@@ -165,10 +169,30 @@ class FieldnavApp(App):
         self.ready = True  # every screen composed, Live on top (tests wait for this)
 
     # -- talking to the engine ----------------------------------------------------------------
-    def command(self, cmd: dict) -> dict:
-        reply = self.client.request(cmd)
+    def command(self, cmd: dict, then: Callable[[dict], None] | None = None) -> None:
+        """Send ``cmd`` to the engine from a worker thread — an engine busy for seconds (a site
+        loading, a survey solving) never holds a key up. The reply is toasted, then handed to
+        ``then`` on the UI thread. Commands reach the engine in the order they were given."""
+        self._asked.append((cmd, then))
+        self.run_worker(self._ask, thread=True, group="engine")
+
+    def _ask(self) -> None:
+        with self._asking:  # every worker sends the oldest command waiting: order kept
+            cmd, then = self._asked.popleft()
+            try:
+                reply = self.client.request(cmd)
+            except Exception as exc:  # noqa: BLE001 - whatever breaks in a request is one toast, not a traceback
+                reply = {"ok": False, "message": f"{cmd.get('cmd')}: no answer from the engine ({exc})"}
+            self.call_from_thread(self._answered, reply, then)
+
+    def _answered(self, reply: dict, then: Callable[[dict], None] | None) -> None:
         self.notify(reply.get("message", ""), severity="information" if reply.get("ok") else "error", timeout=4)
-        return reply
+        if then is not None:
+            then(reply)
+
+    async def answered(self) -> None:
+        """Until every command given so far has been answered (for tests: a screen never waits)."""
+        await self.workers.wait_for_complete([w for w in self.workers if w.group == "engine"])
 
     REPEAT_S = 30.0  # the same toast again within this long is counted, not shown
 
@@ -222,8 +246,7 @@ class FieldnavApp(App):
         if snap and snap.get("recording", {}).get("active"):
             def done(choice: str | None) -> None:
                 if choice == "stop":
-                    self.client.request({"cmd": "stop_recording"})
-                    self.exit()
+                    self.command({"cmd": "stop_recording"}, then=lambda _reply: self.exit())
                 elif choice == "leave":
                     self.exit()
 

@@ -103,11 +103,13 @@ class DevicesScreen(EngineScreen):
         except ValueError:
             self.notify("a staged value is not a number", severity="error")
             return
-        reply = self.app.command({"cmd": "configure", "kind": sel["kind"], "settings": settings})
-        self.query_one("#answer", Static).update(reply.get("message", ""))
+        self.app.command({"cmd": "configure", "kind": sel["kind"], "settings": settings},
+                         then=lambda reply: self.query_one("#answer", Static).update(reply.get("message", "")))
 
     def action_scan(self) -> None:
-        reply = self.app.command({"cmd": "scan"})
+        self.app.command({"cmd": "scan"}, then=self._show_ports)
+
+    def _show_ports(self, reply: dict) -> None:
         self._ports = reply.get("ports", [])
         p = self.query_one("#ports", DataTable)
         p.clear()
@@ -126,8 +128,7 @@ class DevicesScreen(EngineScreen):
         port = self._ports[p.cursor_row]
         cur = port.get("assigned") or port.get("found")
         kind = KINDS[(KINDS.index(cur) + 1) % len(KINDS)] if cur in KINDS else KINDS[0]
-        self.app.command({"cmd": "assign", "port": port["port"], "kind": kind})
-        self.action_scan()
+        self.app.command({"cmd": "assign", "port": port["port"], "kind": kind}, then=lambda _reply: self.action_scan())
 
 
 def scan_summary(ports: list[dict]) -> str:

@@ -91,9 +91,7 @@ class RecordScreen(EngineScreen):
         start = self.query_one("#start", Input).value.strip()
         if start:
             cmd["start"] = start  # the engine says so when it is neither a survey point nor E,N
-        self.app.command(cmd)
-        self.refresh_state()
+        self.app.command(cmd, then=lambda _reply: self.refresh_state())
 
     def action_stop(self) -> None:
-        self.app.command({"cmd": "stop_recording"})
-        self.refresh_state()
+        self.app.command({"cmd": "stop_recording"}, then=lambda _reply: self.refresh_state())

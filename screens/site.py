@@ -108,11 +108,13 @@ class SiteScreen(EngineScreen):
 
     def action_load(self) -> None:
         path = self.query_one("#site_path", Input).value.strip()
-        reply = self.app.command({"cmd": "load_site", "path": path})
-        if reply.get("ok"):
-            self.current = None
-            self._show_site(path)
-        self._say(reply.get("message", ""))
+        def loaded(reply: dict) -> None:
+            if reply.get("ok"):
+                self.current = None
+                self._show_site(path)
+            self._say(reply.get("message", ""))
+
+        self.app.command({"cmd": "load_site", "path": path}, then=loaded)
 
     def action_import_fp(self) -> None:
         path = Path(self.query_one("#fp_path", Input).value.strip())
@@ -166,6 +168,6 @@ class SiteScreen(EngineScreen):
         except (ValueError, SiteError) as exc:
             self._say(f"not saved: {exc}")
             return
-        reply = self.app.command({"cmd": "load_site", "path": str(path)})
         self.current = site
-        self._say(f"saved {path}; {reply.get('message', '')}")
+        self.app.command({"cmd": "load_site", "path": str(path)},
+                         then=lambda reply: self._say(f"saved {path}; {reply.get('message', '')}"))

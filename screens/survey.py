@@ -140,8 +140,8 @@ class SurveyScreen(EngineScreen):
         tie = self.query_one("#tie_file", Input).value.strip()
         if tie:
             cmd["tie"] = tie
-        reply = self.app.command(cmd)
-        self.query_one("#import_msg", Static).update(reply.get("message", ""))  # residuals stay in view
+        # the residuals stay in view, not only in the toast
+        self.app.command(cmd, then=lambda reply: self.query_one("#import_msg", Static).update(reply.get("message", "")))
 
     def action_geometry(self) -> None:
         snap, _ = self.app.client.snapshot()

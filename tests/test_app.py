@@ -74,12 +74,20 @@ class Rig:
     def advance(self, seconds: float) -> None:
         for _ in range(int(seconds * 10)):
             self.t += 0.1
-            self.engine.pump()
+            self.app.client.pump()
 
     async def tick(self, pilot, seconds: float = 0.0) -> None:
+        """Every command answered, ``seconds`` of canned input pumped, the screen refreshed."""
         await self.settled(pilot)
+        await self.app.answered()
+        await pilot.pause()
         self.advance(seconds)
         self.app.screen.refresh_state()
+        await pilot.pause()
+
+    async def answer(self, pilot) -> None:
+        """Until the commands the keys sent have their replies (sent from worker threads)."""
+        await self.app.answered()
         await pilot.pause()
 
     async def settled(self, pilot, deadline: float = 60.0) -> None:
@@ -149,6 +157,7 @@ def test_live_screen_shows_estimators_map_and_gating(rig):
             assert rig.engine.settings.estimators == ["eskf", "pf"]
             assert "[ ] 2 G FGO" in rig.text()
             await pilot.press("p")
+            await rig.answer(pilot)
             assert rig.engine.settings.primary == "pf"
             before = rig.app.screen.query_one(BrailleMap).mpc
             await pilot.press("plus")
@@ -277,7 +286,7 @@ def test_devices_screen_shows_health_and_refuses_without_manager(rig):
             text = rig.text()
             assert "xsens" in text and "OK" in text
             await pilot.press("ctrl+w")
-            await pilot.pause()
+            await rig.answer(pilot)
             assert "no device manager" in rig.text()
     run_app(go())
 
@@ -301,7 +310,7 @@ def test_site_screen_loads_picks_and_saves(rig, tmp_path):
             await pilot.pause()
             chosen = str(ol.get_option_at_index(1).prompt).split()[1]
             await pilot.press("ctrl+s")
-            await pilot.pause()
+            await rig.answer(pilot)
             assert "saved" in rig.text(), rig.text()
             assert (tmp_path / "mysite.toml").exists()
             assert rig.engine.site.allowed_id == chosen
@@ -322,18 +331,19 @@ def test_pick_devices_and_write_configuration(tmp_path, monkeypatch):
             await pilot.press("d")
             await rig.tick(pilot)
             await pilot.press("ctrl+f")
-            await pilot.pause()
+            await rig.answer(pilot)
             assert "/dev/ttyUSB0" in rig.text() and "F9P-1" in rig.text()
             assert "2 serial ports, answering: ublox" in [n.message for n in rig.app._notifications]
             ports = rig.app.screen.query_one("#ports")
             ports.focus()
             ports.move_cursor(row=1)
             await pilot.press("a")
-            await pilot.pause()
+            await rig.answer(pilot)
+            await rig.answer(pilot)  # the assignment, then the rescan it asks for
             assert ("assign", "/dev/ttyUSB0", "ublox") in rig.devices.calls
             rig.app.screen.query_one("#health").focus()
             await pilot.press("ctrl+w")
-            await pilot.pause()
+            await rig.answer(pilot)
             assert rig.devices.calls[-1][0] == "configure" and "writing" in rig.text()
             rig.source.lost = True  # the cable is pulled
             await rig.tick(pilot, 0.5)
@@ -561,4 +571,37 @@ def test_the_sessions_screen_answers_keys_while_a_long_session_is_evaluated(long
             # thread of the app's process the evaluation held each one up 2 s. Nine in ten under
             # 100 ms, none over half a second: what a loaded test machine cannot hide.
             assert ms[int(0.9 * (len(ms) - 1))] < 100 and ms[-1] < 500, ms
+    run_app(go())
+
+
+def test_keys_are_answered_while_the_engine_takes_seconds_over_a_command(rig, monkeypatch):
+    """A site load or a survey solve can keep the engine busy for seconds: the command waits in
+    a worker thread, the keys do not, and the reply still lands (toast and screen) in order."""
+    slow, seen = rig.app.client.request, []
+
+    def request(cmd, timeout=10.0):  # the engine is another process: the client waits on its socket
+        seen.append(cmd["cmd"])
+        if cmd["cmd"] == "load_site":
+            time.sleep(1.5)
+        return slow(cmd, timeout)
+
+    monkeypatch.setattr(rig.app.client, "request", request)
+
+    async def go():
+        async with rig.app.run_test(size=(100, 30)) as pilot:
+            await rig.tick(pilot)
+            await pilot.press("s")
+            await rig.tick(pilot)
+            rig.app.screen.query_one("#site_path").value = "nowhere.toml"
+            lat = []
+            for key in ("ctrl+o", "l", "plus", "minus", "plus", "minus", "m"):  # load the site (1.5 s), then Live
+                t0 = time.perf_counter()
+                await pilot.press(key)
+                lat.append(time.perf_counter() - t0)
+            assert rig.app.screen.name == "live" and any(w.is_running for w in rig.app.workers if w.group == "engine")
+            assert max(lat) < 0.5, lat  # a key costs the Pilot 40-70 ms of rendering; held up by the engine, 1.5 s
+            await rig.answer(pilot)
+            assert seen[-2:] == ["load_site", "marker"]
+            toasts = [n.message for n in rig.app._notifications]
+            assert any("nowhere.toml" in t for t in toasts), toasts
     run_app(go())

@@ -290,7 +290,8 @@ class EngineClient:
 
 class LocalClient:
     """The same interface straight onto an in-process engine: for tests (deterministic — the
-    test decides when the engine pumps) and for single-process tools."""
+    test decides when the engine pumps, through :meth:`pump`) and for single-process tools.
+    One lock around the engine: the app asks from worker threads."""
 
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
@@ -298,17 +299,25 @@ class LocalClient:
         self._cursors: dict[str, int] = {}
         self._tracks: dict[str, np.ndarray] = {}
         self._seen = engine.event_seq
+        self._lock = threading.RLock()
 
     def request(self, cmd: dict, timeout: float = 10.0) -> dict:
-        return self.engine.command(cmd)
+        with self._lock:
+            return self.engine.command(cmd)
+
+    def pump(self) -> None:
+        with self._lock:
+            self.engine.pump()
 
     def snapshot(self) -> tuple[dict | None, dict[str, list]]:
-        snap, self._cursors = self.engine.snapshot(self._cursors)
+        with self._lock:
+            snap, self._cursors = self.engine.snapshot(self._cursors)
         _extend(self._tracks, snap.pop("tracks"))
         return json.loads(json.dumps(encode(snap), default=str)), dict(self._tracks)
 
     def events(self) -> list[dict]:
-        out = [e for e in self.engine.events if e["seq"] > self._seen]
+        with self._lock:
+            out = [e for e in self.engine.events if e["seq"] > self._seen]
         if out:
             self._seen = out[-1]["seq"]
         return out
