@@ -59,9 +59,7 @@ class FgoConfig:
     pdr_huber: float | None = 1.345
     robust_heading_outdoors: bool = False  # the heading link robust outdoors too (see _add_step)
     scale_bounds: tuple[float, float] = (0.7, 1.4)  # step scales a mis-set K or an odd gait can make (as the ESKF's)
-    # See GnssModel.jump_sv_step; and the façade ceiling 10 m, not 5: the graph's GNSS-error
-    # factors paid for room for the 10-20 m of a street canyon where the ESKF and PF did not.
-    gnss: GnssModel = field(default_factory=lambda: GnssModel(jump_sv_step=3, facade_sigma=10.0))
+    gnss: GnssModel = field(default_factory=lambda: GnssModel(jump_sv_step=3))  # see GnssModel.jump_sv_step
     gnss_huber: float = 1.345
     uwb_learn: bool = True  # range noise learned per anchor from its residuals (uwb.RangeNoise)
     uwb_cauchy: float = 1.0  # sigmas: a range a few sigmas long (NLOS the map's walls do not explain) gets little say
