@@ -6,19 +6,21 @@ recording: quitting, or losing the terminal, leaves the engine running.
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import math
-import threading
+import queue
 import time
-from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Vertical
+from textual.message import Message
 from textual.screen import ModalScreen, Screen
 from textual.widgets import Footer, Header, Static
+from textual.worker import get_current_worker
 
 from screens.calibrate import CalibrateScreen
 from screens.devices import DevicesScreen
@@ -130,8 +132,8 @@ class FieldnavApp(App):
         self._engine_gone = False  # told once, not at every poll
         self._toasts: dict[str, tuple[float, int]] = {}  # text: (when last shown, repeats since)
         self.ready = False
-        self._asked: deque[tuple[dict, Callable[[dict], None] | None]] = deque()  # commands not yet sent
-        self._asking = threading.Lock()  # one command at a time, oldest first
+        self._asked: queue.Queue[tuple[dict, Callable[[dict], None] | None]] = queue.Queue()  # not yet sent
+        self.pending = 0  # commands given and not yet answered (UI thread only)
 
     async def on_mount(self) -> None:
         if self.client is None and self._connect is not None:
@@ -154,6 +156,7 @@ class FieldnavApp(App):
         if client is not None:
             self.client = client
             await self.pop_screen()
+        self.run_worker(self._send_commands, thread=True, group="engine", name="commands")
         self.install_screen(LiveScreen(), "live")
         self.install_screen(DevicesScreen(), "devices")
         self.install_screen(SiteScreen(), "site")
@@ -169,30 +172,50 @@ class FieldnavApp(App):
         self.ready = True  # every screen composed, Live on top (tests wait for this)
 
     # -- talking to the engine ----------------------------------------------------------------
-    def command(self, cmd: dict, then: Callable[[dict], None] | None = None) -> None:
-        """Send ``cmd`` to the engine from a worker thread — an engine busy for seconds (a site
-        loading, a survey solving) never holds a key up. The reply is toasted, then handed to
-        ``then`` on the UI thread. Commands reach the engine in the order they were given."""
-        self._asked.append((cmd, then))
-        self.run_worker(self._ask, thread=True, group="engine")
+    class Answered(Message):
+        """The engine's reply to a command (posted from the commands' worker thread)."""
 
-    def _ask(self) -> None:
-        with self._asking:  # every worker sends the oldest command waiting: order kept
-            cmd, then = self._asked.popleft()
+        def __init__(self, reply: dict, then: Callable[[dict], None] | None) -> None:
+            super().__init__()
+            self.reply, self.then = reply, then
+
+    def command(self, cmd: dict, then: Callable[[dict], None] | None = None) -> None:
+        """Send ``cmd`` to the engine from the commands' worker thread — an engine busy for
+        seconds (a site loading, a survey solving) never holds a key up. The reply comes back
+        as an :class:`Answered` message: toasted, then handed to ``then`` on the UI thread.
+        Commands reach the engine one at a time, in the order they were given."""
+        self.pending += 1
+        self._asked.put((cmd, then))
+
+    def _send_commands(self) -> None:
+        """The commands' worker thread, for the app's life (it looks up when cancelled at exit)."""
+        worker = get_current_worker()
+        while not worker.is_cancelled:
+            try:
+                cmd, then = self._asked.get(timeout=0.2)
+            except queue.Empty:
+                continue
             try:
                 reply = self.client.request(cmd)
             except Exception as exc:  # noqa: BLE001 - whatever breaks in a request is one toast, not a traceback
                 reply = {"ok": False, "message": f"{cmd.get('cmd')}: no answer from the engine ({exc})"}
-            self.call_from_thread(self._answered, reply, then)
+            self.post_message(self.Answered(reply, then))  # thread-safe, never blocks
 
-    def _answered(self, reply: dict, then: Callable[[dict], None] | None) -> None:
+    def on_fieldnav_app_answered(self, msg: Answered) -> None:
+        self.pending -= 1
+        reply = msg.reply
         self.notify(reply.get("message", ""), severity="information" if reply.get("ok") else "error", timeout=4)
-        if then is not None:
-            then(reply)
+        if msg.then is None:
+            return
+        try:
+            msg.then(reply)
+        except Exception as exc:  # noqa: BLE001 - a screen failing on a reply is one toast, not the app's end
+            self.notify(f"{reply.get('message', '')} — could not be shown: {exc}", severity="error", timeout=8)
 
     async def answered(self) -> None:
         """Until every command given so far has been answered (for tests: a screen never waits)."""
-        await self.workers.wait_for_complete([w for w in self.workers if w.group == "engine"])
+        while self.pending:
+            await asyncio.sleep(0.01)
 
     REPEAT_S = 30.0  # the same toast again within this long is counted, not shown
 

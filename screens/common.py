@@ -2,8 +2,29 @@
 
 from __future__ import annotations
 
+import os
+from functools import lru_cache
+
 from textual.screen import Screen
 from textual.widgets import Static
+
+from fieldnav.core.site import Site, load_site
+
+
+def site_file(path: str) -> Site:
+    """The site at ``path``, read once per version of the file (screens that poll the engine's
+    site ask for it several times a second; a megabyte of OSM footprints must not be read that
+    often). Raises SiteError as :func:`load_site` does."""
+    try:
+        stamp = os.stat(path).st_mtime_ns
+    except OSError:
+        return load_site(path)  # says why in one line
+    return _site_version(str(path), stamp)
+
+
+@lru_cache(maxsize=4)
+def _site_version(path: str, mtime_ns: int) -> Site:
+    return load_site(path)
 
 
 class KeyHints(Static):

@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.widgets import Sparkline, Static
 
-from fieldnav.core.site import SiteError, load_site
+from fieldnav.core.site import SiteError
 from fieldnav.engine.settings import ONLINE
 from screens.braille import BrailleMap
-from screens.common import LETTERS, NAMES, EngineScreen, KeyHints, fmt_num, sigma
+from screens.common import LETTERS, NAMES, EngineScreen, KeyHints, fmt_num, sigma, site_file
 
 
 class LiveScreen(EngineScreen):
@@ -35,6 +33,7 @@ class LiveScreen(EngineScreen):
         super().__init__(name="live")
         self._site_path: str | None = None
         self._texts: dict[str, str] = {}
+        self._asked: tuple[list[str], str] | None = None  # (estimators, primary) the last key asked for
 
     def compose(self) -> ComposeResult:
         yield Static(id="status", classes="status", markup=False)
@@ -52,7 +51,7 @@ class LiveScreen(EngineScreen):
         """Footprints, walls and anchors for the map, from the engine's site file."""
         self._site_path = path
         try:
-            site = load_site(Path(path))
+            site = site_file(path)
         except SiteError:
             return
         self.query_one(BrailleMap).show_site(site)
@@ -124,12 +123,22 @@ class LiveScreen(EngineScreen):
         m.follow = "eskf" if m.follow is None else None
         self.notify("following the primary estimator" if m.follow else "free map (arrows pan)")
 
-    def action_toggle(self, name: str) -> None:
+    def _choice(self) -> tuple[list[str], str] | None:
+        """The estimators and the primary as the engine will have them once the commands already
+        sent are answered: two quick presses of "2" turn the FGO off and on again, not off twice."""
+        if self.app.pending and self._asked is not None:
+            return self._asked
         snap, _ = self.app.client.snapshot()
-        if snap is None:
+        return (list(snap["estimators"]["selected"]), snap["estimators"]["primary"]) if snap else None
+
+    def action_toggle(self, name: str) -> None:
+        choice = self._choice()
+        if choice is None:
             return
-        sel = list(snap["estimators"]["selected"])
+        sel, primary = choice
         sel = [n for n in sel if n != name] if name in sel else [n for n in ONLINE if n in sel or n == name]
+        if sel:
+            self._asked = (sel, primary if primary in sel else sel[0])
         self.app.command({"cmd": "select_estimators", "estimators": sel})
 
     def action_start_here(self) -> None:
@@ -148,9 +157,10 @@ class LiveScreen(EngineScreen):
         self.app.command({"cmd": "foxglove"})
 
     def action_primary(self) -> None:
-        snap, _ = self.app.client.snapshot()
-        if snap is None:
+        choice = self._choice()
+        if choice is None or not choice[0]:
             return
-        sel = snap["estimators"]["selected"]
-        nxt = sel[(sel.index(snap["estimators"]["primary"]) + 1) % len(sel)] if snap["estimators"]["primary"] in sel else sel[0]
+        sel, primary = choice
+        nxt = sel[(sel.index(primary) + 1) % len(sel)] if primary in sel else sel[0]
+        self._asked = (sel, nxt)
         self.app.command({"cmd": "set_primary", "estimator": nxt})

@@ -3,6 +3,8 @@ validate and save."""
 
 from __future__ import annotations
 
+import tomllib
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -13,9 +15,9 @@ from textual.widgets import Input, Label, OptionList, Static
 
 from fieldnav.core.footprints import MapFileError, load_footprints
 from fieldnav.core.frame import LocalFrame
-from fieldnav.core.site import SiteError, load_site, save_site, site_toml
+from fieldnav.core.site import SiteError, save_site, site_toml
 from screens.braille import BrailleMap
-from screens.common import EngineScreen, KeyHints
+from screens.common import EngineScreen, KeyHints, site_file
 
 
 class SiteScreen(EngineScreen):
@@ -28,6 +30,7 @@ class SiteScreen(EngineScreen):
 
     def __init__(self) -> None:
         super().__init__(name="site")
+        self._read: str | None = None  # the site file last read (or tried) for the screen
         self.footprints = []
         self.fp_path: Path | None = None
         self.current = None
@@ -50,24 +53,32 @@ class SiteScreen(EngineScreen):
 
     def show(self, snap: dict, tracks: dict) -> None:
         path = snap["site"]["path"]
-        if path and self.current is None:
+        if path and self.current is None and path != self._read:
             self._show_site(path)
 
     def _show_site(self, path: str) -> None:
+        """Read the site and its footprints in a worker thread (a city's OSM file is megabytes),
+        then show them; a file that cannot be read is said once, not at every poll."""
+        self._read = path
+        self.run_worker(partial(self._read_site, path), thread=True, group="site_read", exclusive=True)
+
+    def _read_site(self, path: str) -> None:
         try:
-            site = load_site(path)
-        except SiteError as exc:
-            self._say(str(exc))
+            site = site_file(path)
+            fp = Path(path).parent / tomllib.loads(Path(path).read_text())["footprints"]["file"]  # load_site checked it
+            fps = site.footprints or load_footprints(fp)
+        except (SiteError, MapFileError, OSError, KeyError, tomllib.TOMLDecodeError) as exc:
+            self.app.call_from_thread(self._say, str(exc))
             return
+        self.app.call_from_thread(self._site_read, path, site, fp, fps)
+
+    def _site_read(self, path: str, site, fp: Path, fps) -> None:
         self.current = site
         self.query_one("#site_path", Input).value = path
         f = site.frame
         self.query_one("#origin", Input).value = f"{f.lat0}, {f.lon0}, {f.h0}"
-        import tomllib
-
-        fp = Path(path).parent / tomllib.loads(Path(path).read_text())["footprints"]["file"]
         self.query_one("#fp_path", Input).value = str(fp)
-        self._set_footprints(load_footprints(fp), fp, site.allowed_id)
+        self._set_footprints(fps, fp, site.allowed_id)
         self._say(f"{site.name}: {len(site.buildings)} buildings, {len(site.anchors)} anchors; allowed {site.allowed_id}")
 
     def _set_footprints(self, fps, path: Path, allowed: str | None) -> None:
@@ -118,13 +129,18 @@ class SiteScreen(EngineScreen):
 
     def action_import_fp(self) -> None:
         path = Path(self.query_one("#fp_path", Input).value.strip())
+        self._say(f"reading {path.name} …")
+        self.run_worker(partial(self._import_fp, path), thread=True, group="site_read", exclusive=True)
+
+    def _import_fp(self, path: Path) -> None:
+        """Worker thread: footprints from an OSM or GeoJSON file (megabytes for a city)."""
         try:
             fps = load_footprints(path)
         except MapFileError as exc:
-            self._say(str(exc))
+            self.app.call_from_thread(self._say, str(exc))
             return
-        self._set_footprints(fps, path, None)
-        self._say(f"{len(fps)} footprints from {path.name}: pick the allowed building")
+        self.app.call_from_thread(self._set_footprints, fps, path, None)
+        self.app.call_from_thread(self._say, f"{len(fps)} footprints from {path.name}: pick the allowed building")
 
     def on_input_submitted(self, event: Input.Submitted) -> None:
         if event.input.id == "fp_path":

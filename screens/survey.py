@@ -3,15 +3,17 @@ live check of measured against predicted ranges."""
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.widgets import Input, Label, Static, TextArea
 
-from fieldnav.core.site import SiteError, load_site
+from fieldnav.core.site import SiteError
 from fieldnav.sensing.survey import SurveyError, hdop_map, live_check
-from screens.common import EngineScreen, KeyHints
+from screens.common import EngineScreen, KeyHints, site_file
 
 GUIDE = ("ctrl+t imports anchors from a file. Marked points (name,e,n[,u] a line, site metres; put some near "
          "the corner anchors). Stand the tag on a point, type its name, ctrl+b; after ~10 s ctrl+e. "
@@ -98,7 +100,7 @@ class SurveyScreen(EngineScreen):
         if not est or not snap.get("uwb_ranges") or not snap["site"]["path"]:
             return []
         try:
-            site = load_site(snap["site"]["path"])
+            site = site_file(snap["site"]["path"])
         except SiteError:
             return []
         rows = live_check((est["e"], est["n"], 1.2), snap["uwb_ranges"], site)
@@ -147,8 +149,13 @@ class SurveyScreen(EngineScreen):
         snap, _ = self.app.client.snapshot()
         if not snap or not snap["site"]["path"]:
             return
+        self.query_one("#geometry", Static).update("working out the anchors' geometry …")
+        self.run_worker(partial(self._geometry, snap["site"]["path"]), thread=True, group="geometry", exclusive=True)
+
+    def _geometry(self, path: str) -> None:
+        """Worker thread: the HDOP map takes a tenth of a second or more (a grid of solves)."""
         try:
-            text = hdop_text(load_site(snap["site"]["path"]))
+            text = hdop_text(site_file(path))
         except SiteError as exc:
             text = str(exc)
-        self.query_one("#geometry", Static).update(text)
+        self.app.call_from_thread(self.query_one("#geometry", Static).update, text)

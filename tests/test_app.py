@@ -79,15 +79,19 @@ class Rig:
     async def tick(self, pilot, seconds: float = 0.0) -> None:
         """Every command answered, ``seconds`` of canned input pumped, the screen refreshed."""
         await self.settled(pilot)
-        await self.app.answered()
-        await pilot.pause()
+        await self.answer(pilot)
         self.advance(seconds)
         self.app.screen.refresh_state()
         await pilot.pause()
 
     async def answer(self, pilot) -> None:
-        """Until the commands the keys sent have their replies (sent from worker threads)."""
-        await self.app.answered()
+        """Until the commands the keys sent have their replies (sent from a worker thread) and
+        the site files they asked for are read (in workers too)."""
+        end = time.monotonic() + 60.0
+        while time.monotonic() < end and (self.app.pending or any(
+                not w.is_finished for w in self.app.workers if w.group == "site_read")):
+            await pilot.pause(0.02)
+        assert not self.app.pending, f"{self.app.pending} commands unanswered"
         await pilot.pause()
 
     async def settled(self, pilot, deadline: float = 60.0) -> None:
@@ -576,14 +580,19 @@ def test_the_sessions_screen_answers_keys_while_a_long_session_is_evaluated(long
 
 def test_keys_are_answered_while_the_engine_takes_seconds_over_a_command(rig, monkeypatch):
     """A site load or a survey solve can keep the engine busy for seconds: the command waits in
-    a worker thread, the keys do not, and the reply still lands (toast and screen) in order."""
-    slow, seen = rig.app.client.request, []
+    the commands' worker thread, the keys do not, and the replies land in order (toast and
+    screen) once the engine answers."""
+    import threading
+
+    slow, times, release = rig.app.client.request, [], threading.Event()
 
     def request(cmd, timeout=10.0):  # the engine is another process: the client waits on its socket
-        seen.append(cmd["cmd"])
+        start = time.monotonic()
         if cmd["cmd"] == "load_site":
-            time.sleep(1.5)
-        return slow(cmd, timeout)
+            release.wait(30.0)  # busy until the test has pressed its keys
+        reply = slow(cmd, timeout)
+        times.append((cmd["cmd"], start, time.monotonic()))
+        return reply
 
     monkeypatch.setattr(rig.app.client, "request", request)
 
@@ -594,14 +603,17 @@ def test_keys_are_answered_while_the_engine_takes_seconds_over_a_command(rig, mo
             await rig.tick(pilot)
             rig.app.screen.query_one("#site_path").value = "nowhere.toml"
             lat = []
-            for key in ("ctrl+o", "l", "plus", "minus", "plus", "minus", "m"):  # load the site (1.5 s), then Live
+            for key in ("ctrl+o", "l", "plus", "minus", "plus", "minus", "plus", "minus", "m"):  # load (held), then Live
                 t0 = time.perf_counter()
                 await pilot.press(key)
                 lat.append(time.perf_counter() - t0)
-            assert rig.app.screen.name == "live" and any(w.is_running for w in rig.app.workers if w.group == "engine")
-            assert max(lat) < 0.5, lat  # a key costs the Pilot 40-70 ms of rendering; held up by the engine, 1.5 s
+            assert rig.app.screen.name == "live" and rig.app.pending == 2 and not times  # both still waiting
+            ms = sorted(round(x * 1000) for x in lat)
+            # A key costs the Pilot 40-70 ms of rendering; held up by the engine it would take until release.
+            assert ms[int(0.9 * (len(ms) - 1))] < 100 and ms[-1] < 500, ms
+            release.set()
             await rig.answer(pilot)
-            assert seen[-2:] == ["load_site", "marker"]
-            toasts = [n.message for n in rig.app._notifications]
-            assert any("nowhere.toml" in t for t in toasts), toasts
+            assert [c for c, _, _ in times] == ["load_site", "marker"] and times[1][1] >= times[0][2]  # one at a time
+            assert any("nowhere.toml" in n.message for n in rig.app._notifications)
+            assert "nowhere.toml" in str(rig.app.get_screen("site").query_one("#site_msg").render())  # the screen's own line
     run_app(go())

@@ -31,9 +31,12 @@ class Rig:
         self.app = FieldnavApp(LocalClient(self.engine), sessions_dir=tmp_path / "sessions")
 
     async def tick(self, pilot, seconds=0.0):
+        """Every command answered, then ``seconds`` of canned input pumped, the screen refreshed."""
+        await self.app.answered()
+        await pilot.pause()
         for _ in range(int(seconds * 10)):
             self.t += 0.1
-            self.engine.pump()
+            self.app.client.pump()  # under the client's lock: the app's commands run in a thread
         self.app.screen.refresh_state()
         await pilot.pause()
 

@@ -76,7 +76,7 @@ def batch_reference(session: Session, quiet: bool = True) -> Reference:
 
     site, st = session.site(), PipelineSettings.recorded(session)
     batch = BatchSmoother([a.id for a in site.anchors], site.anchor_array(), MapConstraint(site), st.fgo,
-                          name="batch", walls=site.wall_segments())
+                          name="batch", walls=site.wall_segments(), shared=st.shared)
     pipe = Pipeline(site.frame, [batch], st.pdr, lag=st.lag, standing_gap=st.standing_gap)
     inputs = [m for m in session.inputs() if not isinstance(m, GroundTruth)]
     est = []

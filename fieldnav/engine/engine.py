@@ -153,7 +153,7 @@ class Engine:
     # -- state ------------------------------------------------------------------------------
     def _rebuild(self) -> None:
         self.pipe = self.settings.build(self.site, parallel=self.parallel, replacing=self.pipe)
-        self.tri = Trilateration([a.id for a in self.site.anchors], self.site.anchor_array())
+        self.tri = Trilateration([a.id for a in self.site.anchors], self.site.anchor_array(), self.settings.shared.uwb)
         self.latest: dict[str, dict] = {}
         self.waiting: dict[str, str] = {}  # a back-end not started yet: what it last said it waits for
         self.tracks: dict[str, Track] = {name: Track() for name in (*self.settings.estimators, "gnss", "uwb", "truth")}

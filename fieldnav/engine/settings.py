@@ -256,6 +256,9 @@ def _assign(data: dict, dotted: str, text: str, optional: bool = False) -> None:
             raise SettingsError(f"--set: no setting {dotted!r}")
         node = node[p]
     key = parts[-1]
+    shared = _OLD_NAMES.get(key, key)
+    if key not in node and len(parts) == 2 and parts[0] in ONLINE and shared in {f.name for f in dataclasses.fields(SharedConfig)}:
+        raise SettingsError(f"--set: {dotted} is one setting for every back-end now: shared.{shared}")
     if key not in node:
         raise SettingsError(f"--set: no setting {dotted!r} (in {'.'.join(parts[:-1]) or 'top level'}: "
                             f"{', '.join(sorted(node))})")
@@ -301,14 +304,16 @@ def _lift_shared(data: dict) -> dict:
     """Settings recorded before the ``shared`` block kept its fields in each back-end's block (all
     equal unless an operator set one alone): the primary back-end's values, so a replay of an old
     session computes what its operator saw on the primary."""
-    if "shared" in data:
+    if isinstance(data.get("shared"), dict):
         return data
     fields = {f.name for f in dataclasses.fields(SharedConfig)}
     lifted: dict = {}
     for name in reversed([data.get("primary", "eskf"), *ONLINE]):  # the primary's last: it wins
         for key, value in (data.get(name) or {}).items():
             key = _OLD_NAMES.get(key, key)
-            if key in fields and value is not None:
+            if key in fields and value is None:
+                lifted.pop(key, None)  # None (the uwb model): the defaults, as it ran
+            elif key in fields:
                 lifted[key] = value
     return {**data, "shared": lifted}
 
