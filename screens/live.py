@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+import time
+
 import numpy as np
 from textual.app import ComposeResult
 from textual.binding import Binding
@@ -33,7 +36,8 @@ class LiveScreen(EngineScreen):
         super().__init__(name="live")
         self._site_path: str | None = None
         self._texts: dict[str, str] = {}
-        self._asked: tuple[list[str], str] | None = None  # (estimators, primary) the last key asked for
+        self._asked: tuple[list[str], str] | None = None  # (estimators, primary) the last key asked for ...
+        self._asked_at = -math.inf  # ... and when (monotonic s)
 
     def compose(self) -> ComposeResult:
         yield Static(id="status", classes="status", markup=False)
@@ -123,10 +127,13 @@ class LiveScreen(EngineScreen):
         m.follow = "eskf" if m.follow is None else None
         self.notify("following the primary estimator" if m.follow else "free map (arrows pan)")
 
+    SETTLE_S = 1.0  # s after a key the snapshots may still show the engine as it was
+
     def _choice(self) -> tuple[list[str], str] | None:
         """The estimators and the primary as the engine will have them once the commands already
-        sent are answered: two quick presses of "2" turn the FGO off and on again, not off twice."""
-        if self.app.pending and self._asked is not None:
+        sent are answered and the snapshots show it: two quick presses of "2" turn the FGO off and
+        on again, not off twice."""
+        if self._asked is not None and (self.app.pending or time.monotonic() - self._asked_at < self.SETTLE_S):
             return self._asked
         snap, _ = self.app.client.snapshot()
         return (list(snap["estimators"]["selected"]), snap["estimators"]["primary"]) if snap else None
@@ -138,7 +145,7 @@ class LiveScreen(EngineScreen):
         sel, primary = choice
         sel = [n for n in sel if n != name] if name in sel else [n for n in ONLINE if n in sel or n == name]
         if sel:
-            self._asked = (sel, primary if primary in sel else sel[0])
+            self._asked, self._asked_at = (sel, primary if primary in sel else sel[0]), time.monotonic()
         self.app.command({"cmd": "select_estimators", "estimators": sel})
 
     def action_start_here(self) -> None:
@@ -162,5 +169,5 @@ class LiveScreen(EngineScreen):
             return
         sel, primary = choice
         nxt = sel[(sel.index(primary) + 1) % len(sel)] if primary in sel else sel[0]
-        self._asked = (sel, nxt)
+        self._asked, self._asked_at = (sel, nxt), time.monotonic()
         self.app.command({"cmd": "set_primary", "estimator": nxt})

@@ -617,3 +617,18 @@ def test_keys_are_answered_while_the_engine_takes_seconds_over_a_command(rig, mo
             assert any("nowhere.toml" in n.message for n in rig.app._notifications)
             assert "nowhere.toml" in str(rig.app.get_screen("site").query_one("#site_msg").render())  # the screen's own line
     run_app(go())
+
+
+def test_two_quick_presses_of_an_estimator_key_turn_it_off_and_on_again(rig):
+    """The second press must not be computed from a snapshot that does not show the first yet."""
+    async def go():
+        async with rig.app.run_test(size=(100, 30)) as pilot:
+            await rig.tick(pilot, 2)
+            assert "fgo" in rig.engine.settings.estimators
+            await pilot.press("2", "2")
+            await rig.tick(pilot, 0.5)
+            assert "fgo" in rig.engine.settings.estimators
+            await pilot.press("2")
+            await rig.tick(pilot, 0.5)
+            assert "fgo" not in rig.engine.settings.estimators
+    run_app(go())
