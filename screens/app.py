@@ -188,7 +188,7 @@ class FieldnavApp(App):
         self._asked.put((cmd, then))
 
     def _send_commands(self) -> None:
-        """The commands' worker thread, for the app's life (it looks up when cancelled at exit)."""
+        """The commands' worker thread, for the app's life (it stops within 0.2 s of being cancelled at exit)."""
         worker = get_current_worker()
         while not worker.is_cancelled:
             try:

@@ -257,7 +257,7 @@ def _assign(data: dict, dotted: str, text: str, optional: bool = False) -> None:
         node = node[p]
     key = parts[-1]
     shared = _OLD_NAMES.get(key, key)
-    if key not in node and len(parts) == 2 and parts[0] in ONLINE and shared in {f.name for f in dataclasses.fields(SharedConfig)}:
+    if key not in node and len(parts) == 2 and parts[0] in ONLINE and shared in _SHARED:
         raise SettingsError(f"--set: {dotted} is one setting for every back-end now: shared.{shared}")
     if key not in node:
         raise SettingsError(f"--set: no setting {dotted!r} (in {'.'.join(parts[:-1]) or 'top level'}: "
@@ -298,6 +298,7 @@ def _parse(text: str, current, name: str):
 
 # Names the ESKF's and the PF's blocks gave fields of the shared block, in settings recorded before it.
 _OLD_NAMES = {"bias_rw": "heading_rw", "init_bias_sd": "init_heading_sd"}
+_SHARED = frozenset(f.name for f in dataclasses.fields(SharedConfig))
 
 
 def _lift_shared(data: dict) -> dict:
@@ -306,14 +307,13 @@ def _lift_shared(data: dict) -> dict:
     session computes what its operator saw on the primary."""
     if isinstance(data.get("shared"), dict):
         return data
-    fields = {f.name for f in dataclasses.fields(SharedConfig)}
     lifted: dict = {}
     for name in reversed([data.get("primary", "eskf"), *ONLINE]):  # the primary's last: it wins
         for key, value in (data.get(name) or {}).items():
             key = _OLD_NAMES.get(key, key)
-            if key in fields and value is None:
+            if key in _SHARED and value is None:
                 lifted.pop(key, None)  # None (the uwb model): the defaults, as it ran
-            elif key in fields:
+            elif key in _SHARED:
                 lifted[key] = value
     return {**data, "shared": lifted}
 
