@@ -181,9 +181,12 @@ def test_fgo_survives_an_injected_smoother_exception():
 
 
 def test_pf_survives_total_weight_collapse():
-    from fieldnav.estimators import ParticleFilter
+    from fieldnav.estimators import ParticleFilter, PfConfig
+    from fieldnav.estimators.gnss_policy import GnssModel
 
-    pf = ParticleFilter()
+    # The walked track's consensus would refuse these fixes (rightly: a walker does not jump):
+    # off, to reach the cloud's collapse.
+    pf = ParticleFilter(config=PfConfig(gnss=GnssModel(consensus_window=0.0)))
     _open_sky_walk([pf], steps=40)
     t = 100.0
     for _k in range(40):  # the walker is suddenly 300 m away: no particle explains it
@@ -1043,3 +1046,83 @@ def test_range_sets_far_from_the_state_widen_what_it_reports():
             fix = SimpleNamespace(e=off, n=0.0, cov=np.eye(2) * 0.01)
             f._judge_set(0.1 * k, fix, (0.0, 0.0))
         assert f.set_widening(0.1 * 29, 0.01) == pytest.approx(want)
+
+
+
+def _episode_walk(est_list, seed=3, clean=150.0, episode=60.0, after=60.0, offset=15.0):
+    """A winding walk in the open at 2 steps/s with 5 Hz fixes (white 0.7 m), PDR 5° off and
+    6 % long; from ``clean`` s on, ``episode`` s of façade multipath hold every fix ``offset`` m
+    to the side, then the fixes are clean again. Returns each estimator's largest error during
+    the episode and its error at the end (m)."""
+    rng = np.random.default_rng(seed)
+    t, pos, psi = 0.0, np.zeros(2), math.radians(70)
+    for _k in range(8):
+        for f in est_list:
+            f.gnss(_fix(t, *(pos + rng.normal(0, 0.7, 2))))
+        t += 0.2
+    worst, last = [0.0] * len(est_list), [math.inf] * len(est_list)
+    k = 0
+    while t < clean + episode + after:
+        psi += math.radians(0.6) * math.sin(k / 40.0)
+        step = 0.65 * np.array([math.sin(psi), math.cos(psi)])
+        for f in est_list:
+            f.motion(Motion(t + 0.5, 0.65 * 1.06, psi + math.radians(5), 1.0, k))
+        for j in range(2):  # fixes 0.1 and 0.3 s after the step
+            tf = t + 0.5 + 0.2 * j + 0.1
+            off = offset * np.array([math.cos(psi), -math.sin(psi)]) if clean <= tf < clean + episode else 0.0
+            fix = _fix(tf, *(pos + step + off + rng.normal(0, 0.7, 2)))
+            for f in est_list:
+                f.gnss(fix)
+        t += 0.5
+        k += 1
+        pos = pos + step
+        for i, f in enumerate(est_list):
+            est = f.estimate(t)
+            if est is not None:
+                last[i] = math.hypot(est.e - pos[0], est.n - pos[1])
+                if clean <= t < clean + episode:
+                    worst[i] = max(worst[i], last[i])
+    return worst, last
+
+
+def test_the_walked_tracks_consensus_refuses_a_minute_of_multipath_and_takes_the_clean_fixes_after_it():
+    """Fixes 15 m off for a minute along a façade, the minutes before them clean: the raw track
+    fitted onto the fixes that agreed with it says where the walker is; the episode's fixes are
+    refused, the clean ones before and after it taken."""
+    from fieldnav.estimators.gnss_policy import GnssModel, TrackConsensus
+
+    model = GnssModel()
+    tc = TrackConsensus(model)
+    verdicts = []
+
+    class Probe:
+        def motion(self, m):
+            tc.motion(m)
+
+        def gnss(self, fix):
+            verdicts.append((fix.t, tc.fix(fix.t, fix.e, fix.n)))
+
+        def estimate(self, t):
+            return None
+
+    _episode_walk([Probe()])
+    t = np.array([v[0] for v in verdicts])
+    off = np.array([bool(v[1]) for v in verdicts])
+    judged = t >= 0.8 * model.consensus_window
+    episode = (t >= 150.0) & (t < 210.0)
+    assert not off[~judged].any()  # no verdict before the window is full
+    assert off[episode].mean() > 0.97
+    assert off[judged & ~episode].mean() < 0.01
+    assert "off the walked track" in next(v[1] for v in verdicts if v[1])
+
+
+def test_every_back_end_dead_reckons_through_a_minute_of_multipath():
+    """The same walk through each back-end: none follows the episode's fixes (15 m off), and
+    each is back on the clean fixes after it."""
+    from fieldnav.estimators import Fgo, ParticleFilter
+
+    ests = [Eskf(), Fgo(), ParticleFilter()]
+    worst, last = _episode_walk(ests)
+    for f, w, e in zip(ests, worst, last):
+        assert w < 4.0, (f.name, w)
+        assert e < 1.5, (f.name, e)

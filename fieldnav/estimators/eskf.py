@@ -178,7 +178,7 @@ class Eskf(FusedEstimator):
         t = fix.t
         if not (math.isfinite(fix.e) and math.isfinite(fix.n)):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
-        self.guard.saw(fix.raw, t, fix.e, fix.n)
+        self.guard.saw(fix.raw, t, fix.e, fix.n, (self.x[E], self.x[N]) if self.initialised else None)
         self._advance(t)
         start = self.relocator.offer(t, fix.e, fix.n, self.integrity_here)
         if start is not None:

@@ -71,6 +71,14 @@ class GnssModel:
     # variance that distance shows (Relocator.widening), for up to widen_hold s.
     widen_chi2: float = 9.21
     widen_hold: float = 40.0
+    # The walked track's consensus (TrackConsensus): a fix this far from where the last
+    # consensus_window s of agreeing fixes put the walked track (and consensus_k times their
+    # median scatter about it) is multipath, whatever the state; 0 s: off.
+    consensus_window: float = 120.0
+    consensus_min: float = 6.0  # m
+    consensus_k: float = 4.0
+    consensus_scale: float = 3.0  # m: the fit's Cauchy scale
+    consensus_drift: float = 0.05  # m per m walked since the last agreeing fix: the raw track's drift
 
     # Fix noise learned per hAcc level (FixNoise)
     hacc_prior_ratio: float = 2.0  # prior: a fix is off by twice the hAcc it claims ...
@@ -152,18 +160,28 @@ class GnssGuard:
         self._jump_level: tuple[float, float] | None = None  # ... at the jump's start
         self.recovered = False  # the last jump ended on better fixes: the state followed multipath
         self.facade = FacadeNoise(model)
+        self.consensus = TrackConsensus(model)
+        self.off_track = ""  # why the fix at hand is off the walked track's consensus ("" if not)
 
     def walked(self, m: Motion) -> None:
-        """Every PDR increment, started or not (the façade learning fits fixes onto the walk)."""
+        """Every PDR increment, started or not (the façade learning and the track's consensus
+        fit fixes onto the walk)."""
         self.facade.motion(m)
+        self.consensus.motion(m)
 
     def correlated(self, e: float, n: float) -> tuple[float, float]:
         """The correlated error's sigma and time constant at (e, n), façade part as learned."""
         return self.model.correlated(self.exposure(e, n), self.facade.share)
 
-    def saw(self, fix: GnssFix, t: float, e: float = math.nan, n: float = math.nan) -> None:
-        """Every fix (``e``, ``n``: in the local frame), before any decision on it."""
+    def saw(self, fix: GnssFix, t: float, e: float = math.nan, n: float = math.nan,
+            at: tuple[float, float] | None = None) -> None:
+        """Every fix (``e``, ``n``: in the local frame), before any decision on it; ``at``: the
+        state's position, if it has one. Indoors by it, the walked track's consensus neither
+        learns from the fix nor judges it (the indoor noise does)."""
+        self.off_track = ""
         if math.isfinite(e) and math.isfinite(n):
+            if at is None or not self.indoors(at[0], at[1], t):
+                self.off_track = self.consensus.fix(t, e, n)
             self.facade.fix(t, e, n, self.exposure(e, n))
         if fix.num_sv >= self.model.sky_num_sv:
             self.sky_seen = t
@@ -203,6 +221,8 @@ class GnssGuard:
         """
         m = self.model
         prev, self._last_nu = self._last_nu, (t, np.array(nu, dtype=float))
+        if self.off_track:
+            return self.off_track
         if prev is None:
             return ""
         dt = max(t - prev[0], 0.0)
@@ -252,6 +272,81 @@ def retained(span: float, tau: float, count: int = 30) -> float:
     x = np.stack([np.ones(count), t - t.mean()], axis=1)
     m = np.eye(count) - x @ np.linalg.solve(x.T @ x, x.T)
     return float(np.trace(m @ c @ m)) / count
+
+
+class TrackConsensus:
+    """Where the last minutes of fixes put the walk — the judge of a fix that needs no state.
+
+    Façade multipath holds a fix ten or twenty metres off for a minute; a state that weighs
+    each fix against its own prediction follows it (a correlated-error model explains a lasting
+    offset) or, refusing, takes the episode for the truth once it lasts. The walked track knows
+    better: over two minutes the PDR's own drift is a metre or two, so the raw track fitted
+    onto the fixes that agreed with it (:func:`fit_track`: offset, rotation, scale; robust)
+    says where the walker is now, and a fix far from that, by more than ``consensus_k`` times
+    the agreeing fixes' median scatter about the fit and at least ``consensus_min`` — plus
+    ``consensus_drift`` of the distance walked since the last agreeing fix, as the raw track
+    drifts (a walk indoors, a long episode) — is off.
+    Fixes judged off do not enter the next fit, so an episode cannot out-vote the fixes before
+    it while they are in the window; when too few agreeing fixes are left (an episode longer
+    than the window, a walk indoors), the fit starts over from every fix in it.
+    """
+
+    REFIT = 1.0  # s between fits
+    MIN_FIXES = 100
+    MIN_SPAN = 30.0  # s the agreeing fixes must span
+
+    def __init__(self, model: GnssModel) -> None:
+        self.model = model
+        self.pdr = np.zeros(2)
+        self.walked = 0.0  # m
+        self._agreed_at = 0.0  # m walked at the last agreeing fix
+        self._rows: deque[list[float]] = deque()  # t, e, n, pdr e, pdr n, agreed (1/0)
+        self._fit: tuple[np.ndarray, np.ndarray, float] | None = None  # rotation·scale, offset, threshold
+        self._next = -math.inf
+
+    def motion(self, m: Motion) -> None:
+        if math.isfinite(m.psi) and math.isfinite(m.length):
+            d = m.length * m.fraction
+            self.pdr += (d * math.sin(m.psi), d * math.cos(m.psi))
+            self.walked += abs(d)
+
+    def fix(self, t: float, e: float, n: float) -> str:
+        """Offer a fix (local frame). Returns why it is off the track's consensus, or ""."""
+        m = self.model
+        if m.consensus_window <= 0:
+            return ""
+        rows = self._rows
+        while rows and t - rows[0][0] > m.consensus_window:
+            rows.popleft()
+        if rows and t - rows[0][0] >= 0.8 * m.consensus_window and t >= self._next:
+            self._refit()
+            self._next = t + self.REFIT
+        row = [t, e, n, float(self.pdr[0]), float(self.pdr[1]), 1.0]
+        rows.append(row)
+        if self._fit is None:
+            return ""
+        rot, offset, thr = self._fit
+        off = math.hypot(*(np.array([e, n]) - self.pdr @ rot - offset))
+        if off <= thr + m.consensus_drift * (self.walked - self._agreed_at):
+            self._agreed_at = self.walked
+            return ""
+        row[5] = 0.0
+        return f"off the walked track: {off:.1f} m from where the last {m.consensus_window:.0f} s of fixes put it"
+
+    def _refit(self) -> None:
+        m = self.model
+        arr = np.array(self._rows)
+        use = arr[arr[:, 5] > 0]
+        if len(use) < self.MIN_FIXES or use[-1, 0] - use[0, 0] < self.MIN_SPAN:
+            use = arr
+        theta, scale, offset, spread = fit_track(use[:, 3:5], use[:, 1:3], m.consensus_scale)
+        ct, st = math.cos(theta), math.sin(theta)
+        rot = scale * np.array([[ct, st], [-st, ct]])
+        thr = max(m.consensus_min, m.consensus_k * spread)
+        res = np.hypot(*(arr[:, 1:3] - arr[:, 3:5] @ rot - offset).T)
+        for row, r in zip(self._rows, res):
+            row[5] = float(r <= thr)
+        self._fit = (rot, offset, thr)
 
 
 class FacadeNoise:
@@ -454,7 +549,10 @@ class Relocator:
 
     def rejected(self, t: float, e: float, n: float, held: bool) -> str:
         """A fix (raw e, n) was refused. Returns a note for the gating record when the state is
-        given up now — never while ``held`` (indoors, or ranges from inside hold the state)."""
+        given up now — never while ``held`` (indoors, or ranges from inside hold the state), and
+        a fix off the walked track's consensus does not count: the fix is wrong, not the state."""
+        if self.guard.off_track:
+            return ""
         self.refused(t)
         if self.starter is not None or held or t - self.since <= self.model.reacquire_after:
             return ""
@@ -501,7 +599,10 @@ class Relocator:
         """Every raw fix; a new start once a window is long and consistent — while collecting
         for a lost state, or when the monitor finds the state (``here(t)``: e, n and per-axis
         variance, None when UWB or the building holds it; asked only when a window is complete,
-        not at every fix) far from its windows."""
+        not at every fix) far from its windows. Fixes off the walked track's consensus are
+        left out of both."""
+        if self.guard.off_track:
+            return None
         if self.starter is not None:
             st, _ = self.starter.gnss(t, e, n)
             if st is not None:

@@ -237,7 +237,7 @@ class GraphBackend(FusedEstimator):
         t = fix.t
         if not (math.isfinite(fix.e) and math.isfinite(fix.n)):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
-        self.guard.saw(fix.raw, t, fix.e, fix.n)
+        self.guard.saw(fix.raw, t, fix.e, fix.n, tuple(self._here()) if self.initialised else None)
         if not self.initialised:
             st, why = self.starter.gnss(t, fix.e, fix.n)
             if st is None:

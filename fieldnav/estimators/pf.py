@@ -194,7 +194,7 @@ class ParticleFilter(FusedEstimator):
         t = fix.t
         if not (math.isfinite(fix.e) and math.isfinite(fix.n)):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
-        self.guard.saw(fix.raw, t, fix.e, fix.n)
+        self.guard.saw(fix.raw, t, fix.e, fix.n, self._mean() if self.initialised else None)
         self._advance(t)
         if not self.initialised or self._pending_reseed:
             return self._gnss_start(fix)
@@ -210,7 +210,7 @@ class ParticleFilter(FusedEstimator):
         sigma = self.cfg.gnss.indoor_sigma if indoors else self.fix_noise.sigma(fix.raw.h_acc) * scale
         pred = self.w @ (self.p + self.g)
         nu = np.array([e, n]) - pred
-        if not indoors:
+        if not indoors and not self.guard.off_track:
             spread = self.p + self.g - pred
             self.fix_noise.learn(fix.raw.h_acc, nu, 0.5 * float(self.w @ (spread * spread).sum(1)) + self.g_var)
         reason = self.guard.jump(t, nu, me, mn, scale)
@@ -219,7 +219,8 @@ class ParticleFilter(FusedEstimator):
             reason = "fixes better after a jump (more satellites): re-seeding from the coming fixes"
         if reason:
             self.stats["gnss_rejected"] += 1
-            self.relocator.refused(t)
+            if not self.guard.off_track:  # the fix is wrong, not the cloud
+                self.relocator.refused(t)
             return out + [Gating(t, self.name, "gnss", Decision.REJECTED, reason)]
         out.append(self._weigh_fix(t, e, n, sigma, nu, (me, mn)))
         self._maybe_resample()
