@@ -269,7 +269,8 @@ class Eskf(FusedEstimator):
 
     def _relocate(self, st: Start) -> list[Gating]:
         """Re-acquire a lost state at a new start: the position is replaced (and forgets its
-        correlations), heading bias and step scale are kept, the GNSS error starts afresh."""
+        correlations), heading bias and step scale are kept unless the start found them over
+        minutes of fixes (the walked track's consensus), the GNSS error starts afresh."""
         d = math.hypot(st.e - self.x[E], st.n - self.x[N])
         self._prev = None  # where it was is no guide to which side of a wall it is
         self.guard.reset_jump()
@@ -278,6 +279,8 @@ class Eskf(FusedEstimator):
         self.P[:2, :] = 0.0
         self.P[:, :2] = 0.0
         self.P[E, E] = self.P[N, N] = st.sd**2
+        if st.calibrated:  # minutes of fixes found them: what the state held led it off
+            self._recalibrate(st)
         if self.cfg.gnss_bias:
             self.x[GE:] = 0.0
             self.P[GE:, :] = 0.0
@@ -285,6 +288,16 @@ class Eskf(FusedEstimator):
             self.P[GE, GE] = self.P[GN, GN] = self.cfg.gnss.bias_sd**2
         g = Gating(st.t, self.name, "gnss", Decision.ACCEPTED, f"re-acquired, moved {d:.1f} m: {st.note}")
         return [g] + self._apply_map(st.t)
+
+    def _recalibrate(self, st: Start) -> None:
+        sh = self.shared
+        for i, on, v, sd in ((B, self.cfg.heading_bias, st.bias, sh.init_heading_sd),
+                             (S, self.cfg.step_scale, st.scale, sh.init_scale_sd)):
+            if on:
+                self.x[i] = v
+                self.P[i, :] = 0.0
+                self.P[:, i] = 0.0
+                self.P[i, i] = sd * sd
 
     # ------------------------------------------------------------------------ UWB
     def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:

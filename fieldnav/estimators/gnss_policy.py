@@ -302,7 +302,9 @@ class TrackConsensus:
         self._agreed_at = 0.0  # m walked at the last agreeing fix
         self._rows: deque[list[float]] = deque()  # t, e, n, pdr e, pdr n, agreed (1/0)
         self._fit: tuple[np.ndarray, np.ndarray, float] | None = None  # rotation·scale, offset, threshold
+        self._cal: tuple[float, float, float] | None = None  # θ, scale, spread of a fit on agreeing fixes
         self._next = -math.inf
+        self.fresh = False  # the fix at hand came with a new fit
 
     def motion(self, m: Motion) -> None:
         if math.isfinite(m.psi) and math.isfinite(m.length):
@@ -313,6 +315,7 @@ class TrackConsensus:
     def fix(self, t: float, e: float, n: float) -> str:
         """Offer a fix (local frame). Returns why it is off the track's consensus, or ""."""
         m = self.model
+        self.fresh = False
         if m.consensus_window <= 0:
             return ""
         rows = self._rows
@@ -321,6 +324,7 @@ class TrackConsensus:
         if rows and t - rows[0][0] >= 0.8 * m.consensus_window and t >= self._next:
             self._refit()
             self._next = t + self.REFIT
+            self.fresh = True
         row = [t, e, n, float(self.pdr[0]), float(self.pdr[1]), 1.0]
         rows.append(row)
         if self._fit is None:
@@ -337,9 +341,11 @@ class TrackConsensus:
         m = self.model
         arr = np.array(self._rows)
         use = arr[arr[:, 5] > 0]
-        if len(use) < self.MIN_FIXES or use[-1, 0] - use[0, 0] < self.MIN_SPAN:
+        trusted = len(use) >= self.MIN_FIXES and use[-1, 0] - use[0, 0] >= self.MIN_SPAN
+        if not trusted:
             use = arr
         theta, scale, offset, spread = fit_track(use[:, 3:5], use[:, 1:3], m.consensus_scale)
+        self._cal = (theta, scale, spread) if trusted else None
         ct, st = math.cos(theta), math.sin(theta)
         rot = scale * np.array([[ct, st], [-st, ct]])
         thr = max(m.consensus_min, m.consensus_k * spread)
@@ -347,6 +353,17 @@ class TrackConsensus:
         for row, r in zip(self._rows, res):
             row[5] = float(r <= thr)
         self._fit = (rot, offset, thr)
+
+    def start(self, t: float) -> Start | None:
+        """Where the fit made at the fix at hand puts the walker now, with the heading bias and
+        step scale it found — when it was fitted on agreeing fixes and the newest fix agreed."""
+        if not self.fresh or self._cal is None or self._fit is None or self._agreed_at != self.walked:
+            return None
+        rot, offset, _ = self._fit
+        theta, scale, spread = self._cal
+        p = self.pdr @ rot + offset
+        return Start(t, float(p[0]), float(p[1]), max(spread, self.model.white_sigma), theta, scale, "gnss",
+                     f"the walked track's consensus over {self.model.consensus_window:.0f} s", calibrated=True)
 
 
 class FacadeNoise:
@@ -431,6 +448,7 @@ class Start:
     scale: float = 1.0  # step scale the alignment found
     source: str = "gnss"
     note: str = ""
+    calibrated: bool = False  # bias and scale from minutes of fixes: a re-acquisition takes them too
 
 
 class Starter:
@@ -546,6 +564,7 @@ class Relocator:
         self._far: tuple[float, int] | None = None  # since when, and how many windows in a row, far from the state
         self._committed = False  # the starter runs to its end whatever the fixes say meanwhile
         self.widen: tuple[float, float] | None = None  # (t, per-axis variance) see widening
+        self._off_consensus = 0  # fits in a row the state was far from
 
     def rejected(self, t: float, e: float, n: float, held: bool) -> str:
         """A fix (raw e, n) was refused. Returns a note for the gating record when the state is
@@ -608,6 +627,9 @@ class Relocator:
             if st is not None:
                 self._done()
             return st
+        st = self._consensus(t, here)
+        if st is not None:
+            return st
         st, _ = self.watch.gnss(t, e, n)
         state = here(t) if st is not None and here is not None else None
         d2 = self._judge(t, st, state)
@@ -629,6 +651,28 @@ class Relocator:
         self._far = None
         return replace(st, note=f"{math.sqrt(d2):.1f} m from two windows of fixes while claiming "
                                 f"{math.sqrt(state[2]):.1f} m (integrity)")
+
+    def _consensus(self, t: float, here: Callable[[float], tuple[float, float, float] | None] | None) -> Start | None:
+        """The walked track's consensus against the state, at each new fit: further than both
+        sigmas allow (``integrity_chi2``, ``integrity_min``) three fits in a row, the state is
+        re-acquired there with the consensus's heading bias and step scale — a state that took a
+        start in multipath, or the move from it onto clean fixes, for a heading bias of tens of
+        degrees, accepts clean fixes for minutes while metres off."""
+        st = self.guard.consensus.start(t)
+        state = here(t) if st is not None and here is not None else None
+        if st is None or state is None:
+            return None
+        m = self.model
+        d2 = (st.e - state[0]) ** 2 + (st.n - state[1]) ** 2
+        if not (d2 > m.integrity_chi2 * (st.sd**2 + state[2]) and d2 > m.integrity_min**2):
+            self._off_consensus = 0
+            return None
+        self._off_consensus += 1
+        if self._off_consensus < 3:
+            return None
+        self._done()
+        self._off_consensus = 0
+        return replace(st, note=f"{math.sqrt(d2):.1f} m from {st.note} while claiming {math.sqrt(state[2]):.1f} m")
 
     def _judge(self, t: float, st: Start | None, state: tuple[float, float, float] | None) -> float:
         """A completed window against the state: the squared distance between them, and the
