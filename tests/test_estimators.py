@@ -1126,3 +1126,40 @@ def test_every_back_end_dead_reckons_through_a_minute_of_multipath():
     for f, w, e in zip(ests, worst, last):
         assert w < 4.0, (f.name, w)
         assert e < 1.5, (f.name, e)
+
+
+def test_a_state_off_the_walked_tracks_consensus_is_widened_then_re_acquired_with_its_calibration():
+    """A state 5 m from clean fixes while claiming 0.5 m: once the consensus has two minutes of
+    fixes it reports the variance the distance shows, then re-acquires the state where the
+    fitted track is, with the heading bias (5°) and step scale (1/1.06) the fit found."""
+    from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel, Relocator
+
+    model = GnssModel()
+    guard = GnssGuard(model, None)
+    reloc = Relocator(model, guard, False)
+    starts, widened = [], []
+
+    class Probe:
+        def motion(self, m):
+            guard.walked(m)
+            reloc.motion(m)
+
+        def gnss(self, fix):
+            guard.saw(fix.raw, fix.t, fix.e, fix.n)
+            st = reloc.offer(fix.t, fix.e, fix.n, lambda t: (fix.e + 5.0, fix.n, 0.25))
+            w = reloc.widen_consensus  # the windows' own widening (Relocator._judge) runs beside it
+            widened.append((fix.t, w[1] if w is not None else 0.0))
+            assert reloc.widening(fix.t) >= widened[-1][1]  # what the state reports
+            if st is not None:
+                starts.append(st)
+
+        def estimate(self, t):
+            return None
+
+    _episode_walk([Probe()], episode=0.0)
+    assert max(w for t, w in widened if t < 0.8 * model.consensus_window) == 0.0
+    assert max(w for _t, w in widened) > 5.0  # d²/2 = 12.5 less the consensus's own
+    st = starts[0]
+    assert st.calibrated and "consensus" in st.note
+    assert abs(math.degrees(st.bias) - 5.0) < 1.5
+    assert abs(st.scale - 1 / 1.06) < 0.03

@@ -565,6 +565,7 @@ class Relocator:
         self._committed = False  # the starter runs to its end whatever the fixes say meanwhile
         self.widen: tuple[float, float] | None = None  # (t, per-axis variance) see widening
         self._off_consensus = 0  # fits in a row the state was far from
+        self.widen_consensus: tuple[float, float] | None = None  # (t, per-axis variance) the consensus shows
 
     def rejected(self, t: float, e: float, n: float, held: bool) -> str:
         """A fix (raw e, n) was refused. Returns a note for the gating record when the state is
@@ -605,7 +606,7 @@ class Relocator:
             self.starter = None
 
     def _done(self) -> None:
-        self.since = self.starter = self.widen = None
+        self.since = self.starter = self.widen = self.widen_consensus = None
         self._committed = False
 
     def motion(self, m: Motion) -> None:
@@ -657,13 +658,17 @@ class Relocator:
         sigmas allow (``integrity_chi2``, ``integrity_min``) three fits in a row, the state is
         re-acquired there with the consensus's heading bias and step scale — a state that took a
         start in multipath, or the move from it onto clean fixes, for a heading bias of tens of
-        degrees, accepts clean fixes for minutes while metres off."""
+        degrees, accepts clean fixes for minutes while metres off. Further than χ² at 0.99
+        allows (``widen_chi2``), it reports at least the variance the distance shows, as a
+        window's does (:meth:`_judge`)."""
         st = self.guard.consensus.start(t)
         state = here(t) if st is not None and here is not None else None
         if st is None or state is None:
             return None
         m = self.model
         d2 = (st.e - state[0]) ** 2 + (st.n - state[1]) ** 2
+        far = d2 > m.widen_chi2 * (st.sd**2 + state[2])
+        self.widen_consensus = (t, 0.5 * d2 - st.sd**2) if far else None
         if not (d2 > m.integrity_chi2 * (st.sd**2 + state[2]) and d2 > m.integrity_min**2):
             self._off_consensus = 0
             return None
@@ -692,10 +697,13 @@ class Relocator:
         return d2
 
     def widening(self, t: float) -> float:
-        """The per-axis variance a recent window shows the state to have at least (0: none)."""
-        if self.widen is None or not 0.0 <= t - self.widen[0] <= self.model.widen_hold:
-            return 0.0
-        return self.widen[1]
+        """The per-axis variance a recent window of fixes or the walked track's consensus shows
+        the state to have at least (0: none)."""
+        out = 0.0
+        for w in (self.widen, self.widen_consensus):
+            if w is not None and 0.0 <= t - w[0] <= self.model.widen_hold:
+                out = max(out, w[1])
+        return out
 
 
 def fit_track(track: np.ndarray, fixes: np.ndarray, scale_m: float, max_angle_sd: float = math.radians(4.0),
