@@ -106,6 +106,13 @@ class GnssModel:
         return math.sqrt(out)
 
 
+def raw_step(m: Motion) -> tuple[float, float]:
+    """The increment's displacement (east, north) on the raw PDR heading and K: the track that
+    fits onto fixes (starts, façade learning, the walked track's consensus) is walked so."""
+    d = m.length * m.fraction
+    return d * math.sin(m.psi), d * math.cos(m.psi)
+
+
 class FixNoise:
     """Sigma of a fix from the hAcc the receiver claims, learned online (covariance matching).
 
@@ -308,9 +315,8 @@ class TrackConsensus:
 
     def motion(self, m: Motion) -> None:
         if math.isfinite(m.psi) and math.isfinite(m.length):
-            d = m.length * m.fraction
-            self.pdr += (d * math.sin(m.psi), d * math.cos(m.psi))
-            self.walked += abs(d)
+            self.pdr += raw_step(m)
+            self.walked += abs(m.length * m.fraction)
 
     def fix(self, t: float, e: float, n: float) -> str:
         """Offer a fix (local frame). Returns why it is off the track's consensus, or ""."""
@@ -398,8 +404,7 @@ class FacadeNoise:
 
     def motion(self, m: Motion) -> None:
         if math.isfinite(m.psi) and math.isfinite(m.length):
-            d = m.length * m.fraction
-            self.pdr += (d * math.sin(m.psi), d * math.cos(m.psi))
+            self.pdr += raw_step(m)
 
     def fix(self, t: float, e: float, n: float, exposure: float) -> None:
         """Offer a fix (local frame) taken at façade ``exposure`` (< 0: indoors, not used)."""
@@ -464,8 +469,7 @@ class Starter:
 
     def motion(self, m: Motion) -> None:
         if math.isfinite(m.psi) and math.isfinite(m.length):
-            d = m.length * m.fraction
-            self.pdr += (d * math.sin(m.psi), d * math.cos(m.psi))
+            self.pdr += raw_step(m)
 
     def gnss(self, t: float, e: float, n: float) -> tuple[Start | None, str]:
         """Offer a raw fix (map or not: keeping only fixes outside buildings would bias the start
