@@ -349,6 +349,34 @@ def test_recording_without_devices_is_refused(tmp_path):
     assert not engine_alive(tmp_path / "rt" / "engine.sock")  # the engine it started is gone again
 
 
+def test_a_headless_recording_ends_the_engine_it_started_but_not_one_the_app_uses(tmp_path):
+    """`record --headless --emulate` started the engine: once the recording is stopped the engine
+    goes too (it used to walk the demo on for hours). One another client holds stays up."""
+    sock = tmp_path / "rt" / "engine.sock"
+    env = {**os.environ, "FIELDNAV_RUNTIME_DIR": str(tmp_path / "rt")}
+    cmd = [sys.executable, "-m", "fieldnav", "record", "--headless", "--emulate", "--duration", "3",
+           "-o", str(tmp_path / "a.mcap")]
+    try:
+        res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, res.stderr
+        time.sleep(0.5)
+        assert not engine_alive(sock)
+        assert (tmp_path / "a.mcap").stat().st_size > 0
+        app = subprocess.Popen(cmd[:6] + ["--duration", "12", "-o", str(tmp_path / "b.mcap")], cwd=tmp_path, env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 60
+        while not engine_alive(sock) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        other = EngineClient(sock)  # as the app would be: attached while the recording runs
+        assert app.wait(timeout=90) == 0
+        time.sleep(0.5)
+        assert engine_alive(sock)
+        other.close()
+    finally:
+        if engine_alive(sock):
+            EngineClient(sock).request({"cmd": "shutdown"})
+
+
 def test_no_devices_no_recording(tmp_path):
     """The app used to record with no devices answering (a 0-s session listed as ok), where
     `record --headless` refuses."""

@@ -106,8 +106,9 @@ def _simulated_settings(args: argparse.Namespace):
 
 
 def _record_with_engine(args: argparse.Namespace) -> int:
-    """Devices (or --emulate): a thin client of the engine, started if none runs. Ctrl-C, SIGTERM
-    or --duration stop the recording; lines typed meanwhile become event markers."""
+    """Devices (or --emulate): a thin client of the engine, started if none runs (and then
+    stopped with the recording). Ctrl-C, SIGTERM or --duration stop the recording; lines typed
+    meanwhile become event markers."""
     from fieldnav.engine.server import EngineClient, engine_alive, spawn_engine
 
     spawned = not engine_alive()
@@ -125,6 +126,16 @@ def _record_with_engine(args: argparse.Namespace) -> int:
             client.request({"cmd": "shutdown"})
         client.close()
         return 2
+    try:
+        return _record_through(client, args)
+    finally:
+        if spawned and client.connected:  # an engine this command started ends with it, unless the app uses it
+            client.request({"cmd": "shutdown", "alone": True})
+        client.close()
+
+
+def _record_through(client, args: argparse.Namespace) -> int:
+    """Select the estimators, record until stopped, stop the recording: the exit status."""
     if args.estimators != "eskf,fgo,pf":
         reply = client.request({"cmd": "select_estimators", "estimators": args.estimators.split(",")})
         if not reply["ok"]:
@@ -148,7 +159,6 @@ def _record_with_engine(args: argparse.Namespace) -> int:
         return 1
     reply = client.request({"cmd": "stop_recording"})
     print(reply["message"])
-    client.close()
     return 0 if reply["ok"] else 1
 
 

@@ -171,6 +171,11 @@ class Server:
                     feeder = asyncio.create_task(self._feed(writer))
                     await self._send(writer, {"id": req.get("id"), "reply": {"ok": True, "message": "subscribed"}})
                     continue
+                if req.get("cmd") == "shutdown" and req.get("alone") and len(self._clients) > 1:
+                    # "unless someone else uses it": `record` ends the engine it started, not the app's
+                    await self._send(writer, {"id": req.get("id"), "reply": {
+                        "ok": False, "message": "the engine is left running: another client is attached"}})
+                    continue
                 try:
                     reply = self.engine.command(req)
                 except Exception as exc:  # noqa: BLE001 - a bug in one command must not drop the client
