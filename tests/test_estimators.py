@@ -1113,7 +1113,7 @@ def test_the_walked_tracks_consensus_refuses_a_minute_of_multipath_and_takes_the
     assert not off[~judged].any()  # no verdict before the window is full
     assert off[episode].mean() > 0.97
     assert off[judged & ~episode].mean() < 0.01
-    assert "off the walked track" in next(v[1] for v in verdicts if v[1])
+    assert next(v[1] for v in verdicts if v[1]).startswith("off track by 1")  # ~15 m
 
 
 def test_every_back_end_dead_reckons_through_a_minute_of_multipath():

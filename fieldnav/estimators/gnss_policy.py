@@ -341,7 +341,7 @@ class TrackConsensus:
             self._agreed_at = self.walked
             return ""
         row[5] = 0.0
-        return f"off the walked track: {off:.1f} m from where the last {m.consensus_window:.0f} s of fixes put it"
+        return f"off track by {off:.1f} m: the walked track fitted onto the last {m.consensus_window:.0f} s of fixes"
 
     def _refit(self) -> None:
         m = self.model
