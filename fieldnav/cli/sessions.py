@@ -115,6 +115,17 @@ def _record_with_engine(args: argparse.Namespace) -> int:
     if spawned:
         spawn_engine((["--demo"] if args.emulate else []) + ["--site", args.site, "--sessions", str(SESSIONS_DIR)])
     client = EngineClient()  # subscribed: the devices' events are printed as they come
+    try:
+        return _record_through(client, args, spawned)
+    finally:
+        if spawned and client.connected:  # an engine this command started ends with it, unless the app uses it
+            client.request({"cmd": "shutdown", "alone": True})
+        client.close()
+
+
+def _record_through(client, args: argparse.Namespace, spawned: bool) -> int:
+    """Check the devices, select the estimators, record until stopped, stop the recording: the
+    exit status."""
     snap = _first_snapshot(client)
     if snap is not None and not snap.get("devices"):
         # The engine takes the devices that answer when it starts: recording now would keep an
@@ -122,20 +133,7 @@ def _record_with_engine(args: argparse.Namespace) -> int:
         again = "run this again" if spawned else "`fieldnav engine --stop`, then run this again"
         print(f"fieldnav record: no devices answered when the engine started; plug them in, {again} "
               "(`fieldnav devices` lists what answers), or add --emulate", file=sys.stderr)
-        if spawned:
-            client.request({"cmd": "shutdown"})
-        client.close()
         return 2
-    try:
-        return _record_through(client, args)
-    finally:
-        if spawned and client.connected:  # an engine this command started ends with it, unless the app uses it
-            client.request({"cmd": "shutdown", "alone": True})
-        client.close()
-
-
-def _record_through(client, args: argparse.Namespace) -> int:
-    """Select the estimators, record until stopped, stop the recording: the exit status."""
     if args.estimators != "eskf,fgo,pf":
         reply = client.request({"cmd": "select_estimators", "estimators": args.estimators.split(",")})
         if not reply["ok"]:

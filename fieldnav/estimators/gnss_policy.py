@@ -586,8 +586,9 @@ class Relocator:
 
     def refused(self, t: float) -> None:
         """A fix was refused (the run of refusals starts): the integrity monitor waits, the
-        jump detector and the gates are judging these fixes."""
-        if self.since is None:
+        jump detector and the gates are judging these fixes. A fix off the walked track's
+        consensus is not one of them: the fix is wrong, not the state."""
+        if self.since is None and not self.guard.off_track:
             self.since = t
 
     def restart(self, t: float, e: float, n: float, held: bool = False) -> str:

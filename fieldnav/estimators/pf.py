@@ -219,8 +219,7 @@ class ParticleFilter(FusedEstimator):
             reason = "fixes better after a jump (more satellites): re-seeding from the coming fixes"
         if reason:
             self.stats["gnss_rejected"] += 1
-            if not self.guard.off_track:  # the fix is wrong, not the cloud
-                self.relocator.refused(t)
+            self.relocator.refused(t)
             return out + [Gating(t, self.name, "gnss", Decision.REJECTED, reason)]
         out.append(self._weigh_fix(t, e, n, sigma, nu, (me, mn)))
         self._maybe_resample()
