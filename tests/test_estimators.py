@@ -414,6 +414,24 @@ def test_pf_particles_do_not_walk_through_walls(demo_site, demo_map):
     assert w[through].max() < 0.01 * w[free].min()
 
 
+def test_pf_weighs_particles_in_a_footprint_by_their_depth(demo_map):
+    """A mapped footprint is a metre or two off the building: a particle just inside the West
+    hall's south façade keeps most of its weight, one 3 m inside all but none."""
+    from fieldnav.estimators import ParticleFilter
+    from fieldnav.estimators.gnss_policy import Start
+
+    pf = ParticleFilter(map_constraint=demo_map)
+    pf._seed(Start(0.0, -30.0, -2.0, 0.01))
+    pf.p[:] = [-30.0, -2.0]  # outside
+    pf.p[1] = [-30.0, 0.4]  # 0.4 m inside
+    pf.p[2] = [-30.0, 3.0]  # 3 m inside
+    pf._uniform()
+    pf._apply_map()
+    w = pf.w / pf.w[0]
+    assert 0.8 < w[1] < 1.0
+    assert w[2] < 0.02
+
+
 def test_eskf_state_at_a_corner_keeps_the_states_consistent(demo_map):
     """A state pushed into the SW block's corner comes out through the admissible moments, and
     its heading bias, which was correlated with the position, moves with it."""

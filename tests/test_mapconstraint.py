@@ -79,3 +79,11 @@ def test_admissible_moments_slide_round_a_corner(demo_map):
     m, c = demo_map.admissible_moments(np.array([20.0, -5.0]), np.diag([4.0, 1.0]))
     assert np.allclose(m, [20.0, -5.0]) and np.allclose(c, np.diag([4.0, 1.0]))
     assert demo_map.admissible_moments(np.array([-30.0, 15.0]), np.eye(2)) is None  # deep inside
+
+
+def test_depth_inside_a_forbidden_building(demo_map):
+    e = np.array([-30.0, -30.0, -30.0, 15.0])
+    n = np.array([-1.0, 1.0, 5.0, 10.0])  # outside the West hall, 1 m and 5 m inside, in the Lab
+    d = demo_map.depth_mask(e, n)
+    assert d[0] == 0.0 and d[3] == 0.0
+    assert abs(d[1] - 1.0) <= 0.5 and abs(d[2] - 5.0) <= 0.5

@@ -88,6 +88,7 @@ class MapConstraint:
         if self.all_buildings.is_empty:
             self._grid = np.zeros((1, 1), np.uint8)
             self._dist = np.full((1, 1), 1e3)
+            self._depth = np.zeros((1, 1))
             self._x0 = self._y0 = 0.0
             self._cell = 1e9
             return
@@ -107,6 +108,7 @@ class MapConstraint:
         self._grid = grid
         any_building = shapely.contains_xy(self.all_buildings, gx, gy)
         self._dist = ndimage.distance_transform_edt(~any_building) * cell  # metres to any building
+        self._depth = ndimage.distance_transform_edt(inside) * cell  # metres into a forbidden building
 
     def _edge_cells(self, shape: tuple[int, int]) -> np.ndarray:
         """Cells an outline passes through or beside: the outlines' points every half cell,
@@ -153,6 +155,13 @@ class MapConstraint:
         if edge.any():
             out[edge] = shapely.contains_xy(self.forbidden, e[edge], n[edge])
         return out
+
+    def depth_mask(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """Metres each point lies inside a forbidden building (0 outside), at raster accuracy
+        (half a cell): how sure the map is that a particle there is not where the walker is."""
+        i, j = self._cell_index(np.asarray(e, dtype=float), np.asarray(n, dtype=float))
+        h, w = self._depth.shape
+        return self._depth[np.clip(i, 0, h - 1), np.clip(j, 0, w - 1)]
 
     def allowed_mask(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
         """Inside the allowed building (a building, not a forbidden one), at raster accuracy."""

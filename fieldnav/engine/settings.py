@@ -182,7 +182,7 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
 # Used as divisors or as the width of a distribution: zero is as wrong as negative.
 POSITIVE = {"sd", "white_sigma", "bias_tau", "facade_tau", "indoor_sigma", "hacc_prior_ratio", "hacc_prior_count",
             "hacc_memory", "lowpass", "min_interval", "max_interval", "max_length", "uwb_nlos_mean", "lag",
-            "gnss_gate", "gnss_soft", "uwb_gate", "gnss_huber", "uwb_cauchy", "anchor_sd", "map_sd",
+            "gnss_gate", "gnss_soft", "uwb_gate", "gnss_huber", "uwb_cauchy", "anchor_sd", "map_sd", "footprint_sd",
             "step_min_sd", "init_spread", "jump_timeout", "facade_far", "standing_gap", "sigma", "huber", "cauchy",
             "max_hdop", "nlos_tau", "learn_tau"}
 

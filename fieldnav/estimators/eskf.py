@@ -56,7 +56,7 @@ class EskfConfig:
     step_length_sd: float = 0.05  # fraction of each step
     position_rw: float = 0.02  # m²/s, missed steps and shuffles
     # GNSS (the shared physical model) and this filter's gates
-    gnss: GnssModel = field(default_factory=GnssModel)
+    gnss: GnssModel = field(default_factory=lambda: GnssModel(jump_sv_step=3))  # see GnssModel.jump_sv_step
     gnss_gate: float = 9.2  # χ²(2) 99 %: beyond it a fix's noise is inflated ...
     gnss_soft: float = 4.0  # ... and beyond gnss_gate × gnss_soft it is rejected
     project_doubt: bool = True  # see gnss(): a fix projected across a wall from the state pulls by 1/depth

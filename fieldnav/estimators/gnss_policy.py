@@ -43,8 +43,8 @@ class GnssModel:
     # ... unless the receiver itself says which side of the jump to believe: satellites blocked
     # or reflected drop out of its solution, so a jump to this many fewer satellites is held for
     # up to jump_hold s, and one to this many more (at no worse hAcc) means the state followed
-    # multipath and is re-acquired from the coming fixes. 0: off — on in the FGO only, where it
-    # paid on the development worlds (docs/RESULTS.md, "Estimator constants").
+    # multipath and is re-acquired from the coming fixes. 0: off — on in the FGO and the ESKF,
+    # where it paid on the development worlds (docs/RESULTS.md, "Estimator constants").
     jump_sv_step: int = 0
     jump_hold: float = 60.0
     # Façade multipath learned (FacadeNoise): the map says how close a building is, not how

@@ -37,7 +37,8 @@ class PfConfig:
     uwb_outlier: float = 0.02
     uwb_nlos: float = 0.25  # share of ranges on a long (NLOS) path ...
     uwb_nlos_mean: float = 0.6  # ... with this mean excess (m)
-    forbidden_weight: float = 1e-3
+    forbidden_weight: float = 1e-3  # the least a step deep inside a forbidden building weighs ...
+    footprint_sd: float = 1.0  # ... m: how far a mapped footprint may lie from the real building (see _apply_map)
     wall_weight: float = 1e-9  # a step through a wall: people do not walk through walls (see motion)
     walls_block: bool = True  # a particle whose step goes through a wall gets wall_weight
     ess_threshold: float = 0.5
@@ -172,6 +173,9 @@ class ParticleFilter(FusedEstimator):
             if through.any() and self.may_enter(m.t):  # into the allowed building (see walled)
                 entering = self.map.allowed_mask(self.p[:, 0], self.p[:, 1]) & ~self.map.allowed_mask(*self._p_step.T)
                 through &= ~entering
+            if through.any():  # into or out of a forbidden building: its footprint is for _apply_map
+                k = np.flatnonzero(through)
+                through[k] = ~(self.map.forbidden_mask(*self.p[k].T) | self.map.forbidden_mask(*self._p_step[k].T))
             if through.any():
                 self.logw[through] += math.log(self.cfg.wall_weight)
         self._p_step = self.p.copy()
@@ -180,11 +184,18 @@ class ParticleFilter(FusedEstimator):
         return []
 
     def _apply_map(self) -> None:
+        """Weigh particles inside forbidden buildings down by how deep they are. A mapped
+        footprint is not the building: OSM's are offset and rotated by a metre or two, so a
+        walker beside a façade is often just inside its footprint. Weighed down alike at any
+        depth, the particles that lag (a shorter step scale) were the ones to cut into the
+        footprint at every corner, and the cloud's step scale ran 3-10 % long."""
         if self.map is None:
             return
         bad = self.map.forbidden_mask(self.p[:, 0], self.p[:, 1])
         if bad.any():
-            self.logw[bad] += math.log(self.cfg.forbidden_weight)
+            c = self.cfg
+            u = self.map.depth_mask(*self.p[bad].T) / c.footprint_sd
+            self.logw[bad] += np.maximum(-0.5 * u * u, math.log(c.forbidden_weight))
             self._normalise()
 
     # ------------------------------------------------------------------------ GNSS
