@@ -1008,6 +1008,18 @@ def test_a_restart_after_a_jump_is_not_called_off_by_agreeing_fixes():
         assert r.starter is None
 
 
+def test_eskf_indoors_a_jump_to_more_satellites_does_not_commit_a_restart(demo_map):
+    """Inside the Lab a jump says little about the state: the satellite test's restart is held
+    (the ranges' agreement calls it off), as in the FGO; outside it runs to its window's end."""
+    for e, n, committed in ((15.0, 10.0, False), (15.0, -20.0, True)):
+        f = Eskf(map_constraint=demo_map)
+        f._init(0.0, e, n, 0.5)
+        f.guard.take_recovered = lambda: True
+        reason = f._gnss_gate(_fix(1.0, e, n), np.zeros(2), 0.0, 1.0, f.guard.indoors(e, n, 1.0))
+        assert "re-acquiring" in reason
+        assert f.relocator._committed == committed
+
+
 def test_a_state_far_from_its_windows_of_fixes_reports_the_variance_they_show():
     """Before the monitor moves it, a state 10 m off that claims 0.3 m reports at least the
     variance the distance to a window of fixes shows (the monitor judges on its own claim); the

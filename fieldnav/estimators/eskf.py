@@ -228,13 +228,14 @@ class Eskf(FusedEstimator):
         """Why the fix is refused ("" to take it): a multipath jump, better fixes after one
         (the state followed it: re-acquire), or beyond the hard χ² gate."""
         c, t = self.cfg, fix.t
+        held = indoors or self.ranges_hold(t, self.x[E], self.x[N])
         reason = self.guard.jump(t, y, self.x[E], self.x[N], scale)
         if not reason and self.guard.take_recovered():
-            reason = self.relocator.restart(t, fix.e, fix.n)
+            reason = self.relocator.restart(t, fix.e, fix.n, held)
         if not reason and nis > c.gnss_gate * c.gnss_soft:
             reason = f"χ² gate (NIS {nis:.1f})"
         if reason:
-            reason += self.relocator.rejected(t, fix.e, fix.n, indoors or self.ranges_hold(t, self.x[E], self.x[N]))
+            reason += self.relocator.rejected(t, fix.e, fix.n, held)
         return reason
 
     def _projection_doubt(self, projected: bool, e: float, n: float, scale: float) -> float:
