@@ -127,7 +127,7 @@ def _open_sky_walk(est_list, seed=5, steps=240):
         psi += math.radians(1.0) if 80 <= k < 140 else 0.0  # a gentle curve
         pos = pos + 0.7 * np.array([math.sin(psi), math.cos(psi)])
         t += 0.5
-        half = Motion(t - 0.25, 0.7 * 1.08 * 0.5, psi + math.radians(6), 0.5, k, step_end=False)
+        half = Motion(t - 0.25, 0.7 * 1.08, psi + math.radians(6), 0.5, k, step_end=False)  # half of the step
         fix = _fix(t - 0.25, *(pos - 0.35 * np.array([math.sin(psi), math.cos(psi)]) + rng.normal(0, 0.5, 2)))
         rest = Motion(t, 0.7 * 1.08, psi + math.radians(6), 0.5, k, step_end=True)
         for f in est_list:
@@ -1193,3 +1193,34 @@ def test_a_state_off_the_walked_tracks_consensus_is_widened_then_re_acquired_wit
     assert st.calibrated and "consensus" in st.note
     assert abs(math.degrees(st.bias) - 5.0) < 1.5
     assert abs(st.scale - 1 / 1.06) < 0.03
+
+
+def test_the_walked_tracks_consensus_measures_heading_bias_and_step_scale():
+    """Each fit on agreeing fixes reports the heading bias (5°) and step scale (1/1.06) the
+    walk has, with a sigma of about the scatter over the track's extent; none before the window
+    has filled, and one per fit."""
+    from fieldnav.estimators.gnss_policy import GnssModel, TrackConsensus
+
+    model = GnssModel()
+    tc = TrackConsensus(model)
+    got = []
+
+    class Probe:
+        def motion(self, m):
+            tc.motion(m)
+
+        def gnss(self, fix):
+            tc.fix(fix.t, fix.e, fix.n)
+            cal = tc.calibration()
+            if cal is not None:
+                got.append((fix.t, *cal))
+
+        def estimate(self, t):
+            return None
+
+    _episode_walk([Probe()], episode=0.0)
+    t, theta, scale, sd = np.array(got).T
+    assert t.min() >= 0.8 * model.consensus_window
+    assert len(got) == pytest.approx(t.max() - t.min(), abs=3)  # one a second
+    assert np.all(np.abs(np.degrees(theta) - 5.0) < 1.5) and np.all(np.abs(scale - 1 / 1.06) < 0.02)
+    assert np.all((sd > 0.002) & (sd < 0.05))

@@ -31,6 +31,7 @@ from scipy.special import erfcx
 
 from fieldnav.core.mapconstraint import MapConstraint
 from fieldnav.core.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
+from fieldnav.core.orientation import wrap
 from fieldnav.estimators.base import EnuFix, FusedEstimator, SharedConfig
 from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
 from fieldnav.sensing.uwb import (
@@ -180,6 +181,8 @@ class Eskf(FusedEstimator):
             return [Gating(t, self.name, "gnss", Decision.REJECTED, "non-finite fix")]
         self.guard.saw(fix.raw, t, fix.e, fix.n, (self.x[E], self.x[N]) if self.initialised else None)
         self._advance(t)
+        if self.initialised:
+            self._consensus_calibration()
         start = self.relocator.offer(t, fix.e, fix.n, self.integrity_here)
         if start is not None:
             return self._relocate(start)
@@ -289,6 +292,27 @@ class Eskf(FusedEstimator):
             self.P[GE, GE] = self.P[GN, GN] = self.cfg.gnss.bias_sd**2
         g = Gating(st.t, self.name, "gnss", Decision.ACCEPTED, f"re-acquired, moved {d:.1f} m: {st.note}")
         return [g] + self._apply_map(st.t)
+
+    def _consensus_calibration(self) -> None:
+        """The walked track's consensus found the heading bias and step scale over its window:
+        a measurement of both (see :meth:`TrackConsensus.calibration`). Fixes tell the position
+        from the bias and scale only through the walked path, and near façades the correlated
+        GNSS error absorbs much of what they show; the fit over minutes of fixes does not."""
+        cons = self.guard.consensus
+        cal = cons.calibration()
+        if cal is None:
+            return
+        theta, scale, sd = cal
+        c = self.cfg
+        rows = [i for i, on in ((B, c.heading_bias), (S, c.step_scale)) if on]
+        if not rows:
+            return
+        H = np.zeros((len(rows), 6))
+        z = []
+        for k, i in enumerate(rows):
+            H[k, i] = 1.0
+            z.append(wrap(theta - self.x[B]) if i == B else scale - self.x[S])
+        self._update(np.array(z), H, np.eye(len(rows)) * (sd * sd * cons.fits_per_window))
 
     def _recalibrate(self, st: Start) -> None:
         sh = self.shared

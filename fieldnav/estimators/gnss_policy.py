@@ -78,6 +78,7 @@ class GnssModel:
     consensus_min: float = 6.0  # m
     consensus_k: float = 4.0
     consensus_scale: float = 3.0  # m: the fit's Cauchy scale
+    consensus_calibrate: bool = True  # its heading bias and step scale a measurement for the state's
     consensus_drift: float = 0.05  # m per m walked since the last agreeing fix: the raw track's drift
 
     # Fix noise learned per hAcc level (FixNoise)
@@ -351,7 +352,9 @@ class TrackConsensus:
         if not trusted:
             use = arr
         theta, scale, offset, spread = fit_track(use[:, 3:5], use[:, 1:3], m.consensus_scale)
-        self._cal = (theta, scale, spread) if trusted else None
+        track = use[:, 3:5]
+        extent = float(np.sqrt(np.mean(((track - track.mean(0)) ** 2).sum(1))))
+        self._cal = (theta, scale, spread, extent) if trusted else None
         ct, st = math.cos(theta), math.sin(theta)
         rot = scale * np.array([[ct, st], [-st, ct]])
         thr = max(m.consensus_min, m.consensus_k * spread)
@@ -366,10 +369,28 @@ class TrackConsensus:
         if not self.fresh or self._cal is None or self._fit is None or self._agreed_at != self.walked:
             return None
         rot, offset, _ = self._fit
-        theta, scale, spread = self._cal
+        theta, scale, spread, _ = self._cal
         p = self.pdr @ rot + offset
         return Start(t, float(p[0]), float(p[1]), max(spread, self.model.white_sigma), theta, scale, "gnss",
                      f"the walked track's consensus over {self.model.consensus_window:.0f} s", calibrated=True)
+
+
+    def calibration(self) -> tuple[float, float, float] | None:
+        """The heading bias (rad), step scale and their sigma (rad, fraction) the fit made at the
+        fix at hand found on agreeing fixes, or None. Both are known to about the scatter over
+        the track's extent (:func:`fit_track`): fixes minutes apart share their error, so their
+        number does not help. The window's fixes enter ``consensus_window / REFIT`` fits, so a
+        back-end counts each fit with its variance times that (one window, one measurement)."""
+        if not (self.fresh and self.model.consensus_calibrate and self._cal is not None):
+            return None
+        theta, scale, spread, extent = self._cal
+        if theta == 0.0 and scale == 1.0:  # fit_track kept neither: the track could not show them
+            return None
+        return theta, scale, 1.25 * max(spread, self.model.white_sigma) / max(scale * extent, 1e-9)
+
+    @property
+    def fits_per_window(self) -> float:
+        return max(self.model.consensus_window / self.REFIT, 1.0)
 
 
 class FacadeNoise:

@@ -247,6 +247,7 @@ class GraphBackend(FusedEstimator):
             st = self.relocator.offer(t, fix.e, fix.n, self.integrity_here)
             if st is not None:
                 return self._relocate(st)
+        self._consensus_calibration()
         e, n, scale = fix.e, fix.n, 1.0
         here = self._here()
         out, e, n, scale, usable = self.map_fix(t, e, n)
@@ -279,6 +280,20 @@ class GraphBackend(FusedEstimator):
             return out + [Gating(t, self.name, "gnss", Decision.REJECTED, reason)]
         self._pending.append(("gnss", (np.array([e, n]), sigma), self._since.copy()))
         return out + [Gating(t, self.name, "gnss", Decision.ACCEPTED, "queued for the next step node")]
+
+    def _consensus_calibration(self) -> None:
+        """Priors on the newest node's heading bias and step scale from what the walked track's
+        consensus found (:meth:`TrackConsensus.calibration`, as the ESKF's measurement): the
+        node's Pose2 angle is its PDR heading plus the bias (see :meth:`calibration`)."""
+        cons = self.guard.consensus
+        cal = cons.calibration()
+        if cal is None:
+            return
+        theta, scale, sd = cal
+        sd *= math.sqrt(cons.fits_per_window)
+        self.factors.add(gtsam.PriorFactorPose2(X(self.k), gtsam.Pose2(0.0, 0.0, self._theta_prev + theta),
+                                                gtsam.noiseModel.Diagonal.Sigmas(np.array([1e4, 1e4, sd]))))
+        self.factors.add(gtsam.PriorFactorDouble(S(self.k), scale, gtsam.noiseModel.Isotropic.Sigma(1, sd)))
 
     def uwb_ranges(self, msg: UwbRanges) -> list[Gating]:
         r, a, ids = match_anchors(msg, self.anchor_index, self.anchors)

@@ -209,6 +209,7 @@ class ParticleFilter(FusedEstimator):
         self._advance(t)
         if not self.initialised or self._pending_reseed:
             return self._gnss_start(fix)
+        self._consensus_calibration()
         start = self.relocator.offer(t, fix.e, fix.n, self.integrity_here)
         if start is not None:
             self.stats["reseeds"] += 1
@@ -235,6 +236,21 @@ class ParticleFilter(FusedEstimator):
         out.append(self._weigh_fix(t, e, n, sigma, nu, (me, mn)))
         self._maybe_resample()
         return out
+
+    def _consensus_calibration(self) -> None:
+        """Weigh the particles by the heading bias and step scale the walked track's consensus
+        found (:meth:`TrackConsensus.calibration`, as the ESKF's measurement of them). Given a
+        particle's path its GNSS error takes up whatever the fixes show along the track, so
+        fixes hardly tell step scales apart, while every corner a short-stepping particle cuts
+        into a footprint is held against it: the cloud's scale ran long."""
+        cons = self.guard.consensus
+        cal = cons.calibration()
+        if cal is None:
+            return
+        theta, scale, sd = cal
+        db = np.angle(np.exp(1j * (self.b - theta)))
+        self.logw = self.logw - 0.5 * (db * db + (self.s - scale) ** 2) / (sd * sd * cons.fits_per_window)
+        self._normalise()
 
     def _gnss_start(self, fix: EnuFix) -> list[Gating]:
         """Before the start, or re-seeding after the cloud followed multipath: the fixes
