@@ -374,7 +374,6 @@ class TrackConsensus:
         return Start(t, float(p[0]), float(p[1]), max(spread, self.model.white_sigma), theta, scale, "gnss",
                      f"the walked track's consensus over {self.model.consensus_window:.0f} s", calibrated=True)
 
-
     def calibration(self) -> tuple[float, float, float] | None:
         """The heading bias (rad), step scale and their sigma (rad, fraction) the fit made at the
         fix at hand found on agreeing fixes, or None. Both are known to about the scatter over
@@ -390,6 +389,7 @@ class TrackConsensus:
 
     @property
     def fits_per_window(self) -> float:
+        """How many fits share one window's fixes (what a back-end divides each fit's weight by)."""
         return max(self.model.consensus_window / self.REFIT, 1.0)
 
 

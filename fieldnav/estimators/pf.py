@@ -20,6 +20,7 @@ import numpy as np
 
 from fieldnav.core.mapconstraint import MapConstraint
 from fieldnav.core.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
+from fieldnav.core.orientation import wrap
 from fieldnav.estimators.base import EnuFix, FusedEstimator, SharedConfig
 from fieldnav.estimators.gnss_policy import GnssModel, Relocator, Start
 from fieldnav.sensing.uwb import lasting, match_anchors, nlos_temper
@@ -248,7 +249,7 @@ class ParticleFilter(FusedEstimator):
         if cal is None:
             return
         theta, scale, sd = cal
-        db = np.angle(np.exp(1j * (self.b - theta)))
+        db = wrap(self.b - theta)
         self.logw = self.logw - 0.5 * (db * db + (self.s - scale) ** 2) / (sd * sd * cons.fits_per_window)
         self._normalise()
 
