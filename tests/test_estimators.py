@@ -1115,27 +1115,34 @@ def _episode_walk(est_list, seed=3, clean=150.0, episode=60.0, after=60.0, offse
     return worst, last
 
 
-def test_the_walked_tracks_consensus_refuses_a_minute_of_multipath_and_takes_the_clean_fixes_after_it():
-    """Fixes 15 m off for a minute along a façade, the minutes before them clean: the raw track
-    fitted onto the fixes that agreed with it says where the walker is; the episode's fixes are
-    refused, the clean ones before and after it taken."""
+def _consensus_walk(offer, **walk):
+    """:func:`_episode_walk` through a bare TrackConsensus: ``offer(tc, fix)`` at each fix.
+    Returns the model it judged by."""
     from fieldnav.estimators.gnss_policy import GnssModel, TrackConsensus
 
     model = GnssModel()
     tc = TrackConsensus(model)
-    verdicts = []
 
     class Probe:
         def motion(self, m):
             tc.motion(m)
 
         def gnss(self, fix):
-            verdicts.append((fix.t, tc.fix(fix.t, fix.e, fix.n)))
+            offer(tc, fix)
 
         def estimate(self, t):
             return None
 
-    _episode_walk([Probe()])
+    _episode_walk([Probe()], **walk)
+    return model
+
+
+def test_the_walked_tracks_consensus_refuses_a_minute_of_multipath_and_takes_the_clean_fixes_after_it():
+    """Fixes 15 m off for a minute along a façade, the minutes before them clean: the raw track
+    fitted onto the fixes that agreed with it says where the walker is; the episode's fixes are
+    refused, the clean ones before and after it taken."""
+    verdicts = []
+    model = _consensus_walk(lambda tc, fix: verdicts.append((fix.t, tc.fix(fix.t, fix.e, fix.n))))
     t = np.array([v[0] for v in verdicts])
     off = np.array([bool(v[1]) for v in verdicts])
     judged = t >= 0.8 * model.consensus_window
@@ -1199,26 +1206,15 @@ def test_the_walked_tracks_consensus_measures_heading_bias_and_step_scale():
     """Each fit on agreeing fixes reports the heading bias (5°) and step scale (1/1.06) the
     walk has, with a sigma of about the scatter over the track's extent; none before the window
     has filled, and one per fit."""
-    from fieldnav.estimators.gnss_policy import GnssModel, TrackConsensus
-
-    model = GnssModel()
-    tc = TrackConsensus(model)
     got = []
 
-    class Probe:
-        def motion(self, m):
-            tc.motion(m)
+    def offer(tc, fix):
+        tc.fix(fix.t, fix.e, fix.n)
+        cal = tc.calibration()
+        if cal is not None:
+            got.append((fix.t, *cal))
 
-        def gnss(self, fix):
-            tc.fix(fix.t, fix.e, fix.n)
-            cal = tc.calibration()
-            if cal is not None:
-                got.append((fix.t, *cal))
-
-        def estimate(self, t):
-            return None
-
-    _episode_walk([Probe()], episode=0.0)
+    model = _consensus_walk(offer, episode=0.0)
     t, theta, scale, sd = np.array(got).T
     assert t.min() >= 0.8 * model.consensus_window
     assert len(got) == pytest.approx(t.max() - t.min(), abs=3)  # one a second
