@@ -414,6 +414,27 @@ def test_pf_particles_do_not_walk_through_walls(demo_site, demo_map):
     assert w[through].max() < 0.01 * w[free].min()
 
 
+def test_pf_particles_may_leave_the_lab_through_a_wall_while_the_sky_is_in_view(demo_map):
+    """As the other back-ends' wall rule: with the sky in view the walker is outside, and the
+    particles that step out of the Lab through a wall (its mapped doorway may be a metre off
+    the real one) keep their weight."""
+    from fieldnav.estimators import ParticleFilter
+    from fieldnav.estimators.gnss_policy import Start
+
+    pf = ParticleFilter(map_constraint=demo_map)
+    pf.cfg.ess_threshold = 0.0
+    pf._seed(Start(0.0, 10.0, 0.3, 0.2))  # inside the Lab, 4 m west of its doorway (x 14-16)
+    pf.b[:] = 0.0
+    pf.s[:] = 1.0
+    pf.guard.saw(GnssFix(0.4, 0.0, 0.0, 0.0, num_sv=20), 0.4)
+    start = pf.p.copy()
+    pf.motion(Motion(0.5, 1.5, math.pi, 1.0, 0, step_end=True))  # 1.5 m due south, out
+    through = demo_map.crossing_mask(start, pf.p)
+    assert through.sum() > 0.5 * len(through)
+    w = np.exp(pf.logw)
+    assert w[through].min() > 0.5 * w.max()
+
+
 def test_pf_weighs_particles_in_a_footprint_by_their_depth(demo_map):
     """A mapped footprint is a metre or two off the building: a particle just inside the West
     hall's south façade keeps most of its weight, one 3 m inside all but none."""
@@ -471,6 +492,8 @@ def test_a_state_inside_the_lab_may_leave_it_through_a_wall_while_the_sky_is_in_
     f.guard.saw(GnssFix(0.2, 0.0, 0.0, 0.0, num_sv=14), 0.2)
     f.x[1] = -1.5
     assert f._apply_map(0.3) == [] and f.x[1] == -1.5
+    # ... from a hair inside the outline too, where the raster's cell centre says outside
+    assert not f.walled((10.0, 0.02), 10.0, -0.3, 0.3)
     # ... but walking *into* the Lab through a wall is held back, sky or not
     assert f.walled((10.0, -1.5), 10.0, 0.8, 0.3)
 

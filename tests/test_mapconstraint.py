@@ -87,3 +87,33 @@ def test_depth_inside_a_forbidden_building(demo_map):
     d = demo_map.depth_mask(e, n)
     assert d[0] == 0.0 and d[3] == 0.0
     assert abs(d[1] - 1.0) <= 0.5 and abs(d[2] - 5.0) <= 0.5
+
+
+def test_inside_tests_are_exact_at_the_allowed_buildings_outline(demo_map):
+    """A centimetre either side of the allowed building's outline the raster's cell centre
+    answers for both sides: the wall rule asks there, and took a walker leaving for one
+    already outside. (The demo Lab's outline lies on cell edges; a random world's does not.)"""
+    import shapely
+
+    from fieldnav.core.mapconstraint import MapConstraint
+    from fieldnav.simulator import get_world
+
+    site = get_world(4).site()
+    mc = MapConstraint(site)
+    poly = site.allowed.polygon
+    ring, centre = poly.exterior, poly.centroid
+    e, n = [], []
+    for d in np.linspace(0.0, ring.length, 400, endpoint=False):
+        p = ring.interpolate(d)
+        v = np.array([centre.x - p.x, centre.y - p.y])
+        v /= np.linalg.norm(v)
+        for s in (0.03, -0.03):
+            e.append(p.x + s * v[0])
+            n.append(p.y + s * v[1])
+    e, n = np.array(e), np.array(n)
+    exact = shapely.contains_xy(poly, e, n) & ~shapely.contains_xy(mc.forbidden, e, n)
+    assert exact.sum() > 300 and (~exact).sum() > 300
+    assert np.array_equal(mc.allowed_mask(e, n), exact)
+    assert [mc.building_at(a, b) == -1 for a, b in zip(e, n)] == list(exact)
+    assert demo_map.building_at(-30.0, 10.0) == 1 and demo_map.building_at(15.0, -10.0) == 0
+    assert demo_map.building_at(15.0, 10.0) == -1

@@ -78,6 +78,7 @@ class MapConstraint:
         self.forbidden: BaseGeometry = unary_union(polys) if polys else shapely.geometry.Polygon()
         self.all_buildings: BaseGeometry = unary_union([b.polygon for b in site.buildings])
         shapely.prepare(self.forbidden)
+        shapely.prepare(self.all_buildings)
         self._boundary = self.forbidden.boundary
         self._build_raster(cell)
         self._walls = site.wall_segments()  # outlines minus doorways, and interior walls
@@ -87,6 +88,7 @@ class MapConstraint:
     def _build_raster(self, cell: float) -> None:
         if self.all_buildings.is_empty:
             self._grid = np.zeros((1, 1), np.uint8)
+            self._allowed = np.zeros((1, 1), np.uint8)
             self._dist = np.full((1, 1), 1e3)
             self._depth = np.zeros((1, 1))
             self._x0 = self._y0 = 0.0
@@ -107,19 +109,23 @@ class MapConstraint:
         grid[self._edge_cells(grid.shape)] = _EDGE
         self._grid = grid
         any_building = shapely.contains_xy(self.all_buildings, gx, gy)
+        allowed = np.where(any_building & ~inside, _FORBIDDEN, _FREE).astype(np.uint8)  # "forbidden" code: inside
+        allowed[self._edge_cells(allowed.shape, self.all_buildings.boundary)] = _EDGE
+        self._allowed = allowed
         self._dist = ndimage.distance_transform_edt(~any_building) * cell  # metres to any building
         self._depth = ndimage.distance_transform_edt(inside) * cell  # metres into a forbidden building
 
-    def _edge_cells(self, shape: tuple[int, int]) -> np.ndarray:
+    def _edge_cells(self, shape: tuple[int, int], boundary: BaseGeometry | None = None) -> np.ndarray:
         """Cells an outline passes through or beside: the outlines' points every half cell,
         their cells, grown by one. Every other cell lies wholly on one side of every outline
         (its centre is more than a cell from any), so its centre's answer is exact; the edge
         cells get the exact test. (Testing each cell centre's distance to the outlines took
         84 s on the 446 buildings of central Helsinki; this takes a fraction of a second.)"""
+        boundary = self._boundary if boundary is None else boundary
         mask = np.zeros(shape, bool)
-        if self._boundary.is_empty:
+        if boundary.is_empty:
             return mask
-        pts = shapely.get_coordinates(shapely.segmentize(self._boundary, self._cell * 0.5))
+        pts = shapely.get_coordinates(shapely.segmentize(boundary, self._cell * 0.5))
         i, j = self._cell_index(pts[:, 0], pts[:, 1])
         ok = (i >= 0) & (i < shape[0]) & (j >= 0) & (j < shape[1])
         mask[i[ok], j[ok]] = True
@@ -164,14 +170,35 @@ class MapConstraint:
         return self._depth[np.clip(i, 0, h - 1), np.clip(j, 0, w - 1)]
 
     def allowed_mask(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
-        """Inside the allowed building (a building, not a forbidden one), at raster accuracy."""
+        """Inside the allowed building (a building, not a forbidden one); exact at the outlines
+        as :meth:`forbidden_mask` is. (At raster accuracy the answer within half a cell of the
+        outline differed from the exact test of :meth:`crossing_mask`: the wall rule asked at
+        the very line a state was held on and took a walker leaving for one already outside.)"""
         e = np.asarray(e, dtype=float)
         n = np.asarray(n, dtype=float)
         i, j = self._cell_index(e, n)
-        ok = (i >= 0) & (i < self._dist.shape[0]) & (j >= 0) & (j < self._dist.shape[1])
-        out = np.zeros(e.shape, bool)
-        out[ok] = self._dist[i[ok], j[ok]] <= 0.0
+        ok = (i >= 0) & (i < self._allowed.shape[0]) & (j >= 0) & (j < self._allowed.shape[1])
+        g = np.zeros(e.shape, np.uint8)
+        g[ok] = self._allowed[i[ok], j[ok]]
+        out = g == _FORBIDDEN
+        edge = g == _EDGE
+        if edge.any():
+            out[edge] = shapely.contains_xy(self.all_buildings, e[edge], n[edge])
         return out & ~self.forbidden_mask(e, n)
+
+    def building_at(self, e: float, n: float) -> int:
+        """1 inside a forbidden building, -1 inside the allowed one, 0 outside every building;
+        exact at the outlines."""
+        if self.is_forbidden(e, n):
+            return 1
+        i = int((n - self._y0) // self._cell)
+        j = int((e - self._x0) // self._cell)
+        if not (0 <= i < self._allowed.shape[0] and 0 <= j < self._allowed.shape[1]):
+            return 0
+        g = self._allowed[i, j]
+        if g == _EDGE:
+            return -1 if bool(shapely.contains_xy(self.all_buildings, e, n)) else 0
+        return -1 if g == _FORBIDDEN else 0
 
     def crossing_mask(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         """For steps p → q (N, 2): True where a step goes through a wall — a building's outline

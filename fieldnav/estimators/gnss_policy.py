@@ -206,9 +206,10 @@ class GnssGuard:
         if self.map is None:
             return 0.0
         m = self.model
+        inside = self.map.building_at(e, n)
+        if inside:
+            return float(inside)
         d = self.map.facade_distance(e, n)
-        if d <= 0.0:
-            return 1.0 if self.map.is_forbidden(e, n) else -1.0
         return min(max((m.facade_far - d) / (m.facade_far - m.facade_near), 0.0), 1.0)
 
     def indoors(self, e: float, n: float, t: float) -> bool:

@@ -171,9 +171,12 @@ class ParticleFilter(FusedEstimator):
             # the cloud follows them in. A building is softer: a whole cloud inside one must
             # survive until the fixes lead it out.
             through = self.map.crossing_mask(self._p_step, self.p)
-            if through.any() and self.may_enter(m.t):  # into the allowed building (see walled)
-                entering = self.map.allowed_mask(self.p[:, 0], self.p[:, 1]) & ~self.map.allowed_mask(*self._p_step.T)
-                through &= ~entering
+            if through.any():  # through the allowed building's outline the way the sensors say (see walled)
+                was, now = self.map.allowed_mask(*self._p_step.T), self.map.allowed_mask(self.p[:, 0], self.p[:, 1])
+                if self.may_enter(m.t):
+                    through &= ~(now & ~was)
+                if m.t - self.guard.sky_seen < self.guard.model.sky_recent:
+                    through &= ~(was & ~now)
             if through.any():  # into or out of a forbidden building: its footprint is for _apply_map
                 k = np.flatnonzero(through)
                 through[k] = ~(self.map.forbidden_mask(*self.p[k].T) | self.map.forbidden_mask(*self._p_step[k].T))
