@@ -1243,3 +1243,40 @@ def test_the_walked_tracks_consensus_measures_heading_bias_and_step_scale():
     assert len(got) == pytest.approx(t.max() - t.min(), abs=3)  # one a second
     assert np.all(np.abs(np.degrees(theta) - 5.0) < 1.5) and np.all(np.abs(scale - 1 / 1.06) < 0.02)
     assert np.all((sd > 0.002) & (sd < 0.05))
+
+
+def test_pf_cloud_with_a_collapsed_step_scale_takes_the_consensus_one(monkeypatch):
+    """A cloud whose step scale collapsed onto 1.25 (a start in multipath) has no particle near
+    the 1.0 the walked track's consensus finds: weights alone cannot move it, so each fit hands
+    a share of the particles the consensus's bias and scale, and the weights choose."""
+    from fieldnav.estimators import ParticleFilter
+    from fieldnav.estimators.gnss_policy import Start
+
+    pf = ParticleFilter()
+    pf._seed(Start(0.0, 0.0, 0.0, 1.0))
+    pf.s[:] = 1.25
+    pf.b[:] = math.radians(-8.0)
+    cons = pf.guard.consensus
+    monkeypatch.setattr(cons, "calibration", lambda: (math.radians(2.0), 1.0, 0.01))
+    for _ in range(int(cons.fits_per_window)):
+        pf._consensus_calibration()
+        pf._maybe_resample()
+    assert abs(float(pf.w @ pf.s) - 1.0) < 0.03
+    assert abs(math.degrees(float(pf.w @ pf.b)) - 2.0) < 1.0
+
+
+def test_walls_for_a_range_set_are_counted_where_its_own_fix_is_when_that_agrees():
+    """A state in the wrong room counts that room's walls, and the sigmas they give the very
+    ranges that would bring it back keep it there: a set whose own fix agrees counts from
+    there (fewer walls wins)."""
+    anchors = np.array([[0, 0, 2.5], [20, 0, 2.5], [20, 15, 2.5], [0, 15, 2.5]], float)
+    ids = ["A", "B", "C", "D"]
+    f = Eskf(ids, anchors, walls=np.array([[10.0, -1.0, 10.0, 16.0]]))
+    truth = np.array([5.0, 7.0])
+    d = np.sqrt(((anchors[:, :2] - truth) ** 2).sum(1) + (1.3 - anchors[:, 2]) ** 2)
+    msg = UwbRanges(0.0, tuple(UwbRange(i, float(r)) for i, r in zip(ids, d)))
+    assert f.walls_to(13.0, 7.0, anchors).tolist() == [1, 0, 0, 1]
+    assert f.set_walls(msg, d, anchors, 13.0, 7.0).tolist() == [0, 0, 0, 0]
+    d[0] += 3.0  # a set whose ranges disagree has no fix to count from
+    msg = UwbRanges(0.1, tuple(UwbRange(i, float(r)) for i, r in zip(ids, d)))
+    assert f.set_walls(msg, d, anchors, 13.0, 7.0).tolist() == [1, 0, 0, 1]

@@ -316,6 +316,19 @@ class FusedEstimator(Estimator):
         """Walls between (e, n) and each anchor (read-only)."""
         return self.walls.count(e, n, anchors)
 
+    def set_walls(self, msg: UwbRanges, r: np.ndarray, a: np.ndarray, e: float, n: float) -> np.ndarray:
+        """Walls between the state at (e, n) and each anchor of a range set, or fewer where
+        the set's own fix (:func:`set_fix`, its ranges agreeing within ``uwb_init_residual``)
+        has fewer in the way. A state in the wrong room counts that room's walls, and the
+        sigmas they give the very ranges that would bring it back keep it there."""
+        walls = self.walls_to(e, n, a)
+        fix = set_fix(msg, r, a, self.ucfg)
+        if fix is not None:
+            res = np.asarray(fix.residuals, float)
+            if float(np.sqrt(np.mean(res * res))) <= self.guard.model.uwb_init_residual:
+                walls = np.minimum(walls, self.walls_to(fix.e, fix.n, a))
+        return walls
+
     def walled(self, prev: tuple[float, float] | None, e: float, n: float, t: float) -> bool:
         """Whether the map's wall rule holds a move of the state from ``prev`` to (e, n): it went
         through a wall — unless it crosses the allowed building's outline the way the sensors

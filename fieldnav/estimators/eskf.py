@@ -342,7 +342,7 @@ class Eskf(FusedEstimator):
         c, uc = self.cfg, self.ucfg
         dt = self.range_gap(msg.t)
         e, n = float(self.x[E]), float(self.x[N])
-        walls = self.walls_to(e, n, a)
+        walls = self.set_walls(msg, r, a, e, n)
         clear, lasts = math.sqrt(self.shared.uwb_temper), math.sqrt(nlos_temper(dt, uc, self.shared.uwb_temper))
         sig = [uc.sigma * (1.0 + self.shared.uwb_wall_factor * w) / (lasts if long else clear)
                for w, long in zip(walls.tolist(), lasting(e, n, self.psi, a, walls))]

@@ -48,6 +48,7 @@ class PfConfig:
     roughen_scale: float = 0.005  # ... and of step scale
     roughen_gnss: float = 0.5  # m of jitter moved from the GNSS error into the position (their sum kept) ...
     # ... when only the fixes place the cloud (_gnss_alone): see _maybe_resample
+    consensus_refresh: float = 2.0  # particles' (bias, scale) drawn from the consensus, per window of fits (see _consensus_calibration)
     uwb_every: int = 2  # ... so weigh only every 2nd range set (counted double): the same information, half the cost
     uwb_learn: bool = True  # range noise learned per anchor from its residuals (uwb.RangeNoise)
     gnss_bias_bound: float = 5.0  # sigmas of its steady state a particle's GNSS error may reach (as the ESKF's)
@@ -246,12 +247,23 @@ class ParticleFilter(FusedEstimator):
         found (:meth:`TrackConsensus.calibration`, as the ESKF's measurement of them). Given a
         particle's path its GNSS error takes up whatever the fixes show along the track, so
         fixes hardly tell step scales apart, while every corner a short-stepping particle cuts
-        into a footprint is held against it: the cloud's scale ran long."""
+        into a footprint is held against it: the cloud's scale ran long.
+
+        Weights only choose among the particles there are: a cloud whose scale has collapsed
+        onto a wrong value (a start in multipath) has no particle near the consensus's, and its
+        random walk takes hours to get there. So at each fit a share of the particles
+        (``consensus_refresh`` per window of fits) take their heading bias and step scale
+        from the consensus's distribution, and the fixes and the map choose among them."""
         cons = self.guard.consensus
         cal = cons.calibration()
         if cal is None:
             return
         theta, scale, sd = cal
+        k = self.rng.random(self.cfg.n) < self.cfg.consensus_refresh / cons.fits_per_window
+        m = int(k.sum())
+        if m:
+            self.b[k] = theta + sd * self.rng.standard_normal(m)
+            self.s[k] = scale + sd * self.rng.standard_normal(m)
         db = wrap(self.b - theta)
         self.logw = self.logw - 0.5 * (db * db + (self.s - scale) ** 2) / (sd * sd * cons.fits_per_window)
         self._normalise()
