@@ -110,6 +110,7 @@ def test_cli_bench_on_random_worlds(tmp_path):
     for name in ("eskf", "fgo", "pf"):
         assert table[name]["nees"] > 0 and table[name]["worst_window"] > 0
     assert [w["world"] for w in doc["per_world"]] == [3, 3]
+    assert all(w["nees"]["eskf"] > 0 for w in doc["per_world"])  # which world is overconfident
     cal = doc["selfcal"]
     assert "self-calibration" in r.stdout and [w["world"] for w in cal["per_world"]] == [3]
     for name in ("eskf", "fgo", "pf"):

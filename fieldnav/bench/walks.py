@@ -363,7 +363,8 @@ def bench_worlds(worlds: int = 5, first_world: int = 0, scenarios: tuple[str, ..
     for r in results:
         out["per_world"].append({"world": r.world, "scenario": r.scenario, "rmse": {
             n: float(np.sqrt(np.mean(e ** 2))) if len(e) else float("nan") for n, e in r.errors.items()},
-            "worst_window": {n: float(v.max()) for n, v in r.windows.items() if len(v)}})
+            "worst_window": {n: float(v.max()) for n, v in r.windows.items() if len(v)},
+            "nees": {n: float(np.mean(v)) for n, v in r.nees.items() if len(v)}})
     if selfcal:
         out["selfcal"] = {"k_error": 0.10, "after_s": AFTER, "summary": summarise_selfcal(selfcal), "per_world": selfcal}
     return out
