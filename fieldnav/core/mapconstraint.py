@@ -28,7 +28,7 @@ from fieldnav.core.geometry import count_crossings
 from fieldnav.core.messages import Decision, Gating
 from fieldnav.core.site import Site
 
-_FREE, _FORBIDDEN, _EDGE = 0, 1, 2
+_FREE, _FORBIDDEN, _EDGE, _ALLOWED = 0, 1, 2, 3
 
 
 def _standard_samples(n: int = 512) -> np.ndarray:
@@ -88,7 +88,8 @@ class MapConstraint:
     def _build_raster(self, cell: float) -> None:
         if self.all_buildings.is_empty:
             self._grid = np.zeros((1, 1), np.uint8)
-            self._allowed = np.zeros((1, 1), np.uint8)
+            self._which = np.zeros((1, 1), np.uint8)
+            self._which_bytes = self._which.tobytes()
             self._dist = np.full((1, 1), 1e3)
             self._depth = np.zeros((1, 1))
             self._x0 = self._y0 = 0.0
@@ -109,9 +110,10 @@ class MapConstraint:
         grid[self._edge_cells(grid.shape)] = _EDGE
         self._grid = grid
         any_building = shapely.contains_xy(self.all_buildings, gx, gy)
-        allowed = np.where(any_building & ~inside, _FORBIDDEN, _FREE).astype(np.uint8)  # "forbidden" code: inside
-        allowed[self._edge_cells(allowed.shape, self.all_buildings.boundary)] = _EDGE
-        self._allowed = allowed
+        which = np.where(inside, _FORBIDDEN, np.where(any_building, _ALLOWED, _FREE)).astype(np.uint8)
+        which[(grid == _EDGE) | self._edge_cells(which.shape, self.all_buildings.boundary)] = _EDGE
+        self._which = which  # which kind of building each cell is in (edge cells: the exact test)
+        self._which_bytes = which.tobytes()  # the same for scalar lookups (a numpy scalar costs µs)
         self._dist = ndimage.distance_transform_edt(~any_building) * cell  # metres to any building
         self._depth = ndimage.distance_transform_edt(inside) * cell  # metres into a forbidden building
 
@@ -177,28 +179,30 @@ class MapConstraint:
         e = np.asarray(e, dtype=float)
         n = np.asarray(n, dtype=float)
         i, j = self._cell_index(e, n)
-        ok = (i >= 0) & (i < self._allowed.shape[0]) & (j >= 0) & (j < self._allowed.shape[1])
+        ok = (i >= 0) & (i < self._which.shape[0]) & (j >= 0) & (j < self._which.shape[1])
         g = np.zeros(e.shape, np.uint8)
-        g[ok] = self._allowed[i[ok], j[ok]]
-        out = g == _FORBIDDEN
+        g[ok] = self._which[i[ok], j[ok]]
+        out = g == _ALLOWED
         edge = g == _EDGE
         if edge.any():
-            out[edge] = shapely.contains_xy(self.all_buildings, e[edge], n[edge])
-        return out & ~self.forbidden_mask(e, n)
+            ee, ne = e[edge], n[edge]
+            out[edge] = shapely.contains_xy(self.all_buildings, ee, ne) & ~shapely.contains_xy(self.forbidden, ee, ne)
+        return out
 
     def building_at(self, e: float, n: float) -> int:
         """1 inside a forbidden building, -1 inside the allowed one, 0 outside every building;
-        exact at the outlines."""
-        if self.is_forbidden(e, n):
-            return 1
+        exact at the outlines. Scalar, for the back-ends' every step and fix."""
+        h, w = self._which.shape
         i = int((n - self._y0) // self._cell)
         j = int((e - self._x0) // self._cell)
-        if not (0 <= i < self._allowed.shape[0] and 0 <= j < self._allowed.shape[1]):
+        if not (0 <= i < h and 0 <= j < w):
             return 0
-        g = self._allowed[i, j]
+        g = self._which_bytes[i * w + j]
         if g == _EDGE:
+            if shapely.contains_xy(self.forbidden, e, n):
+                return 1
             return -1 if bool(shapely.contains_xy(self.all_buildings, e, n)) else 0
-        return -1 if g == _FORBIDDEN else 0
+        return 1 if g == _FORBIDDEN else -1 if g == _ALLOWED else 0
 
     def crossing_mask(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         """For steps p → q (N, 2): True where a step goes through a wall — a building's outline
