@@ -152,17 +152,22 @@ class MapConstraint:
 
     def forbidden_mask(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
         """Vectorised :meth:`is_forbidden` for particle clouds."""
-        e = np.asarray(e, dtype=float)
-        n = np.asarray(n, dtype=float)
-        i, j = self._cell_index(e, n)
-        ok = (i >= 0) & (i < self._grid.shape[0]) & (j >= 0) & (j < self._grid.shape[1])
-        g = np.zeros(e.shape, np.uint8)
-        g[ok] = self._grid[i[ok], j[ok]]
+        e, n, g = self._codes(self._grid, e, n)
         out = g == _FORBIDDEN
         edge = g == _EDGE
         if edge.any():
             out[edge] = shapely.contains_xy(self.forbidden, e[edge], n[edge])
         return out
+
+    def _codes(self, grid: np.ndarray, e, n) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The points as float arrays and each one's code in ``grid`` (_FREE off the raster)."""
+        e = np.asarray(e, dtype=float)
+        n = np.asarray(n, dtype=float)
+        i, j = self._cell_index(e, n)
+        ok = (i >= 0) & (i < grid.shape[0]) & (j >= 0) & (j < grid.shape[1])
+        g = np.zeros(e.shape, np.uint8)
+        g[ok] = grid[i[ok], j[ok]]
+        return e, n, g
 
     def depth_mask(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
         """Metres each point lies inside a forbidden building (0 outside), at raster accuracy
@@ -176,12 +181,7 @@ class MapConstraint:
         as :meth:`forbidden_mask` is. (At raster accuracy the answer within half a cell of the
         outline differed from the exact test of :meth:`crossing_mask`: the wall rule asked at
         the very line a state was held on and took a walker leaving for one already outside.)"""
-        e = np.asarray(e, dtype=float)
-        n = np.asarray(n, dtype=float)
-        i, j = self._cell_index(e, n)
-        ok = (i >= 0) & (i < self._which.shape[0]) & (j >= 0) & (j < self._which.shape[1])
-        g = np.zeros(e.shape, np.uint8)
-        g[ok] = self._which[i[ok], j[ok]]
+        e, n, g = self._codes(self._which, e, n)
         out = g == _ALLOWED
         edge = g == _EDGE
         if edge.any():
