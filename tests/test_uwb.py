@@ -3,14 +3,17 @@ import pytest
 
 from fieldnav.core.messages import UwbRange, UwbRanges
 from fieldnav.sensing.uwb import (
+    RangeNoise,
     Trilateration,
     UwbConfig,
     WallCrossings,
     count_crossings,
+    leverages,
     predict_ranges,
     range_weight,
     robust_range_update,
     robust_weights,
+    trilaterate,
 )
 
 ANCHORS = np.array([[0, 0, 2.6], [30, 0, 2.6], [30, 20, 2.6], [0, 20, 2.6]], float)
@@ -333,3 +336,26 @@ def test_bound_ranges_only_pull_the_state_nearer():
     short = robust_range_update(x, P, pred - 1.0, ANCHORS, sig, cfg, gate, 2, bound)
     two_sided = robust_range_update(x, P, pred - 1.0, ANCHORS, sig, cfg, gate, 2)
     assert np.allclose(short.x, two_sided.x) and np.trace(short.P) < np.trace(P)
+
+
+def test_range_noise_learned_at_the_sets_own_fix_is_corrected_for_the_fix_s_freedom():
+    """With four anchors the fix takes up half of each range's error: the residuals' variance
+    is about half the ranges', and only the leverage-corrected variance (the reported floor's)
+    recovers it. The uncorrected one stays for the weights."""
+    rng = np.random.default_rng(3)
+    cfg = UwbConfig(sigma=0.05, learn_tau=30.0)  # a long memory: a steady mean of 3000 sets
+    sd = 0.1
+    noise = RangeNoise(len(ANCHORS), cfg)
+    lev = []
+    for i in range(3000):
+        truth = np.array([8.0, 6.0]) + rng.normal(0, 0.5, 2)
+        r, _ = predict_ranges(truth[0], truth[1], ANCHORS, cfg.tag_height)
+        fix = trilaterate(r + rng.normal(0, sd, len(r)), ANCHORS, cfg, (8.0, 6.0))
+        _, jac = predict_ranges(fix.e, fix.n, ANCHORS, cfg.tag_height)
+        h = leverages(jac)
+        lev.append(h)
+        noise.learn(0.1 * i, np.arange(len(ANCHORS)), np.asarray(fix.residuals), np.full(len(r), 5.0), h)
+    assert np.allclose(np.sum(lev, axis=1), 2.0)
+    assert np.all(noise.var < 0.75 * sd * sd)
+    assert np.all(np.abs(noise.var_floor / (sd * sd) - 1.0) < 0.25)
+    assert np.all(noise.inflation(np.arange(4), np.full(4, cfg.sigma), floor=True) > noise.inflation(np.arange(4), np.full(4, cfg.sigma)))

@@ -25,7 +25,7 @@ from fieldnav.core.messages import (
     UwbPosition,
     UwbRanges,
 )
-from fieldnav.sensing.uwb import UwbConfig, predict_ranges
+from fieldnav.sensing.uwb import UwbConfig, leverages, predict_ranges
 
 if TYPE_CHECKING:
     from fieldnav.estimators.gnss_policy import Relocator
@@ -166,12 +166,13 @@ class FusedEstimator(Estimator):
         if fix is not None:
             self._judge_set(msg.t, fix, at)
             res = np.asarray(fix.residuals, float)
-            self.range_noise.learn(msg.t, idx, res, np.full(len(r), self.ucfg.max_residual))
+            _, jac = predict_ranges(fix.e, fix.n, a, self.ucfg.tag_height)
+            self.range_noise.learn(msg.t, idx, res, np.full(len(r), self.ucfg.max_residual), leverages(jac))
             if (self.map is not None and self.guard.exposure(fix.e, fix.n) < 0
                     and float(np.sqrt(np.mean(res * res))) <= self.guard.model.uwb_init_residual):
                 self._uwb_inside = msg.t
         infl = self.range_noise.inflation(idx, sigma)
-        self.note_ranges(msg.t, at, a, sigma * infl)
+        self.note_ranges(msg.t, at, a, sigma * self.range_noise.inflation(idx, sigma, floor=True))
         return infl if self.cfg.uwb_learn else np.ones(len(r))
 
     def _judge_set(self, t: float, fix, at: tuple[float, float]) -> None:

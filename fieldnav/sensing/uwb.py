@@ -80,25 +80,50 @@ class RangeNoise:
     residual at its range set's own robust trilateration (not at the state, whose own error
     would show in every residual), and a range counts with its sigma grown to that (never
     shrunk below the model's).
+
+    A residual at the set's own fix is smaller than the range's error: the fix took up two of
+    the set's degrees of freedom, a share ``h`` (the range's leverage) of this range's error
+    variance. Divided by ``1 − h`` it is the error's own (the textbook correction); that one
+    (``var_floor``) sets the floor of the covariance a back-end reports. The weights keep the
+    uncorrected one: on the development worlds the corrected weights cost 4 % seamless while
+    the report's NEES indoors fell from 2.8 to 1.9 on either (docs/RESULTS.md).
     """
+
+    MIN_FREE = 0.25  # least 1 − h: a range the fix hangs on alone counts at most 4× its residual²
 
     def __init__(self, n_anchors: int, cfg: UwbConfig) -> None:
         self.cfg = cfg
         self.var = np.full(n_anchors, cfg.sigma**2)
+        self.var_floor = self.var.copy()
         self.t = np.full(n_anchors, -math.inf)
 
-    def inflation(self, idx: list[int] | np.ndarray, sigma: np.ndarray) -> np.ndarray:
-        """Factor (≥ 1) on the model sigmas of the ranges to anchors ``idx``."""
-        return np.sqrt(np.maximum(self.var[idx] / np.square(sigma), 1.0))
+    def inflation(self, idx: list[int] | np.ndarray, sigma: np.ndarray, floor: bool = False) -> np.ndarray:
+        """Factor (≥ 1) on the model sigmas of the ranges to anchors ``idx``; ``floor``: of the
+        leverage-corrected variances (for the reported covariance)."""
+        var = self.var_floor if floor else self.var
+        return np.sqrt(np.maximum(var[idx] / np.square(sigma), 1.0))
 
-    def learn(self, t: float, idx: list[int] | np.ndarray, res: np.ndarray, gate: np.ndarray) -> None:
-        """Residuals (measured − predicted, m) of one set at its own trilateration; a residual
-        beyond its gate (a gross outlier) counts as the gate."""
+    def learn(self, t: float, idx: list[int] | np.ndarray, res: np.ndarray, gate: np.ndarray,
+              leverage: np.ndarray) -> None:
+        """Residuals (measured − predicted, m) of one set at its own trilateration and their
+        leverages there; a residual beyond its gate (a gross outlier) counts as the gate."""
         idx = np.asarray(idx, int)
         z = np.minimum(np.square(res), np.square(gate))
         a = 1.0 - np.exp(-np.maximum(t - self.t[idx], 0.0) / self.cfg.learn_tau)
         self.var[idx] += a * (z - self.var[idx])
+        self.var_floor[idx] += a * (z / np.maximum(1.0 - leverage, self.MIN_FREE) - self.var_floor[idx])
         self.t[idx] = t
+
+
+def leverages(jac: np.ndarray) -> np.ndarray:
+    """Each range's leverage at a fix: the diagonal of the hat matrix J (JᵀJ)⁻¹ Jᵀ of the
+    ranges' horizontal Jacobian (k, 2). They sum to 2; a singular geometry gives ones."""
+    info = jac.T @ jac
+    det = float(info[0, 0] * info[1, 1] - info[0, 1] * info[1, 0])
+    if abs(det) < 1e-9:
+        return np.ones(len(jac))
+    inv = np.array([[info[1, 1], -info[0, 1]], [-info[1, 0], info[0, 0]]]) / det
+    return np.einsum("ij,jk,ik->i", jac, inv, jac)
 
 
 def predict_ranges(e: float, n: float, anchors: np.ndarray, tag_height: float) -> tuple[np.ndarray, np.ndarray]:
