@@ -1043,6 +1043,27 @@ def test_eskf_indoors_a_jump_to_more_satellites_does_not_commit_a_restart(demo_m
         assert f.relocator._committed == committed
 
 
+def test_a_state_given_up_after_a_jump_reports_the_distance_until_its_new_start():
+    """Better fixes after a jump say the state followed multipath: while it re-acquires (up to a
+    façade window) it has taken the offset into its GNSS error and agrees with every fix, so it
+    reports at least the variance its distance from the fix that gave it up shows; held indoors
+    nothing is given up, and the new start ends the widening."""
+    for far, held in ((9.0, False), (9.0, True), (0.0, False)):
+        f = Eskf()
+        f._init(0.0, 0.0, 0.0, 0.3)
+        f.guard.take_recovered = lambda: True
+        f.relocator.restart(1.0, far, 0.0, held, (0.0, 0.0), 0.5**2)
+        shown = f.relocator.widening(1.5)
+        est = f.estimate(1.5)
+        if far and not held:
+            assert shown == pytest.approx(0.5 * far * far - 0.25)
+            assert 0.5 * (est.cov[0] + est.cov[2]) >= shown
+        else:
+            assert shown <= 0.0
+        f.relocator.found()
+        assert f.relocator.widening(2.0) == 0.0
+
+
 def test_a_state_far_from_its_windows_of_fixes_reports_the_variance_they_show():
     """Before the monitor moves it, a state 10 m off that claims 0.3 m reports at least the
     variance the distance to a window of fixes shows (the monitor judges on its own claim); the

@@ -234,7 +234,8 @@ class Eskf(FusedEstimator):
         held = indoors or self.ranges_hold(t, self.x[E], self.x[N])
         reason = self.guard.jump(t, y, self.x[E], self.x[N], scale)
         if not reason and self.guard.take_recovered():
-            reason = self.relocator.restart(t, fix.e, fix.n, held)
+            reason = self.relocator.restart(t, fix.e, fix.n, held, (float(self.x[E]), float(self.x[N])),
+                                            self.fix_noise.sigma(fix.raw.h_acc) ** 2)
         if not reason and nis > c.gnss_gate * c.gnss_soft:
             reason = f"χ² gate (NIS {nis:.1f})"
         if reason:

@@ -592,6 +592,7 @@ class Relocator:
         self.widen: tuple[float, float] | None = None  # (t, per-axis variance) see widening
         self._off_consensus = 0  # fits in a row the state was far from
         self.widen_consensus: tuple[float, float] | None = None  # (t, per-axis variance) the consensus shows
+        self.widen_lost: tuple[float, float] | None = None  # (t, per-axis variance) see lost
 
     def rejected(self, t: float, e: float, n: float, held: bool) -> str:
         """A fix (raw e, n) was refused. Returns a note for the gating record when the state is
@@ -613,18 +614,34 @@ class Relocator:
         if self.since is None and not self.guard.off_track:
             self.since = t
 
-    def restart(self, t: float, e: float, n: float, held: bool = False) -> str:
+    def restart(self, t: float, e: float, n: float, held: bool = False,
+                at: tuple[float, float] | None = None, fix_var: float = 0.0) -> str:
         """Give the state up now (better fixes after a jump: it followed multipath). Fixes that
         agree with it afterwards do not call this off — a state that followed multipath has
         taken the offset into its GNSS error and agrees with the better fixes too — unless
         ``held``: indoors, or ranges from inside holding the state
         (:meth:`FusedEstimator.ranges_hold`), where a jump says little about the state
-        (docs/RESULTS.md, sessions 16 and 17)."""
+        (docs/RESULTS.md, sessions 16 and 17). The state at ``at`` reports itself lost until the
+        new start (:meth:`lost`)."""
         if self.starter is None:
             self.starter = Starter(self.model, self.guard, self.has_anchors, self.ucfg)
             self.starter.gnss(t, e, n)
         self._committed = not held
+        if not held and at is not None:
+            self.lost(t, (e - at[0]) ** 2 + (n - at[1]) ** 2, fix_var)
         return "fixes better after a jump (more satellites): re-acquiring from the coming fixes"
+
+    def lost(self, t: float, d2: float, fix_var: float) -> None:
+        """A state given up (it followed multipath) squared distance ``d2`` from the better fix
+        that said so, of per-axis variance ``fix_var``: until its new start it reports at least
+        the variance that distance shows. Re-acquiring takes up to a façade window (20 s), in
+        which a state that has taken the offset into its GNSS error agrees with every fix and
+        claimed under a metre while 9 m off (development seamless world 0, the FGO)."""
+        self.widen_lost = (t, 0.5 * d2 - fix_var)
+
+    def found(self) -> None:
+        """The lost state has a new start: its own covariance speaks again."""
+        self.widen_lost = None
 
     def agreed(self) -> None:
         """A fix (or UWB) agreed with the state: it is not lost."""
@@ -633,7 +650,7 @@ class Relocator:
             self.starter = None
 
     def _done(self) -> None:
-        self.since = self.starter = self.widen = self.widen_consensus = None
+        self.since = self.starter = self.widen = self.widen_consensus = self.widen_lost = None
         self._committed = False
 
     def motion(self, m: Motion) -> None:
@@ -724,10 +741,10 @@ class Relocator:
         return d2
 
     def widening(self, t: float) -> float:
-        """The per-axis variance a recent window of fixes or the walked track's consensus shows
-        the state to have at least (0: none)."""
+        """The per-axis variance a recent window of fixes, the walked track's consensus or a
+        restart (:meth:`lost`) shows the state to have at least (0: none)."""
         out = 0.0
-        for w in (self.widen, self.widen_consensus):
+        for w in (self.widen, self.widen_consensus, self.widen_lost):
             if w is not None and 0.0 <= t - w[0] <= self.model.widen_hold:
                 out = max(out, w[1])
         return out

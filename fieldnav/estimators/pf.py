@@ -105,6 +105,7 @@ class ParticleFilter(FusedEstimator):
         self.t = st.t
         self.initialised = True
         self._lost = 0
+        self.relocator.found()
         self._apply_map()
         return [Gating(st.t, self.name, st.source, Decision.ACCEPTED, st.note)]
 
@@ -233,6 +234,7 @@ class ParticleFilter(FusedEstimator):
         reason = self.guard.jump(t, nu, me, mn, scale)
         if not reason and self.guard.take_recovered():
             self._pending_reseed = True  # the cloud followed multipath: start again from the coming fixes
+            self.relocator.lost(t, (fix.e - me) ** 2 + (fix.n - mn) ** 2, sigma * sigma)
             reason = "fixes better after a jump (more satellites): re-seeding from the coming fixes"
         if reason:
             self.stats["gnss_rejected"] += 1
