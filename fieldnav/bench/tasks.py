@@ -10,6 +10,7 @@ the others are kept.
 
 from __future__ import annotations
 
+import logging
 import os
 import traceback
 from collections.abc import Callable, Sequence
@@ -62,9 +63,11 @@ def _on_dask(tasks: Sequence[Task], scheduler: str | None, update, workers: int 
     if scheduler is None:
         n = workers or os.cpu_count() or 1
         # One single-threaded process per core: the back-ends hold the GIL, and gtsam's
-        # smoother is not to be shared between threads.
+        # smoother is not to be shared between threads. Dask's own logs only at CRITICAL: a
+        # worker whose heartbeat races the scheduler's shutdown logged a traceback at ERROR
+        # after the table was printed; a task's failure or a lost worker is reported anyway.
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=40)
+                               silence_logs=logging.CRITICAL)
     client = Client(cluster if cluster is not None else scheduler)
     try:
         futures = [client.submit(_guarded, t.fn, *t.args, key=f"fieldnav-{i}-{t.name}", pure=False)
