@@ -1043,25 +1043,42 @@ def test_eskf_indoors_a_jump_to_more_satellites_does_not_commit_a_restart(demo_m
         assert f.relocator._committed == committed
 
 
-def test_a_state_given_up_after_a_jump_reports_the_distance_until_its_new_start():
+def test_a_state_given_up_after_a_jump_reports_the_distance_until_its_new_start(demo_map):
     """Better fixes after a jump say the state followed multipath: while it re-acquires (up to a
     façade window) it has taken the offset into its GNSS error and agrees with every fix, so it
-    reports at least the variance its distance from the fix that gave it up shows; held indoors
-    nothing is given up, and the new start ends the widening."""
-    for far, held in ((9.0, False), (9.0, True), (0.0, False)):
-        f = Eskf()
-        f._init(0.0, 0.0, 0.0, 0.3)
+    reports at least the variance its distance from the fix that gave it up shows. Held inside
+    the Lab nothing is given up; the new start ends the widening."""
+    for e, n, far in ((15.0, -20.0, 9.0), (15.0, 10.0, 9.0), (15.0, -20.0, 0.0)):
+        f = Eskf(map_constraint=demo_map)
+        f._init(0.0, e, n, 0.3)
         f.guard.take_recovered = lambda: True
-        f.relocator.restart(1.0, far, 0.0, held, (0.0, 0.0), 0.5**2)
+        fix = _fix(1.0, e + far, n)
+        reason = f._gnss_gate(fix, np.zeros(2), 0.0, 1.0, f.guard.indoors(e, n, 1.0))
+        assert "re-acquiring" in reason
         shown = f.relocator.widening(1.5)
-        est = f.estimate(1.5)
-        if far and not held:
-            assert shown == pytest.approx(0.5 * far * far - 0.25)
-            assert 0.5 * (est.cov[0] + est.cov[2]) >= shown
+        if far and f.relocator._committed:
+            assert shown == pytest.approx(0.5 * far * far - f.fix_noise.sigma(fix.raw.h_acc) ** 2)
+            est = f.estimate(1.5)
+            assert 0.5 * (est.cov[0] + est.cov[2]) == pytest.approx(shown)
+            starts = [f.relocator.offer(1.0 + 0.2 * k, e + far, n) for k in range(1, 200)]
+            assert any(s is not None for s in starts)  # the re-acquisition's own window
         else:
             assert shown <= 0.0
-        f.relocator.found()
-        assert f.relocator.widening(2.0) == 0.0
+        assert f.relocator.widening(41.0) == 0.0
+
+
+def test_a_pf_re_seeded_on_its_own_drops_what_was_judged_against_the_old_cloud():
+    """The PF re-seeds itself (a cloud that followed multipath, a lost cloud): the widenings
+    judged against the cloud it gave up end with it."""
+    from fieldnav.estimators import ParticleFilter, PfConfig
+
+    pf = ParticleFilter(config=PfConfig(n=200))
+    pf._seed(Start(0.0, 0.0, 0.0, 1.0, source="gnss"))
+    pf.relocator.lost(1.0, 81.0, 0.25)
+    pf.relocator.widen = (1.0, 30.0)
+    assert pf.relocator.widening(1.5) == pytest.approx(40.25)
+    pf._seed(Start(2.0, 9.0, 0.0, 1.0, source="gnss"))
+    assert pf.relocator.widening(2.5) == 0.0
 
 
 def test_a_state_far_from_its_windows_of_fixes_reports_the_variance_they_show():

@@ -339,23 +339,38 @@ def test_bound_ranges_only_pull_the_state_nearer():
 
 
 def test_range_noise_learned_at_the_sets_own_fix_is_corrected_for_the_fix_s_freedom():
-    """With four anchors the fix takes up half of each range's error: the residuals' variance
-    is about half the ranges', and only the leverage-corrected variance (the reported floor's)
-    recovers it. The uncorrected one stays for the weights."""
+    """With four anchors the fix takes up 0.4-0.7 of each range's error variance: the residuals'
+    variance falls that much short of the ranges', and only the leverage-corrected variance (the
+    reported floor's) recovers it. The uncorrected one stays for the weights."""
     rng = np.random.default_rng(3)
-    cfg = UwbConfig(sigma=0.05, learn_tau=30.0)  # a long memory: a steady mean of 3000 sets
+    cfg = UwbConfig(sigma=0.05, learn_tau=30.0)  # a long memory: about 300 sets at 10 Hz
     sd = 0.1
     noise = RangeNoise(len(ANCHORS), cfg)
-    lev = []
     for i in range(3000):
         truth = np.array([8.0, 6.0]) + rng.normal(0, 0.5, 2)
         r, _ = predict_ranges(truth[0], truth[1], ANCHORS, cfg.tag_height)
         fix = trilaterate(r + rng.normal(0, sd, len(r)), ANCHORS, cfg, (8.0, 6.0))
         _, jac = predict_ranges(fix.e, fix.n, ANCHORS, cfg.tag_height)
-        h = leverages(jac)
-        lev.append(h)
+        h = leverages(jac, fix.weights)
+        assert h.sum() == pytest.approx(2.0)
         noise.learn(0.1 * i, np.arange(len(ANCHORS)), np.asarray(fix.residuals), np.full(len(r), 5.0), h)
-    assert np.allclose(np.sum(lev, axis=1), 2.0)
     assert np.all(noise.var < 0.75 * sd * sd)
-    assert np.all(np.abs(noise.var_floor / (sd * sd) - 1.0) < 0.25)
-    assert np.all(noise.inflation(np.arange(4), np.full(4, cfg.sigma), floor=True) > noise.inflation(np.arange(4), np.full(4, cfg.sigma)))
+    assert np.all(np.abs(noise.var_floor / (sd * sd) - 1.0) < 0.2)
+    idx, model = np.arange(4), np.full(4, cfg.sigma)
+    assert np.all(noise.inflation(idx, model, floor=True) > noise.inflation(idx, model))
+
+
+def test_leverages_follow_the_fix_s_weights_and_a_gross_residual_counts_as_its_gate():
+    """A range the robust fit all but ignores (NLOS) keeps nearly its whole error in its
+    residual: its leverage is near 0, not the bare geometry's; the plain hat matrix is the case
+    of equal weights. However small 1 − h, a residual counts at most as its gate."""
+    _, jac = predict_ranges(12.0, 7.0, ANCHORS, 1.3)
+    plain = leverages(jac, np.ones(4))
+    assert np.allclose(plain, np.diag(jac @ np.linalg.pinv(jac)))
+    w = np.array([1.0, 1.0, 0.02, 1.0])
+    h = leverages(jac, w)
+    assert h.sum() == pytest.approx(2.0)
+    assert h[2] < 0.05 < plain[2]
+    noise = RangeNoise(4, UwbConfig())
+    noise.learn(1e6, np.arange(4), np.array([9.0, 0.0, 0.0, 0.0]), np.full(4, 5.0), np.full(4, 0.99))
+    assert noise.var_floor[0] == pytest.approx(25.0)

@@ -167,7 +167,8 @@ class FusedEstimator(Estimator):
             self._judge_set(msg.t, fix, at)
             res = np.asarray(fix.residuals, float)
             _, jac = predict_ranges(fix.e, fix.n, a, self.ucfg.tag_height)
-            self.range_noise.learn(msg.t, idx, res, np.full(len(r), self.ucfg.max_residual), leverages(jac))
+            self.range_noise.learn(msg.t, idx, res, np.full(len(r), self.ucfg.max_residual),
+                                  leverages(jac, np.asarray(fix.weights, float)))
             if (self.map is not None and self.guard.exposure(fix.e, fix.n) < 0
                     and float(np.sqrt(np.mean(res * res))) <= self.guard.model.uwb_init_residual):
                 self._uwb_inside = msg.t

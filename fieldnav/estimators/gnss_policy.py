@@ -627,27 +627,31 @@ class Relocator:
             self.starter = Starter(self.model, self.guard, self.has_anchors, self.ucfg)
             self.starter.gnss(t, e, n)
         self._committed = not held
-        if not held and at is not None:
+        if held:
+            self.widen_lost = None
+        elif at is not None:
             self.lost(t, (e - at[0]) ** 2 + (n - at[1]) ** 2, fix_var)
         return "fixes better after a jump (more satellites): re-acquiring from the coming fixes"
 
     def lost(self, t: float, d2: float, fix_var: float) -> None:
         """A state given up (it followed multipath) squared distance ``d2`` from the better fix
-        that said so, of per-axis variance ``fix_var``: until its new start it reports at least
-        the variance that distance shows. Re-acquiring takes up to a façade window (20 s), in
+        that said so, of per-axis variance ``fix_var`` (its white part: the fix's correlated
+        error left in, on the conservative side): until its new start, for at most
+        ``widen_hold``, it reports at least the variance that distance shows. Re-acquiring takes up to a façade window (20 s), in
         which a state that has taken the offset into its GNSS error agrees with every fix and
         claimed under a metre while 9 m off (development seamless world 0, the FGO)."""
         self.widen_lost = (t, 0.5 * d2 - fix_var)
 
     def found(self) -> None:
-        """The lost state has a new start: its own covariance speaks again."""
-        self.widen_lost = None
+        """The state has a new start from elsewhere (the PF's own re-seeds): what was judged
+        against the old one no longer holds, and its own covariance speaks again."""
+        self.widen = self.widen_consensus = self.widen_lost = None
 
     def agreed(self) -> None:
         """A fix (or UWB) agreed with the state: it is not lost."""
         self.since = None
         if not self._committed:
-            self.starter = None
+            self.starter = self.widen_lost = None
 
     def _done(self) -> None:
         self.since = self.starter = self.widen = self.widen_consensus = self.widen_lost = None

@@ -82,11 +82,13 @@ class RangeNoise:
     shrunk below the model's).
 
     A residual at the set's own fix is smaller than the range's error: the fix took up two of
-    the set's degrees of freedom, a share ``h`` (the range's leverage) of this range's error
-    variance. Divided by ``1 − h`` it is the error's own (the textbook correction); that one
-    (``var_floor``) sets the floor of the covariance a back-end reports. The weights keep the
-    uncorrected one: on the development worlds the corrected weights cost 4 % seamless while
-    the report's NEES indoors fell from 2.8 to 1.9 on either (docs/RESULTS.md).
+    the set's degrees of freedom, a share ``h`` (the range's leverage in the fix's weighted fit:
+    near 0 for a range the robust fit all but ignores, near 1 for one it rests on) of this
+    range's error variance. Divided by ``1 − h`` it is the error's own (the textbook
+    correction); that one (``var_floor``) sets the floor of the covariance a back-end reports.
+    The weights keep the uncorrected one: on the development worlds weights from the corrected
+    one cost 4 % seamless, while the report's NEES indoors fell from 2.8 to 1.9 either way
+    (docs/RESULTS.md).
     """
 
     MIN_FREE = 0.25  # least 1 − h: a range the fix hangs on alone counts at most 4× its residual²
@@ -108,22 +110,27 @@ class RangeNoise:
         """Residuals (measured − predicted, m) of one set at its own trilateration and their
         leverages there; a residual beyond its gate (a gross outlier) counts as the gate."""
         idx = np.asarray(idx, int)
-        z = np.minimum(np.square(res), np.square(gate))
+        g2 = np.square(gate)
+        z = np.minimum(np.square(res), g2)
+        own = np.minimum(np.square(res) / np.maximum(1.0 - leverage, self.MIN_FREE), g2)
         a = 1.0 - np.exp(-np.maximum(t - self.t[idx], 0.0) / self.cfg.learn_tau)
         self.var[idx] += a * (z - self.var[idx])
-        self.var_floor[idx] += a * (z / np.maximum(1.0 - leverage, self.MIN_FREE) - self.var_floor[idx])
+        self.var_floor[idx] += a * (own - self.var_floor[idx])
         self.t[idx] = t
 
 
-def leverages(jac: np.ndarray) -> np.ndarray:
-    """Each range's leverage at a fix: the diagonal of the hat matrix J (JᵀJ)⁻¹ Jᵀ of the
-    ranges' horizontal Jacobian (k, 2). They sum to 2; a singular geometry gives ones."""
-    info = jac.T @ jac
+def leverages(jac: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Each range's leverage in a weighted least-squares fix: the diagonal of the hat matrix
+    W J (JᵀWJ)⁻¹ Jᵀ of the ranges' horizontal Jacobian (k, 2) and weights (k,). They sum to 2.
+    A singular geometry (the HDOP test refuses such fixes before) gives ones: every residual
+    then counts at the bound (``RangeNoise.MIN_FREE``), the conservative side."""
+    wj = jac * weights[:, None]
+    info = jac.T @ wj
     det = float(info[0, 0] * info[1, 1] - info[0, 1] * info[1, 0])
-    if abs(det) < 1e-9:
+    if abs(det) < 1e-12:
         return np.ones(len(jac))
     inv = np.array([[info[1, 1], -info[0, 1]], [-info[1, 0], info[0, 0]]]) / det
-    return np.einsum("ij,jk,ik->i", jac, inv, jac)
+    return np.einsum("ij,jk,ik->i", wj, inv, jac)
 
 
 def predict_ranges(e: float, n: float, anchors: np.ndarray, tag_height: float) -> tuple[np.ndarray, np.ndarray]:
