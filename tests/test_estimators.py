@@ -1074,7 +1074,7 @@ def test_a_pf_re_seeded_on_its_own_drops_what_was_judged_against_the_old_cloud()
 
     pf = ParticleFilter(config=PfConfig(n=200))
     pf._seed(Start(0.0, 0.0, 0.0, 1.0, source="gnss"))
-    pf.relocator.lost(1.0, 81.0, 0.25)
+    pf.relocator.lost(1.0, 9.0, 0.0, (0.0, 0.0), 0.25)  # 9 m off
     pf.relocator.widen = (1.0, 30.0)
     assert pf.relocator.widening(1.5) == pytest.approx(40.25)
     pf._seed(Start(2.0, 9.0, 0.0, 1.0, source="gnss"))

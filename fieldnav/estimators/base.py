@@ -25,7 +25,7 @@ from fieldnav.core.messages import (
     UwbPosition,
     UwbRanges,
 )
-from fieldnav.sensing.uwb import UwbConfig, leverages, predict_ranges
+from fieldnav.sensing.uwb import UwbConfig, predict_ranges
 
 if TYPE_CHECKING:
     from fieldnav.estimators.gnss_policy import Relocator
@@ -166,9 +166,7 @@ class FusedEstimator(Estimator):
         if fix is not None:
             self._judge_set(msg.t, fix, at)
             res = np.asarray(fix.residuals, float)
-            _, jac = predict_ranges(fix.e, fix.n, a, self.ucfg.tag_height)
-            self.range_noise.learn(msg.t, idx, res, np.full(len(r), self.ucfg.max_residual),
-                                  leverages(jac, np.asarray(fix.weights, float)))
+            self.range_noise.learn(msg.t, idx, res, np.full(len(r), self.ucfg.max_residual), fix.leverages)
             if (self.map is not None and self.guard.exposure(fix.e, fix.n) < 0
                     and float(np.sqrt(np.mean(res * res))) <= self.guard.model.uwb_init_residual):
                 self._uwb_inside = msg.t

@@ -630,17 +630,17 @@ class Relocator:
         if held:
             self.widen_lost = None
         elif at is not None:
-            self.lost(t, (e - at[0]) ** 2 + (n - at[1]) ** 2, fix_var)
+            self.lost(t, e, n, at, fix_var)
         return "fixes better after a jump (more satellites): re-acquiring from the coming fixes"
 
-    def lost(self, t: float, d2: float, fix_var: float) -> None:
-        """A state given up (it followed multipath) squared distance ``d2`` from the better fix
-        that said so, of per-axis variance ``fix_var`` (its white part: the fix's correlated
-        error left in, on the conservative side): until its new start, for at most
-        ``widen_hold``, it reports at least the variance that distance shows. Re-acquiring takes up to a façade window (20 s), in
-        which a state that has taken the offset into its GNSS error agrees with every fix and
-        claimed under a metre while 9 m off (development seamless world 0, the FGO)."""
-        self.widen_lost = (t, 0.5 * d2 - fix_var)
+    def lost(self, t: float, e: float, n: float, at: tuple[float, float], fix_var: float) -> None:
+        """A state at ``at`` given up (it followed multipath) by the better fix (e, n) of
+        per-axis variance ``fix_var`` (its white part: the fix's correlated error left in, on
+        the conservative side): until its new start, for at most ``widen_hold``, it reports at
+        least the variance their distance shows. Re-acquiring takes up to a façade window
+        (20 s), in which a state that has taken the offset into its GNSS error agrees with
+        every fix and claimed under a metre while 9 m off (development seamless world 0, the FGO)."""
+        self.widen_lost = (t, 0.5 * ((e - at[0]) ** 2 + (n - at[1]) ** 2) - fix_var)
 
     def found(self) -> None:
         """The state has a new start from elsewhere (the PF's own re-seeds): what was judged

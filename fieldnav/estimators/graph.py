@@ -258,10 +258,10 @@ class GraphBackend(FusedEstimator):
         m = self.cfg.gnss
         indoors = self.guard.indoors(here[0], here[1], t)
         held = indoors or self.ranges_hold(t, here[0], here[1])
+        white = self.fix_noise.sigma(fix.raw.h_acc)
         if self.guard.take_recovered() and self.relocator is not None:
-            reason = self.relocator.restart(t, fix.e, fix.n, held, (float(here[0]), float(here[1])),
-                                            self.fix_noise.sigma(fix.raw.h_acc) ** 2)
-        sigma = m.indoor_sigma if indoors else self.fix_noise.sigma(fix.raw.h_acc) * scale
+            reason = self.relocator.restart(t, fix.e, fix.n, held, (float(here[0]), float(here[1])), white**2)
+        sigma = m.indoor_sigma if indoors else white * scale
         # Whether the fix fits the position, its correlated error at the prior's sigma (not at
         # the estimated one: the smoother's error variable absorbs a lost position).
         gsd, _ = self.guard.correlated(here[0], here[1])

@@ -235,7 +235,7 @@ class ParticleFilter(FusedEstimator):
         if not reason and self.guard.take_recovered():
             self._pending_reseed = True  # the cloud followed multipath: start again from the coming fixes
             if not indoors:  # as the others' restart when held (Relocator.restart)
-                self.relocator.lost(t, (fix.e - me) ** 2 + (fix.n - mn) ** 2, self.fix_noise.sigma(fix.raw.h_acc) ** 2)
+                self.relocator.lost(t, fix.e, fix.n, (me, mn), self.fix_noise.sigma(fix.raw.h_acc) ** 2)
             reason = "fixes better after a jump (more satellites): re-seeding from the coming fixes"
         if reason:
             self.stats["gnss_rejected"] += 1

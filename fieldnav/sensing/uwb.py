@@ -292,6 +292,7 @@ class RangeFix:
     cov: np.ndarray  # 2×2, m²: residual spread (floored at cfg.sigma) through the weighted geometry
     residuals: np.ndarray  # measured − predicted per range, m
     weights: np.ndarray  # robust weight per range at the fix
+    leverages: np.ndarray  # share of each range's error the fix took up (:func:`leverages`)
     agree: int  # ranges within cfg.fix_agree of the fix
     hdop: float  # unweighted horizontal dilution of precision of the ranges used
     cost: float  # robust cost at the fix
@@ -408,7 +409,7 @@ def trilaterate(r: np.ndarray, a: np.ndarray, cfg: UwbConfig, x0: tuple[float, f
     f, c = cfg.fix_scale, cfg.fix_nlos_scale
     e, n, cost = _refine(rows, best[0], best[1], f, c, iters, 1e-8)
     # At the fix, in plain floats: residuals, weights, the weighted and the bare geometry.
-    res, wts = [], []
+    res, wts, jac = [], [], []
     g00 = g01 = g11 = h00 = h01 = h11 = wrr = 0.0
     for ae, an, dz2, rr in rows:
         pred, je, jn = _range_at(e, n, ae, an, dz2)
@@ -416,6 +417,7 @@ def trilaterate(r: np.ndarray, a: np.ndarray, cfg: UwbConfig, x0: tuple[float, f
         w = 1.0 / (1.0 + (u / c) ** 2) if u > 0.0 else 1.0 / math.sqrt(1.0 + (u / f) ** 2)
         res.append(u)
         wts.append(w)
+        jac.append((je, jn))
         g00 += je * je
         g01 += je * jn
         g11 += jn * jn
@@ -432,7 +434,8 @@ def trilaterate(r: np.ndarray, a: np.ndarray, cfg: UwbConfig, x0: tuple[float, f
     cov = np.array([[h11 * s2, -h01 * s2], [-h01 * s2, h00 * s2]])
     hdop = math.sqrt((g00 + g11) / gdet)
     agree = sum(abs(u) <= cfg.fix_agree for u in res)
-    return RangeFix(e, n, cov, np.array(res), np.array(wts), agree, hdop, cost)
+    w = np.array(wts)
+    return RangeFix(e, n, cov, np.array(res), w, leverages(np.array(jac), w), agree, hdop, cost)
 
 
 def _best_basin(rows: list, x0: tuple[float, float] | None, cfg: UwbConfig) -> tuple[float, float, float] | None:
