@@ -1344,3 +1344,29 @@ def test_a_start_from_fixes_shares_their_correlated_error_with_the_fixes_after_i
     assert f.P[0, 4] == f.P[1, 5] == pytest.approx(-st.gnss_cov)
     assert f.P[4, 4] == pytest.approx(sd * sd)
     assert np.all(np.linalg.eigvalsh(f.P) > 0)
+
+
+def test_a_start_from_fixes_scattering_about_the_walk_claims_the_multipath_they_show(demo_map):
+    """Along the West hall's sidewalk, a start from fixes whose error wanders tens of metres
+    (20-s multipath, four times the model's worst) says that much — their scatter about the
+    walked track shows it — while fixes with only white noise start as the model has it."""
+    from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel, Starter
+
+    model = GnssModel()
+    out = {}
+    for multipath in (0.0, 4 * model.facade_sigma):
+        rng = np.random.default_rng(5)
+        guard = GnssGuard(model, demo_map)
+        s = Starter(model, guard, has_anchors=False)
+        g, t, e, st = rng.normal(0, multipath, 2), 0.0, -45.0, None
+        phi = math.exp(-0.2 / model.facade_tau)
+        while st is None:
+            t += 0.2
+            e += 0.28
+            s.motion(Motion(t, 0.28, math.pi / 2))
+            g = phi * g + multipath * math.sqrt(1 - phi * phi) * rng.normal(size=2)
+            st, _ = s.gnss(t, e + g[0] + rng.normal(0, 0.5), -1.5 + g[1] + rng.normal(0, 0.5))
+        out[multipath] = (st.sd, math.sqrt(st.gnss_var), math.hypot(st.e - e, st.n + 1.5))
+    quiet, loud = out[0.0], out[4 * model.facade_sigma]
+    assert quiet[0] < 6.0 and quiet[1] == pytest.approx(model.correlated(1.0)[0]), out
+    assert loud[0] > 10.0 and loud[1] > 12.0, out

@@ -306,7 +306,7 @@ class Eskf(FusedEstimator):
         fix's sigma while 30 m off (measured: docs/RESULTS.md, session 24)."""
         if not (self.cfg.gnss_bias and st.gnss_cov > 0.0):
             return
-        sd, _ = self.guard.correlated(st.e, st.n)
+        sd = max(self.guard.correlated(st.e, st.n)[0], math.sqrt(st.gnss_var))
         cov = -min(st.gnss_cov, 0.9 * st.sd * sd)
         self.P[GE, GE] = self.P[GN, GN] = sd * sd
         self.P[E, GE] = self.P[GE, E] = self.P[N, GN] = self.P[GN, N] = cov
