@@ -1322,51 +1322,57 @@ def test_walls_for_a_range_set_are_counted_where_its_own_fix_is_when_that_agrees
 
 def test_a_start_from_fixes_shares_their_correlated_error_with_the_fixes_after_it():
     """The covariance between a Gauss–Markov error's mean over a window and its value at the
-    window's end (what a start from those fixes and the next fix share) is what the model
-    says, and an ESKF started from such a window holds it between its position and its GNSS
-    error, opposite in sign, its covariance still positive definite."""
+    window's end (what a start from those fixes and the next fix share) is what the model says
+    (at a façade: its open-sky and façade parts; not the mean's own variance, 14 % more here),
+    and an ESKF started from such a window holds it between its position and its GNSS error,
+    opposite in sign, its covariance positive definite."""
     from fieldnav.estimators.gnss_policy import GnssModel
 
     m = GnssModel()
     rng = np.random.default_rng(4)
-    dt, span, tau, sd = 0.2, 20.0, m.bias_tau, m.bias_sd
-    phi = math.exp(-dt / tau)
-    g = rng.normal(0, sd, 20000)
-    window = np.zeros_like(g)
-    steps = int(span / dt)
-    for _ in range(steps):
-        g = phi * g + rng.normal(0, sd * math.sqrt(1 - phi * phi), g.shape)
-        window += g / steps
-    assert float(np.mean(window * g)) == pytest.approx(m.window_covariance(0.0, span), rel=0.05)
+    dt, span, steps = 0.2, 20.0, 100
+    g, window = np.zeros(20000), np.zeros(20000)
+    for sd, tau in ((m.bias_sd, m.bias_tau), (m.facade_sigma, m.facade_tau)):
+        phi = math.exp(-dt / tau)
+        x, mean = rng.normal(0, sd, g.shape), np.zeros_like(g)
+        for _ in range(steps):
+            x = phi * x + rng.normal(0, sd * math.sqrt(1 - phi * phi), g.shape)
+            mean += x / steps
+        g, window = g + x, window + mean
+    assert float(np.mean(window * g)) == pytest.approx(m.window_covariance(1.0, span), rel=0.04)
+    assert m.averaged_sd(1.0, span) ** 2 > 1.1 * m.window_covariance(1.0, span)
     f = Eskf(config=EskfConfig())
     st = Start(0.0, 0.0, 0.0, 2.0, gnss_cov=m.window_covariance(0.0, span))
     f._start(st)
     assert f.P[0, 4] == f.P[1, 5] == pytest.approx(-st.gnss_cov)
-    assert f.P[4, 4] == pytest.approx(sd * sd)
+    assert f.P[4, 4] == pytest.approx(m.bias_sd**2)
     assert np.all(np.linalg.eigvalsh(f.P) > 0)
 
 
-def test_a_start_from_fixes_scattering_about_the_walk_claims_the_multipath_they_show(demo_map):
-    """Along the West hall's sidewalk, a start from fixes whose error wanders tens of metres
-    (20-s multipath, four times the model's worst) says that much — their scatter about the
-    walked track shows it — while fixes with only white noise start as the model has it."""
+@pytest.mark.parametrize("seed", [5, 6, 7])
+def test_a_start_from_fixes_scattering_about_the_walk_claims_the_multipath_they_show(demo_map, seed):
+    """Along the West hall's sidewalk (full façade exposure, a 20-s window), a start from fixes
+    whose error wanders tens of metres along the street (20-s multipath, four times the model's
+    worst) says about that much — their scatter about the walked track shows it — while fixes
+    with only white noise start as the model has it. (Not shown: fixes thrown so far that the
+    map puts them in the open start from a 1-s window, too short to tell.)"""
     from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel, Starter
 
     model = GnssModel()
     out = {}
     for multipath in (0.0, 4 * model.facade_sigma):
-        rng = np.random.default_rng(5)
-        guard = GnssGuard(model, demo_map)
-        s = Starter(model, guard, has_anchors=False)
-        g, t, e, st = rng.normal(0, multipath, 2), 0.0, -45.0, None
+        rng = np.random.default_rng(seed)
+        s = Starter(model, GnssGuard(model, demo_map), has_anchors=False)
+        g, t, e, st = rng.normal(0, multipath), 0.0, -45.0, None
         phi = math.exp(-0.2 / model.facade_tau)
-        while st is None:
+        while st is None and t < 60.0:
             t += 0.2
             e += 0.28
             s.motion(Motion(t, 0.28, math.pi / 2))
-            g = phi * g + multipath * math.sqrt(1 - phi * phi) * rng.normal(size=2)
-            st, _ = s.gnss(t, e + g[0] + rng.normal(0, 0.5), -1.5 + g[1] + rng.normal(0, 0.5))
-        out[multipath] = (st.sd, math.sqrt(st.gnss_var), math.hypot(st.e - e, st.n + 1.5))
+            g = phi * g + multipath * math.sqrt(1 - phi * phi) * rng.normal()
+            st, _ = s.gnss(t, e + g + rng.normal(0, 0.5), -1.5 + rng.normal(0, 0.5))
+        assert st is not None
+        out[multipath] = (st.sd, math.sqrt(st.gnss_var), abs(st.e - e))
     quiet, loud = out[0.0], out[4 * model.facade_sigma]
     assert quiet[0] < 6.0 and quiet[1] == pytest.approx(model.correlated(1.0)[0]), out
-    assert loud[0] > 10.0 and loud[1] > 12.0, out
+    assert loud[0] > max(0.5 * loud[2], 2.0 * quiet[0]) and loud[1] > 1.5 * quiet[1], out

@@ -299,7 +299,8 @@ class Eskf(FusedEstimator):
     def _start_gnss_error(self, st: Start) -> None:
         """A start from a window of fixes is off by their correlated error, and the fixes after
         it carry nearly the same error: the GNSS error state starts at its steady state where
-        the start is, correlated with the position by −``st.gnss_cov`` (the error state then
+        the start is, or at the variance the start's fixes showed (``st.gnss_var``) if more,
+        correlated with the position by −``st.gnss_cov`` (the error state then
         holds the start's error with the opposite sign; kept within 0.9 of the bound a
         covariance matrix allows). Started independent of it, with the open sky's sigma, a state
         took the fix after a start in façade multipath for news and moved onto it, claiming the

@@ -294,13 +294,15 @@ def retained(span: float, tau: float, count: int = 30) -> float:
     return float(np.trace(m @ c @ m)) / count
 
 
-def scatter(res: np.ndarray) -> tuple[float, float]:
-    """Per-axis variance of fixes' residuals about a walk fitted onto them, and its white part
-    (from consecutive residuals, in which a correlated error cancels). Medians: a multipath
-    jump among them is for the jump detector."""
+def facade_scatter(res: np.ndarray, open_sky: float) -> float:
+    """The per-axis variance of fixes' residuals about a walk fitted onto them beyond their
+    white part (from consecutive residuals, in which a correlated error cancels) and the
+    open-sky error's part ``open_sky`` (what it keeps in the scatter): the façade error the
+    fixes showed. Medians: a multipath jump among them is for the jump detector."""
     ln4 = 2.0 * math.log(2.0)  # median |r|² of a 2-D Gaussian over its per-axis variance
     d = np.diff(res, axis=0)
-    return float(np.median((res * res).sum(1))) / ln4, 0.5 * float(np.median((d * d).sum(1))) / ln4
+    total, white = float(np.median((res * res).sum(1))) / ln4, 0.5 * float(np.median((d * d).sum(1))) / ln4
+    return max(total - white - open_sky, 0.0)
 
 
 class TrackConsensus:
@@ -471,8 +473,7 @@ class FacadeNoise:
         theta, scale, offset, _ = fit_track(track, fixes, m.init_spread)
         ct, st = math.cos(theta), math.sin(theta)
         placed = track @ (scale * np.array([[ct, st], [-st, ct]])) + offset
-        total, white = scatter(fixes - placed)
-        seen = max(total - white - self._rb * m.bias_sd**2, 0.0)
+        seen = facade_scatter(fixes - placed, self._rb * m.bias_sd**2)
         k = 1.0 - 1.0 / self.MEMORY
         self._num = k * self._num + seen
         self._den = k * self._den + self._rf * (x * m.facade_sigma) ** 2
@@ -548,27 +549,28 @@ class Starter:
         shift = self._admissible_shift(track @ rot + offset)
         pos = pdr @ rot + offset + shift
         # The façade part as a share of facade_sigma² at full exposure (see _facade_var).
-        share = self._facade_var(fixes - track @ rot - offset, expo, span) / m.facade_sigma**2
+        facade = self._facade_var(fixes - track @ rot - offset, expo, span)
+        share = facade / m.facade_sigma**2 if m.facade_sigma > 0 else 0.0
         sd = max(math.hypot(m.white_sigma, 1.5 * spread, m.averaged_sd(1.0, span, share)), 1.0)
         self._fixes = []
         moved = f", moved {math.hypot(*shift):.1f} m out of buildings" if shift.any() else ""
         return Start(t, float(pos[0]), float(pos[1]), sd, theta, scale, "gnss",
                      f"initialised from {len(arr)} GNSS fixes over {span:.0f} s{moved}",
                      gnss_cov=m.window_covariance(1.0, span, share),
-                     gnss_var=m.correlated(1.0, share)[0] ** 2), ""
+                     gnss_var=m.bias_sd**2 + facade), ""
 
     def _facade_var(self, res: np.ndarray, expo: float, span: float) -> float:
         """Per-axis variance of the façade error the start's fixes carry: the model's at this
         exposure (as learned, :class:`FacadeNoise`) — or what the window's own scatter about
         the fitted walk shows, when more: a correlated error keeps only :func:`retained` of its
         variance in that scatter, so fixes scattering metres about the walk within seconds
-        carry tens of metres of it (a start 30 m off claimed 8 m; the map put it in the open)."""
+        carry tens of metres of it (a start 30 m off claimed 8 m; the map put it half in the open).
+        A window shorter than ``SHOWN_SPAN`` (1 s in the open) has too few fixes to tell."""
         m = self.model
         modelled = (expo * m.facade_sigma) ** 2 * self.guard.facade.share
         if span < self.SHOWN_SPAN or len(res) < self.SHOWN_FIXES:
             return modelled
-        total, white = scatter(res)
-        seen = total - white - retained(span, m.bias_tau, len(res)) * m.bias_sd**2
+        seen = facade_scatter(res, retained(span, m.bias_tau, len(res)) * m.bias_sd**2)
         return max(modelled, seen / retained(span, m.facade_tau, len(res)))
 
     def _admissible_shift(self, placed: np.ndarray, rounds: int = 6) -> np.ndarray:
