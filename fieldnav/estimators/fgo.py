@@ -168,7 +168,7 @@ class Fgo(GraphBackend):
         self._prev_node = None
         self.guard.reset_jump()
         self.stats["reacquired"] = self.stats.get("reacquired", 0) + 1
-        gsd = max(self.cfg.gnss.bias_sd, math.sqrt(st.gnss_var))  # see Starter._facade_var
+        gsd = self.cfg.gnss.bias_sd
         sh = self.shared
         self._restart(st.t, np.diag([st.sd**2, st.sd**2, sh.init_heading_sd**2, gsd * gsd, gsd * gsd, sh.init_scale_sd**2]))
         self.cov = np.eye(2) * st.sd**2

@@ -106,17 +106,6 @@ class GnssModel:
             out += sd * sd * min((2.0 / r) * (1.0 - (1.0 - math.exp(-r)) / r), 1.0)
         return math.sqrt(out)
 
-    def window_covariance(self, exposure: float, span: float, share: float = 1.0) -> float:
-        """Per-axis covariance (m²) between the correlated error's mean over the last ``span``
-        seconds and its value now: σ²·(τ/T)·(1 − e^(−T/τ)) per part — how much of a start's
-        error from that window the fixes after it share (:attr:`Start.gnss_cov`)."""
-        x = max(exposure, 0.0)
-        out = 0.0
-        for sd, tau in ((self.bias_sd, self.bias_tau), (x * self.facade_sigma * math.sqrt(share), self.facade_tau)):
-            r = max(span, 1e-3) / tau
-            out += sd * sd * (1.0 - math.exp(-r)) / r
-        return out
-
 
 def raw_step(m: Motion) -> tuple[float, float]:
     """The increment's displacement (east, north) on the raw PDR heading and K: the track that
@@ -294,17 +283,6 @@ def retained(span: float, tau: float, count: int = 30) -> float:
     return float(np.trace(m @ c @ m)) / count
 
 
-def facade_scatter(res: np.ndarray, open_sky: float) -> float:
-    """The per-axis variance of fixes' residuals about a walk fitted onto them beyond their
-    white part (from consecutive residuals, in which a correlated error cancels) and the
-    open-sky error's part ``open_sky`` (what it keeps in the scatter): the façade error the
-    fixes showed. Medians: a multipath jump among them is for the jump detector."""
-    ln4 = 2.0 * math.log(2.0)  # median |r|² of a 2-D Gaussian over its per-axis variance
-    d = np.diff(res, axis=0)
-    total, white = float(np.median((res * res).sum(1))) / ln4, 0.5 * float(np.median((d * d).sum(1))) / ln4
-    return max(total - white - open_sky, 0.0)
-
-
 class TrackConsensus:
     """Where the last minutes of fixes put the walk — the judge of a fix that needs no state.
 
@@ -473,7 +451,12 @@ class FacadeNoise:
         theta, scale, offset, _ = fit_track(track, fixes, m.init_spread)
         ct, st = math.cos(theta), math.sin(theta)
         placed = track @ (scale * np.array([[ct, st], [-st, ct]])) + offset
-        seen = facade_scatter(fixes - placed, self._rb * m.bias_sd**2)
+        res = fixes - placed
+        ln4 = 2.0 * math.log(2.0)  # median |r|² of a 2-D Gaussian over its per-axis variance
+        total = float(np.median((res * res).sum(1))) / ln4
+        d = np.diff(res, axis=0)
+        white = 0.5 * float(np.median((d * d).sum(1))) / ln4
+        seen = max(total - white - self._rb * m.bias_sd**2, 0.0)
         k = 1.0 - 1.0 / self.MEMORY
         self._num = k * self._num + seen
         self._den = k * self._den + self._rf * (x * m.facade_sigma) ** 2
@@ -493,15 +476,10 @@ class Start:
     source: str = "gnss"
     note: str = ""
     calibrated: bool = False  # bias and scale from minutes of fixes: a re-acquisition takes them too
-    gnss_cov: float = 0.0  # m², per axis: covariance of the start's error with the fixes' correlated error now ...
-    gnss_var: float = 0.0  # ... and that error's variance (0: the model's steady state)
 
 
 class Starter:
     """Collects what is needed to start: GNSS fixes against the PDR track, or agreeing UWB ranges."""
-
-    SHOWN_SPAN = 5.0  # s, and ...
-    SHOWN_FIXES = 15  # ... fixes a window needs for its scatter to say how strong its multipath is
 
     def __init__(self, model: GnssModel, guard: GnssGuard, has_anchors: bool, uwb: UwbConfig | None = None) -> None:
         self.model = model
@@ -548,30 +526,11 @@ class Starter:
         rot = scale * np.array([[ct, st], [-st, ct]])
         shift = self._admissible_shift(track @ rot + offset)
         pos = pdr @ rot + offset + shift
-        # The façade part as a share of facade_sigma² at full exposure (see _facade_var).
-        facade = self._facade_var(fixes - track @ rot - offset, expo, span)
-        share = facade / m.facade_sigma**2 if m.facade_sigma > 0 else 0.0
-        sd = max(math.hypot(m.white_sigma, 1.5 * spread, m.averaged_sd(1.0, span, share)), 1.0)
+        sd = max(math.hypot(m.white_sigma, 1.5 * spread, m.averaged_sd(expo, span, self.guard.facade.share)), 1.0)
         self._fixes = []
         moved = f", moved {math.hypot(*shift):.1f} m out of buildings" if shift.any() else ""
         return Start(t, float(pos[0]), float(pos[1]), sd, theta, scale, "gnss",
-                     f"initialised from {len(arr)} GNSS fixes over {span:.0f} s{moved}",
-                     gnss_cov=m.window_covariance(1.0, span, share),
-                     gnss_var=m.bias_sd**2 + facade), ""
-
-    def _facade_var(self, res: np.ndarray, expo: float, span: float) -> float:
-        """Per-axis variance of the façade error the start's fixes carry: the model's at this
-        exposure (as learned, :class:`FacadeNoise`) — or what the window's own scatter about
-        the fitted walk shows, when more: a correlated error keeps only :func:`retained` of its
-        variance in that scatter, so fixes scattering metres about the walk within seconds
-        carry tens of metres of it (a start 30 m off claimed 8 m; the map put it half in the open).
-        A window shorter than ``SHOWN_SPAN`` (1 s in the open) has too few fixes to tell."""
-        m = self.model
-        modelled = (expo * m.facade_sigma) ** 2 * self.guard.facade.share
-        if span < self.SHOWN_SPAN or len(res) < self.SHOWN_FIXES:
-            return modelled
-        seen = facade_scatter(res, retained(span, m.bias_tau, len(res)) * m.bias_sd**2)
-        return max(modelled, seen / retained(span, m.facade_tau, len(res)))
+                     f"initialised from {len(arr)} GNSS fixes over {span:.0f} s{moved}"), ""
 
     def _admissible_shift(self, placed: np.ndarray, rounds: int = 6) -> np.ndarray:
         """The smallest shift (found greedily) that takes the whole fitted walk out of forbidden

@@ -135,7 +135,7 @@ class GraphBackend(FusedEstimator):
         self.values.insert(X(0), self.pose)
         self.factors.add(gtsam.PriorFactorPose2(X(0), self.pose, gtsam.noiseModel.Diagonal.Sigmas(
             np.array([st.sd, st.sd, self.shared.init_heading_sd]))))
-        sd = max(self.guard.correlated(st.e, st.n)[0], math.sqrt(st.gnss_var))  # see Starter._facade_var
+        sd, _ = self.guard.correlated(st.e, st.n)
         self.values.insert(S(0), float(st.scale))
         self.factors.add(gtsam.PriorFactorDouble(S(0), float(st.scale), gtsam.noiseModel.Isotropic.Sigma(1, self.shared.init_scale_sd)))
         self.scale = float(st.scale)

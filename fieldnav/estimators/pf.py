@@ -99,7 +99,7 @@ class ParticleFilter(FusedEstimator):
         self.b = st.bias + self.rng.normal(0, self.shared.init_heading_sd, n)
         self.s = st.scale + self.rng.normal(0, self.shared.init_scale_sd, n)
         self.g = np.zeros((n, 2))
-        self.g_var = max(c.gnss.bias_sd**2, st.gnss_var)  # the start's fixes may show more (Starter._facade_var)
+        self.g_var = c.gnss.bias_sd**2
         self._p_step = self.p.copy()  # where each particle's current step began
         self._uniform()
         self.t = st.t
