@@ -1318,3 +1318,29 @@ def test_walls_for_a_range_set_are_counted_where_its_own_fix_is_when_that_agrees
     d[0] += 3.0  # a set whose ranges disagree has no fix to count from
     msg = UwbRanges(0.1, tuple(UwbRange(i, float(r)) for i, r in zip(ids, d)))
     assert f.set_walls(msg, d, anchors, 13.0, 7.0).tolist() == [1, 0, 0, 1]
+
+
+def test_a_start_from_fixes_shares_their_correlated_error_with_the_fixes_after_it():
+    """The covariance between a Gauss–Markov error's mean over a window and its value at the
+    window's end (what a start from those fixes and the next fix share) is what the model
+    says, and an ESKF started from such a window holds it between its position and its GNSS
+    error, opposite in sign, its covariance still positive definite."""
+    from fieldnav.estimators.gnss_policy import GnssModel
+
+    m = GnssModel()
+    rng = np.random.default_rng(4)
+    dt, span, tau, sd = 0.2, 20.0, m.bias_tau, m.bias_sd
+    phi = math.exp(-dt / tau)
+    g = rng.normal(0, sd, 20000)
+    window = np.zeros_like(g)
+    steps = int(span / dt)
+    for _ in range(steps):
+        g = phi * g + rng.normal(0, sd * math.sqrt(1 - phi * phi), g.shape)
+        window += g / steps
+    assert float(np.mean(window * g)) == pytest.approx(m.window_covariance(0.0, span), rel=0.05)
+    f = Eskf(config=EskfConfig())
+    st = Start(0.0, 0.0, 0.0, 2.0, gnss_cov=m.window_covariance(0.0, span))
+    f._start(st)
+    assert f.P[0, 4] == f.P[1, 5] == pytest.approx(-st.gnss_cov)
+    assert f.P[4, 4] == pytest.approx(sd * sd)
+    assert np.all(np.linalg.eigvalsh(f.P) > 0)

@@ -270,6 +270,7 @@ class Eskf(FusedEstimator):
             self.x[B] = st.bias
         if self.cfg.step_scale:
             self.x[S] = st.scale
+        self._start_gnss_error(st)
         return [Gating(st.t, self.name, st.source, Decision.ACCEPTED, st.note)] + self._apply_map(st.t)
 
     def _relocate(self, st: Start) -> list[Gating]:
@@ -291,8 +292,24 @@ class Eskf(FusedEstimator):
             self.P[GE:, :] = 0.0
             self.P[:, GE:] = 0.0
             self.P[GE, GE] = self.P[GN, GN] = self.cfg.gnss.bias_sd**2
+            self._start_gnss_error(st)
         g = Gating(st.t, self.name, "gnss", Decision.ACCEPTED, f"re-acquired, moved {d:.1f} m: {st.note}")
         return [g] + self._apply_map(st.t)
+
+    def _start_gnss_error(self, st: Start) -> None:
+        """A start from a window of fixes is off by their correlated error, and the fixes after
+        it carry nearly the same error: the GNSS error state starts at its steady state where
+        the start is, correlated with the position by −``st.gnss_cov`` (the error state then
+        holds the start's error with the opposite sign; kept within 0.9 of the bound a
+        covariance matrix allows). Started independent of it, with the open sky's sigma, a state
+        took the fix after a start in façade multipath for news and moved onto it, claiming the
+        fix's sigma while 30 m off (measured: docs/RESULTS.md, session 24)."""
+        if not (self.cfg.gnss_bias and st.gnss_cov > 0.0):
+            return
+        sd, _ = self.guard.correlated(st.e, st.n)
+        cov = -min(st.gnss_cov, 0.9 * st.sd * sd)
+        self.P[GE, GE] = self.P[GN, GN] = sd * sd
+        self.P[E, GE] = self.P[GE, E] = self.P[N, GN] = self.P[GN, N] = cov
 
     def _consensus_calibration(self) -> None:
         """The walked track's consensus found the heading bias and step scale over its window:

@@ -106,6 +106,17 @@ class GnssModel:
             out += sd * sd * min((2.0 / r) * (1.0 - (1.0 - math.exp(-r)) / r), 1.0)
         return math.sqrt(out)
 
+    def window_covariance(self, exposure: float, span: float, share: float = 1.0) -> float:
+        """Per-axis covariance (m²) between the correlated error's mean over the last ``span``
+        seconds and its value now: σ²·(τ/T)·(1 − e^(−T/τ)) per part — how much of a start's
+        error from that window the fixes after it share (:attr:`Start.gnss_cov`)."""
+        x = max(exposure, 0.0)
+        out = 0.0
+        for sd, tau in ((self.bias_sd, self.bias_tau), (x * self.facade_sigma * math.sqrt(share), self.facade_tau)):
+            r = max(span, 1e-3) / tau
+            out += sd * sd * (1.0 - math.exp(-r)) / r
+        return out
+
 
 def raw_step(m: Motion) -> tuple[float, float]:
     """The increment's displacement (east, north) on the raw PDR heading and K: the track that
@@ -476,6 +487,7 @@ class Start:
     source: str = "gnss"
     note: str = ""
     calibrated: bool = False  # bias and scale from minutes of fixes: a re-acquisition takes them too
+    gnss_cov: float = 0.0  # m², per axis: covariance of the start's error with the fixes' correlated error now
 
 
 class Starter:
@@ -526,11 +538,13 @@ class Starter:
         rot = scale * np.array([[ct, st], [-st, ct]])
         shift = self._admissible_shift(track @ rot + offset)
         pos = pdr @ rot + offset + shift
-        sd = max(math.hypot(m.white_sigma, 1.5 * spread, m.averaged_sd(expo, span, self.guard.facade.share)), 1.0)
+        share = self.guard.facade.share
+        sd = max(math.hypot(m.white_sigma, 1.5 * spread, m.averaged_sd(expo, span, share)), 1.0)
         self._fixes = []
         moved = f", moved {math.hypot(*shift):.1f} m out of buildings" if shift.any() else ""
         return Start(t, float(pos[0]), float(pos[1]), sd, theta, scale, "gnss",
-                     f"initialised from {len(arr)} GNSS fixes over {span:.0f} s{moved}"), ""
+                     f"initialised from {len(arr)} GNSS fixes over {span:.0f} s{moved}",
+                     gnss_cov=m.window_covariance(expo, span, share)), ""
 
     def _admissible_shift(self, placed: np.ndarray, rounds: int = 6) -> np.ndarray:
         """The smallest shift (found greedily) that takes the whole fitted walk out of forbidden
