@@ -1322,25 +1322,28 @@ def test_walls_for_a_range_set_are_counted_where_its_own_fix_is_when_that_agrees
 
 def test_a_start_from_fixes_shares_their_correlated_error_with_the_fixes_after_it():
     """The covariance between a Gauss–Markov error's mean over a window and its value at the
-    window's end (what a start from those fixes and the next fix share) is what the model
-    says, and an ESKF started from such a window holds it between its position and its GNSS
-    error, opposite in sign, its covariance still positive definite."""
+    window's end (what a start from those fixes and the next fix share) is what the model says
+    (at a façade: its open-sky and façade parts; not the mean's own variance, 14 % more here),
+    and an ESKF started from such a window holds it between its position and its GNSS error,
+    opposite in sign, its covariance positive definite."""
     from fieldnav.estimators.gnss_policy import GnssModel
 
     m = GnssModel()
     rng = np.random.default_rng(4)
-    dt, span, tau, sd = 0.2, 20.0, m.bias_tau, m.bias_sd
-    phi = math.exp(-dt / tau)
-    g = rng.normal(0, sd, 20000)
-    window = np.zeros_like(g)
-    steps = int(span / dt)
-    for _ in range(steps):
-        g = phi * g + rng.normal(0, sd * math.sqrt(1 - phi * phi), g.shape)
-        window += g / steps
-    assert float(np.mean(window * g)) == pytest.approx(m.window_covariance(0.0, span), rel=0.05)
+    dt, span, steps = 0.2, 20.0, 100
+    g, window = np.zeros(20000), np.zeros(20000)
+    for sd, tau in ((m.bias_sd, m.bias_tau), (m.facade_sigma, m.facade_tau)):
+        phi = math.exp(-dt / tau)
+        x, mean = rng.normal(0, sd, g.shape), np.zeros_like(g)
+        for _ in range(steps):
+            x = phi * x + rng.normal(0, sd * math.sqrt(1 - phi * phi), g.shape)
+            mean += x / steps
+        g, window = g + x, window + mean
+    assert float(np.mean(window * g)) == pytest.approx(m.window_covariance(1.0, span), rel=0.04)
+    assert m.averaged_sd(1.0, span) ** 2 > 1.1 * m.window_covariance(1.0, span)
     f = Eskf(config=EskfConfig())
     st = Start(0.0, 0.0, 0.0, 2.0, gnss_cov=m.window_covariance(0.0, span))
     f._start(st)
     assert f.P[0, 4] == f.P[1, 5] == pytest.approx(-st.gnss_cov)
-    assert f.P[4, 4] == pytest.approx(sd * sd)
+    assert f.P[4, 4] == pytest.approx(m.bias_sd**2)
     assert np.all(np.linalg.eigvalsh(f.P) > 0)
