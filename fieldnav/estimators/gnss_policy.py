@@ -99,10 +99,8 @@ class GnssModel:
         σ²·(2τ/T)·(1 − (τ/T)(1 − e^(−T/τ))) — over 20 s at a façade (τ 20 s) it keeps 86 % of
         its sigma, so a start there must not claim much better. ``share``: of the façade part's
         variance, as learned (:class:`FacadeNoise`)."""
-        x = max(exposure, 0.0)
         out = 0.0
-        for sd, tau in ((self.bias_sd, self.bias_tau), (x * self.facade_sigma * math.sqrt(share), self.facade_tau)):
-            r = max(span, 1e-3) / tau
+        for sd, r in self._parts(exposure, span, share):
             out += sd * sd * min((2.0 / r) * (1.0 - (1.0 - math.exp(-r)) / r), 1.0)
         return math.sqrt(out)
 
@@ -110,12 +108,13 @@ class GnssModel:
         """Per-axis covariance (m²) between the correlated error's mean over the last ``span``
         seconds and its value now: σ²·(τ/T)·(1 − e^(−T/τ)) per part — how much of a start's
         error from that window the fixes after it share (:attr:`Start.gnss_cov`)."""
+        return sum(sd * sd * (1.0 - math.exp(-r)) / r for sd, r in self._parts(exposure, span, share))
+
+    def _parts(self, exposure: float, span: float, share: float) -> tuple[tuple[float, float], ...]:
+        """The correlated error's open-sky and façade parts: (sigma, span over time constant)."""
         x = max(exposure, 0.0)
-        out = 0.0
-        for sd, tau in ((self.bias_sd, self.bias_tau), (x * self.facade_sigma * math.sqrt(share), self.facade_tau)):
-            r = max(span, 1e-3) / tau
-            out += sd * sd * (1.0 - math.exp(-r)) / r
-        return out
+        t = max(span, 1e-3)
+        return ((self.bias_sd, t / self.bias_tau), (x * self.facade_sigma * math.sqrt(share), t / self.facade_tau))
 
 
 def raw_step(m: Motion) -> tuple[float, float]:
