@@ -184,7 +184,7 @@ POSITIVE = {"sd", "white_sigma", "bias_tau", "facade_tau", "indoor_sigma", "hacc
             "hacc_memory", "lowpass", "min_interval", "max_interval", "max_length", "uwb_nlos_mean", "lag",
             "gnss_gate", "gnss_soft", "uwb_gate", "gnss_huber", "uwb_cauchy", "anchor_sd", "map_sd", "footprint_sd",
             "step_min_sd", "init_spread", "jump_timeout", "facade_far", "standing_gap", "sigma", "huber", "cauchy",
-            "max_hdop", "nlos_tau", "learn_tau"}
+            "max_hdop", "nlos_tau", "learn_tau", "ahrs_sd", "disturbance_tau", "interval", "still_sd"}
 
 
 def describe(obj=None, prefix: str = "") -> list[str]:

@@ -6,8 +6,9 @@ Streaming, one raw IMU sample at a time:
 2. a Butterworth band-pass over the walking band finds step *candidates* (a local maximum after
    a deep enough swing), a low-pass copy of the same signal gives the Weinberg peak and valley;
 3. ``s = K · (A_pk − A_val)^(1/4)`` (K in the stated acceleration unit);
-4. heading: the circular mean over the step of ψ from the orientation quaternion, minus the
-   body misalignment.
+4. heading: the circular mean over the step of ψ from the orientation quaternion, its magnetic
+   excursions taken out by the rate gyro (``fieldnav.sensing.heading``), minus the body
+   misalignment.
 
 A step is stamped with the time of its acceleration peak (heel strike), not the later time at
 which it was confirmed, so back-ends can place it correctly in time.
@@ -17,13 +18,14 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import signal
 
 from fieldnav.core.messages import ImuSample, Step
 from fieldnav.core.orientation import heading_from_quat, wrap
+from fieldnav.sensing.heading import GyroHeading, GyroHeadingConfig, yaw_rate
 
 G = 9.80665
 _ACC_UNITS = {"m/s2": 1.0, "g": 1.0 / G}
@@ -45,6 +47,7 @@ class PdrConfig:
     heading_offset: float = 0.0  # body misalignment (rad), subtracted from the sensor heading
     quat_frame: str = "ENU"
     max_length: float = 1.4  # no human step is longer (m)
+    gyro: GyroHeadingConfig = field(default_factory=GyroHeadingConfig)
 
     def __post_init__(self) -> None:
         if self.k_unit not in _ACC_UNITS:
@@ -96,6 +99,7 @@ class StepDetector:
         self.steps = 0
         self.rejected = 0  # samples refused (non-finite, out of order)
         self._scale = _ACC_UNITS[c.k_unit]
+        self.heading = GyroHeading(c.gyro)
 
     def push(self, s: ImuSample) -> Step | None:
         """Feed one sample; returns a Step when one is confirmed."""
@@ -116,6 +120,7 @@ class StepDetector:
         self._window.append((s.t, lp))
         if s.quat is not None and all(math.isfinite(v) for v in s.quat):
             psi = heading_from_quat(s.quat, self.cfg.quat_frame)
+            psi = self.heading.push(s.t, psi, self._rate(s), s.t - self._last_step_t > self.cfg.max_interval)
             self.psi = psi
             self._sin += math.sin(psi)
             self._cos += math.cos(psi)
@@ -126,6 +131,12 @@ class StepDetector:
             step = self._candidate(self._prev1, self._t_prev1, s.t)
         self._prev2, self._prev1, self._t_prev1 = self._prev1, b, s.t
         return step
+
+    def _rate(self, s: ImuSample) -> float:
+        g = s.gyr
+        if g is None or len(g) != 3 or not all(math.isfinite(v) for v in g):
+            return float("nan")
+        return yaw_rate(s.quat, g, self.cfg.quat_frame)
 
     def _candidate(self, peak: float, t_peak: float, t_now: float) -> Step | None:
         c = self.cfg
