@@ -78,6 +78,27 @@ def test_a_turn_the_gyro_missed_restarts_on_the_ahrs():
     assert abs(_err_deg(fused[t > 32.0], math.radians(90.0))).max() < 1e-6
 
 
+def test_a_lone_bad_gyro_sample_holds_the_heading_and_a_lost_gyro_gives_the_ahrs():
+    """A NaN rate mid-excursion must not hand the excursion to the heading; a gyro gone for
+    longer than max_gap gives the AHRS as it is, and the filter starts afresh when it is back."""
+    t, psi, gyro = _walk(seconds=200.0)
+    exc = np.zeros_like(t)
+    m = (t >= 100.0) & (t < 130.0)
+    exc[m] = math.radians(15.0) * np.sin(np.pi * (t[m] - 100.0) / 30.0) ** 2
+    ahrs = psi + exc
+    rate = gyro.copy()
+    rate[np.searchsorted(t, 115.0)] = np.nan  # the excursion's peak
+    clean = _run(GyroHeading(), t, ahrs, gyro)
+    holed = _run(GyroHeading(), t, ahrs, rate)
+    assert np.abs(_err_deg(holed, clean)).max() < 0.5  # (the NaN handed on 13° before)
+    rate[(t > 150.0) & (t < 152.0)] = np.nan
+    f = GyroHeading()
+    out = _run(f, t, ahrs, rate)
+    gone = (t > 150.6) & (t < 152.0)
+    assert np.array_equal(out[gone], ahrs[gone])
+    assert f.resets == 2  # the start, and the gyro's return
+
+
 def test_without_a_rate_of_turn_the_ahrs_heading_passes_unchanged():
     f = GyroHeading()
     assert f.push(0.0, 0.3, float("nan")) == 0.3
@@ -107,3 +128,29 @@ def _from_enu(q, frame):
     b0, b1, b2, b3 = q
     return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3, a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
             a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1, a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
+
+
+def test_a_device_reporting_zero_rates_gives_the_ahrs_heading_through_small_turns():
+    """Exact zeros on every gyro axis are no gyro: a 20° turn (below the reset) must come through
+    the step detector's heading as the AHRS has it, not held by a gyro that never turned."""
+    from fieldnav.core.messages import ImuSample
+    from fieldnav.sensing.pdr import StepDetector
+
+    det = StepDetector()
+    for i in range(6000):
+        t = i / FS
+        psi = math.radians(20.0) if t > 30.0 else 0.0
+        q = tuple(float(v) for v in quat_from_euler_enu(0.0, 0.0, psi_to_enu_yaw(psi)))
+        det.push(ImuSample(t, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0), None, q))
+    assert det.psi == pytest.approx(math.radians(20.0), abs=1e-9)
+
+
+def test_a_session_recorded_before_the_gyro_heading_replays_without_it():
+    from types import SimpleNamespace
+
+    from fieldnav.engine.settings import PipelineSettings
+
+    data = PipelineSettings().to_dict()
+    assert PipelineSettings.recorded(SimpleNamespace(settings=data)).pdr.gyro.enabled
+    del data["pdr"]["gyro"]
+    assert not PipelineSettings.recorded(SimpleNamespace(settings=data)).pdr.gyro.enabled

@@ -150,8 +150,13 @@ class PipelineSettings:
 
     @classmethod
     def recorded(cls, session) -> PipelineSettings:
-        """The settings a session (:class:`fieldnav.io.sessions.Session`) was recorded with."""
-        return cls.from_dict(session.settings)
+        """The settings a session (:class:`fieldnav.io.sessions.Session`) was recorded with. One
+        recorded before the PDR had a gyro heading (no ``pdr.gyro``) replays without it, as it ran."""
+        data = session.settings
+        pdr = data.get("pdr") if isinstance(data, dict) else None
+        if isinstance(pdr, dict) and "gyro" not in pdr:
+            data = {**data, "pdr": {**pdr, "gyro": {"enabled": False}}}
+        return cls.from_dict(data)
 
     def with_overrides(self, assignments: list[str]) -> PipelineSettings:
         """Apply ``NAME=VALUE`` overrides (``pdr.k=0.48``, ``pf.n=500``)."""
@@ -184,7 +189,7 @@ POSITIVE = {"sd", "white_sigma", "bias_tau", "facade_tau", "indoor_sigma", "hacc
             "hacc_memory", "lowpass", "min_interval", "max_interval", "max_length", "uwb_nlos_mean", "lag",
             "gnss_gate", "gnss_soft", "uwb_gate", "gnss_huber", "uwb_cauchy", "anchor_sd", "map_sd", "footprint_sd",
             "step_min_sd", "init_spread", "jump_timeout", "facade_far", "standing_gap", "sigma", "huber", "cauchy",
-            "max_hdop", "nlos_tau", "learn_tau", "ahrs_sd", "disturbance_tau", "interval", "still_sd"}
+            "max_hdop", "nlos_tau", "learn_tau", "ahrs_sd", "disturbance_tau", "look_interval", "still_sd"}
 
 
 def describe(obj=None, prefix: str = "") -> list[str]:

@@ -133,8 +133,10 @@ class StepDetector:
         return step
 
     def _rate(self, s: ImuSample) -> float:
+        """dψ/dt from the rate of turn; NaN when there is none (a device or a file reporting exact
+        zeros on every axis has no gyro: a real one is never that quiet)."""
         g = s.gyr
-        if g is None or len(g) != 3 or not all(math.isfinite(v) for v in g):
+        if g is None or len(g) != 3 or not all(math.isfinite(v) for v in g) or not any(g):
             return float("nan")
         return yaw_rate(s.quat, g, self.cfg.quat_frame)
 
