@@ -90,6 +90,8 @@ def run_selfcal(world: int, seed: int = 0, k_error: float = 0.10, scenario: str 
         t0 = started.setdefault(out.estimator, out.t)
         if out.t >= t0 + AFTER:
             got[out.estimator] = (out.t, *by_name[out.estimator].calibration())
+            if len(got) == len(ests):
+                break  # the rest of the walk changes nothing measured here
     rows = np.array(steps.rows) if steps.rows else np.zeros((0, 3))
     res = {}
     for name, (t, scale, bias) in got.items():
