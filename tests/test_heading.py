@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from fieldnav.core.orientation import _TO_ENU, heading_from_quat, psi_to_enu_yaw, quat_from_euler_enu, quat_to_matrix
+from fieldnav.core.orientation import heading_from_quat, psi_to_enu_yaw, quat_from_euler_enu, quat_to_enu, quat_to_matrix
 from fieldnav.sensing.heading import GyroHeading, GyroHeadingConfig, yaw_rate
 
 FS = 100.0
@@ -122,12 +122,10 @@ def test_yaw_rate_is_the_rate_of_the_quaternion_heading_in_every_frame(frame):
 
 
 def _from_enu(q, frame):
-    """The same attitude as a sensor→``frame`` quaternion (the inverse of quat_to_enu)."""
-    a0, a1, a2, a3 = _TO_ENU[frame]
-    a1, a2, a3 = -a1, -a2, -a3  # the conjugate: ENU axes onto the frame's
-    b0, b1, b2, b3 = q
-    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3, a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
-            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1, a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
+    """The same attitude as a sensor→``frame`` quaternion: the inverse of quat_to_enu, which is
+    a left product by a unit quaternion, so an orthogonal 4×4 map whose transpose undoes it."""
+    a = np.array([quat_to_enu(tuple(float(v) for v in e), frame) for e in np.eye(4)]).T
+    return tuple(float(v) for v in a.T @ np.asarray(q))
 
 
 def test_a_device_reporting_zero_rates_gives_the_ahrs_heading_through_small_turns():
