@@ -627,6 +627,26 @@ def test_ranges_from_the_street_do_not_hold_a_lost_state(demo_map):
     assert f.stats.get("reacquired") == 1 and math.hypot(est.e - 15.0, est.n + 22.0) < 1.5
 
 
+def test_eskf_ranges_from_the_street_do_not_call_off_a_re_acquisition(demo_site, demo_map):
+    """A run of refused fixes, and the re-acquisition it started, are called off by ranges
+    that hold the state — from inside the Lab. From the plaza the ranges pass the Lab's
+    envelope and are used one-sided: they hold nothing, and taken for agreement they called off
+    every re-acquisition of a vague state 30 m off at a seamless walk's start (development
+    seamless world 36)."""
+    from fieldnav.estimators.gnss_policy import Starter
+
+    ids, anchors = [a.id for a in demo_site.anchors], demo_site.anchor_array()
+    for pos, held in (((15.0, -22.0), False), ((10.0, 3.0), True)):
+        f = Eskf(ids, anchors, demo_map, walls=demo_site.wall_segments())
+        f._start(Start(0.0, *pos, 0.3))
+        f.relocator.since = 0.5
+        f.relocator.starter = Starter(f.guard.model, f.guard, True)
+        d = np.sqrt(((anchors[:, :2] - pos) ** 2).sum(1) + (1.3 - anchors[:, 2]) ** 2) + 0.5
+        g = f.uwb_ranges(UwbRanges(1.0, tuple(UwbRange(i, float(r)) for i, r in zip(ids, d))))
+        assert g[0].decision is Decision.ACCEPTED
+        assert (f.relocator.since is None) == held and (f.relocator.starter is None) == held
+
+
 def test_eskf_fix_projected_across_a_building_barely_pulls(demo_map):
     """A vague state in the street south of the West hall (façade n = 0, north side n = 25): a
     fix 6 m inside the hall's north side is projected onto the far façade, across the building

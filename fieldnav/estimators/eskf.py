@@ -373,7 +373,8 @@ class Eskf(FusedEstimator):
             self.stats["uwb_outliers"] += len(r)
             return [Gating(msg.t, self.name, "uwb", Decision.REJECTED, "every range is an outlier")]
         self.x, self.P = upd.x, upd.P
-        self.relocator.agreed()  # UWB holds the state
+        if not bound.any():  # ranges from the street, used one-sided, do not hold the state
+            self.relocator.agreed()
         self.stats["uwb_updates"] += 1
         n_used = int(np.count_nonzero(upd.used))
         n_out = len(r) - n_used
