@@ -627,6 +627,28 @@ def test_ranges_from_the_street_do_not_hold_a_lost_state(demo_map):
     assert f.stats.get("reacquired") == 1 and math.hypot(est.e - 15.0, est.n + 22.0) < 1.5
 
 
+def test_eskf_multipath_from_a_facade_decays_at_its_own_pace_in_the_open(demo_map):
+    """The ESKF's correlated GNSS error is two parts: the open sky's, slow everywhere, and the
+    façade's, which decorrelates within ``facade_tau`` wherever the walker goes next. Carried as
+    one error with the time constant of where the walker is, the multipath taken in at the West
+    hall decayed over minutes in the plaza. A fix sees their sum."""
+    from fieldnav.estimators.eskf import FE, GE
+
+    f = Eskf(map_constraint=demo_map)
+    m = f.guard.model
+    f._init(0.0, -24.0, -2.0, 0.5)  # at the West hall's façade: full exposure
+    f._advance(60.0)
+    assert math.sqrt(f.P[FE, FE]) == pytest.approx(m.facade_sigma, rel=0.05)
+    assert math.sqrt(f.P[GE, GE]) == pytest.approx(m.bias_sd, rel=0.05)
+    f.x[GE], f.x[FE] = 1.0, 8.0
+    f.x[0], f.x[1] = 0.0, -22.0  # in the plaza, no façade near
+    f._advance(100.0)
+    assert f.x[FE] == pytest.approx(8.0 * math.exp(-40.0 / m.facade_tau))
+    assert f.x[GE] == pytest.approx(math.exp(-40.0 / m.bias_tau))
+    z, H, _ = f._gnss_model(_fix(100.0, 0.0, -22.0), 0.0, -22.0, 1.0, False)
+    assert H[0, GE] == H[0, FE] == 1.0 and np.all(np.linalg.eigvalsh(f.P) > 0)
+
+
 def test_eskf_ranges_from_the_street_do_not_call_off_a_re_acquisition(demo_site, demo_map):
     """A run of refused fixes, and the re-acquisition it started, are called off by ranges
     that hold the state — from inside the Lab. From the plaza the ranges pass the Lab's
@@ -1362,8 +1384,8 @@ def test_a_start_from_fixes_shares_their_correlated_error_with_the_fixes_after_i
     assert float(np.mean(window * g)) == pytest.approx(m.window_covariance(1.0, span), rel=0.04)
     assert m.averaged_sd(1.0, span) ** 2 > 1.1 * m.window_covariance(1.0, span)
     f = Eskf(config=EskfConfig())
-    st = Start(0.0, 0.0, 0.0, 2.0, gnss_cov=m.window_covariance(0.0, span))
+    st = Start(0.0, 0.0, 0.0, 2.0, gnss_cov=m.window_covariances(0.0, span))
     f._start(st)
-    assert f.P[0, 4] == f.P[1, 5] == pytest.approx(-st.gnss_cov)
+    assert f.P[0, 4] == f.P[1, 5] == pytest.approx(-st.gnss_cov[0])
     assert f.P[4, 4] == pytest.approx(m.bias_sd**2)
     assert np.all(np.linalg.eigvalsh(f.P) > 0)
