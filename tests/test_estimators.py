@@ -197,6 +197,35 @@ def test_pf_survives_total_weight_collapse():
     assert np.all(np.isfinite([est.e, est.n])) and math.hypot(est.e - 300.0, est.n - 300.0) < 2.0
 
 
+def test_pf_a_degenerate_cloud_is_resampled_over_its_own_spread():
+    """Six particles 10 m apart carry all the weight: resampled, their copies are spread over
+    the weighted cloud's covariance (the regularised PF) with its mean kept, instead of six
+    clumps 0.1 m wide that the next measurements press into a claim of centimetres. A healthy
+    cloud is not resampled at all."""
+    from fieldnav.estimators import ParticleFilter
+
+    for few in (True, False):
+        pf = ParticleFilter()
+        pf._seed(Start(0.0, 0.0, 0.0, 5.0))
+        pf._ranges_at = 0.0  # ranges place the cloud too: no GNSS roughening
+        if few:
+            pf.p[:6] = [(-10, 0), (0, 0), (10, 0), (-10, 10), (0, 10), (10, 10)]
+            pf.logw = np.full(pf.cfg.n, -1e3)
+            pf.logw[:6] = 0.0
+            pf._normalise()
+        mean = pf.w @ pf.p
+        cov = (pf.w[:, None] * (pf.p - mean)).T @ (pf.p - mean)
+        before = np.unique(pf.p[:, 0]).size
+        pf._maybe_resample()
+        after = np.cov(pf.p.T, bias=True)
+        if few:
+            assert np.allclose(pf.p.mean(0), mean, atol=0.5)
+            assert np.allclose(np.diag(after), np.diag(cov), rtol=0.3)
+            assert np.sort(np.abs(pf.p[:, 0] - np.round(pf.p[:, 0] / 10) * 10))[pf.cfg.n // 2] > 0.5
+        else:
+            assert pf.stats["resamples"] == 0 and np.unique(pf.p[:, 0]).size == before
+
+
 def test_fgo_window_in_steps():
     from fieldnav.estimators import Fgo, FgoConfig
 
@@ -1155,7 +1184,7 @@ def test_the_pf_jitters_its_cloud_along_what_the_fixes_cannot_see():
     from fieldnav.estimators import ParticleFilter
     from fieldnav.estimators.pf import PfConfig
 
-    pf = ParticleFilter(config=PfConfig(roughen=0.0, roughen_gnss=0.5))
+    pf = ParticleFilter(config=PfConfig(roughen=0.0, roughen_gnss=0.5, regularise_ess=0.0))  # this jitter alone
     pf._seed(Start(0.0, 0.0, 0.0, 0.01))
     pf.g = pf.rng.normal(0, 1.0, pf.g.shape)
     before = {tuple(np.round(v, 9)) for v in pf.p + pf.g}

@@ -44,6 +44,7 @@ class PfConfig:
     walls_block: bool = True  # a particle whose step goes through a wall gets wall_weight
     ess_threshold: float = 0.5
     roughen: float = 0.1  # m of jitter after resampling (keeps duplicates apart) ...
+    regularise_ess: float = 0.1  # ... or, below this share of effective particles, the cloud's own spread (_resampled_positions)
     roughen_bias: float = math.radians(0.5)  # ... and of heading bias ...
     roughen_scale: float = 0.005  # ... and of step scale
     roughen_gnss: float = 1.0  # m of jitter moved from the GNSS error into the position (their sum kept) ...
@@ -431,7 +432,7 @@ class ParticleFilter(FusedEstimator):
         cum[-1] = 1.0
         idx = np.searchsorted(cum, (self.rng.random() + np.arange(n)) / n)
         c = self.cfg
-        self.p = self.p[idx] + self.rng.normal(0, c.roughen, (n, 2))
+        self.p = self._resampled_positions(idx, ess)
         self.b = self.b[idx] + self.rng.normal(0, c.roughen_bias, n)
         self.s = self.s[idx] + self.rng.normal(0, c.roughen_scale, n)
         self.g = self.g[idx]
@@ -442,6 +443,25 @@ class ParticleFilter(FusedEstimator):
         self._p_step = self._p_step[idx]
         self._uniform()
         self.stats["resamples"] += 1
+
+    def _resampled_positions(self, idx: np.ndarray, ess: float) -> np.ndarray:
+        """The resampled particles' positions, roughened by ``roughen``. After an update that
+        left fewer than ``regularise_ess`` of the particles effective, the few survivors'
+        copies are spread over the weighted cloud's own covariance instead (the regularised
+        particle filter, Musso et al. 2001: Silverman's bandwidth, shrunk towards the mean as
+        Liu and West's so the cloud's mean and covariance stay what they were): the copies of
+        a handful of particles, pressed further by the next measurements, claimed 0.3 m while
+        6 m off (development seamless world 36, after a start in multipath)."""
+        c, n, w = self.cfg, self.cfg.n, self.w
+        if ess >= c.regularise_ess * n:
+            return self.p[idx] + self.rng.normal(0, c.roughen, (n, 2))
+        h2 = (4.0 / (n * 4.0)) ** (2.0 / 6.0)  # Silverman's (4 / (N (d + 2)))^(2 / (d + 4)), d = 2
+        mean = w @ self.p
+        d = self.p - mean
+        cov = (w[:, None] * d).T @ d
+        a = math.sqrt(1.0 - h2)
+        kern = np.linalg.cholesky(h2 * cov + np.eye(2) * (c.roughen**2 + 1e-12))
+        return a * self.p[idx] + (1.0 - a) * mean + self.rng.standard_normal((n, 2)) @ kern.T
 
     def _gnss_alone(self) -> bool:
         """Whether only the fixes place the cloud now: outdoors, no range set used lately (one
