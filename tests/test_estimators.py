@@ -6,6 +6,7 @@ import shapely
 
 from fieldnav.core.messages import Decision, GnssFix, Motion, UwbRange, UwbRanges
 from fieldnav.estimators import EnuFix, Eskf, EskfConfig
+from fieldnav.estimators.eskf import FE, FN, GE, GN
 from fieldnav.estimators.gnss_policy import Start
 
 
@@ -224,6 +225,15 @@ def test_pf_a_degenerate_cloud_is_resampled_over_its_own_spread():
             assert np.sort(np.abs(pf.p[:, 0] - np.round(pf.p[:, 0] / 10) * 10))[pf.cfg.n // 2] > 0.5
         else:
             assert pf.stats["resamples"] == 0 and np.unique(pf.p[:, 0]).size == before
+    pf = ParticleFilter()  # a quarter of the cloud effective: resampled, only roughened
+    pf._seed(Start(0.0, 0.0, 0.0, 5.0))
+    pf._ranges_at = 0.0
+    pf.logw = np.where(np.arange(pf.cfg.n) < pf.cfg.n // 4, 0.0, -1e3)
+    pf._normalise()
+    kept = pf.p[: pf.cfg.n // 4].copy()
+    pf._maybe_resample()
+    near = np.min(np.hypot(*(pf.p[:200, None, :] - kept[None, :, :]).transpose(2, 0, 1)), axis=1)
+    assert pf.stats["resamples"] == 1 and np.percentile(near, 90) < 0.3
 
 
 def test_fgo_window_in_steps():
@@ -661,8 +671,6 @@ def test_eskf_multipath_from_a_facade_decays_at_its_own_pace_in_the_open(demo_ma
     façade's, which decorrelates within ``facade_tau`` wherever the walker goes next. Carried as
     one error with the time constant of where the walker is, the multipath taken in at the West
     hall decayed over minutes in the plaza. A fix sees their sum."""
-    from fieldnav.estimators.eskf import FE, GE
-
     f = Eskf(map_constraint=demo_map)
     m = f.guard.model
     f._init(0.0, -24.0, -2.0, 0.5)  # at the West hall's façade: full exposure
@@ -1033,8 +1041,8 @@ def test_a_state_whose_gnss_error_absorbed_an_offset_is_re_acquired():
     for offset in (10.0, 0.0):
         f = Eskf(config=EskfConfig(gnss_bias_bound=10.0))
         f._init(0.0, -offset, 0.0, 0.3)
-        f.x[4] = offset  # the GNSS error state took the offset
-        f.P[4, 4] = f.P[5, 5] = 0.3**2
+        f.x[GE] = offset  # the GNSS error state took the offset
+        f.P[GE, GE] = f.P[GN, GN] = 0.3**2
         rng = np.random.default_rng(2)
         t, e, out = 0.0, 0.0, []
         for _k in range(120):
@@ -1159,8 +1167,8 @@ def test_a_state_far_from_its_windows_of_fixes_reports_the_variance_they_show():
     for offset in (10.0, 0.0):
         f = Eskf(config=EskfConfig(gnss_bias_bound=10.0))
         f._init(0.0, -offset, 0.0, 0.3)
-        f.x[4] = offset
-        f.P[4, 4] = f.P[5, 5] = 0.3**2
+        f.x[GE] = offset
+        f.P[GE, GE] = f.P[GN, GN] = 0.3**2
         rng = np.random.default_rng(2)
         t, e, seen = 0.0, 0.0, []
         while t < 10.0:  # before the re-acquisition (jump_timeout)
@@ -1415,6 +1423,19 @@ def test_a_start_from_fixes_shares_their_correlated_error_with_the_fixes_after_i
     f = Eskf(config=EskfConfig())
     st = Start(0.0, 0.0, 0.0, 2.0, gnss_cov=m.window_covariances(0.0, span))
     f._start(st)
-    assert f.P[0, 4] == f.P[1, 5] == pytest.approx(-st.gnss_cov[0])
-    assert f.P[4, 4] == pytest.approx(m.bias_sd**2)
+    assert f.P[0, GE] == f.P[1, GN] == pytest.approx(-st.gnss_cov[0])
+    assert f.P[GE, GE] == pytest.approx(m.bias_sd**2)
     assert np.all(np.linalg.eigvalsh(f.P) > 0)
+    # At a façade both parts share the start's error; a tight start bounds their correlation.
+    from fieldnav.core.mapconstraint import MapConstraint
+    from fieldnav.core.site import DEMO_SITE, load_site
+
+    f = Eskf(map_constraint=MapConstraint(load_site(DEMO_SITE)))
+    for sd, bound in ((20.0, False), (1.0, True)):
+        st = Start(0.0, -24.0, -2.0, sd, gnss_cov=m.window_covariances(1.0, span))  # the West hall's façade
+        f._start(st)
+        assert f.P[0, FE] == f.P[1, FN] < 0.0 and f.P[FE, FE] == pytest.approx(m.facade_sigma**2)
+        room = f.P[0, GE] ** 2 / f.P[GE, GE] + f.P[0, FE] ** 2 / f.P[FE, FE]
+        assert room == pytest.approx(0.81 * sd * sd) if bound else room < 0.81 * sd * sd
+        assert (f.P[0, FE] == pytest.approx(-st.gnss_cov[1])) != bound
+        assert np.all(np.linalg.eigvalsh(f.P) > 0)

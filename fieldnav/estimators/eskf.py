@@ -11,7 +11,9 @@ index  error state
 0, 1   δe, δn — position (m)
 2      δb — heading bias (rad): body misalignment + AHRS drift + magnetic excursions
 3      δs — step-length scale (1 = the configured K is right for this walk)
-4, 5   δg_e, δg_n — GNSS time-correlated error (first-order Gauss–Markov)
+4, 5   δg_e, δg_n — GNSS correlated error, open-sky part (first-order Gauss–Markov, minutes)
+6, 7   δf_e, δf_n — GNSS correlated error, façade part (Gauss–Markov, tens of seconds);
+       a fix sees the sum of the two parts
 =====  ==========================================================================
 
 UWB ranges are fused tightly with asymmetric robust weights (NLOS only makes ranges longer).
@@ -118,7 +120,7 @@ class Eskf(FusedEstimator):
         if dt <= 0:
             return
         c, P = self.cfg, self.P
-        # Element by element: numpy's per-call overhead on a 6×6 is most of the cost here, and
+        # Element by element: numpy's per-call overhead on an 8×8 is most of the cost here, and
         # this runs before every step, fix and range set of every walk.
         P[E, E] += c.position_rw * dt
         P[N, N] += c.position_rw * dt
@@ -304,15 +306,16 @@ class Eskf(FusedEstimator):
         """A start from a window of fixes is off by their correlated error, and the fixes after
         it carry nearly the same error: the GNSS error state starts at its steady state where
         the start is, correlated with the position by −``st.gnss_cov`` (the error state then
-        holds the start's error with the opposite sign; kept within 0.9 of the bound a
-        covariance matrix allows). Started independent of it, with the open sky's sigma, a state
+        holds the start's error with the opposite sign, per part; their multiple correlation
+        with the position kept at 0.9 at most, Σ cov²/σ² ≤ 0.81 of the start's variance, which
+        keeps the covariance positive definite). Started independent of it, with the open sky's sigma, a state
         took the fix after a start in façade multipath for news and moved onto it, claiming the
         fix's sigma while 30 m off (measured: docs/RESULTS.md, session 24)."""
         if not (self.cfg.gnss_bias and sum(st.gnss_cov) > 0.0):
             return
         parts = [max(sd, G_FLOOR) for sd, _ in self.guard.parts(st.e, st.n)]
         cov = np.array(st.gnss_cov, dtype=float)
-        # Positive definite while Σ cov_i² / sd_i² < start variance: 0.9 of that bound at most.
+        # Positive definite while Σ cov_i² / sd_i² < start variance: a correlation of 0.9 at most.
         room = float(sum(c * c / (sd * sd) for c, sd in zip(cov, parts)))
         cov *= min(1.0, 0.9 * st.sd / math.sqrt(room)) if room > 0.0 else 0.0
         for i, sd, cv in zip((GE, FE), parts, cov):
