@@ -6,7 +6,7 @@ import shapely
 
 from fieldnav.core.messages import Decision, GnssFix, Motion, UwbRange, UwbRanges
 from fieldnav.estimators import EnuFix, Eskf, EskfConfig
-from fieldnav.estimators.eskf import FE, FN, GE, GN
+from fieldnav.estimators.eskf import GE, GN
 from fieldnav.estimators.gnss_policy import Start
 
 
@@ -666,26 +666,6 @@ def test_ranges_from_the_street_do_not_hold_a_lost_state(demo_map):
     assert f.stats.get("reacquired") == 1 and math.hypot(est.e - 15.0, est.n + 22.0) < 1.5
 
 
-def test_eskf_multipath_from_a_facade_decays_at_its_own_pace_in_the_open(demo_map):
-    """The ESKF's correlated GNSS error is two parts: the open sky's, slow everywhere, and the
-    façade's, which decorrelates within ``facade_tau`` wherever the walker goes next. Carried as
-    one error with the time constant of where the walker is, the multipath taken in at the West
-    hall decayed over minutes in the plaza. A fix sees their sum."""
-    f = Eskf(map_constraint=demo_map)
-    m = f.guard.model
-    f._init(0.0, -24.0, -2.0, 0.5)  # at the West hall's façade: full exposure
-    f._advance(60.0)
-    assert math.sqrt(f.P[FE, FE]) == pytest.approx(m.facade_sigma, rel=0.05)
-    assert math.sqrt(f.P[GE, GE]) == pytest.approx(m.bias_sd, rel=0.05)
-    f.x[GE], f.x[FE] = 1.0, 8.0
-    f.x[0], f.x[1] = 0.0, -22.0  # in the plaza, no façade near
-    f._advance(100.0)
-    assert f.x[FE] == pytest.approx(8.0 * math.exp(-40.0 / m.facade_tau))
-    assert f.x[GE] == pytest.approx(math.exp(-40.0 / m.bias_tau))
-    z, H, _ = f._gnss_model(_fix(100.0, 0.0, -22.0), 0.0, -22.0, 1.0, False)
-    assert H[0, GE] == H[0, FE] == 1.0 and np.all(np.linalg.eigvalsh(f.P) > 0)
-
-
 def test_eskf_ranges_from_the_street_do_not_call_off_a_re_acquisition(demo_site, demo_map):
     """A run of refused fixes, and the re-acquisition it started, are called off by ranges
     that hold the state — from inside the Lab. From the plaza the ranges pass the Lab's
@@ -1030,7 +1010,7 @@ def test_a_state_held_outside_may_enter_the_lab_when_the_sensors_say_the_walker_
     pf.guard.saw(GnssFix(0.0, 0.0, 0.0, 0.0, num_sv=14), 0.0)
     pf._uwb_inside = 5.0
     pf.motion(Motion(5.0, 1.5, 0.0, 1.0, 0))  # every particle's step north ends inside the Lab
-    assert pf.w.max() / pf.w.min() < 1e3  # no particle weighed down for the wall
+    assert np.ptp(pf.logw) < math.log(1e3)  # no particle weighed down for the wall (w is normalised later)
 
 
 def test_a_state_whose_gnss_error_absorbed_an_offset_is_re_acquired():
@@ -1421,21 +1401,8 @@ def test_a_start_from_fixes_shares_their_correlated_error_with_the_fixes_after_i
     assert float(np.mean(window * g)) == pytest.approx(m.window_covariance(1.0, span), rel=0.04)
     assert m.averaged_sd(1.0, span) ** 2 > 1.1 * m.window_covariance(1.0, span)
     f = Eskf(config=EskfConfig())
-    st = Start(0.0, 0.0, 0.0, 2.0, gnss_cov=m.window_covariances(0.0, span))
+    st = Start(0.0, 0.0, 0.0, 2.0, gnss_cov=m.window_covariance(0.0, span))
     f._start(st)
-    assert f.P[0, GE] == f.P[1, GN] == pytest.approx(-st.gnss_cov[0])
+    assert f.P[0, GE] == f.P[1, GN] == pytest.approx(-st.gnss_cov)
     assert f.P[GE, GE] == pytest.approx(m.bias_sd**2)
     assert np.all(np.linalg.eigvalsh(f.P) > 0)
-    # At a façade both parts share the start's error; a tight start bounds their correlation.
-    from fieldnav.core.mapconstraint import MapConstraint
-    from fieldnav.core.site import DEMO_SITE, load_site
-
-    f = Eskf(map_constraint=MapConstraint(load_site(DEMO_SITE)))
-    for sd, bound in ((20.0, False), (1.0, True)):
-        st = Start(0.0, -24.0, -2.0, sd, gnss_cov=m.window_covariances(1.0, span))  # the West hall's façade
-        f._start(st)
-        assert f.P[0, FE] == f.P[1, FN] < 0.0 and f.P[FE, FE] == pytest.approx(m.facade_sigma**2)
-        room = f.P[0, GE] ** 2 / f.P[GE, GE] + f.P[0, FE] ** 2 / f.P[FE, FE]
-        assert room == pytest.approx(0.81 * sd * sd) if bound else room < 0.81 * sd * sd
-        assert (f.P[0, FE] == pytest.approx(-st.gnss_cov[1])) != bound
-        assert np.all(np.linalg.eigvalsh(f.P) > 0)

@@ -11,9 +11,7 @@ index  error state
 0, 1   δe, δn — position (m)
 2      δb — heading bias (rad): body misalignment + AHRS drift + magnetic excursions
 3      δs — step-length scale (1 = the configured K is right for this walk)
-4, 5   δg_e, δg_n — GNSS correlated error, open-sky part (first-order Gauss–Markov, minutes)
-6, 7   δf_e, δf_n — GNSS correlated error, façade part (Gauss–Markov, tens of seconds);
-       a fix sees the sum of the two parts
+4, 5   δg_e, δg_n — GNSS time-correlated error (first-order Gauss–Markov)
 =====  ==========================================================================
 
 UWB ranges are fused tightly with asymmetric robust weights (NLOS only makes ranges longer).
@@ -43,9 +41,7 @@ from fieldnav.sensing.uwb import (
     robust_range_update,
 )
 
-E, N, B, S, GE, GN, FE, FN = range(8)  # GE, GN: the open sky's correlated GNSS error; FE, FN: the façade's
-NX = 8
-G_FLOOR = 0.01  # m: the least sigma of a GNSS error part (no façade in the open), keeps P positive definite
+E, N, B, S, GE, GN = range(6)
 
 
 @dataclass
@@ -100,10 +96,10 @@ class Eskf(FusedEstimator):
         self._blocked = 0.0  # metres of motion the map has pushed back since the state last moved freely
         self._prev: tuple[float, float] | None = None  # the mean after the last map check (None: no wall rule)
         self.relocator = Relocator(c.gnss, self.guard, len(self.anchors) > 0, self.ucfg)
-        self.x = np.zeros(NX)
+        self.x = np.zeros(6)
         self.x[S] = 1.0
-        self.P = np.eye(NX)
-        self._F = np.eye(NX)  # motion Jacobian, reused (its constant part is the identity)
+        self.P = np.eye(6)
+        self._F = np.eye(6)  # motion Jacobian, reused (its constant part is the identity)
         self.t = -math.inf
         self.psi = float("nan")
         self._last_uwb = -math.inf  # the last range set or UWB position that corrected the state
@@ -120,7 +116,7 @@ class Eskf(FusedEstimator):
         if dt <= 0:
             return
         c, P = self.cfg, self.P
-        # Element by element: numpy's per-call overhead on an 8×8 is most of the cost here, and
+        # Element by element: numpy's per-call overhead on a 6×6 is most of the cost here, and
         # this runs before every step, fix and range set of every walk.
         P[E, E] += c.position_rw * dt
         P[N, N] += c.position_rw * dt
@@ -129,18 +125,17 @@ class Eskf(FusedEstimator):
         if c.step_scale:
             P[S, S] += self.shared.scale_rw**2 * dt / 60.0
         if c.gnss_bias:
-            # Correlated GNSS error in two parts (GnssModel.parts): slow (minutes) everywhere,
-            # and near a façade a larger multipath part that decorrelates within tens of seconds
-            # wherever the walker goes next; its sigma follows the map's façade exposure here.
-            for (sd, tau), i in zip(self.guard.parts(self.x[E], self.x[N]), (GE, FE)):
-                sd = max(sd, G_FLOOR)
-                phi = math.exp(-dt / tau)
-                self.x[i:i + 2] *= phi
-                P[i:i + 2, :] *= phi
-                P[:, i:i + 2] *= phi
-                q = sd * sd * (1 - phi * phi)
-                P[i, i] += q
-                P[i + 1, i + 1] += q
+            # Correlated GNSS error: slow (minutes) in the open; near a façade multipath adds a
+            # larger, faster-decorrelating part, so the state's sigma and time constant follow
+            # the façade exposure the map gives at the current position.
+            sd, tau = self.guard.correlated(self.x[E], self.x[N])
+            phi = math.exp(-dt / tau)
+            self.x[GE:] *= phi
+            P[GE:, :] *= phi
+            P[:, GE:] *= phi
+            q = sd * sd * (1 - phi * phi)
+            P[GE, GE] += q
+            P[GN, GN] += q
         self.t = t
 
     def motion(self, m: Motion) -> list[Gating]:
@@ -226,10 +221,10 @@ class Eskf(FusedEstimator):
         sigma = self.fix_noise.sigma(fix.raw.h_acc) * scale if not indoors else c.gnss.indoor_sigma
         if self.map is None and fix.t - self._last_uwb < c.gnss.uwb_recent:
             sigma = max(sigma, c.gnss.indoor_sigma)  # no map: UWB in range is the best indoor hint
-        H = np.zeros((2, NX))
+        H = np.zeros((2, 6))
         H[0, E] = H[1, N] = 1.0
         if c.gnss_bias:
-            H[0, GE] = H[1, GN] = H[0, FE] = H[1, FN] = 1.0
+            H[0, GE] = H[1, GN] = 1.0
         return np.array([e, n]), H, np.eye(2) * sigma**2
 
     def _gnss_gate(self, fix: EnuFix, y: np.ndarray, nis: float, scale: float, indoors: bool) -> str:
@@ -297,7 +292,6 @@ class Eskf(FusedEstimator):
             self.P[GE:, :] = 0.0
             self.P[:, GE:] = 0.0
             self.P[GE, GE] = self.P[GN, GN] = self.cfg.gnss.bias_sd**2
-            self.P[FE, FE] = self.P[FN, FN] = G_FLOOR**2
             self._start_gnss_error(st)
         g = Gating(st.t, self.name, "gnss", Decision.ACCEPTED, f"re-acquired, moved {d:.1f} m: {st.note}")
         return [g] + self._apply_map(st.t)
@@ -306,21 +300,16 @@ class Eskf(FusedEstimator):
         """A start from a window of fixes is off by their correlated error, and the fixes after
         it carry nearly the same error: the GNSS error state starts at its steady state where
         the start is, correlated with the position by −``st.gnss_cov`` (the error state then
-        holds the start's error with the opposite sign, per part; their multiple correlation
-        with the position kept at 0.9 at most, Σ cov²/σ² ≤ 0.81 of the start's variance, which
-        keeps the covariance positive definite). Started independent of it, with the open sky's sigma, a state
+        holds the start's error with the opposite sign; kept within 0.9 of the bound a
+        covariance matrix allows). Started independent of it, with the open sky's sigma, a state
         took the fix after a start in façade multipath for news and moved onto it, claiming the
         fix's sigma while 30 m off (measured: docs/RESULTS.md, session 24)."""
-        if not (self.cfg.gnss_bias and sum(st.gnss_cov) > 0.0):
+        if not (self.cfg.gnss_bias and st.gnss_cov > 0.0):
             return
-        parts = [max(sd, G_FLOOR) for sd, _ in self.guard.parts(st.e, st.n)]
-        cov = np.array(st.gnss_cov, dtype=float)
-        # Positive definite while Σ cov_i² / sd_i² < start variance: a correlation of 0.9 at most.
-        room = float(sum(c * c / (sd * sd) for c, sd in zip(cov, parts)))
-        cov *= min(1.0, 0.9 * st.sd / math.sqrt(room)) if room > 0.0 else 0.0
-        for i, sd, cv in zip((GE, FE), parts, cov):
-            self.P[i, i] = self.P[i + 1, i + 1] = sd * sd
-            self.P[E, i] = self.P[i, E] = self.P[N, i + 1] = self.P[i + 1, N] = -cv
+        sd, _ = self.guard.correlated(st.e, st.n)
+        cov = -min(st.gnss_cov, 0.9 * st.sd * sd)
+        self.P[GE, GE] = self.P[GN, GN] = sd * sd
+        self.P[E, GE] = self.P[GE, E] = self.P[N, GN] = self.P[GN, N] = cov
 
     def _consensus_calibration(self) -> None:
         """The walked track's consensus found the heading bias and step scale over its window:
@@ -336,7 +325,7 @@ class Eskf(FusedEstimator):
         rows = [i for i, on in ((B, c.heading_bias), (S, c.step_scale)) if on]
         if not rows:
             return
-        H = np.zeros((len(rows), NX))
+        H = np.zeros((len(rows), 6))
         z = []
         for k, i in enumerate(rows):
             H[k, i] = 1.0
@@ -406,7 +395,7 @@ class Eskf(FusedEstimator):
             self._init(pos.t, pos.e, pos.n, max(sigma, 0.3))
             self._last_uwb = pos.t
             return [Gating(pos.t, self.name, "uwb", Decision.ACCEPTED, "initialised from UWB position")]
-        H = np.zeros((2, NX))
+        H = np.zeros((2, 6))
         H[0, E] = H[1, N] = 1.0
         nu = np.array([pos.e - self.x[E], pos.n - self.x[N]])
         S_ = self.P[:2, :2] + np.eye(2) * sigma**2
@@ -425,8 +414,7 @@ class Eskf(FusedEstimator):
         self.x[E], self.x[N], self.x[S] = e, n, 1.0
         self.P = np.diag([sd**2, sd**2, self.shared.init_heading_sd**2 if c.heading_bias else 0.0,
                           self.shared.init_scale_sd**2 if c.step_scale else 0.0,
-                          c.gnss.bias_sd**2 if c.gnss_bias else 0.0, c.gnss.bias_sd**2 if c.gnss_bias else 0.0,
-                          G_FLOOR**2, G_FLOOR**2])  # the façade part grows where there is one
+                          c.gnss.bias_sd**2 if c.gnss_bias else 0.0, c.gnss.bias_sd**2 if c.gnss_bias else 0.0])
         self.t = t
         self.initialised = True
         self._prev = None
@@ -437,7 +425,7 @@ class Eskf(FusedEstimator):
         S_ = H @ PHt + R
         K = np.linalg.solve(S_, PHt.T).T
         self.x = self.x + K @ nu
-        IKH = np.eye(NX) - K @ H
+        IKH = np.eye(6) - K @ H
         self.P = IKH @ self.P @ IKH.T + K @ R @ K.T
         self._bound()
 
@@ -455,7 +443,7 @@ class Eskf(FusedEstimator):
         if c.gnss_bias:
             sd, _ = self.guard.correlated(x[E], x[N])
             lim = c.gnss_bias_bound * sd
-            mag = math.hypot(x[GE] + x[FE], x[GN] + x[FN])
+            mag = math.hypot(x[GE], x[GN])
             if mag > lim:
                 x[GE:] *= lim / mag
         if c.step_scale:
@@ -540,7 +528,7 @@ class Eskf(FusedEstimator):
         through their linear regression on the position (the other states' conditional
         distribution given the position is kept)."""
         Ppp = self.P[:2, :2]
-        A = np.linalg.solve(Ppp, self.P[:2, :]).T  # (NX, 2): regression of the state on the position
+        A = np.linalg.solve(Ppp, self.P[:2, :]).T  # (6, 2): regression of the state on the position
         self.x = self.x + A @ (m - self.x[:2])
         self.P = self.P + A @ (C - Ppp) @ A.T
         self.P = 0.5 * (self.P + self.P.T)
@@ -550,7 +538,7 @@ class Eskf(FusedEstimator):
         (density truncation, Simon & Simon): the mean moves to the truncated mean and the
         variance along a shrinks to the truncated variance, carried to every correlated state.
         An equality "the walker is on the façade ± 5 cm" claimed far more than the map knows."""
-        h = np.zeros(NX)
+        h = np.zeros(6)
         h[:2] = a
         Ph = self.P @ h
         var = float(h @ Ph)

@@ -93,15 +93,6 @@ class GnssModel:
         return (math.hypot(self.bias_sd, x * self.facade_sigma * math.sqrt(share)),
                 self.bias_tau + x * (self.facade_tau - self.bias_tau))
 
-    def parts(self, exposure: float, share: float = 1.0) -> tuple[tuple[float, float], tuple[float, float]]:
-        """The correlated error's two parts, each (steady-state sigma m, time constant s): the
-        open sky's, slow, everywhere; and the façade's multipath at ``exposure`` (``share`` of
-        its variance, as learned), fast. The façade part decorrelates within its time constant
-        wherever the walker goes next: carried as one error with the time constant of where the
-        walker is now, multipath taken at a façade decayed over minutes in the open."""
-        x = max(exposure, 0.0)
-        return ((self.bias_sd, self.bias_tau), (x * self.facade_sigma * math.sqrt(share), self.facade_tau))
-
     def averaged_sd(self, exposure: float, span: float, share: float = 1.0) -> float:
         """Sigma (m, per axis) of the correlated error left in the mean of fixes over ``span``
         seconds: a Gauss–Markov error with time constant τ averages down only as
@@ -117,12 +108,7 @@ class GnssModel:
         """Per-axis covariance (m²) between the correlated error's mean over the last ``span``
         seconds and its value now: σ²·(τ/T)·(1 − e^(−T/τ)) per part — how much of a start's
         error from that window the fixes after it share (:attr:`Start.gnss_cov`)."""
-        return sum(self.window_covariances(exposure, span, share))
-
-    def window_covariances(self, exposure: float, span: float, share: float = 1.0) -> tuple[float, float]:
-        """:meth:`window_covariance` per part (open sky, façade), as :meth:`parts` orders them."""
-        b, f = (sd * sd * (1.0 - math.exp(-r)) / r for sd, r in self._parts(exposure, span, share))
-        return b, f
+        return sum(sd * sd * (1.0 - math.exp(-r)) / r for sd, r in self._parts(exposure, span, share))
 
     def _parts(self, exposure: float, span: float, share: float) -> tuple[tuple[float, float], ...]:
         """The correlated error's open-sky and façade parts: (sigma, span over time constant)."""
@@ -204,10 +190,6 @@ class GnssGuard:
     def correlated(self, e: float, n: float) -> tuple[float, float]:
         """The correlated error's sigma and time constant at (e, n), façade part as learned."""
         return self.model.correlated(self.exposure(e, n), self.facade.share)
-
-    def parts(self, e: float, n: float) -> tuple[tuple[float, float], tuple[float, float]]:
-        """:meth:`GnssModel.parts` at (e, n), façade part as learned."""
-        return self.model.parts(self.exposure(e, n), self.facade.share)
 
     def saw(self, fix: GnssFix, t: float, e: float = math.nan, n: float = math.nan,
             at: tuple[float, float] | None = None) -> None:
@@ -504,9 +486,7 @@ class Start:
     source: str = "gnss"
     note: str = ""
     calibrated: bool = False  # bias and scale from minutes of fixes: a re-acquisition takes them too
-    # m², per axis: covariance of the start's error with the fixes' correlated error now, per
-    # part (open sky, façade: GnssModel.parts)
-    gnss_cov: tuple[float, float] = (0.0, 0.0)
+    gnss_cov: float = 0.0  # m², per axis: covariance of the start's error with the fixes' correlated error now
 
 
 class Starter:
@@ -563,7 +543,7 @@ class Starter:
         moved = f", moved {math.hypot(*shift):.1f} m out of buildings" if shift.any() else ""
         return Start(t, float(pos[0]), float(pos[1]), sd, theta, scale, "gnss",
                      f"initialised from {len(arr)} GNSS fixes over {span:.0f} s{moved}",
-                     gnss_cov=m.window_covariances(expo, span, share)), ""
+                     gnss_cov=m.window_covariance(expo, span, share)), ""
 
     def _admissible_shift(self, placed: np.ndarray, rounds: int = 6) -> np.ndarray:
         """The smallest shift (found greedily) that takes the whole fitted walk out of forbidden
