@@ -452,13 +452,11 @@ class ParticleFilter(FusedEstimator):
         Liu and West's so the cloud's mean and covariance stay what they were): the copies of
         a handful of particles, pressed further by the next measurements, claimed 0.3 m while
         6 m off (development seamless world 36, after a start in multipath)."""
-        c, n, w = self.cfg, self.cfg.n, self.w
+        c, n = self.cfg, self.cfg.n
         if ess >= c.regularise_ess * n:
             return self.p[idx] + self.rng.normal(0, c.roughen, (n, 2))
         h2 = (4.0 / (n * 4.0)) ** (2.0 / 6.0)  # Silverman's (4 / (N (d + 2)))^(2 / (d + 4)), d = 2
-        mean = w @ self.p
-        d = self.p - mean
-        cov = (w[:, None] * d).T @ d
+        mean, cov = self._moments()
         a = math.sqrt(1.0 - h2)
         kern = np.linalg.cholesky(h2 * cov + np.eye(2) * (c.roughen**2 + 1e-12))
         return a * self.p[idx] + (1.0 - a) * mean + self.rng.standard_normal((n, 2)) @ kern.T
@@ -470,6 +468,13 @@ class ParticleFilter(FusedEstimator):
         return not self.guard.indoors(e, n, self.t) and self.t - self._ranges_at >= self.guard.model.uwb_recent
 
     # ------------------------------------------------------------------------ output
+    def _moments(self) -> tuple[np.ndarray, np.ndarray]:
+        """The cloud's weighted mean and covariance of position. E[ppᵀ] − mmᵀ: a third of the
+        cost of centring first (this runs at every output); in float64 the cancellation error is
+        ~1e-16·|p|², far below any real spread."""
+        m = self.w @ self.p
+        return m, (self.p.T * self.w) @ self.p - np.outer(m, m)
+
     def _mean(self) -> tuple[float, float]:
         m = self.w @ self.p
         return float(m[0]), float(m[1])
@@ -488,12 +493,8 @@ class ParticleFilter(FusedEstimator):
         return est
 
     def _estimate(self, t: float) -> Estimate:
-        w = self.w
-        m = w @ self.p
-        # E[ppᵀ] − mmᵀ: a third of the cost of centring first (this runs at every output); in
-        # float64 the cancellation error is ~1e-16·|p|², far below any real spread.
-        cov = (self.p.T * w) @ self.p - np.outer(m, m)
-        psi = self.psi - float(w @ self.b) if math.isfinite(self.psi) else float("nan")
+        m, cov = self._moments()
+        psi = self.psi - float(self.w @ self.b) if math.isfinite(self.psi) else float("nan")
         status = "reseeding" if self._pending_reseed else "ok"
         e, n = self.admissible(float(m[0]), float(m[1]))
         return Estimate(t, self.name, e, n, self.floored(t, cov),
