@@ -833,6 +833,47 @@ def test_fgo_bound_range_factor_error_and_jacobians():
     assert near.unwhitenedError(v)[0] == 0.0
 
 
+def test_fgo_range_factor_through_a_wall_is_a_split_normal():
+    """Through a wall the FGO's range factor is zero where the range is long by less than the
+    wall's expected excess, the rest beyond it, the shortfall times the sigma ratio short of the
+    distance; its Jacobians match finite differences in each part."""
+    import gtsam
+
+    from fieldnav.estimators.factors import range_split_error
+
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, 1.0)
+    pose, anchor = gtsam.Pose2(3.0, 4.0, 0.7), np.array([-2.0, 0.5])
+    d = math.hypot(5.0, 3.5)
+    for r, want in ((d + 0.2, 0.0), (d + 1.3, -1.0), (d - 0.5, 0.5 * 7.0)):
+        f = gtsam.CustomFactor(noise, [gtsam.symbol("x", 0), gtsam.symbol("l", 0)], range_split_error(r, 0.3, 7.0))
+        v = gtsam.Values()
+        v.insert(gtsam.symbol("x", 0), pose)
+        v.insert(gtsam.symbol("l", 0), anchor)
+        assert abs(f.unwhitenedError(v)[0] - want) < 1e-9
+        jac = f.linearize(v).jacobian()[0]
+        for i in range(3):
+            dv = np.zeros(3)
+            dv[i] = 1e-6
+            w = gtsam.Values()
+            w.insert(gtsam.symbol("x", 0), pose.retract(dv))
+            w.insert(gtsam.symbol("l", 0), anchor)
+            assert abs((f.unwhitenedError(w)[0] - f.unwhitenedError(v)[0]) / 1e-6 - jac[0, i]) < 1e-4
+
+
+def test_pf_range_likelihood_through_a_wall_is_flat_over_its_excess_and_sharp_short_of_it():
+    """A particle the range puts inside the wall's expected excess is as likely as one it fits
+    exactly; one the range is 0.5 m short of (a wall never shortens a range) is not, although
+    the wall's long-side sigma is 0.84 m."""
+    from fieldnav.estimators import ParticleFilter
+
+    pf = ParticleFilter()
+    pf._seed(Start(0.0, 0.0, 0.0, 1.0))
+    a = np.array([[0.0, 0.0, pf.ucfg.tag_height]])
+    pf.p = np.array([[10.0, 0.0], [9.8, 0.0], [10.5, 0.0]])
+    lik = pf._range_mixture(np.array([10.0]), a, np.array([0.84]), np.array([0.12]), np.array([0.3]), False)[0]
+    assert abs(lik[1] - lik[0]) < 1e-12 * lik[0] and lik[2] < 0.05 * lik[0]
+
+
 def test_ranges_through_the_envelope_do_not_hold_a_walker_outside_off(demo_site, demo_map):
     """Outside the allowed building, ranges its envelope makes long must not pull a back-end off
     the fixes: walking past the lab 8 m south of it on clean fixes while hearing every anchor

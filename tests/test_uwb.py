@@ -14,6 +14,7 @@ from fieldnav.sensing.uwb import (
     robust_range_update,
     robust_weights,
     trilaterate,
+    wall_range_update,
 )
 
 ANCHORS = np.array([[0, 0, 2.6], [30, 0, 2.6], [30, 20, 2.6], [0, 20, 2.6]], float)
@@ -374,3 +375,27 @@ def test_leverages_follow_the_fix_s_weights_and_a_gross_residual_counts_as_its_g
     noise = RangeNoise(4, UwbConfig())
     noise.learn(1e6, np.arange(4), np.array([9.0, 0.0, 0.0, 0.0]), np.full(4, 5.0), np.full(4, 0.99))
     assert noise.var_floor[0] == pytest.approx(25.0)
+
+
+def test_a_wall_widens_only_the_long_side_of_a_range():
+    """A wall makes a range long, never short. Through a wall (long-side sigma 0.84 m, 0.3 m
+    expected excess), a range 1 m short pulls the state as a line-of-sight one does; one long
+    by less than its excess is where it should be and moves nothing; one 2 m long pulls less."""
+    cfg = UwbConfig()
+    x, P = np.array([10.0, 8.0, 0, 1, 0, 0]), np.eye(6) * 4.0
+    pred, _ = predict_ranges(10.0, 8.0, ANCHORS, cfg.tag_height)
+    gate = np.full(4, 10.0)
+    clear, wall = np.full(4, 0.12), np.array([0.84, 0.12, 0.12, 0.12])
+    excess = np.array([0.3, 0.0, 0.0, 0.0])
+    one = np.array([1.0, 0, 0, 0])
+    short = robust_range_update(x, P, pred - one, ANCHORS, wall, cfg, gate, 2, None, clear, excess)
+    los = robust_range_update(x, P, pred - one, ANCHORS, clear, cfg, gate, 2)
+    assert np.allclose(short.x, los.x) and np.allclose(short.P, los.P)
+    within = robust_range_update(x, P, pred + 0.2 * one, ANCHORS, wall, cfg, gate, 2, None, clear, excess)
+    assert np.allclose(within.x, x)
+    far = robust_range_update(x, P, pred + 2.0 * one, ANCHORS, wall, cfg, gate, 2, None, clear, excess)
+    assert 0.0 < np.hypot(*(far.x - x)[:2]) < 0.5 * np.hypot(*(short.x - x)[:2])
+    # From the street the same set is one-sided, the wall's sigma on its short side too.
+    street = wall_range_update(x, P, pred - one, ANCHORS, wall, clear, excess, cfg, gate, 2, True)
+    bound = robust_range_update(x, P, pred - one - excess, ANCHORS, wall, cfg, gate, 2, np.ones(4, bool))
+    assert np.allclose(street.x, bound.x) and np.hypot(*(street.x - x)[:2]) < np.hypot(*(short.x - x)[:2])

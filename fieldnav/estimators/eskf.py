@@ -38,7 +38,7 @@ from fieldnav.sensing.uwb import (
     lasting,
     match_anchors,
     nlos_temper,
-    robust_range_update,
+    wall_range_update,
 )
 
 E, N, B, S, GE, GN = range(6)
@@ -362,18 +362,19 @@ class Eskf(FusedEstimator):
         e, n = float(self.x[E]), float(self.x[N])
         walls = self.set_walls(msg, r, a, e, n)
         clear, lasts = math.sqrt(self.shared.uwb_temper), math.sqrt(nlos_temper(dt, uc, self.shared.uwb_temper))
-        sig = [uc.sigma * (1.0 + self.shared.uwb_wall_factor * w) / (lasts if long else clear)
-               for w, long in zip(walls.tolist(), lasting(e, n, self.psi, a, walls))]
-        r0, r, gate = r, r - self.shared.uwb_wall_bias * walls, c.uwb_gate * (1.0 + walls)
+        temper = np.array([lasts if long else clear for long in lasting(e, n, self.psi, a, walls)])
+        gate = c.uwb_gate * (1.0 + walls)
         idx = [self.anchor_index[i] for i in ids]
-        sig = np.array(sig) * self.range_inflation(msg, idx, r0, a, uc.sigma * (1.0 + self.shared.uwb_wall_factor * walls), (e, n))
-        bound = np.full(len(r), self.outside(e, n))
-        upd = robust_range_update(self.x, self.P, r, a, sig, uc, gate, c.uwb_iterations, bound)
+        infl = self.range_inflation(msg, idx, r, a, uc.sigma * (1.0 + self.shared.uwb_wall_factor * walls), (e, n))
+        sig = uc.sigma * (1.0 + self.shared.uwb_wall_factor * walls) * infl / temper
+        outside = self.outside(e, n)
+        upd = wall_range_update(self.x, self.P, r, a, sig, uc.sigma * infl / temper, self.shared.uwb_wall_bias * walls,
+                                uc, gate, c.uwb_iterations, outside)
         if upd is None:
             self.stats["uwb_outliers"] += len(r)
             return [Gating(msg.t, self.name, "uwb", Decision.REJECTED, "every range is an outlier")]
         self.x, self.P = upd.x, upd.P
-        if not bound.any():  # ranges from the street, used one-sided, do not hold the state
+        if not outside:  # ranges from the street, used one-sided, do not hold the state
             self.relocator.agreed()
         self.stats["uwb_updates"] += 1
         n_used = int(np.count_nonzero(upd.used))

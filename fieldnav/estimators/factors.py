@@ -58,6 +58,30 @@ def range_bound_error(r: float):
     return error
 
 
+def range_split_error(r: float, excess: float, ratio: float):
+    """Custom factor on (Pose2, anchor Point2) for a horizontal range ``r`` through a wall, in
+    units of its long-side sigma: a wall makes a range long, never short. Longer than the
+    distance by more than the ``excess`` the wall is expected to add, the rest is the error;
+    shorter, the shortfall times ``ratio`` (long-side over short-side sigma); in between, none
+    (the split normal of :func:`fieldnav.sensing.uwb.robust_range_update`)."""
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
+        pose = v.atPose2(this.keys()[0])
+        anchor = v.atPoint2(this.keys()[1])
+        de, dn = pose.x() - anchor[0], pose.y() - anchor[1]
+        d = max(math.hypot(de, dn), 1e-3)
+        gain = ratio if d > r else (1.0 if d < r - excess else 0.0)
+        err = (d - r) * ratio if d > r else min(d - r + excess, 0.0)
+        if H is not None:
+            ue, un = gain * de / d, gain * dn / d
+            c, s = math.cos(pose.theta()), math.sin(pose.theta())
+            H[0] = np.array([[ue * c + un * s, -ue * s + un * c, 0.0]])
+            H[1] = np.array([[-ue, -un]])
+        return np.array([err])
+
+    return error
+
+
 def map_factor(mc: MapConstraint, key: int, x: float, y: float, cov: np.ndarray, sigma: float) -> gtsam.CustomFactor | None:
     """Feasibility penalty for a pose inside a forbidden building: a hinge on the half-plane
     a·p ≥ b of the façade it most probably lies outside of (``MapConstraint.constraint_for``).

@@ -37,13 +37,13 @@ import numpy as np
 from fieldnav.core.messages import Decision, Estimate, Gating, Motion, UwbPosition, UwbRanges
 from fieldnav.core.orientation import wrap
 from fieldnav.estimators.base import EnuFix, FusedEstimator, SharedConfig
-from fieldnav.estimators.factors import G, L, S, X, gm_factor, gnss_error, pdr_factor, range_bound_error
+from fieldnav.estimators.factors import G, L, S, X, gm_factor, gnss_error, pdr_factor, range_bound_error, range_split_error
 from fieldnav.estimators.gnss_policy import GnssModel, Start
 from fieldnav.sensing.uwb import (
     lasting,
     match_anchors,
     nlos_temper,
-    robust_range_update,
+    wall_range_update,
 )
 
 
@@ -391,12 +391,16 @@ class GraphBackend(FusedEstimator):
             for rng, dt in ([(float(np.median(ranges[j])), 1.0)] if grouped else zip(ranges[j], gaps[j])):
                 rr = max(rng - self.shared.uwb_wall_bias * w, 0.1)
                 temper = nlos_temper(dt, uc, self.shared.uwb_temper) if long else self.shared.uwb_temper
-                sigma = (learned[j] * shrink * uc.sigma * (1.0 + self.shared.uwb_wall_factor * w)
-                         * max(1.0, math.hypot(rr, dz) / max(rr, 0.5)) / math.sqrt(temper))
+                sigma = (learned[j] * shrink * uc.sigma * max(1.0, math.hypot(rr, dz) / max(rr, 0.5))
+                         / math.sqrt(temper))  # line of sight
+                long_sigma = sigma * (1.0 + self.shared.uwb_wall_factor * w)
                 noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(c.uwb_cauchy),
-                                                       gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+                                                       gtsam.noiseModel.Isotropic.Sigma(1, long_sigma))
                 if bound:
                     self.factors.add(gtsam.CustomFactor(noise, [X(k), L(j)], range_bound_error(rr)))
+                elif w:  # see uwb.wall_range_update: through a wall, short of it a range has its LOS sigma
+                    self.factors.add(gtsam.CustomFactor(noise, [X(k), L(j)],
+                                                        range_split_error(max(rng, 0.1), rng - rr, long_sigma / sigma)))
                 else:
                     self.factors.add(gtsam.RangeFactor2D(X(k), L(j), rr, noise))
                 self.stats["uwb_factors"] += 1
@@ -440,9 +444,8 @@ class GraphBackend(FusedEstimator):
         # Untempered (unlike the factors): the bridge lives for one step, and the node that
         # replaces it holds the same ranges as tempered factors.
         sig = infl * uc.sigma * (1.0 + self.shared.uwb_wall_factor * walls)
-        upd = robust_range_update(p, self._bP, r - self.shared.uwb_wall_bias * walls, a, sig, uc,
-                                  c.uwb_gate * (1.0 + walls), c.uwb_iterations,
-                                  np.full(len(r), self.outside(float(p[0]), float(p[1]))))
+        upd = wall_range_update(p, self._bP, r, a, sig, infl * uc.sigma, self.shared.uwb_wall_bias * walls, uc,
+                                c.uwb_gate * (1.0 + walls), c.uwb_iterations, self.outside(float(p[0]), float(p[1])))
         if upd is not None:
             self._delta += upd.x - p
             self._bP = upd.P

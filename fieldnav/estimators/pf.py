@@ -344,8 +344,12 @@ class ParticleFilter(FusedEstimator):
         me, mn = self._mean()
         walls = self.walls_to(me, mn, a)
         sig = self.ucfg.sigma * (1.0 + self.shared.uwb_wall_factor * walls)
-        sig = sig * self.range_inflation(msg, [self.anchor_index[i] for i in ids], r, a, sig, (me, mn))
-        mix = self._range_mixture(r - self.shared.uwb_wall_bias * walls, a, sig, self.outside(me, mn))
+        infl = self.range_inflation(msg, [self.anchor_index[i] for i in ids], r, a, sig, (me, mn))
+        excess = self.shared.uwb_wall_bias * walls
+        if self.outside(me, mn):  # see uwb.wall_range_update
+            mix = self._range_mixture(r - excess, a, sig * infl, sig * infl, np.zeros(len(r)), True)
+        else:
+            mix = self._range_mixture(r, a, sig * infl, self.ucfg.sigma * infl, excess, False)
         # Clear ranges count uwb_temper each (uwb_every sets in one), ranges through a wall or the
         # wearer's torso less (their error lasts: uwb.nlos_temper); one log per kind.
         facing = self.psi - float(self.w @ self.b) if math.isfinite(self.psi) else float("nan")
@@ -365,21 +369,30 @@ class ParticleFilter(FusedEstimator):
         self._maybe_resample()
         return out
 
-    def _range_mixture(self, r: np.ndarray, a: np.ndarray, sig: np.ndarray, outside: bool) -> np.ndarray:
-        """Each range's likelihood at each particle, (k, N): a Gaussian core, an exponential NLOS
-        tail on the long side, a uniform outlier floor over 30 m. ``outside``: through the
-        building's envelope a range is an upper bound only. One row per anchor: along the
-        particles numpy runs two to three times faster than across a (N, k) layout's short rows."""
+    def _range_mixture(self, r: np.ndarray, a: np.ndarray, sig: np.ndarray, short: np.ndarray,
+                       excess: np.ndarray, outside: bool) -> np.ndarray:
+        """Each range's likelihood at each particle, (k, N): a split Gaussian core (``short``
+        sigma below the prediction, ``sig`` beyond the ``excess`` a wall is expected to add, flat
+        in between: see uwb.wall_range_update), an exponential NLOS tail beyond the excess, a uniform
+        outlier floor over 30 m. The core keeps the height of a plain ``sig`` Gaussian, so the
+        NLOS tail weighs against it as before (a split normal's own normalisation raises the
+        core and leaves NLOS ranges too little room: docs/RESULTS.md). ``outside``: through the
+        building's envelope a range is an upper bound only. One model for the whole cloud,
+        chosen at its mean: at a particle outside, one-sided ranges fit every long range best,
+        and a cloud straddling the envelope left the building for that.
+        One row per anchor: along the particles numpy runs two to three times faster than across
+        a (N, k) layout's short rows."""
         c = self.cfg
         dx = self.p[:, 0] - a[:, 0, None]
         dy = self.p[:, 1] - a[:, 1, None]
         res = r[:, None] - np.sqrt(dx * dx + dy * dy + ((self.ucfg.tag_height - a[:, 2]) ** 2)[:, None])  # measured − predicted
         if outside:
             res = np.minimum(res, 0.0)
+        long = res - excess[:, None]
+        u = np.where(res < 0.0, res / short[:, None], np.maximum(long, 0.0) / sig[:, None])
         lam = 1.0 / c.uwb_nlos_mean
-        u = res / sig[:, None]
         mix = np.exp(-0.5 * u * u) * ((1 - c.uwb_nlos - c.uwb_outlier) / (sig * math.sqrt(2 * math.pi)))[:, None]
-        mix += np.exp(-lam * np.maximum(res, 0.0)) * (res > 0) * (c.uwb_nlos * lam)
+        mix += np.exp(-lam * np.maximum(long, 0.0)) * (long > 0) * (c.uwb_nlos * lam)
         mix += c.uwb_outlier / 30.0
         return mix
 

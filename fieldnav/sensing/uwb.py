@@ -173,7 +173,8 @@ class RangeUpdate:
 
 def robust_range_update(x: np.ndarray, P: np.ndarray, r: np.ndarray, a: np.ndarray, sigma: np.ndarray,
                         cfg: UwbConfig, gate: np.ndarray, iterations: int = 2,
-                        bound: np.ndarray | None = None) -> RangeUpdate | None:
+                        bound: np.ndarray | None = None, short: np.ndarray | None = None,
+                        excess: np.ndarray | None = None) -> RangeUpdate | None:
     """Tightly coupled, NLOS-robust Kalman update with a set of ranges, for any state whose first
     two components are the horizontal position (the ESKF's six, the FGO's two-state bridge).
 
@@ -181,7 +182,11 @@ def robust_range_update(x: np.ndarray, P: np.ndarray, r: np.ndarray, a: np.ndarr
     sigma, so a long NLOS range is down-weighted rather than trusted or thrown away; ranges
     farther than ``gate`` (m, per range) from the prediction are left out. A range flagged in
     ``bound`` only bounds the distance from above (:func:`one_sided`): longer than predicted, it
-    has no weight.
+    has no weight. A wall makes a range long, never short: ``excess`` (m, per range; default 0)
+    is the NLOS excess a range is expected to carry, ``short`` (m, per range; default ``sigma``)
+    the sigma of a range shorter than predicted. A range longer than predicted by more than its
+    excess has the rest as its residual, with ``sigma``; one shorter than predicted has its
+    shortfall, with ``short``; one in between is where it should be.
 
     Ranges observe only the position, so the update runs in information form on 2×2 blocks
     (push-through identity: Jᵀ(J P Jᵀ + R)⁻¹ = (I + A P)⁻¹ JᵀR⁻¹ with A = JᵀR⁻¹J) — no m×m
@@ -194,9 +199,12 @@ def robust_range_update(x: np.ndarray, P: np.ndarray, r: np.ndarray, a: np.ndarr
     p00, p01, p11 = float(P[0, 0]), float(P[0, 1]), float(P[1, 1])
     Pcol = P[:, :2]
     bound = np.zeros(len(r), bool) if bound is None else np.asarray(bound, bool)
+    sigma = np.asarray(sigma, float)
+    short = sigma if short is None else np.asarray(short, float)
+    excess = np.zeros(len(r)) if excess is None else np.asarray(excess, float)
     rows = list(zip(a[:, 0].tolist(), a[:, 1].tolist(), ((cfg.tag_height - a[:, 2]) ** 2).tolist(),
-                    np.asarray(r, float).tolist(), np.asarray(sigma, float).tolist(), np.asarray(gate, float).tolist(),
-                    bound.tolist()))
+                    np.asarray(r, float).tolist(), sigma.tolist(), short.tolist(), excess.tolist(),
+                    np.asarray(gate, float).tolist(), bound.tolist()))
     e, n = e0, n0
     used, weights = [False] * len(rows), [1.0] * len(rows)
     for _ in range(max(1, iterations)):
@@ -216,6 +224,22 @@ def robust_range_update(x: np.ndarray, P: np.ndarray, r: np.ndarray, a: np.ndarr
     return RangeUpdate(xi, 0.5 * (P_new + P_new.T), np.array(used), np.array(weights), float(nis))
 
 
+def wall_range_update(x: np.ndarray, P: np.ndarray, r: np.ndarray, a: np.ndarray, sig: np.ndarray,
+                      short: np.ndarray, excess: np.ndarray, cfg: UwbConfig, gate: np.ndarray,
+                      iterations: int, outside: bool) -> RangeUpdate | None:
+    """:func:`robust_range_update` of a set whose ranges cross walls the map knows of: ``sig``
+    the wall-widened sigmas, ``short`` the line-of-sight ones, ``excess`` what the walls are
+    expected to add (m, per range). Inside the allowed building a wall makes a range long,
+    never short: short of the prediction a range has its line-of-sight sigma, and up to its
+    excess beyond it no residual. From the street (``outside``: every range crosses the
+    envelope and is used one-sided) the few short ones are mostly gross outliers, which the
+    state's wide sigma there cannot tell apart: they keep the wall's sigma, with the excess
+    taken off the range."""
+    if outside:
+        return robust_range_update(x, P, r - excess, a, sig, cfg, gate, iterations, np.ones(len(r), bool))
+    return robust_range_update(x, P, r, a, sig, cfg, gate, iterations, None, short, excess)
+
+
 def _range_information(rows: list, at: tuple[float, float], x0: tuple[float, float],
                        p: tuple[float, float, float], cfg: UwbConfig, used: list, weights: list) -> tuple:
     """One IRLS pass of :func:`robust_range_update`: the ranges linearised at ``at`` (the prior
@@ -225,11 +249,12 @@ def _range_information(rows: list, at: tuple[float, float], x0: tuple[float, flo
     e0, n0 = x0
     p00, p01, p11 = p
     a00 = a01 = a11 = b0 = b1 = q = 0.0
-    for i, (ae, an, dz2, ri, si, gi, bi) in enumerate(rows):
+    for i, (ae, an, dz2, ri, sl, ss, xi, gi, bi) in enumerate(rows):
         de, dn = e - ae, n - an
         pred = math.sqrt(de * de + dn * dn + dz2)
         je, jn = de / max(pred, 1e-3), dn / max(pred, 1e-3)
         res = ri - pred
+        res, si = (res, ss) if res <= 0.0 else (max(res - xi, 0.0), sl)
         s_inn = math.sqrt(je * je * p00 + 2.0 * je * jn * p01 + jn * jn * p11 + si * si)
         weights[i] = w = 0.0 if bi and res > 0.0 else range_weight(res / s_inn, cfg)
         used[i] = abs(res) < gi
