@@ -48,7 +48,7 @@ class SharedConfig:
     scale_rw: float = 0.01  # step scale's drift per sqrt(minute)
     init_scale_sd: float = 0.12  # the default K against this walker's
     uwb: UwbConfig = field(default_factory=UwbConfig)  # the ranges' model (noise, NLOS, tag height)
-    uwb_wall_factor: float = 6.0  # range sigma grows by this per wall the map puts in the way
+    uwb_wall_factor: float = 6.0  # range sigma (its long side inside) grows by this per wall in the way
     uwb_wall_bias: float = 0.3  # m a range is expected to be long per wall in its way (NLOS)
     # 10 Hz ranges are not independent: their errors (NLOS above all) last longer than the 0.1 s
     # between sets, so each counts this much. A range through a wall or the wearer's torso counts
