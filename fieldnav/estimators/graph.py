@@ -400,7 +400,7 @@ class GraphBackend(FusedEstimator):
                     self.factors.add(gtsam.CustomFactor(noise, [X(k), L(j)], range_bound_error(rr)))
                 elif w:  # see uwb.wall_range_update: through a wall, short of it a range has its LOS sigma
                     self.factors.add(gtsam.CustomFactor(noise, [X(k), L(j)],
-                                                        range_split_error(max(rng, 0.1), rng - rr, long_sigma / sigma)))
+                                                        range_split_error(max(rng, 0.1), max(rng - rr, 0.0), long_sigma / sigma)))
                 else:
                     self.factors.add(gtsam.RangeFactor2D(X(k), L(j), rr, noise))
                 self.stats["uwb_factors"] += 1

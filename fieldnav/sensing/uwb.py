@@ -181,12 +181,16 @@ def robust_range_update(x: np.ndarray, P: np.ndarray, r: np.ndarray, a: np.ndarr
     Iterated (relinearised at the updated position) with IRLS weights from the innovation
     sigma, so a long NLOS range is down-weighted rather than trusted or thrown away; ranges
     farther than ``gate`` (m, per range) from the prediction are left out. A range flagged in
-    ``bound`` only bounds the distance from above (:func:`one_sided`): longer than predicted, it
-    has no weight. A wall makes a range long, never short: ``excess`` (m, per range; default 0)
-    is the NLOS excess a range is expected to carry, ``short`` (m, per range; default ``sigma``)
-    the sigma of a range shorter than predicted. A range longer than predicted by more than its
-    excess has the rest as its residual, with ``sigma``; one shorter than predicted has its
-    shortfall, with ``short``; one in between is where it should be.
+    ``bound`` only bounds the distance from above: longer than predicted, it has no weight. A
+    wall makes a range long, never short: ``excess`` (m, per range; default 0) is the NLOS
+    excess a range is expected to carry, ``short`` (m, per range; default ``sigma``) the sigma
+    of a range shorter than predicted. A range longer than predicted by more than its excess
+    has the rest as its residual, with ``sigma``; one shorter than predicted has its shortfall,
+    with ``short``; one in between has a zero residual, still with ``sigma``'s information: a
+    Kalman update needs a Gaussian, and the one nearest a flat top a few decimetres wide on
+    shoulders of ``sigma`` is about that wide. (The FGO's factor,
+    :func:`fieldnav.estimators.factors.range_split_error`, is flat there: its solver needs no
+    Gaussian.)
 
     Ranges observe only the position, so the update runs in information form on 2×2 blocks
     (push-through identity: Jᵀ(J P Jᵀ + R)⁻¹ = (I + A P)⁻¹ JᵀR⁻¹ with A = JᵀR⁻¹J) — no m×m
