@@ -365,8 +365,9 @@ class Eskf(FusedEstimator):
         temper = np.array([lasts if long else clear for long in lasting(e, n, self.psi, a, walls)])
         gate = c.uwb_gate * (1.0 + walls)
         idx = [self.anchor_index[i] for i in ids]
-        infl = self.range_inflation(msg, idx, r, a, uc.sigma * (1.0 + self.shared.uwb_wall_factor * walls), (e, n))
-        sig = uc.sigma * (1.0 + self.shared.uwb_wall_factor * walls) * infl / temper
+        wall_sigma = uc.sigma * (1.0 + self.shared.uwb_wall_factor * walls)
+        infl = self.range_inflation(msg, idx, r, a, wall_sigma, (e, n))
+        sig = wall_sigma * infl / temper
         outside = self.outside(e, n)
         upd = wall_range_update(self.x, self.P, r, a, sig, uc.sigma * infl / temper, self.shared.uwb_wall_bias * walls,
                                 uc, gate, c.uwb_iterations, outside)

@@ -345,11 +345,8 @@ class ParticleFilter(FusedEstimator):
         walls = self.walls_to(me, mn, a)
         sig = self.ucfg.sigma * (1.0 + self.shared.uwb_wall_factor * walls)
         infl = self.range_inflation(msg, [self.anchor_index[i] for i in ids], r, a, sig, (me, mn))
-        excess = self.shared.uwb_wall_bias * walls
-        if self.outside(me, mn):  # see uwb.wall_range_update
-            mix = self._range_mixture(r - excess, a, sig * infl, sig * infl, np.zeros(len(r)), True)
-        else:
-            mix = self._range_mixture(r, a, sig * infl, self.ucfg.sigma * infl, excess, False)
+        mix = self._range_mixture(r, a, sig * infl, self.ucfg.sigma * infl, self.shared.uwb_wall_bias * walls,
+                                  self.outside(me, mn))
         # Clear ranges count uwb_temper each (uwb_every sets in one), ranges through a wall or the
         # wearer's torso less (their error lasts: uwb.nlos_temper); one log per kind.
         facing = self.psi - float(self.w @ self.b) if math.isfinite(self.psi) else float("nan")
@@ -377,12 +374,15 @@ class ParticleFilter(FusedEstimator):
         outlier floor over 30 m. The core keeps the height of a plain ``sig`` Gaussian, so the
         NLOS tail weighs against it as before (a split normal's own normalisation raises the
         core and leaves NLOS ranges too little room: docs/RESULTS.md). ``outside``: through the
-        building's envelope a range is an upper bound only. One model for the whole cloud,
+        building's envelope a range less its excess is an upper bound only, with ``sig``
+        (as :func:`fieldnav.sensing.uwb.wall_range_update` has it). One model for the whole cloud,
         chosen at its mean: at a particle outside, one-sided ranges fit every long range best,
         and a cloud straddling the envelope left the building for that.
         One row per anchor: along the particles numpy runs two to three times faster than across
         a (N, k) layout's short rows."""
         c = self.cfg
+        if outside:
+            r, short, excess = r - excess, sig, np.zeros(len(r))
         dx = self.p[:, 0] - a[:, 0, None]
         dy = self.p[:, 1] - a[:, 1, None]
         res = r[:, None] - np.sqrt(dx * dx + dy * dy + ((self.ucfg.tag_height - a[:, 2]) ** 2)[:, None])  # measured − predicted
