@@ -1131,6 +1131,28 @@ def test_a_restart_after_a_jump_is_not_called_off_by_agreeing_fixes():
         assert r.starter is None
 
 
+def test_a_restart_the_state_has_since_been_held_away_from_is_dropped():
+    """A re-acquisition committed at a jump outdoors that finds no consistent window before the
+    walker goes in must not fire there minutes later on indoor multipath: held (indoors, or
+    ranges from inside) for ``reacquire_after`` seconds, it is dropped. Not held, it runs on
+    to its start."""
+    from fieldnav.estimators.gnss_policy import GnssGuard, GnssModel, Relocator
+
+    model = GnssModel()
+    for held in (True, False):
+        r = Relocator(model, GnssGuard(model, None), has_anchors=False)
+        r.restart(0.0, 0.0, 0.0)
+        def here(t, held=held):
+            return None if held else (0.0, 0.0, 1.0)
+        t, rng = 0.0, np.random.default_rng(0)
+        for k in range(200):  # 40 s of fixes scattered over 60 m: no consistent window
+            t = 0.2 * (k + 1)
+            assert r.offer(t, *rng.uniform(-30.0, 30.0, 2), here) is None
+        assert (r.starter is None) == held
+        starts = [r.offer(t + 0.2 * k, 0.0, 0.0, here) for k in range(1, 60)]
+        assert any(s is not None for s in starts) == (not held)
+
+
 def test_eskf_indoors_a_jump_to_more_satellites_does_not_commit_a_restart(demo_map):
     """Inside the Lab a jump says little about the state: the satellite test's restart is held
     (the ranges' agreement calls it off), as in the FGO; outside it runs to its window's end."""

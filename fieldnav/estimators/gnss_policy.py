@@ -606,6 +606,7 @@ class Relocator:
         self._off_consensus = 0  # fits in a row the state was far from
         self.widen_consensus: tuple[float, float] | None = None  # (t, per-axis variance) the consensus shows
         self.widen_lost: tuple[float, float] | None = None  # (t, per-axis variance) see lost
+        self._held_from: float | None = None  # since when the state is held while a re-acquisition collects
 
     def rejected(self, t: float, e: float, n: float, held: bool) -> str:
         """A fix (raw e, n) was refused. Returns a note for the gating record when the state is
@@ -669,6 +670,21 @@ class Relocator:
     def _done(self) -> None:
         self.since = self.starter = self.widen = self.widen_consensus = self.widen_lost = None
         self._committed = False
+        self._held_from = None
+
+    def _held_long(self, t: float, here: Callable[[float], tuple[float, float, float] | None] | None) -> bool:
+        """Whether the state has been held (``here(t)`` None: indoors, or ranges from inside
+        holding it) for ``reacquire_after`` seconds while a re-acquisition collects fixes. Then
+        the walker has walked in since the jump the re-acquisition was for, and a start from
+        the fixes there, minutes later, would throw a state the ranges hold out of the
+        building: one committed at a jump outdoors completed minutes later, indoors, on a
+        window of consistent multipath 100 m off (docs/RESULTS.md, session 28)."""
+        if here is None or here(t) is not None:
+            self._held_from = None
+            return False
+        if self._held_from is None:
+            self._held_from = t
+        return t - self._held_from > self.model.reacquire_after
 
     def motion(self, m: Motion) -> None:
         if self.starter is not None:
@@ -685,6 +701,9 @@ class Relocator:
         if self.guard.off_track:
             return None
         if self.starter is not None:
+            if self._held_long(t, here):
+                self._done()
+                return None
             st, _ = self.starter.gnss(t, e, n)
             if st is not None:
                 self._done()
