@@ -1469,3 +1469,24 @@ def test_a_start_from_fixes_shares_their_correlated_error_with_the_fixes_after_i
     assert f.P[0, GE] == f.P[1, GN] == pytest.approx(-st.gnss_cov)
     assert f.P[GE, GE] == pytest.approx(m.bias_sd**2)
     assert np.all(np.linalg.eigvalsh(f.P) > 0)
+
+
+def test_pf_reseed_keeps_the_calibration_it_had_learned_and_its_starter_keeps_walking():
+    """A cloud re-seeded after it was lost keeps the heading bias and step scale its particles
+    had learned (a short window's start has none: bias 0, scale 1), unless the start found them
+    over minutes of fixes; and while a re-seed is pending, its starter's track follows the walk
+    (fitted onto a track that stood still, the coming fixes of a walker put the start behind)."""
+    from fieldnav.estimators.pf import ParticleFilter, PfConfig
+
+    pf = ParticleFilter(config=PfConfig(n=400))
+    pf._start(Start(0.0, 0.0, 0.0, 1.0))
+    pf.b[:], pf.s[:] = 0.1, 0.93
+    pf._relocate(Start(1.0, 5.0, 5.0, 1.0))
+    assert np.allclose(pf.b, 0.1) and np.allclose(pf.s, 0.93)
+    assert abs(float(np.mean(pf.p[:, 0])) - 5.0) < 0.3
+    pf._relocate(Start(2.0, 5.0, 5.0, 1.0, bias=0.02, scale=0.95, calibrated=True))
+    assert abs(float(np.mean(pf.b)) - 0.02) < 0.05 and float(np.std(pf.b)) > 0.1
+    before = pf.starter.pdr.copy()
+    pf._pending_reseed = True
+    pf.motion(Motion(3.0, 0.7, 0.0))
+    assert pf.starter.pdr[1] - before[1] > 0.6

@@ -94,11 +94,23 @@ class ParticleFilter(FusedEstimator):
                       "lost_measurements": 0}
 
     # ------------------------------------------------------------------------ start and time
-    def _seed(self, st: Start) -> list[Gating]:
+    def _seed(self, st: Start, again: bool = False) -> list[Gating]:
+        """The cloud around a start. ``again``: a re-seed of a cloud that was lost — its
+        particles keep the heading bias and step scale they had learned (drawn by weight),
+        unless the start found them over minutes of fixes (the walked track's consensus), as
+        the ESKF's and the FGO's re-acquisitions keep theirs. Drawn afresh around a short
+        window's fit (no rotation, scale 1 under 8 m of track), a re-seeded cloud forgot the
+        walker's calibration and walked off again."""
         c, n = self.cfg, self.cfg.n
         self.p = np.array([st.e, st.n]) + self.rng.normal(0, st.sd, (n, 2))
-        self.b = st.bias + self.rng.normal(0, self.shared.init_heading_sd, n)
-        self.s = st.scale + self.rng.normal(0, self.shared.init_scale_sd, n)
+        if again and self.initialised and not st.calibrated:
+            cum = np.cumsum(self.w)
+            cum[-1] = 1.0
+            idx = np.searchsorted(cum, (self.rng.random() + np.arange(n)) / n)
+            self.b, self.s = self.b[idx], self.s[idx]
+        else:
+            self.b = st.bias + self.rng.normal(0, self.shared.init_heading_sd, n)
+            self.s = st.scale + self.rng.normal(0, self.shared.init_scale_sd, n)
         self.g = np.zeros((n, 2))
         self.g_var = c.gnss.bias_sd**2
         self._p_step = self.p.copy()  # where each particle's current step began
@@ -115,7 +127,7 @@ class ParticleFilter(FusedEstimator):
 
     def _relocate(self, st: Start) -> list[Gating]:
         self.stats["reseeds"] += 1
-        return self._seed(st)
+        return self._seed(st, again=True)
 
     def _advance(self, t: float) -> None:
         if not self.initialised:
@@ -139,8 +151,9 @@ class ParticleFilter(FusedEstimator):
         self.guard.walked(m)
         self.relocator.motion(m)
         self._advance(m.t)
+        if not self.initialised or self._pending_reseed:
+            self.starter.motion(m)  # a pending re-seed fits the coming fixes onto the walk too
         if not self.initialised:
-            self.starter.motion(m)
             return []
         c, n = self.cfg, self.cfg.n
         if not m.step_end:
@@ -220,7 +233,7 @@ class ParticleFilter(FusedEstimator):
         start = self.relocator.offer(t, fix.e, fix.n, self.integrity_here)
         if start is not None:
             self.stats["reseeds"] += 1
-            return self._seed(start)
+            return self._seed(start, again=True)
         me, mn = self._mean()
         out, e, n, scale, usable = self.map_fix(t, fix.e, fix.n)
         if not usable:
@@ -278,10 +291,11 @@ class ParticleFilter(FusedEstimator):
         start, why = self.starter.gnss(fix.t, fix.e, fix.n)
         if start is None:
             return [Gating(fix.t, self.name, "gnss", Decision.REJECTED, why)]
-        if self._pending_reseed:
+        again = self._pending_reseed
+        if again:
             self.stats["reseeds"] += 1
             self._pending_reseed = False
-        return self._seed(start) + self.catch_up(fix.t)
+        return self._seed(start, again) + self.catch_up(fix.t)
 
     def _weigh_fix(self, t: float, e: float, n: float, sigma: float, nu: np.ndarray,
                    mean: tuple[float, float]) -> Gating:
@@ -332,10 +346,11 @@ class ParticleFilter(FusedEstimator):
             if st is None:
                 self.hold_uwb(msg)
                 return []
-            if self._pending_reseed:
+            again = self._pending_reseed
+            if again:
                 self.stats["reseeds"] += 1
                 self._pending_reseed = False
-            return self._seed(st)
+            return self._seed(st, again)
         c = self.cfg
         self._uwb_seen += 1
         if (self._uwb_seen - 1) % c.uwb_every:
