@@ -275,8 +275,10 @@ class Eskf(FusedEstimator):
 
     def _relocate(self, st: Start) -> list[Gating]:
         """Re-acquire a lost state at a new start: the position is replaced (and forgets its
-        correlations), heading bias and step scale are kept unless the start found them over
-        minutes of fixes (the walked track's consensus), the GNSS error starts afresh."""
+        correlations), heading bias and step scale are kept, at no better than their prior's
+        sigma (:meth:`_doubt_calibration`), unless the start found them over minutes of fixes
+        (the walked track's consensus); the GNSS error starts afresh. The operator's known
+        start (``begin``) keeps them as they are: the state was moved, not found lost."""
         d = math.hypot(st.e - self.x[E], st.n - self.x[N])
         self._prev = None  # where it was is no guide to which side of a wall it is
         self.guard.reset_jump()
@@ -287,6 +289,8 @@ class Eskf(FusedEstimator):
         self.P[E, E] = self.P[N, N] = st.sd**2
         if st.calibrated:  # minutes of fixes found them: what the state held led it off
             self._recalibrate(st)
+        elif st.source != "start":
+            self._doubt_calibration()
         if self.cfg.gnss_bias:
             self.x[GE:] = 0.0
             self.P[GE:, :] = 0.0
@@ -331,6 +335,19 @@ class Eskf(FusedEstimator):
             H[k, i] = 1.0
             z.append(wrap(theta - self.x[B]) if i == B else scale - self.x[S])
         self._update(np.array(z), H, np.eye(len(rows)) * (sd * sd * cons.fits_per_window))
+
+    def _doubt_calibration(self) -> None:
+        """A lost state's heading bias and step scale are kept (a short window of fixes does
+        not find them) but at no better than their prior's sigma: while the state was off, the
+        offset the fixes showed went partly into them — a state 8 m off after a start in
+        multipath turned its bias 9° the wrong way, then took 90 s of clean fixes to unlearn it.
+        Uncorrelated from the rest, so the fixes after the re-acquisition teach them afresh."""
+        sh = self.shared
+        for i, on, sd in ((B, self.cfg.heading_bias, sh.init_heading_sd), (S, self.cfg.step_scale, sh.init_scale_sd)):
+            if on and self.P[i, i] < sd * sd:
+                self.P[i, :] = 0.0
+                self.P[:, i] = 0.0
+                self.P[i, i] = sd * sd
 
     def _recalibrate(self, st: Start) -> None:
         sh = self.shared
