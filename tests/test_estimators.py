@@ -587,6 +587,26 @@ def test_eskf_lost_state_reacquires_from_a_window_of_fixes(demo_map):
     assert math.hypot(f.x[0] - 15.0, f.x[1] + 22.0) < 1.5
 
 
+def test_eskf_reacquired_state_doubts_the_calibration_it_learned_while_lost():
+    """A re-acquired state keeps its heading bias and step scale, but at no better than their
+    prior's sigma and uncorrelated from the rest (what it learned while off is suspect); the
+    consensus's calibration replaces them; the operator's known start keeps them as they were."""
+    from fieldnav.estimators.eskf import B, S
+
+    f = Eskf()
+    sh = f.shared
+    for source, calibrated, bias_sd in (("gnss", False, sh.init_heading_sd), ("gnss", True, sh.init_heading_sd),
+                                        ("start", False, math.radians(1.0))):
+        f._init(0.0, 0.0, 0.0, 0.5)
+        f.x[B], f.x[S] = 0.1, 0.93
+        f.P[B, B], f.P[S, S] = math.radians(1.0) ** 2, 0.01**2
+        f.P[B, S] = f.P[S, B] = 1e-5
+        f._relocate(Start(1.0, 5.0, 5.0, 1.0, bias=0.02, scale=0.97, source=source, calibrated=calibrated))
+        assert math.isclose(math.sqrt(f.P[B, B]), bias_sd)
+        assert math.isclose(f.x[B], 0.02 if calibrated else 0.1) and math.isclose(f.x[S], 0.97 if calibrated else 0.93)
+        assert (f.P[B, S] == 0.0) == (source == "gnss")
+
+
 def test_fgo_walking_into_a_wall_lets_the_held_back_fixes_in(demo_map):
     """Steps that keep taking the nodes into the West hall (the map pushing them back each
     time) end a multipath "jump" that was holding the fixes back: the state is what is wrong."""
