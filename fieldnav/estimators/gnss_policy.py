@@ -617,7 +617,7 @@ class Relocator:
         self.refused(t)
         if self.starter is not None or held or t - self.since <= self.model.reacquire_after:
             return ""
-        self.starter = Starter(self.model, self.guard, self.has_anchors, self.ucfg)
+        self.starter, self._held_from = Starter(self.model, self.guard, self.has_anchors, self.ucfg), None
         self.starter.gnss(t, e, n)
         return "; lost for long: re-acquiring from the coming fixes"
 
@@ -638,7 +638,7 @@ class Relocator:
         (docs/RESULTS.md, sessions 16 and 17). The state at ``at`` reports itself lost until the
         new start (:meth:`lost`)."""
         if self.starter is None:
-            self.starter = Starter(self.model, self.guard, self.has_anchors, self.ucfg)
+            self.starter, self._held_from = Starter(self.model, self.guard, self.has_anchors, self.ucfg), None
             self.starter.gnss(t, e, n)
         self._committed = not held
         if held:
@@ -665,7 +665,7 @@ class Relocator:
         """A fix (or UWB) agreed with the state: it is not lost."""
         self.since = None
         if not self._committed:
-            self.starter = self.widen_lost = None
+            self.starter = self.widen_lost = self._held_from = None
 
     def _done(self) -> None:
         self.since = self.starter = self.widen = self.widen_consensus = self.widen_lost = None
@@ -695,8 +695,8 @@ class Relocator:
               here: Callable[[float], tuple[float, float, float] | None] | None = None) -> Start | None:
         """Every raw fix; a new start once a window is long and consistent — while collecting
         for a lost state, or when the monitor finds the state (``here(t)``: e, n and per-axis
-        variance, None when UWB or the building holds it; asked only when a window is complete,
-        not at every fix) far from its windows. Fixes off the walked track's consensus are
+        variance, None when UWB or the building holds it; asked when a window is complete, and
+        at every fix while a re-acquisition collects, :meth:`_held_long`) far from its windows. Fixes off the walked track's consensus are
         left out of both."""
         if self.guard.off_track:
             return None

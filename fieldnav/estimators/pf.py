@@ -98,9 +98,9 @@ class ParticleFilter(FusedEstimator):
         """The cloud around a start. ``again``: a re-seed of a cloud that was lost — its
         particles keep the heading bias and step scale they had learned (drawn by weight),
         unless the start found them over minutes of fixes (the walked track's consensus), as
-        the ESKF's and the FGO's re-acquisitions keep theirs. Drawn afresh around a short
-        window's fit (no rotation, scale 1 under 8 m of track), a re-seeded cloud forgot the
-        walker's calibration and walked off again."""
+        the ESKF keeps its values (at its prior's sigma); the FGO takes the start's fit instead.
+        Drawn afresh around a short window's fit here, re-seeds cost the PF more on the
+        development worlds (docs/RESULTS.md, session 28)."""
         c, n = self.cfg, self.cfg.n
         self.p = np.array([st.e, st.n]) + self.rng.normal(0, st.sd, (n, 2))
         if again and self.initialised and not st.calibrated:
@@ -117,6 +117,7 @@ class ParticleFilter(FusedEstimator):
         self._uniform()
         self.t = st.t
         self.initialised = True
+        self._pending_reseed = False  # the operator's known start while a re-seed was pending ends it too
         self._lost = 0
         self.relocator.found()
         self._apply_map()
