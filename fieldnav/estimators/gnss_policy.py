@@ -696,8 +696,8 @@ class Relocator:
         """Every raw fix; a new start once a window is long and consistent — while collecting
         for a lost state, or when the monitor finds the state (``here(t)``: e, n and per-axis
         variance, None when UWB or the building holds it; asked when a window is complete, and
-        at every fix while a re-acquisition collects, :meth:`_held_long`) far from its windows. Fixes off the walked track's consensus are
-        left out of both."""
+        at every fix while a re-acquisition collects, :meth:`_held_long`) far from its windows.
+        Fixes off the walked track's consensus are left out of both."""
         if self.guard.off_track:
             return None
         if self.starter is not None:

@@ -103,10 +103,8 @@ class ParticleFilter(FusedEstimator):
         development worlds (docs/RESULTS.md, session 28)."""
         c, n = self.cfg, self.cfg.n
         self.p = np.array([st.e, st.n]) + self.rng.normal(0, st.sd, (n, 2))
-        if again and self.initialised and not st.calibrated:
-            cum = np.cumsum(self.w)
-            cum[-1] = 1.0
-            idx = np.searchsorted(cum, (self.rng.random() + np.arange(n)) / n)
+        if again and not st.calibrated:
+            idx = self._systematic()
             self.b, self.s = self.b[idx], self.s[idx]
         else:
             self.b = st.bias + self.rng.normal(0, self.shared.init_heading_sd, n)
@@ -295,7 +293,6 @@ class ParticleFilter(FusedEstimator):
         again = self._pending_reseed
         if again:
             self.stats["reseeds"] += 1
-            self._pending_reseed = False
         return self._seed(start, again) + self.catch_up(fix.t)
 
     def _weigh_fix(self, t: float, e: float, n: float, sigma: float, nu: np.ndarray,
@@ -350,7 +347,6 @@ class ParticleFilter(FusedEstimator):
             again = self._pending_reseed
             if again:
                 self.stats["reseeds"] += 1
-                self._pending_reseed = False
             return self._seed(st, again)
         c = self.cfg
         self._uwb_seen += 1
@@ -457,9 +453,7 @@ class ParticleFilter(FusedEstimator):
         n = self.cfg.n
         if ess >= self.cfg.ess_threshold * n:
             return
-        cum = np.cumsum(w)
-        cum[-1] = 1.0
-        idx = np.searchsorted(cum, (self.rng.random() + np.arange(n)) / n)
+        idx = self._systematic()
         c = self.cfg
         self.p = self._resampled_positions(idx, ess)
         self.b = self.b[idx] + self.rng.normal(0, c.roughen_bias, n)
@@ -472,6 +466,13 @@ class ParticleFilter(FusedEstimator):
         self._p_step = self._p_step[idx]
         self._uniform()
         self.stats["resamples"] += 1
+
+    def _systematic(self) -> np.ndarray:
+        """Systematic resampling: the indices of n particles drawn by weight."""
+        n = self.cfg.n
+        cum = np.cumsum(self.w)
+        cum[-1] = 1.0
+        return np.searchsorted(cum, (self.rng.random() + np.arange(n)) / n)
 
     def _resampled_positions(self, idx: np.ndarray, ess: float) -> np.ndarray:
         """The resampled particles' positions, roughened by ``roughen``. After an update that
