@@ -1282,6 +1282,28 @@ def test_range_sets_far_from_the_state_widen_what_it_reports():
 
 
 
+def test_ranges_from_the_street_shorter_than_the_state_allows_widen_what_it_reports():
+    """From outside the allowed building a range bounds the distance to its anchor: one anchor
+    3 m closer than the state puts it, in every set of a second, shows the state at least that
+    far off; one short range in one set (a gross outlier), or the state inside, shows nothing."""
+    from fieldnav.estimators.base import BOUND_MARGIN
+    from fieldnav.sensing.uwb import predict_ranges
+
+    anchors = np.array([[10.0, 0.0, 2.0], [0.0, 10.0, 2.0], [-10.0, 0.0, 2.0], [0.0, -10.0, 2.0]])
+    want = (3.0 - BOUND_MARGIN * Eskf().ucfg.sigma) ** 2
+    for outside, short_sets, expect in ((True, range(10), want), (True, (4,), 0.0), (False, range(10), 0.0)):
+        f = Eskf()
+        f.outside = lambda e, n, out=outside: out
+        pred, _ = predict_ranges(0.0, 0.0, anchors, f.ucfg.tag_height)
+        for k in range(10):
+            r = pred + 0.5  # long, as through the envelope: no bound is broken ...
+            if k in short_sets:
+                r[0] = pred[0] - 3.0  # ... but this one
+            f.note_bounds(0.1 * k, (0.0, 0.0), [0, 1, 2, 3], r, anchors)
+        assert f.bound_widening(0.95) == pytest.approx(expect)
+        assert f.bound_widening(2.5) == 0.0  # the ranges have stopped: it holds FLOOR_HOLD s
+
+
 def _episode_walk(est_list, seed=3, clean=150.0, episode=60.0, after=60.0, offset=15.0):
     """A winding walk in the open at 2 steps/s with 5 Hz fixes (white 0.7 m), PDR 5° off and
     6 % long; from ``clean`` s on, ``episode`` s of façade multipath hold every fix ``offset`` m

@@ -34,6 +34,8 @@ HOLD_UWB = 0.3  # s: how old a range set may be to join a GNSS start (tags range
 FLOOR_HOLD = 1.0  # s a range set's covariance floor holds (tags range at ≥ 4 Hz; see note_ranges)
 SET_WINDOW = 3.0  # s of range sets' own fixes that judge the state (see set_widening) ...
 SET_WIDEN = 2.8  # ... beyond this mean normalised distance (χ² at 0.99 over ~6 dof: NLOS lasts ~1 s)
+BOUND_MARGIN = 3.0  # range sigmas a range from the street may fall short of the state's before it counts ...
+BOUND_SETS = 4  # ... in each of at least this many of its ranges in the last FLOOR_HOLD s
 
 
 @dataclass
@@ -151,6 +153,7 @@ class FusedEstimator(Estimator):
         self.claimed_var = math.nan  # per-axis, of the last estimate before any widening (floored)
         self.relocator: Relocator | None = None  # set by a back-end that re-acquires a lost state
         self._set_gaps: deque[tuple[float, float, float]] = deque()  # (t, d², fix variance) see set_widening
+        self._bound_gaps: deque[tuple[float, list[int], np.ndarray]] = deque()  # (t, anchors, shortfalls m) see note_bounds
 
     def range_inflation(self, msg: UwbRanges, idx: list[int], r: np.ndarray, a: np.ndarray,
                         sigma: np.ndarray, at: tuple[float, float]) -> np.ndarray:
@@ -172,6 +175,7 @@ class FusedEstimator(Estimator):
                 self._uwb_inside = msg.t
         infl = self.range_noise.inflation(idx, sigma)
         self.note_ranges(msg.t, at, a, sigma * self.range_noise.inflation(idx, sigma, floor=True))
+        self.note_bounds(msg.t, at, idx, r, a)
         return infl if self.cfg.uwb_learn else np.ones(len(r))
 
     def _judge_set(self, t: float, fix, at: tuple[float, float]) -> None:
@@ -198,6 +202,39 @@ class FusedEstimator(Estimator):
         fv = sum(x[2] for x in q) / len(q)
         return 0.5 * d2 - fv if d2 > SET_WIDEN * 2.0 * (fv + claimed) else 0.0
 
+    def note_bounds(self, t: float, at: tuple[float, float], idx: list[int], r: np.ndarray, a: np.ndarray) -> None:
+        """Outside the allowed building a range only bounds the distance to its anchor (NLOS
+        makes ranges long, never short: :meth:`outside`), so a state farther from an anchor
+        than its range allows is at least that much off, whatever it claims. Each range's
+        shortfall, less ``BOUND_MARGIN`` range sigmas, is kept for ``FLOOR_HOLD`` s; an
+        anchor's least over that second (a gross outlier is one set's, a state off is every
+        set's), the largest over anchors, is a per-axis standard deviation the state reports
+        at least (:meth:`bound_widening`). A
+        walker gone in by a door while the state stayed at the façade (the receiver still
+        seeing the sky there) pulls it against the wall, where the bounds and the map squeezed
+        its covariance to decimetres while it was metres off."""
+        q = self._bound_gaps
+        if not self.outside(*at):
+            q.clear()
+            return
+        pred, _ = predict_ranges(at[0], at[1], a, self.ucfg.tag_height)
+        q.append((t, idx, pred - r - BOUND_MARGIN * self.ucfg.sigma))
+        while q and t - q[0][0] > FLOOR_HOLD:
+            q.popleft()
+
+    def bound_widening(self, t: float) -> float:
+        """The per-axis variance the last second of range sets from the street shows the state
+        to have at least (0: none; :meth:`note_bounds`)."""
+        q = self._bound_gaps
+        if not q or not 0.0 <= t - q[-1][0] <= FLOOR_HOLD:
+            return 0.0
+        least: dict[int, list[float]] = {}
+        for _, ids, short in q:
+            for i, v in zip(ids, short.tolist()):
+                least.setdefault(i, []).append(v)
+        v = max((min(vs) for vs in least.values() if len(vs) >= BOUND_SETS), default=0.0)
+        return v * v if v > 0.0 else 0.0
+
     def note_ranges(self, t: float, at: tuple[float, float], a: np.ndarray, sigma: np.ndarray) -> None:
         """Keep the covariance of a one-epoch fix from this set at ``at``: the floor of what the
         back-end may claim while it hears the anchors (:meth:`floored`). A range's error lasts —
@@ -223,7 +260,7 @@ class FusedEstimator(Estimator):
         a, b, c = self.range_floor(t, cov)
         self.claimed_var = 0.5 * (a + c)
         shown = max(self.relocator.widening(t) if self.relocator is not None else 0.0,
-                    self.set_widening(t, self.claimed_var))
+                    self.set_widening(t, self.claimed_var), self.bound_widening(t))
         more = shown - self.claimed_var
         return (a + more, b, c + more) if more > 0.0 else (a, b, c)
 
