@@ -1304,6 +1304,27 @@ def test_ranges_from_the_street_shorter_than_the_state_allows_widen_what_it_repo
         assert f.bound_widening(2.5) == 0.0  # the ranges have stopped: it holds FLOOR_HOLD s
 
 
+def test_a_state_held_outside_may_enter_the_lab_when_ranges_from_the_street_fall_short_of_it(demo_site, demo_map):
+    """With the sky in view the wall rule holds a state outside the Lab — unless an anchor has
+    been closer, for a second of sets, than the state allows by more than ``ENTER_SHORT``
+    beyond the ranges' noise: the walker went in by the door. A smaller shortfall holds it."""
+    from fieldnav.estimators.base import BOUND_MARGIN, ENTER_SHORT
+    from fieldnav.sensing.uwb import predict_ranges
+
+    anchors = demo_site.anchor_array()
+    for short, held in ((ENTER_SHORT + 1.0, False), (0.5 * ENTER_SHORT, True)):
+        f = Eskf([a.id for a in demo_site.anchors], anchors, demo_map, walls=demo_site.wall_segments())
+        f._init(0.0, 10.0, -1.5, 1.0)
+        pred, _ = predict_ranges(10.0, -1.5, anchors, f.ucfg.tag_height)
+        for k in range(10):
+            t = 0.1 * k
+            f.guard.saw(GnssFix(t, 0.0, 0.0, 0.0, num_sv=20), t)  # the sky in view throughout
+            r = pred + 0.5
+            r[0] = pred[0] - short - BOUND_MARGIN * f.ucfg.sigma
+            f.note_bounds(t, (10.0, -1.5), list(range(len(anchors))), r, anchors)
+        assert f.walled((10.0, -1.5), 10.0, 0.8, 0.95) is held
+
+
 def _episode_walk(est_list, seed=3, clean=150.0, episode=60.0, after=60.0, offset=15.0):
     """A winding walk in the open at 2 steps/s with 5 Hz fixes (white 0.7 m), PDR 5° off and
     6 % long; from ``clean`` s on, ``episode`` s of façade multipath hold every fix ``offset`` m

@@ -35,6 +35,7 @@ FLOOR_HOLD = 1.0  # s a range set's covariance floor holds (tags range at ≥ 4 
 SET_WINDOW = 3.0  # s of range sets' own fixes that judge the state (see set_widening) ...
 SET_WIDEN = 2.8  # ... beyond this mean normalised distance (χ² at 0.99 over ~6 dof: NLOS lasts ~1 s)
 BOUND_MARGIN = 3.0  # range sigmas a range from the street may fall short of the state's before it counts ...
+ENTER_SHORT = 1.0  # m beyond that: ranges from the street this short of the state let it in (see walled)
 BOUND_SETS = 4  # ... in each of at least this many of its ranges in the last FLOOR_HOLD s
 
 
@@ -374,13 +375,20 @@ class FusedEstimator(Estimator):
         on the sidewalk back in at every step. Entering while the receiver has lost the sky and a
         range set's own fix agrees inside: the walker is in, through a door the lossy map has
         elsewhere or a state a few metres beside it, and holding the state out would leave it
-        pacing the façade while the ranges call from inside."""
+        pacing the façade while the ranges call from inside. Entering, too, while the ranges from
+        the street fall short of the state by ``ENTER_SHORT`` beyond their noise
+        (:meth:`bound_widening`): an anchor is closer than the state outside allows, as when the
+        walker went in by a door where the receiver still sees the sky and no set has a fix of
+        its own (the state held out at the façade slid metres along it). Less than that, a state
+        a metre or two off along the façade of a walker still outside was let in, and the
+        ranges, two-sided inside, took it metres further. Not for the PF's particles (:meth:`may_enter`): a cloud far off, after a
+        start in multipath, is short of every anchor, and let in it spread into the building."""
         if prev is None or self.map is None or not self.map.crosses_wall(prev[0], prev[1], e, n):
             return False
         was, now = self.guard.exposure(prev[0], prev[1]), self.guard.exposure(e, n)
         if was < 0 <= now:
             return self.guard.indoors(prev[0], prev[1], t)
-        return not (now < 0 <= was and self.may_enter(t))
+        return not (now < 0 <= was and (self.may_enter(t) or self.bound_widening(t) > ENTER_SHORT**2))
 
     def may_enter(self, t: float) -> bool:
         """Whether the sensors say the walker is inside the allowed building now: the receiver
