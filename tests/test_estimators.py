@@ -1291,7 +1291,8 @@ def test_ranges_from_the_street_shorter_than_the_state_allows_widen_what_it_repo
 
     anchors = np.array([[10.0, 0.0, 2.0], [0.0, 10.0, 2.0], [-10.0, 0.0, 2.0], [0.0, -10.0, 2.0]])
     want = (3.0 - BOUND_MARGIN * Eskf().ucfg.sigma) ** 2
-    for outside, short_sets, expect in ((True, range(10), want), (True, (4,), 0.0), (False, range(10), 0.0)):
+    cases = ((True, range(10), want), (True, (4,), 0.0), (True, (8, 9), 0.0), (False, range(10), 0.0))
+    for outside, short_sets, expect in cases:  # every set; one outlier; too few to show it; inside
         f = Eskf()
         f.outside = lambda e, n, out=outside: out
         pred, _ = predict_ranges(0.0, 0.0, anchors, f.ucfg.tag_height)
@@ -1302,6 +1303,10 @@ def test_ranges_from_the_street_shorter_than_the_state_allows_widen_what_it_repo
             f.note_bounds(0.1 * k, (0.0, 0.0), [0, 1, 2, 3], r, anchors)
         assert f.bound_widening(0.95) == pytest.approx(expect)
         assert f.bound_widening(2.5) == 0.0  # the ranges have stopped: it holds FLOOR_HOLD s
+        if outside:  # a second on, sets no longer short: the short ones have left the window
+            for k in range(10, 22):
+                f.note_bounds(0.1 * k, (0.0, 0.0), [0, 1, 2, 3], pred + 0.5, anchors)
+            assert f.bound_widening(2.15) == 0.0
 
 
 def test_a_state_held_outside_may_enter_the_lab_when_ranges_from_the_street_fall_short_of_it(demo_site, demo_map):
@@ -1318,7 +1323,7 @@ def test_a_state_held_outside_may_enter_the_lab_when_ranges_from_the_street_fall
         pred, _ = predict_ranges(10.0, -1.5, anchors, f.ucfg.tag_height)
         for k in range(10):
             t = 0.1 * k
-            f.guard.saw(GnssFix(t, 0.0, 0.0, 0.0, num_sv=20), t)  # the sky in view throughout
+            f.guard.saw(GnssFix(t, 0.0, 0.0, 0.0, num_sv=20), t)  # the sky in view: may_enter says no
             r = pred + 0.5
             r[0] = pred[0] - short - BOUND_MARGIN * f.ucfg.sigma
             f.note_bounds(t, (10.0, -1.5), list(range(len(anchors))), r, anchors)

@@ -35,8 +35,8 @@ FLOOR_HOLD = 1.0  # s a range set's covariance floor holds (tags range at ≥ 4 
 SET_WINDOW = 3.0  # s of range sets' own fixes that judge the state (see set_widening) ...
 SET_WIDEN = 2.8  # ... beyond this mean normalised distance (χ² at 0.99 over ~6 dof: NLOS lasts ~1 s)
 BOUND_MARGIN = 3.0  # range sigmas a range from the street may fall short of the state's before it counts ...
+BOUND_RANGES, BOUND_SPAN = 3, 0.3  # ... in every one of at least 3 of its ranges, over 0.3 s of the last FLOOR_HOLD
 ENTER_SHORT = 1.0  # m beyond that: ranges from the street this short of the state let it in (see walled)
-BOUND_SETS = 4  # ... in each of at least this many of its ranges in the last FLOOR_HOLD s
 
 
 @dataclass
@@ -154,7 +154,8 @@ class FusedEstimator(Estimator):
         self.claimed_var = math.nan  # per-axis, of the last estimate before any widening (floored)
         self.relocator: Relocator | None = None  # set by a back-end that re-acquires a lost state
         self._set_gaps: deque[tuple[float, float, float]] = deque()  # (t, d², fix variance) see set_widening
-        self._bound_gaps: deque[tuple[float, list[int], np.ndarray]] = deque()  # (t, anchors, shortfalls m) see note_bounds
+        self._bound_gaps: deque[tuple[float, list[int], list[float]]] = deque()  # (t, anchors, shortfalls m) see note_bounds
+        self._bound_var: tuple[float, float] | None = None  # (t, per-axis variance) they show, see note_bounds
 
     def range_inflation(self, msg: UwbRanges, idx: list[int], r: np.ndarray, a: np.ndarray,
                         sigma: np.ndarray, at: tuple[float, float]) -> np.ndarray:
@@ -207,34 +208,39 @@ class FusedEstimator(Estimator):
         """Outside the allowed building a range only bounds the distance to its anchor (NLOS
         makes ranges long, never short: :meth:`outside`), so a state farther from an anchor
         than its range allows is at least that much off, whatever it claims. Each range's
-        shortfall, less ``BOUND_MARGIN`` range sigmas, is kept for ``FLOOR_HOLD`` s; an
-        anchor's least over that second (a gross outlier is one set's, a state off is every
-        set's), the largest over anchors, is a per-axis standard deviation the state reports
-        at least (:meth:`bound_widening`). A
-        walker gone in by a door while the state stayed at the façade (the receiver still
-        seeing the sky there) pulls it against the wall, where the bounds and the map squeezed
-        its covariance to decimetres while it was metres off."""
+        shortfall, less ``BOUND_MARGIN`` range sigmas, is kept for ``FLOOR_HOLD`` s. An anchor's
+        least over that second (a gross outlier is one range's, a state off is every range's),
+        when at least ``BOUND_RANGES`` of its ranges over ``BOUND_SPAN`` s show it — the largest
+        over anchors — is a per-axis standard deviation the state reports at least
+        (:meth:`bound_widening`). A walker gone in by a door while the state stayed at the
+        façade (the receiver still seeing the sky there) pulls it against the wall, where the
+        bounds and the map squeezed its covariance to decimetres while it was metres off.
+        Worked out here, at the sets' rate, not at every estimate."""
         q = self._bound_gaps
         if not self.outside(*at):
             q.clear()
+            self._bound_var = None
             return
         pred, _ = predict_ranges(at[0], at[1], a, self.ucfg.tag_height)
-        q.append((t, idx, pred - r - BOUND_MARGIN * self.ucfg.sigma))
+        q.append((t, idx, (pred - r - BOUND_MARGIN * self.ucfg.sigma).tolist()))
         while q and t - q[0][0] > FLOOR_HOLD:
             q.popleft()
+        seen: dict[int, list[float]] = {}  # anchor: [least shortfall, first t, ranges]
+        for ts, ids, short in q:
+            for i, v in zip(ids, short):
+                if i in seen:
+                    k = seen[i]
+                    k[0], k[2] = min(k[0], v), k[2] + 1
+                else:
+                    seen[i] = [v, ts, 1]
+        v = max((k[0] for k in seen.values() if k[2] >= BOUND_RANGES and t - k[1] >= BOUND_SPAN), default=0.0)
+        self._bound_var = (t, v * v) if v > 0.0 else None
 
     def bound_widening(self, t: float) -> float:
         """The per-axis variance the last second of range sets from the street shows the state
-        to have at least (0: none; :meth:`note_bounds`)."""
-        q = self._bound_gaps
-        if not q or not 0.0 <= t - q[-1][0] <= FLOOR_HOLD:
-            return 0.0
-        least: dict[int, list[float]] = {}
-        for _, ids, short in q:
-            for i, v in zip(ids, short.tolist()):
-                least.setdefault(i, []).append(v)
-        v = max((min(vs) for vs in least.values() if len(vs) >= BOUND_SETS), default=0.0)
-        return v * v if v > 0.0 else 0.0
+        to have at least (0: none; :meth:`note_bounds`), while the last set is recent."""
+        g = self._bound_var
+        return g[1] if g is not None and 0.0 <= t - g[0] <= FLOOR_HOLD else 0.0
 
     def note_ranges(self, t: float, at: tuple[float, float], a: np.ndarray, sigma: np.ndarray) -> None:
         """Keep the covariance of a one-epoch fix from this set at ``at``: the floor of what the
@@ -255,9 +261,11 @@ class FusedEstimator(Estimator):
 
     def floored(self, t: float, cov: np.ndarray) -> tuple[float, float, float]:
         """A 2×2 position covariance as reported: raised to the last range set's one-epoch floor
-        (:meth:`range_floor`), then to the variance the integrity monitor's last window of fixes
-        shows the state to have (:meth:`Relocator.widening`), as an Estimate's (var_e, cov_en,
-        var_n). The monitor itself judges the state on its claim before the widening."""
+        (:meth:`range_floor`), then to the largest variance the state is shown to have — by the
+        integrity monitor's last window of fixes (:meth:`Relocator.widening`), the range sets'
+        own fixes (:meth:`set_widening`) or ranges from the street short of it
+        (:meth:`bound_widening`) — as an Estimate's (var_e, cov_en, var_n). The monitor itself
+        judges the state on its claim before the widening."""
         a, b, c = self.range_floor(t, cov)
         self.claimed_var = 0.5 * (a + c)
         shown = max(self.relocator.widening(t) if self.relocator is not None else 0.0,
