@@ -1281,7 +1281,6 @@ def test_range_sets_far_from_the_state_widen_what_it_reports():
         assert f.set_widening(0.1 * 29, 0.01) == pytest.approx(want)
 
 
-
 def test_ranges_from_the_street_shorter_than_the_state_allows_widen_what_it_reports():
     """From outside the allowed building a range bounds the distance to its anchor: one anchor
     3 m closer than the state puts it, in every set of a second, shows the state at least that

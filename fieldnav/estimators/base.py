@@ -389,8 +389,9 @@ class FusedEstimator(Estimator):
         walker went in by a door where the receiver still sees the sky and no set has a fix of
         its own (the state held out at the façade slid metres along it). Less than that, a state
         a metre or two off along the façade of a walker still outside was let in, and the
-        ranges, two-sided inside, took it metres further. Not for the PF's particles (:meth:`may_enter`): a cloud far off, after a
-        start in multipath, is short of every anchor, and let in it spread into the building."""
+        ranges, two-sided inside, took it metres further. Not for the PF's particles
+        (:meth:`may_enter`): a cloud far off, after a start in multipath, is short of every
+        anchor, and let in it spread into the building."""
         if prev is None or self.map is None or not self.map.crosses_wall(prev[0], prev[1], e, n):
             return False
         was, now = self.guard.exposure(prev[0], prev[1]), self.guard.exposure(e, n)
