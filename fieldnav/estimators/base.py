@@ -31,7 +31,9 @@ if TYPE_CHECKING:
     from fieldnav.estimators.gnss_policy import Relocator
 
 HOLD_UWB = 0.3  # s: how old a range set may be to join a GNSS start (tags range at ≥ 4 Hz)
-FLOOR_HOLD = 1.0  # s a range set's covariance floor holds (tags range at ≥ 4 Hz; see note_ranges)
+FLOOR_HOLD = 1.0  # s a range set counts as recent (tags range at ≥ 4 Hz; see note_ranges) ...
+FLOOR_KEEP = 20.0  # ... and its covariance floor outlives it (a façade's multipath time constant; see range_floor)
+JUMP_MIX = 0.125  # per-axis variance of an even two-point mixture over its points' squared distance (see jump_widening)
 SET_WINDOW = 3.0  # s of range sets' own fixes that judge the state (see set_widening) ...
 SET_WIDEN = 2.8  # ... beyond this mean normalised distance (χ² at 0.99 over ~6 dof: NLOS lasts ~1 s)
 BOUND_MARGIN = 3.0  # range sigmas a range from the street may fall short of the state's before it counts ...
@@ -244,10 +246,11 @@ class FusedEstimator(Estimator):
 
     def note_ranges(self, t: float, at: tuple[float, float], a: np.ndarray, sigma: np.ndarray) -> None:
         """Keep the covariance of a one-epoch fix from this set at ``at``: the floor of what the
-        back-end may claim while it hears the anchors (:meth:`floored`). A range's error lasts —
-        its anchor's bias at this distance, a reflection for as long as one stands in a spot —
-        so ten sets a second do not know ten times what one knows, and tempering them by a
-        constant still let every back-end claim a few centimetres while 0.4 m off indoors.
+        back-end may claim while it hears the anchors, and for a while after
+        (:meth:`range_floor`). A range's error lasts — its anchor's bias at this distance, a
+        reflection for as long as one stands in a spot — so ten sets a second do not know ten
+        times what one knows, and tempering them by a constant still let every back-end claim a
+        few centimetres while 0.4 m off indoors.
         Outside the allowed building the ranges only bound the distance (:meth:`outside`) and
         set no floor."""
         if self.outside(*at):
@@ -263,21 +266,42 @@ class FusedEstimator(Estimator):
         """A 2×2 position covariance as reported: raised to the last range set's one-epoch floor
         (:meth:`range_floor`), then to the largest variance the state is shown to have — by the
         integrity monitor's last window of fixes (:meth:`Relocator.widening`), the range sets'
-        own fixes (:meth:`set_widening`) or ranges from the street short of it
-        (:meth:`bound_widening`) — as an Estimate's (var_e, cov_en, var_n). The monitor itself
-        judges the state on its claim before the widening."""
+        own fixes (:meth:`set_widening`), ranges from the street short of it
+        (:meth:`bound_widening`) or a multipath jump (:meth:`jump_widening`) — as an Estimate's
+        (var_e, cov_en, var_n). The monitor itself judges the state on its claim before the
+        widening."""
         a, b, c = self.range_floor(t, cov)
         self.claimed_var = 0.5 * (a + c)
         shown = max(self.relocator.widening(t) if self.relocator is not None else 0.0,
-                    self.set_widening(t, self.claimed_var), self.bound_widening(t))
+                    self.set_widening(t, self.claimed_var), self.bound_widening(t), self.jump_widening(t))
         more = shown - self.claimed_var
         return (a + more, b, c + more) if more > 0.0 else (a, b, c)
 
+    def jump_widening(self, t: float) -> float:
+        """The per-axis variance a multipath jump shows the state to have (0: none), while the
+        jump refuses fixes and the receiver's own account (:meth:`GnssGuard._quality`) does not
+        say which side to believe: the state kept to the walker, or it followed multipath and
+        the new level is the walker. An even mixture of the two, ``JUMP_MIX`` times the
+        squared size of the jump. A state started on a window of coherent multipath refused
+        the better fixes after it as a jump for its whole ``jump_timeout``, claiming 4 m while
+        19 m off. Not while the state is held (indoors by the map, or ranges from inside):
+        there the fixes are wild and the ranges say which side."""
+        j = self.guard.jump_seen
+        if j is None or not 0.0 <= t - j[0] <= FLOOR_HOLD:
+            return 0.0
+        if self.guard.indoors(j[2], j[3], t) or self.ranges_hold(t, j[2], j[3]):
+            return 0.0
+        return JUMP_MIX * j[1] ** 2
+
     def range_floor(self, t: float, cov: np.ndarray) -> tuple[float, float, float]:
-        """A 2×2 position covariance raised to the last range set's one-epoch floor (while that
-        set is recent, ``FLOOR_HOLD`` s)."""
+        """A 2×2 position covariance raised to the last range set's one-epoch floor, for
+        ``FLOOR_KEEP`` s after that set. A walker leaving the anchors' building takes the last
+        sets' error out with it, and the fixes by the façade carry their multipath for about as
+        long, so they cannot tell the state better sooner: with the floor gone a second after
+        the last set, the FGO claimed 0.25–0.5 m while 1.1–1.3 m off for a minute after leaving,
+        the fixes' offset taken into its GNSS error."""
         a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
-        if self._floor is None or not 0.0 <= t - self._floor[0] <= FLOOR_HOLD:
+        if self._floor is None or not 0.0 <= t - self._floor[0] <= FLOOR_KEEP:
             return a, b, c
         # The positive part of (floor − cov), in closed form for 2×2 (numpy's eigh cost 20 µs
         # per output, a tenth of a back-end's update).

@@ -180,6 +180,8 @@ class GnssGuard:
         self.facade = FacadeNoise(model)
         self.consensus = TrackConsensus(model)
         self.off_track = ""  # why the fix at hand is off the walked track's consensus ("" if not)
+        # (t, metres the fixes moved, the state's e and n) at a jump's last refusal
+        self.jump_seen: tuple[float, float, float, float] | None = None
 
     def walked(self, m: Motion) -> None:
         """Every PDR increment, started or not (the façade learning and the track's consensus
@@ -227,7 +229,7 @@ class GnssGuard:
         return self.exposure(e, n) < 0 and t - self.sky_seen >= self.model.sky_recent
 
     def reset_jump(self) -> None:
-        self._jump_base, self.recovered = None, False
+        self._jump_base, self.recovered, self.jump_seen = None, False, None
 
     def jump(self, t: float, nu: np.ndarray, e: float, n: float, scale: float = 1.0) -> str:
         """Multipath jumps: a sudden step in the innovation that the walked path does not explain.
@@ -257,11 +259,14 @@ class GnssGuard:
             if off < tol or t - t0 > (m.jump_hold if quality < 0 else m.jump_timeout):
                 self._jump_base = None
                 return ""
+            if quality == 0:
+                self.jump_seen = (t, off, e, n)
             return f"multipath jump: {off:.1f} m from the level before it" + (
                 " (fewer satellites)" if quality < 0 else "")
         step = float(np.hypot(*(nu - prev[1])))
         if step > tol and dt < 2.0:
             self._jump_base, self._jump_level = (t, prev[1]), self._level
+            self.jump_seen = (t, step, e, n)
             return f"multipath jump: innovation moved {step:.1f} m in {dt:.1f} s"
         return ""
 
