@@ -926,10 +926,9 @@ def test_ranges_through_the_envelope_do_not_hold_a_walker_outside_off(demo_site,
 def test_ranges_never_let_a_back_end_claim_more_than_one_set_knows():
     """Ten range sets a second share their errors (an anchor's bias at a distance lasts): after
     a minute of them every back-end still reports at least a one-epoch fix's covariance; the
-    floor outlives the last set by FLOOR_KEEP (the walker takes the sets' error out with it),
-    and then goes."""
+    floor outlives the last set by a façade's multipath time constant (the walker takes the
+    sets' error out with it), and then goes."""
     from fieldnav.estimators import Fgo, ParticleFilter
-    from fieldnav.estimators.base import FLOOR_KEEP
     from fieldnav.sensing.uwb import UwbConfig, predict_ranges
 
     anchors = np.array([[0, 0, 2.6], [30, 0, 2.6], [30, 20, 2.6], [0, 20, 2.6]], float)
@@ -948,31 +947,38 @@ def test_ranges_never_let_a_back_end_claim_more_than_one_set_knows():
         c = est.estimate(t).cov
         cov = np.array([[c[0], c[1]], [c[1], c[2]]])
         assert np.linalg.eigvalsh(cov - floor).min() > -1e-4, est.name  # (the floor is at the state, not at p)
-        kept = est.floored(t + FLOOR_KEEP - 0.1, floor * 0.01)
+        keep = est.guard.model.facade_tau
+        kept = est.floored(t + keep - 0.1, floor * 0.01)
         assert kept == pytest.approx((floor[0, 0], floor[0, 1], floor[1, 1]), rel=0.2), est.name
-        later = est.floored(t + FLOOR_KEEP + 0.1, floor * 0.01)
+        later = est.floored(t + keep + 0.1, floor * 0.01)
         assert later == pytest.approx((floor[0, 0] * 0.01, floor[0, 1] * 0.01, floor[1, 1] * 0.01)), est.name
 
 
 def test_a_jump_the_receiver_cannot_judge_widens_what_the_state_reports():
     """Fixes 18 m from their level at the same satellites and hAcc: the state kept to the
     walker or followed multipath, and while the jump refuses fixes it reports the even
-    mixture's variance. Not after the jump; not once the fixes come at fewer satellites (the
-    receiver says they are the worse); not while ranges from inside hold the state."""
-    from fieldnav.estimators.base import FLOOR_HOLD, JUMP_MIX
+    mixture's variance. Not once the jump is over; not at fewer satellites, from the jump's
+    first fix or from a later one (the receiver says the fixes are the worse); not while ranges
+    from inside hold the state."""
+    from fieldnav.estimators.base import JUMP_MIX
 
-    for sv_after, held, expect in ((15, False, JUMP_MIX * 18.0**2), (15 - 3, False, 0.0), (15, True, 0.0)):
+    want, small = JUMP_MIX * 18.0**2, np.eye(2) * 0.01
+    # satellites from which fix on, how many, held by ranges, the variance expected at 3.85 s
+    cases = ((10, 15, False, want), (10, 11, False, 0.0), (11, 11, False, 0.0), (10, 15, True, 0.0))
+    for k_sv, sv, held, expect in cases:
         f = Eskf()
         f.ranges_hold = lambda t, e, n, h=held: h
         refused = []
         for k in range(25):  # 5 Hz: 2 s at the level, 2 s 18 m off it, then back
             t = 0.2 * k
             off = 18.0 if 10 <= k < 20 else 0.0
-            f.guard.saw(GnssFix(t, 0.0, 0.0, 0.0, h_acc=1.5, num_sv=sv_after if 10 < k < 20 else 15), t)
+            f.guard.saw(GnssFix(t, 0.0, 0.0, 0.0, h_acc=1.5, num_sv=sv if k_sv <= k < 20 else 15), t)
             refused.append(bool(f.guard.jump(t, np.array([off, 0.0]), 0.0, 0.0)))
+            if k == 19:
+                var_e, _, var_n = f.floored(3.85, small)
+                assert (var_e, var_n) == pytest.approx((max(0.01, expect),) * 2)
         assert refused[10:20] == [True] * 10 and not any(refused[20:])
-        assert f.jump_widening(3.85) == pytest.approx(expect)
-        assert f.jump_widening(4.8 + FLOOR_HOLD + 0.1) == 0.0
+        assert f.floored(4.1, small)[0] == pytest.approx(0.01)  # the fixes are back: the jump is over
 
 
 def test_the_receivers_satellite_count_says_which_side_of_a_jump_to_believe():

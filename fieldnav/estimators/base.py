@@ -31,9 +31,9 @@ if TYPE_CHECKING:
     from fieldnav.estimators.gnss_policy import Relocator
 
 HOLD_UWB = 0.3  # s: how old a range set may be to join a GNSS start (tags range at ≥ 4 Hz)
-FLOOR_HOLD = 1.0  # s a range set counts as recent (tags range at ≥ 4 Hz; see note_ranges) ...
-FLOOR_KEEP = 20.0  # ... and its covariance floor outlives it (a façade's multipath time constant; see range_floor)
-JUMP_MIX = 0.125  # per-axis variance of an even two-point mixture over its points' squared distance (see jump_widening)
+FLOOR_HOLD = 1.0  # s a range set counts as recent (tags range at ≥ 4 Hz; see note_ranges)
+JUMP_MIX = 0.125  # mean per-axis variance of an even two-point mixture over its points' squared distance ...
+JUMP_HOLD = 2.0  # ... reported while the jump refuses fixes, this long after the last (fixes come at ≥ 1 Hz)
 SET_WINDOW = 3.0  # s of range sets' own fixes that judge the state (see set_widening) ...
 SET_WIDEN = 2.8  # ... beyond this mean normalised distance (χ² at 0.99 over ~6 dof: NLOS lasts ~1 s)
 BOUND_MARGIN = 3.0  # range sigmas a range from the street may fall short of the state's before it counts ...
@@ -269,7 +269,7 @@ class FusedEstimator(Estimator):
         own fixes (:meth:`set_widening`), ranges from the street short of it
         (:meth:`bound_widening`) or a multipath jump (:meth:`jump_widening`) — as an Estimate's
         (var_e, cov_en, var_n). The monitor itself judges the state on its claim before the
-        widening."""
+        widening (the floor included)."""
         a, b, c = self.range_floor(t, cov)
         self.claimed_var = 0.5 * (a + c)
         shown = max(self.relocator.widening(t) if self.relocator is not None else 0.0,
@@ -281,27 +281,28 @@ class FusedEstimator(Estimator):
         """The per-axis variance a multipath jump shows the state to have (0: none), while the
         jump refuses fixes and the receiver's own account (:meth:`GnssGuard._quality`) does not
         say which side to believe: the state kept to the walker, or it followed multipath and
-        the new level is the walker. An even mixture of the two, ``JUMP_MIX`` times the
-        squared size of the jump. A state started on a window of coherent multipath refused
+        the new level is the walker. An even mixture of the two: its variance along the jump
+        is a quarter of the jump's square, none across, ``JUMP_MIX`` of it per axis on the
+        mean (:meth:`floored` widens both axes alike). A state started on a window of coherent multipath refused
         the better fixes after it as a jump for its whole ``jump_timeout``, claiming 4 m while
         19 m off. Not while the state is held (indoors by the map, or ranges from inside):
         there the fixes are wild and the ranges say which side."""
         j = self.guard.jump_seen
-        if j is None or not 0.0 <= t - j[0] <= FLOOR_HOLD:
+        if j is None or not 0.0 <= t - j[0] <= JUMP_HOLD:
             return 0.0
         if self.guard.indoors(j[2], j[3], t) or self.ranges_hold(t, j[2], j[3]):
             return 0.0
         return JUMP_MIX * j[1] ** 2
 
     def range_floor(self, t: float, cov: np.ndarray) -> tuple[float, float, float]:
-        """A 2×2 position covariance raised to the last range set's one-epoch floor, for
-        ``FLOOR_KEEP`` s after that set. A walker leaving the anchors' building takes the last
-        sets' error out with it, and the fixes by the façade carry their multipath for about as
-        long, so they cannot tell the state better sooner: with the floor gone a second after
+        """A 2×2 position covariance raised to the last range set's one-epoch floor, for a
+        façade's multipath time constant (``facade_tau``) after that set. A walker leaving the
+        anchors' building takes the last sets' error out with it, and the fixes by the façade
+        carry their multipath for about as long, so they cannot tell the state better sooner: with the floor gone a second after
         the last set, the FGO claimed 0.25–0.5 m while 1.1–1.3 m off for a minute after leaving,
         the fixes' offset taken into its GNSS error."""
         a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
-        if self._floor is None or not 0.0 <= t - self._floor[0] <= FLOOR_KEEP:
+        if self._floor is None or not 0.0 <= t - self._floor[0] <= self.guard.model.facade_tau:
             return a, b, c
         # The positive part of (floor − cov), in closed form for 2×2 (numpy's eigh cost 20 µs
         # per output, a tenth of a back-end's update).

@@ -180,7 +180,8 @@ class GnssGuard:
         self.facade = FacadeNoise(model)
         self.consensus = TrackConsensus(model)
         self.off_track = ""  # why the fix at hand is off the walked track's consensus ("" if not)
-        # (t, metres the fixes moved, the state's e and n) at a jump's last refusal
+        # (t, metres the fixes moved, the state's e and n) at the open jump's last refusal that
+        # the receiver's account cannot judge (FusedEstimator.jump_widening)
         self.jump_seen: tuple[float, float, float, float] | None = None
 
     def walked(self, m: Motion) -> None:
@@ -254,19 +255,18 @@ class GnssGuard:
             off = float(np.hypot(*(nu - base)))
             quality = self._quality()
             if quality > 0:
-                self._jump_base, self.recovered = None, True
+                self._jump_base, self.recovered, self.jump_seen = None, True, None
                 return ""
             if off < tol or t - t0 > (m.jump_hold if quality < 0 else m.jump_timeout):
-                self._jump_base = None
+                self._jump_base = self.jump_seen = None
                 return ""
-            if quality == 0:
-                self.jump_seen = (t, off, e, n)
+            self.jump_seen = (t, off, e, n) if quality == 0 else None
             return f"multipath jump: {off:.1f} m from the level before it" + (
                 " (fewer satellites)" if quality < 0 else "")
         step = float(np.hypot(*(nu - prev[1])))
         if step > tol and dt < 2.0:
             self._jump_base, self._jump_level = (t, prev[1]), self._level
-            self.jump_seen = (t, step, e, n)
+            self.jump_seen = (t, step, e, n) if self._quality() == 0 else None
             return f"multipath jump: innovation moved {step:.1f} m in {dt:.1f} s"
         return ""
 
