@@ -283,9 +283,9 @@ class FusedEstimator(Estimator):
         say which side to believe: the state kept to the walker, or it followed multipath and
         the new level is the walker. An even mixture of the two: its variance along the jump
         is a quarter of the jump's square, none across, ``JUMP_MIX`` of it per axis on the
-        mean (:meth:`floored` widens both axes alike). A state started on a window of coherent multipath refused
-        the better fixes after it as a jump for its whole ``jump_timeout``, claiming 4 m while
-        19 m off. Not while the state is held (indoors by the map, or ranges from inside):
+        mean (:meth:`floored` widens both axes alike). A state started on a window of coherent
+        multipath refused the better fixes after it as a jump for its whole ``jump_timeout``,
+        claiming 4 m while 19 m off. Not while the state is held (indoors by the map, or ranges from inside):
         there the fixes are wild and the ranges say which side."""
         j = self.guard.jump_seen
         if j is None or not 0.0 <= t - j[0] <= JUMP_HOLD:
@@ -298,9 +298,9 @@ class FusedEstimator(Estimator):
         """A 2×2 position covariance raised to the last range set's one-epoch floor, for a
         façade's multipath time constant (``facade_tau``) after that set. A walker leaving the
         anchors' building takes the last sets' error out with it, and the fixes by the façade
-        carry their multipath for about as long, so they cannot tell the state better sooner: with the floor gone a second after
-        the last set, the FGO claimed 0.25–0.5 m while 1.1–1.3 m off for a minute after leaving,
-        the fixes' offset taken into its GNSS error."""
+        carry their multipath for about as long, so they cannot tell the state better sooner:
+        with the floor gone a second after the last set, the FGO claimed 0.25–0.5 m while
+        1.1–1.3 m off for a minute after leaving, the fixes' offset taken into its GNSS error."""
         a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
         if self._floor is None or not 0.0 <= t - self._floor[0] <= self.guard.model.facade_tau:
             return a, b, c
