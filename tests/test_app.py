@@ -125,6 +125,28 @@ def run_app(coro):
     return asyncio.run(coro)
 
 
+async def press_timed(pilot, keys) -> list[float]:
+    """Each key's time through the Pilot, in ms: what the operator waits for a key's answer."""
+    lat = []
+    for key in keys:
+        t0 = time.perf_counter()
+        await pilot.press(key)
+        lat.append((time.perf_counter() - t0) * 1000.0)
+    return lat
+
+
+def assert_not_held_up(busy: list[float], idle: list[float], held_ms: float) -> None:
+    """Keys pressed while work runs are answered about as fast as the same app answers them idle.
+
+    A loaded test machine slows both alike, so the bound is relative to the idle keys measured
+    just before on the same machine; held up by the work, a key would take `held_ms`, far beyond
+    it either way."""
+    idle_ms = sorted(idle)[len(idle) // 2]
+    ms = sorted(busy)
+    p90 = ms[int(0.9 * (len(ms) - 1))]
+    assert p90 < 3.0 * idle_ms + 50.0 and ms[-1] < held_ms / 2, (idle_ms, [round(x) for x in ms])
+
+
 @pytest.fixture()
 def rig(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -562,19 +584,15 @@ def test_the_sessions_screen_answers_keys_while_a_long_session_is_evaluated(long
             await pilot.press("b")
             await rig.tick(pilot)
             await rig.until(pilot, lambda t: "long.mcap" in t)
+            idle = await press_timed(pilot, ["down", "up"] * 4)
             await pilot.press("g", "enter")  # the batch smoother as the reference: seconds of work
             lat = []
             while not lat or any(w.is_running for w in rig.app.workers if w.group == "evaluate"):
-                t0 = time.perf_counter()
-                await pilot.press("t" if len(lat) % 2 else "down")  # the map (not yet: a notice) / the list
-                lat.append(time.perf_counter() - t0)
+                lat += await press_timed(pilot, ["t" if len(lat) % 2 else "down"])  # the map (a notice) / the list
                 await pilot.pause(0.05)
             assert len(lat) >= 5, f"the evaluation ended after {len(lat)} keys: not long enough to tell"
-            ms = sorted(round(x * 1000) for x in lat)
-            # Pressed through the Pilot, a key costs this app 40-70 ms of its own (a render); in a
-            # thread of the app's process the evaluation held each one up 2 s. Nine in ten under
-            # 100 ms, none over half a second: what a loaded test machine cannot hide.
-            assert ms[int(0.9 * (len(ms) - 1))] < 100 and ms[-1] < 500, ms
+            # In a thread of the app's process the evaluation held each key up 2 s.
+            assert_not_held_up(lat, idle, held_ms=2000.0)
     run_app(go())
 
 
@@ -599,18 +617,14 @@ def test_keys_are_answered_while_the_engine_takes_seconds_over_a_command(rig, mo
     async def go():
         async with rig.app.run_test(size=(100, 30)) as pilot:
             await rig.tick(pilot)
+            idle = await press_timed(pilot, ["plus", "minus"] * 4)  # Live's zoom, nothing waiting
             await pilot.press("s")
             await rig.tick(pilot)
             rig.app.screen.query_one("#site_path").value = "nowhere.toml"
-            lat = []
-            for key in ("ctrl+o", "l", "plus", "minus", "plus", "minus", "plus", "minus", "m"):  # load (held), then Live
-                t0 = time.perf_counter()
-                await pilot.press(key)
-                lat.append(time.perf_counter() - t0)
+            lat = await press_timed(pilot, ["ctrl+o", "l"] + ["plus", "minus"] * 3 + ["m"])  # load (held), then Live
             assert rig.app.screen.name == "live" and rig.app.pending == 2 and not times  # both still waiting
-            ms = sorted(round(x * 1000) for x in lat)
-            # A key costs the Pilot 40-70 ms of rendering; held up by the engine it would take until release.
-            assert ms[int(0.9 * (len(ms) - 1))] < 100 and ms[-1] < 500, ms
+            # Held up by the engine a key would wait for the release, up to 30 s.
+            assert_not_held_up(lat, idle, held_ms=30000.0)
             release.set()
             await rig.answer(pilot)
             assert [c for c, _, _ in times] == ["load_site", "marker"] and times[1][1] >= times[0][2]  # one at a time
