@@ -1241,7 +1241,8 @@ def test_a_state_given_up_after_a_jump_reports_the_distance_until_its_new_start(
 
 def test_a_pf_re_seeded_on_its_own_drops_what_was_judged_against_the_old_cloud():
     """The PF re-seeds itself (a cloud that followed multipath, a lost cloud): the widenings
-    judged against the cloud it gave up end with it."""
+    judged against the cloud it gave up end with it, and so does a jump open against that
+    cloud's innovation (the fixes after the re-seed would be refused as still in it)."""
     from fieldnav.estimators import ParticleFilter, PfConfig
 
     pf = ParticleFilter(config=PfConfig(n=200))
@@ -1249,8 +1250,11 @@ def test_a_pf_re_seeded_on_its_own_drops_what_was_judged_against_the_old_cloud()
     pf.relocator.lost(1.0, 9.0, 0.0, (0.0, 0.0), 0.25)  # 9 m off
     pf.relocator.widen = (1.0, 30.0)
     assert pf.relocator.widening(1.5) == pytest.approx(40.25)
-    pf._seed(Start(2.0, 9.0, 0.0, 1.0, source="gnss"))
+    assert not pf.guard.jump(1.0, np.zeros(2), 0.0, 0.0)
+    assert pf.guard.jump(1.2, np.array([9.0, 0.0]), 0.0, 0.0)  # opens a jump
+    pf._seed(Start(2.0, 9.0, 0.0, 1.0, source="gnss"), again=True)
     assert pf.relocator.widening(2.5) == 0.0
+    assert pf.guard.jump_seen is None and not pf.guard.jump(2.2, np.zeros(2), 9.0, 0.0)
 
 
 def test_a_state_far_from_its_windows_of_fixes_reports_the_variance_they_show():

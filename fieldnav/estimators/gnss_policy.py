@@ -230,7 +230,9 @@ class GnssGuard:
         return self.exposure(e, n) < 0 and t - self.sky_seen >= self.model.sky_recent
 
     def reset_jump(self) -> None:
-        self._jump_base, self.recovered, self.jump_seen = None, False, None
+        """Forget the jump and the last innovation: the state moved by more than its walk (a
+        re-acquisition, a push by the map), so the next fix's innovation is no step from it."""
+        self._jump_base, self.recovered, self.jump_seen, self._last_nu = None, False, None, None
 
     def jump(self, t: float, nu: np.ndarray, e: float, n: float, scale: float = 1.0) -> str:
         """Multipath jumps: a sudden step in the innovation that the walked path does not explain.

@@ -117,6 +117,7 @@ class ParticleFilter(FusedEstimator):
         self.initialised = True
         self._pending_reseed = False  # the operator's known start while a re-seed was pending ends it too
         self._lost = 0
+        self.guard.reset_jump()  # a jump's level was the lost cloud's innovation, as the others' re-acquisition
         self.relocator.found()
         self._apply_map()
         return [Gating(st.t, self.name, st.source, Decision.ACCEPTED, st.note)]
