@@ -285,8 +285,8 @@ class FusedEstimator(Estimator):
         is a quarter of the jump's square, none across, ``JUMP_MIX`` of it per axis on the
         mean (:meth:`floored` widens both axes alike). A state started on a window of coherent
         multipath refused the better fixes after it as a jump for its whole ``jump_timeout``,
-        claiming 4 m while 19 m off. Not while the state is held (indoors by the map, or ranges from inside):
-        there the fixes are wild and the ranges say which side."""
+        claiming 4 m while 19 m off. Not while the state is held (indoors by the map, or ranges
+        from inside): there the fixes are wild and the ranges say which side."""
         j = self.guard.jump_seen
         if j is None or not 0.0 <= t - j[0] <= JUMP_HOLD:
             return 0.0
